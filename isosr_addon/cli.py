@@ -1,0 +1,183 @@
+"""Command line: `python -m isosr_addon gbuffer|info ...` (run with --help for the details)."""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+from .errors import IsoSRError
+
+EXAMPLES = """
+examples:
+  # 8-frame orbit of the shipped sample at 480x270, with AO and PNG previews
+  python -m isosr_addon gbuffer demo_data/vtk_nut.vdb --iso 135 --size 480x270 --frames 8 \\
+      --ao-samples 128 --preview --out out/nut
+  # the same cameras again at 4x the size, antialiased (camera.json is written by every run)
+  python -m isosr_addon gbuffer demo_data/vtk_nut.vdb --iso 135 --size 1920x1080 --ssaa 3 \\
+      --camera out/nut/camera.json --out out/nut_hr
+  # which grids a file has, their value range and a starting isovalue
+  python -m isosr_addon info demo_data/vtk_nut.vdb
+
+outputs: DIR/0001.exr ... (multilayer, layer ViewLayer: Combined, Depth, Normal, ViewNormal, Mask,
+Ambient Occlusion when --ao-samples > 0, Vector for sequences), DIR/camera.json, DIR/0001.png with --preview.
+Existing frames are never replaced unless --overwrite is given.
+"""
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must look like 1920x1080, got {text!r}") from None
+    if w < 1 or h < 1 or w * h > 16384 * 16384:
+        raise argparse.ArgumentTypeError(f"size must be at least 1x1 and at most 16384x16384, got {text!r}")
+    return w, h
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m isosr_addon",
+                                 description="IsoSR: isosurface passes of OpenVDB volumes.")
+    sub = ap.add_subparsers(dest="command", required=True)
+    g = sub.add_parser("gbuffer", help="render isosurface passes (EXR) for a still or a camera path",
+                       description="Ray-cast the isosurface of a VDB grid into Cycles-compatible EXR passes.",
+                       epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    g.add_argument("volume", help="path of a .vdb file")
+    g.add_argument("--iso", type=float, required=True,
+                   help="isovalue in the grid's own units (see `info` for the value range and a suggestion)")
+    g.add_argument("--grid", help="grid name (default: the first float grid)")
+    g.add_argument("--inside", choices=("above", "below"),
+                   help="inside is value >= iso (above, default for fog volumes) or <= iso (below, level sets)")
+    g.add_argument("--size", type=_size, help="output size WxH (default with --camera: the file's)")
+    g.add_argument("--out", required=True, help="output folder (created if missing)")
+    g.add_argument("--overwrite", action="store_true", help="replace frames that already exist")
+    cam = g.add_argument_group("camera: an orbit around the volume's bounding sphere, or a camera file")
+    cam.add_argument("--camera", help="JSON camera path (as written to DIR/camera.json by any run)")
+    cam.add_argument("--frames", type=int, default=1, help="orbit frames (default 1: a still)")
+    cam.add_argument("--azimuth-start", type=float, default=30.0, help="degrees around world +Z (default 30)")
+    cam.add_argument("--azimuth-end", type=float, default=390.0, help="degrees (default 390: one full turn)")
+    cam.add_argument("--elevation", type=float, default=20.0, help="degrees above the XY plane (default 20)")
+    cam.add_argument("--distance", type=float,
+                     help="distance from the centre in bounding radii (default: the sphere fills the frame)")
+    cam.add_argument("--fov", type=float, default=40.0, help="field of view in degrees along the wider side")
+    cam.add_argument("--start-frame", type=int, default=1, help="number of the first frame file (default 1)")
+    q = g.add_argument_group("quality")
+    q.add_argument("--step", type=float, default=0.25, help="march step in voxels (default 0.25)")
+    q.add_argument("--ssaa", type=int, default=1, help="k: k x k sub-samples per pixel (default 1)")
+    q.add_argument("--ao-samples", type=int, default=0, help="AO rays per pixel (default 0: no AO pass)")
+    q.add_argument("--ao-radius", type=float,
+                   help="AO distance in world units (default 0.1 x the volume's bounding-box diagonal)")
+    q.add_argument("--no-ao-falloff", action="store_true", help="count every hit within the radius fully")
+    q.add_argument("--seed", type=int, default=0, help="seed of the AO sample rotation (default 0)")
+    q.add_argument("--preview", action="store_true", help="also write a shaded PNG per frame")
+    i = sub.add_parser("info", help="grids, transform and value range of a .vdb file")
+    i.add_argument("volume")
+    i.add_argument("--grid")
+    return ap
+
+
+class Progress:
+    """A one-line progress bar on stderr (one line per step when stderr is not a terminal)."""
+
+    def __init__(self, total: int, label: str):
+        self.total, self.label, self.t0 = total, label, time.perf_counter()
+        self.tty = sys.stderr.isatty()
+
+    def step(self, done: int):
+        el = time.perf_counter() - self.t0
+        eta = el / done * (self.total - done) if done else 0.0
+        bar = "#" * int(30 * done / self.total)
+        line = f"{self.label} [{bar:<30}] {done}/{self.total}  {el:.1f}s elapsed, {eta:.1f}s left"
+        sys.stderr.write(("\r" + line) if self.tty else (line + "\n"))
+        if self.tty and done == self.total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def _cameras(args, volume):
+    from .camera import load_camera_path, orbit_path
+
+    if args.camera:
+        w, h = args.size if args.size else (None, None)
+        return load_camera_path(args.camera, w, h)
+    if not args.size:
+        raise IsoSRError("give the output size with --size WxH")
+    centre, radius = volume.bounding_sphere()
+    return orbit_path(centre, radius, args.frames, args.size[0], args.size[1], args.azimuth_start,
+                      args.azimuth_end, args.elevation, args.distance, args.fov)
+
+
+def cmd_gbuffer(args) -> int:
+    from .camera import save_camera_path
+    from .gbuffer import frame_name, render_frame, write_frame
+    from .volume import load_volume
+
+    volume = load_volume(args.volume, args.grid, args.inside)
+    if volume.nonfinite_count:
+        print(f"isosr: note: {volume.nonfinite_count} NaN/Inf voxels were treated as background "
+              f"({volume.background})", file=sys.stderr)
+    cameras = _cameras(args, volume)
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise IsoSRError(f"--out {args.out} exists and is not a folder")
+    os.makedirs(args.out, exist_ok=True)
+    frames = [args.start_frame + i for i in range(len(cameras))]
+    targets = [os.path.join(args.out, frame_name(f, ext)) for f in frames
+               for ext in (("exr", "png") if args.preview else ("exr",))]
+    existing = [p for p in targets if os.path.exists(p)]
+    if existing and not args.overwrite:
+        raise IsoSRError(f"{len(existing)} output file(s) already exist in {args.out} (first: "
+                         f"{os.path.basename(existing[0])}); pass --overwrite to replace them")
+    save_camera_path(os.path.join(args.out, "camera.json"), cameras, args.start_frame)
+    progress = Progress(len(cameras), "gbuffer")
+    for i, frame in enumerate(frames):
+        g = render_frame(volume, cameras, i, args.iso, step=args.step, ssaa=args.ssaa,
+                         ao_samples=args.ao_samples, ao_radius=args.ao_radius,
+                         ao_falloff=not args.no_ao_falloff, seed=args.seed)
+        write_frame(g, args.out, frame, preview=args.preview)
+        progress.step(i + 1)
+    return 0
+
+
+def cmd_info(args) -> int:
+    from .volume import list_grids, load_volume
+
+    grids = list_grids(args.volume)
+    for name, typ, cls in grids:
+        print(f"grid {name!r}: {typ}, {cls}")
+    v = load_volume(args.volume, args.grid)
+    lo, hi = v.value_range()
+    c, r = v.bounding_sphere()
+    print(f"loaded {v.grid_name!r}: active bbox {v.active_bbox[0]}..{v.active_bbox[1]}, voxel size "
+          f"{tuple(round(float(x), 6) for x in v.voxel_size)}, inside = value {'>=' if v.inside == 'above' else '<='} iso")
+    print(f"values {lo:.6g} .. {hi:.6g}, background {v.background:.6g}, suggested iso {suggest_iso(v):.6g}")
+    print(f"bounding sphere centre {tuple(round(float(x), 6) for x in c)} radius {r:.6g}")
+    return 0
+
+
+def suggest_iso(volume) -> float:
+    """Otsu threshold over the voxels that differ from the background: a starting isovalue."""
+    import numpy as np
+
+    core = volume.values
+    vals = core[core != volume.background]
+    if vals.size == 0:
+        return float(volume.background)
+    hist, edges = np.histogram(vals, bins=256)
+    p = hist / hist.sum()
+    w0 = np.cumsum(p)
+    mids = 0.5 * (edges[:-1] + edges[1:])
+    mu = np.cumsum(p * mids)
+    between = (mu[-1] * w0 - mu) ** 2 / np.maximum(w0 * (1 - w0), 1e-12)
+    return float(mids[int(np.argmax(between))])
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return {"gbuffer": cmd_gbuffer, "info": cmd_info}[args.command](args)
+    except IsoSRError as exc:
+        print(f"isosr: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("\nisosr: cancelled; the frames already written are complete and kept", file=sys.stderr)
+        return 130

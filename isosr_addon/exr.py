@@ -1,0 +1,59 @@
+"""Multilayer EXR files that Blender reads as render passes (OpenEXR package); writes are atomic."""
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from .errors import IsoSRError
+
+# Blender's own multilayer writer sets this attribute; its reader accepts files with it as multilayer.
+BLENDER_MULTILAYER_ATTR = ("BlenderMultiChannel", "Blender V2.55.1 and newer")
+META_KEY = "isosr"
+
+
+def write_exr(path: str, channels: dict[str, np.ndarray], meta: dict | None = None) -> None:
+    """Write (H, W) float32 channels named `Layer.Pass.Channel` as one scanline EXR (ZIP), metadata as JSON
+    in the `isosr` header attribute. Written to a temporary file in the same folder, then renamed."""
+    import OpenEXR
+
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
+              BLENDER_MULTILAYER_ATTR[0]: BLENDER_MULTILAYER_ATTR[1]}
+    if meta:
+        header[META_KEY] = json.dumps(meta, sort_keys=True, default=_jsonable)
+    chans = {name: np.ascontiguousarray(arr, np.float32) for name, arr in channels.items()}
+    tmp = os.path.join(os.path.dirname(os.path.abspath(path)), f".{os.path.basename(path)}.tmp{os.getpid()}.exr")
+    try:
+        with OpenEXR.File(header, chans) as f:
+            f.write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def read_exr(path: str) -> tuple[dict[str, np.ndarray], dict]:
+    """Channels (name -> (H, W) float32, every part merged) and the `isosr` metadata of an EXR file."""
+    import OpenEXR
+
+    if not os.path.exists(path):
+        raise IsoSRError(f"EXR file not found: {path}")
+    out: dict[str, np.ndarray] = {}
+    meta: dict = {}
+    with OpenEXR.File(path, separate_channels=True) as f:
+        for part in f.parts:
+            for name, ch in part.channels.items():
+                out[name] = np.asarray(ch.pixels, np.float32)
+            if META_KEY in part.header:
+                meta = json.loads(part.header[META_KEY])
+    return out, meta
+
+
+def _jsonable(x):
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    raise TypeError(f"not JSON-serialisable: {type(x)}")

@@ -1,0 +1,73 @@
+"""Screen-space flow between frames and backward warping by it.
+
+Flow of a pixel of frame t towards another frame's camera = raster position of the pixel's surface point in
+that camera minus the pixel's own raster position (pixels, x right, y up; see camera.py). Cycles' Vector pass
+holds XY = flow towards t-1 and ZW = minus the flow towards t+1 (`vector_pass`).
+
+Background fill: a pixel without coverage moves like the point on its ray at `fill_depth` (the depth of the
+volume's centre), so flow stays smooth across silhouettes. Points that lie behind the other camera get zero
+flow. The first frame (no previous camera) has zero XY; the last (no next camera) zero ZW.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .camera import Camera
+
+
+def screen_flow(position: np.ndarray, coverage: np.ndarray, camera: Camera, other: Camera,
+                fill_depth: float) -> np.ndarray:
+    """(H, W, 2) float32 flow in pixels from `camera`'s frame towards `other`'s, for world positions (H, W, 3)."""
+    rays = camera.pixel_directions()
+    pts = np.where((coverage > 0)[..., None], position.astype(np.float64),
+                   camera.position + fill_depth * rays)
+    xy_other, z_other = other.project(pts)
+    H, W = coverage.shape
+    x = np.arange(W) + 0.5
+    y = H - np.arange(H) - 0.5
+    here = np.stack(np.broadcast_arrays(x[None, :], y[:, None]), -1)
+    flow = xy_other - here
+    flow[z_other <= 0] = 0.0
+    return flow.astype(np.float32)
+
+
+def vector_pass(position, coverage, camera: Camera, previous: Camera | None, following: Camera | None,
+                fill_depth: float) -> np.ndarray:
+    """(H, W, 4) float32 Cycles Vector pass: XY towards the previous frame, ZW = -(flow towards the next)."""
+    H, W = coverage.shape
+    out = np.zeros((H, W, 4), np.float32)
+    if previous is not None:
+        out[..., :2] = screen_flow(position, coverage, camera, previous, fill_depth)
+    if following is not None:
+        out[..., 2:] = -screen_flow(position, coverage, camera, following, fill_depth)
+    return out
+
+
+def warp(image: np.ndarray, flow: np.ndarray, fill=0.0) -> np.ndarray:
+    """Backward warp: out[pixel] = image bilinearly sampled at pixel + flow (pixels, y up).
+
+    image (H, W) or (H, W, C) of the other frame; flow (H, W, 2) of this frame towards it. Samples that fall
+    outside the other frame take `fill`."""
+    img = np.asarray(image, np.float32)
+    squeeze = img.ndim == 2
+    if squeeze:
+        img = img[..., None]
+    H, W = flow.shape[:2]
+    Hs, Ws = img.shape[:2]
+    # raster (x, y up) -> continuous array coordinates (col, row) of pixel centres
+    col = np.arange(W)[None, :] + flow[..., 0]
+    row = np.arange(H)[:, None] - flow[..., 1]
+    inside = (col >= -0.5) & (col <= Ws - 0.5) & (row >= -0.5) & (row <= Hs - 0.5)
+    c = np.clip(col, 0, Ws - 1)
+    r = np.clip(row, 0, Hs - 1)
+    c0 = np.minimum(np.floor(c).astype(np.int64), max(Ws - 2, 0))
+    r0 = np.minimum(np.floor(r).astype(np.int64), max(Hs - 2, 0))
+    c1 = np.minimum(c0 + 1, Ws - 1)
+    r1 = np.minimum(r0 + 1, Hs - 1)
+    fc = (c - c0)[..., None]
+    fr = (r - r0)[..., None]
+    top = img[r0, c0] * (1 - fc) + img[r0, c1] * fc
+    bot = img[r1, c0] * (1 - fc) + img[r1, c1] * fc
+    out = top * (1 - fr) + bot * fr
+    out = np.where(inside[..., None], out, np.float32(fill)).astype(np.float32)
+    return out[..., 0] if squeeze else out

@@ -1,0 +1,64 @@
+"""Frames of passes for a camera sequence: ray-cast, flow from the neighbouring cameras, EXR (+ PNG preview)."""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from . import __version__
+from .ao import AO_STEP
+from .camera import Camera
+from .exr import write_exr
+from .flow import vector_pass
+from .passes import GBuffer
+from .pngio import linear_to_srgb, write_png
+from .raycast import DEFAULT_STEP, render_gbuffer
+from .shading import shade
+from .volume import Volume
+
+AO_DEFINITION = "isosr-ao-1: 1 - mean(occluded * (1-(d/R)^2)^2), cosine-weighted hemisphere (see isosr_addon/ao.py)"
+
+
+def frame_name(frame: int, ext: str) -> str:
+    return f"{frame:04d}.{ext}"
+
+
+def centre_depth(volume: Volume, camera: Camera) -> float:
+    """Depth of the volume's centre along the camera's view axis (the flow's background fill)."""
+    centre, radius = volume.bounding_sphere()
+    d = float(-(centre - camera.position) @ camera.rotation[:, 2])
+    return d if d > 0 else radius
+
+
+def render_frame(volume: Volume, cameras: list[Camera], index: int, iso: float, step: float = DEFAULT_STEP,
+                 ssaa: int = 1, ao_samples: int = 0, ao_radius: float | None = None, ao_falloff: bool = True,
+                 seed: int = 0, ao_step: float = AO_STEP, flow: bool | None = None) -> GBuffer:
+    """Passes of cameras[index]; the Vector pass from its neighbours when flow (default: more than one camera)."""
+    cam = cameras[index]
+    g = render_gbuffer(volume, cam, iso, step=step, ssaa=ssaa, ao_samples=ao_samples, ao_radius=ao_radius,
+                       ao_falloff=ao_falloff, seed=seed, ao_step=ao_step)
+    if flow is None:
+        flow = len(cameras) > 1
+    if flow:
+        prev = cameras[index - 1] if index > 0 else None
+        nxt = cameras[index + 1] if index + 1 < len(cameras) else None
+        g.vector = vector_pass(g.position, g.coverage, cam, prev, nxt, centre_depth(volume, cam))
+    g.meta.update(camera=cam.to_dict(), volume=volume.path, isosr_version=__version__)
+    if g.ao is not None:
+        g.meta["ao_definition"] = AO_DEFINITION
+    return g
+
+
+def write_frame(g: GBuffer, out_dir: str, frame: int, preview: bool = False) -> list[str]:
+    """Write DIR/NNNN.exr (and NNNN.png with preview); returns the paths written."""
+    combined = shade(g.view_normal, g.coverage, g.ao)
+    paths = [os.path.join(out_dir, frame_name(frame, "exr"))]
+    write_exr(paths[0], g.exr_channels(combined), dict(g.meta, frame=frame))
+    if preview:
+        a = combined[..., 3:4]
+        straight = np.where(a > 0, combined[..., :3] / np.maximum(a, 1e-8), 0.0)
+        # Previews over a mid-grey background so they read in any viewer.
+        rgb = straight * a + 0.18 * (1 - a)
+        paths.append(os.path.join(out_dir, frame_name(frame, "png")))
+        write_png(paths[1], np.concatenate([linear_to_srgb(rgb), np.ones_like(a)], -1))
+    return paths

@@ -1,0 +1,93 @@
+"""G-buffer passes as plain arrays, and their encodings: the one place these conventions are defined.
+
+Arrays are (H, W[, C]) float32, rows top first (see camera.py for pixel and camera-space conventions).
+
+| pass          | shape     | meaning                                                    | background       |
+|---------------|-----------|------------------------------------------------------------|------------------|
+| coverage      | (H, W)    | fraction of the pixel's sub-samples that hit the surface   | 0                |
+| position      | (H, W, 3) | world position of the hit (mean over hits)                 | 0                |
+| normal        | (H, W, 3) | outward unit normal, world space (Cycles' Normal)          | 0                |
+| view_normal   | (H, W, 3) | outward unit normal, camera space (x right, y up, z to eye)| 0                |
+| depth         | (H, W)    | distance along the view axis, world units (Cycles' Depth)  | DEPTH_BACKGROUND |
+| ao            | (H, W)    | ambient occlusion, 1 open .. 0 occluded (ao.py)            | 1                |
+| vector        | (H, W, 4) | Cycles' Vector: XY = raster pos. in t-1 minus in t, ZW = in t minus in t+1, pixels, y up | flow.py |
+
+The network sees `mask = 2 * coverage - 1` in [-1, 1] (`mask_from_coverage`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+DEPTH_BACKGROUND = 1e10   # Cycles' Depth for rays that hit nothing
+AO_BACKGROUND = 1.0
+LAYER = "ViewLayer"
+
+# EXR pass name -> channel suffixes, in Cycles' names so Blender's Image node shows them as passes.
+EXR_PASSES = {
+    "Combined": "RGBA",
+    "Depth": "Z",
+    "Normal": "XYZ",
+    "ViewNormal": "XYZ",
+    "Ambient Occlusion": "RGB",
+    "Mask": "V",
+    "Vector": "XYZW",
+}
+
+
+def mask_from_coverage(coverage: np.ndarray) -> np.ndarray:
+    """Network encoding of coverage: (H, W) in [0, 1] -> [-1, 1]."""
+    return (2.0 * np.asarray(coverage, np.float32) - 1.0).astype(np.float32)
+
+
+def coverage_from_mask(mask: np.ndarray) -> np.ndarray:
+    """Inverse of mask_from_coverage, clamped to [0, 1]."""
+    return np.clip(0.5 * np.asarray(mask, np.float32) + 0.5, 0.0, 1.0)
+
+
+@dataclass
+class GBuffer:
+    """One frame's passes (see the table above) and what produced them."""
+
+    coverage: np.ndarray
+    position: np.ndarray
+    normal: np.ndarray
+    view_normal: np.ndarray
+    depth: np.ndarray
+    ao: np.ndarray | None = None
+    vector: np.ndarray | None = None
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.coverage.shape
+
+    @property
+    def hit(self) -> np.ndarray:
+        """(H, W) bool: pixels with any coverage."""
+        return self.coverage > 0
+
+    def exr_channels(self, combined: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Channel name -> (H, W) float32 for a multilayer EXR (only the passes that exist)."""
+        ch: dict[str, np.ndarray] = {}
+
+        def put(name, arr):
+            arr = np.asarray(arr, np.float32)
+            suffixes = EXR_PASSES[name]
+            if arr.ndim == 2:
+                arr = arr[..., None]
+            for i, s in enumerate(suffixes):
+                ch[f"{LAYER}.{name}.{s}"] = np.ascontiguousarray(arr[..., min(i, arr.shape[-1] - 1)])
+
+        if combined is not None:
+            put("Combined", combined)
+        put("Depth", self.depth)
+        put("Normal", self.normal)
+        put("ViewNormal", self.view_normal)
+        if self.ao is not None:
+            put("Ambient Occlusion", np.repeat(self.ao[..., None], 3, -1))
+        put("Mask", mask_from_coverage(self.coverage))
+        if self.vector is not None:
+            put("Vector", self.vector)
+        return ch

@@ -1,0 +1,260 @@
+"""OpenVDB volumes as dense, padded float32 arrays with their exact index-to-world transform.
+
+Conventions (used by every path):
+- Index space is OpenVDB's: voxel (i, j, k) holds the value at index point (i, j, k); world = M @ (i, j, k, 1).
+- `Volume.values[a, b, c]` is voxel `index_origin + (a, b, c)`; the array covers the active bounding box plus
+  `PAD` voxels of background on every side, so the isosurface closes against the background and trilinear
+  sampling is defined on the whole marched box.
+- Inside the isosurface is `value >= iso` ("above", fog volumes) or `value <= iso` ("below", level sets).
+  The signed field `g = sign * (value - iso)` with `sign = -1` (above) or `+1` (below) is <= 0 inside and
+  its gradient points outward.
+- Non-finite voxels (NaN/Inf) are replaced by the grid's background value; `nonfinite_count` says how many.
+"""
+from __future__ import annotations
+
+import glob
+import importlib.util
+import os
+import sys
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import IsoSRError
+
+PAD = 1
+BRICK = 8
+# A dense copy beyond this many voxels (2 GiB of float32) is refused rather than swapping the machine.
+MAX_DENSE_VOXELS = 512 * 1024 * 1024
+SCALAR_GRID_TYPES = ("FloatGrid", "DoubleGrid", "Int32Grid", "Int64Grid")
+VDB_MAGIC = b" BDV"
+
+
+def import_openvdb():
+    """The `openvdb` module: importable inside Blender, or found inside the bpy wheel's bundled Python."""
+    try:
+        import openvdb  # noqa: F401  (inside a real Blender it is on sys.path)
+        return openvdb
+    except ImportError:
+        pass
+    spec = importlib.util.find_spec("bpy")
+    if spec is None or not spec.origin:
+        raise IsoSRError("cannot find OpenVDB: install the bpy wheel (pip install bpy==5.0.1) or run inside Blender")
+    bpy_dir = os.path.dirname(spec.origin)
+    found = sorted(glob.glob(os.path.join(bpy_dir, "*", "python", "lib", "python3.*", "site-packages")))
+    for site in found:
+        if glob.glob(os.path.join(site, "openvdb*")):
+            if site not in sys.path:
+                sys.path.append(site)
+            import openvdb
+            return openvdb
+    raise IsoSRError(f"the bpy wheel at {bpy_dir} carries no openvdb module; reinstall bpy==5.0.1")
+
+
+@dataclass
+class Volume:
+    """A scalar grid as a dense array. values: (nx, ny, nz) float32, raw grid values; transforms: (4, 4) float64."""
+
+    values: np.ndarray
+    index_to_world: np.ndarray
+    index_origin: np.ndarray  # (3,) int64: VDB index of values[0, 0, 0]
+    background: float
+    grid_class: str = "fog volume"
+    inside: str = "above"
+    grid_name: str = "density"
+    path: str = ""
+    active_bbox: tuple = ((0, 0, 0), (0, 0, 0))  # VDB index (min, max), inclusive
+    nonfinite_count: int = 0
+    _bricks: tuple | None = field(default=None, repr=False)
+
+    @property
+    def sign(self) -> float:
+        """Factor of the signed field g = sign * (value - iso), <= 0 inside."""
+        return -1.0 if self.inside == "above" else 1.0
+
+    @property
+    def local_to_world(self) -> np.ndarray:
+        """(4, 4) float64: array index (a, b, c) -> world."""
+        shift = np.eye(4)
+        shift[:3, 3] = self.index_origin
+        return self.index_to_world @ shift
+
+    @property
+    def voxel_size(self) -> np.ndarray:
+        """(3,) float64 world length of one voxel step along each index axis."""
+        return np.linalg.norm(self.index_to_world[:3, :3], axis=0)
+
+    def corners_world(self) -> np.ndarray:
+        """(8, 3) float64 world corners of the active bounding box (voxel centres)."""
+        lo, hi = np.asarray(self.active_bbox[0], float), np.asarray(self.active_bbox[1], float)
+        c = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        return c @ self.index_to_world[:3, :3].T + self.index_to_world[:3, 3]
+
+    def bounding_sphere(self) -> tuple[np.ndarray, float]:
+        """World centre (3,) and radius of the sphere around the active bounding box."""
+        c = self.corners_world()
+        centre = 0.5 * (c.min(0) + c.max(0))
+        radius = float(np.linalg.norm(c - centre, axis=1).max())
+        return centre, max(radius, float(self.voxel_size.max()))
+
+    def diagonal(self) -> float:
+        """World length of the active bounding box's diagonal (the AO radius is a fraction of it)."""
+        return 2.0 * self.bounding_sphere()[1]
+
+    def value_range(self) -> tuple[float, float]:
+        """Min and max over the active bounding box (background padding excluded)."""
+        core = self.values[PAD:-PAD, PAD:-PAD, PAD:-PAD]
+        return float(core.min()), float(core.max())
+
+    def bricks(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per-brick min and max of the trilinear field, (bx, by, bz) float32 each; brick b covers the cells
+        [b*BRICK, (b+1)*BRICK) of the array, so its range bounds every trilinear sample inside it."""
+        if self._bricks is None:
+            self._bricks = _brick_minmax(self.values, BRICK)
+        return self._bricks
+
+    def brick_state(self, iso: float) -> np.ndarray:
+        """(bx, by, bz) int8 per brick: +1 all outside, -1 all inside, 0 the isosurface may cross it."""
+        bmin, bmax = self.bricks()
+        g_lo = np.minimum(self.sign * (bmin - iso), self.sign * (bmax - iso))
+        g_hi = np.maximum(self.sign * (bmin - iso), self.sign * (bmax - iso))
+        state = np.zeros(bmin.shape, np.int8)
+        state[g_lo > 0] = 1
+        state[g_hi <= 0] = -1
+        return state
+
+
+def _brick_minmax(values: np.ndarray, b: int) -> tuple[np.ndarray, np.ndarray]:
+    """Cell min/max (the 2x2x2 voxels of each trilinear cell), then reduced over bricks of b^3 cells."""
+    v = values
+    cmin = np.minimum.reduce([v[i:i + v.shape[0] - 1, j:j + v.shape[1] - 1, k:k + v.shape[2] - 1]
+                              for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+    cmax = np.maximum.reduce([v[i:i + v.shape[0] - 1, j:j + v.shape[1] - 1, k:k + v.shape[2] - 1]
+                              for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+    nb = [-(-n // b) for n in cmin.shape]
+    pad = [(0, nb[a] * b - cmin.shape[a]) for a in range(3)]
+    cmin = np.pad(cmin, pad, constant_values=np.inf).reshape(nb[0], b, nb[1], b, nb[2], b)
+    cmax = np.pad(cmax, pad, constant_values=-np.inf).reshape(nb[0], b, nb[1], b, nb[2], b)
+    return (np.ascontiguousarray(cmin.min(axis=(1, 3, 5)), np.float32),
+            np.ascontiguousarray(cmax.max(axis=(1, 3, 5)), np.float32))
+
+
+def volume_from_array(values, index_to_world=None, background: float = 0.0, grid_class: str = "fog volume",
+                      inside: str | None = None, index_origin=(0, 0, 0), grid_name: str = "density",
+                      path: str = "") -> Volume:
+    """A Volume from a dense (nx, ny, nz) array of voxel values whose [0,0,0] is VDB index `index_origin`."""
+    values = np.asarray(values, np.float32)
+    if values.ndim != 3 or min(values.shape) < 1:
+        raise IsoSRError(f"volume values must be a 3D array, got shape {values.shape}")
+    m = np.eye(4) if index_to_world is None else np.asarray(index_to_world, np.float64)
+    if m.shape != (4, 4) or not np.all(np.isfinite(m)) or abs(np.linalg.det(m[:3, :3])) == 0.0:
+        raise IsoSRError("the index-to-world transform must be a finite, invertible 4x4 matrix")
+    if not np.isfinite(background):
+        raise IsoSRError("the grid's background value is not finite")
+    bad = ~np.isfinite(values)
+    nonfinite = int(bad.sum())
+    if nonfinite:
+        values = np.where(bad, np.float32(background), values)
+    if inside is None:
+        inside = "below" if grid_class == "level set" else "above"
+    if inside not in ("above", "below"):
+        raise IsoSRError(f"inside must be 'above' (value >= iso) or 'below' (value <= iso), got {inside!r}")
+    padded = np.pad(values, PAD, constant_values=np.float32(background))
+    origin = np.asarray(index_origin, np.int64)
+    bbox = (tuple(int(x) for x in origin), tuple(int(x) for x in origin + np.array(values.shape) - 1))
+    return Volume(values=np.ascontiguousarray(padded), index_to_world=m, index_origin=origin - PAD,
+                  background=float(background), grid_class=grid_class, inside=inside, grid_name=grid_name,
+                  path=path, active_bbox=bbox, nonfinite_count=nonfinite)
+
+
+def _transform_matrix(transform) -> np.ndarray:
+    """(4, 4) float64 index-to-world matrix of a linear OpenVDB transform, checked on a probe point."""
+    if not transform.isLinear:
+        raise IsoSRError(f"the grid's transform ({transform.typeName}) is not linear (frustum grids are not "
+                         "supported); resample it to a linear transform first")
+    o = np.array(transform.indexToWorld((0.0, 0.0, 0.0)))
+    m = np.eye(4)
+    for a in range(3):
+        e = [0.0, 0.0, 0.0]
+        e[a] = 1.0
+        m[:3, a] = np.array(transform.indexToWorld(tuple(e))) - o
+    m[:3, 3] = o
+    probe = np.array([3.5, -7.25, 11.0])
+    if not np.allclose(m[:3, :3] @ probe + o, transform.indexToWorld(tuple(probe)), rtol=1e-9, atol=1e-9):
+        raise IsoSRError(f"the grid's transform ({transform.typeName}) is not affine")
+    return m
+
+
+def list_grids(path: str) -> list[tuple[str, str, str]]:
+    """(name, value type, grid class) of every grid in a .vdb file, without reading voxels."""
+    vdb = import_openvdb()
+    _check_vdb_file(path)
+    try:
+        metas = vdb.readAllGridMetadata(path)
+    except Exception as exc:  # the module raises OSError/RuntimeError with its own text
+        raise IsoSRError(f"cannot read {path}: {exc}") from None
+    return [(m.name, type(m).__name__, m.gridClass) for m in metas]
+
+
+def _check_vdb_file(path: str) -> None:
+    if not os.path.exists(path):
+        raise IsoSRError(f"volume file not found: {path}")
+    if os.path.isdir(path):
+        raise IsoSRError(f"{path} is a folder; give the path of a .vdb file")
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if head != VDB_MAGIC:
+        raise IsoSRError(f"{path} is not an OpenVDB file (wrong magic number); export the volume as .vdb")
+
+
+def load_volume(path: str, grid: str | None = None, inside: str | None = None) -> Volume:
+    """Load one scalar grid of a .vdb file (default: the first float grid) as a dense padded Volume."""
+    vdb = import_openvdb()
+    grids = list_grids(path)
+    if not grids:
+        raise IsoSRError(f"{path} holds no grids")
+    names = ", ".join(f"{n} ({t})" for n, t, _ in grids)
+    if grid is None:
+        floats = [n for n, t, _ in grids if t in ("FloatGrid", "DoubleGrid")]
+        if not floats:
+            raise IsoSRError(f"{path} has no float grid; its grids are: {names}")
+        grid = floats[0]
+    match = [g for g in grids if g[0] == grid]
+    if not match:
+        raise IsoSRError(f"{path} has no grid named {grid!r}; its grids are: {names}")
+    if match[0][1] not in SCALAR_GRID_TYPES:
+        scalars = [n for n, t, _ in grids if t in SCALAR_GRID_TYPES]
+        hint = f"choose a scalar grid: {', '.join(scalars)}" if scalars else "the file has no scalar grid"
+        raise IsoSRError(f"grid {grid!r} in {path} is a {match[0][1]}, not a scalar grid; {hint}")
+    try:
+        g = vdb.read(path, grid)
+    except Exception as exc:
+        raise IsoSRError(f"cannot read grid {grid!r} from {path}: {exc}") from None
+    if g.activeVoxelCount() == 0:
+        raise IsoSRError(f"grid {grid!r} in {path} is empty (no active voxels); nothing to render")
+    lo, hi = (np.array(c, np.int64) for c in g.evalActiveVoxelBoundingBox())
+    shape = hi - lo + 1
+    if int(np.prod(shape)) > MAX_DENSE_VOXELS:
+        raise IsoSRError(f"grid {grid!r} spans {shape.tolist()} voxels, more than this renderer holds densely "
+                         f"({MAX_DENSE_VOXELS} voxels); crop or resample the volume")
+    matrix = _transform_matrix(g.transform)
+    dtype = np.float64 if match[0][1] == "DoubleGrid" else np.float32
+    dense = np.full(tuple(int(s) for s in shape), g.background, dtype)
+    g.copyToArray(dense, ijk=tuple(int(x) for x in lo))
+    return volume_from_array(dense, matrix, float(g.background), g.gridClass or "fog volume", inside, lo,
+                             grid, os.path.abspath(path))
+
+
+def save_vdb(path: str, values, index_to_world=None, background: float = 0.0, grid_class: str = "fog volume",
+             grid_name: str = "density", index_origin=(0, 0, 0)) -> None:
+    """Write a dense (nx, ny, nz) array as a one-grid .vdb (for tests and synthetic shapes); atomic."""
+    vdb = import_openvdb()
+    m = np.eye(4) if index_to_world is None else np.asarray(index_to_world, np.float64)
+    g = vdb.FloatGrid(float(background))
+    g.copyFromArray(np.asarray(values, np.float32), ijk=tuple(int(x) for x in index_origin))
+    g.transform = vdb.createLinearTransform(m.T.tolist())  # openvdb takes the row-vector (transposed) matrix
+    g.name = grid_name
+    g.gridClass = grid_class
+    tmp = f"{path}.tmp{os.getpid()}"
+    vdb.write(tmp, grids=[g])
+    os.replace(tmp, path)

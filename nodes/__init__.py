@@ -1,0 +1,1 @@
+"""Compositor node groups built from Python (the Blender-extension issue fills this in)."""
