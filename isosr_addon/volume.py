@@ -251,7 +251,7 @@ def save_vdb(path: str, values, index_to_world=None, background: float = 0.0, gr
     vdb = import_openvdb()
     m = np.eye(4) if index_to_world is None else np.asarray(index_to_world, np.float64)
     g = vdb.FloatGrid(float(background))
-    g.copyFromArray(np.asarray(values, np.float32), ijk=tuple(int(x) for x in index_origin))
+    g.copyFromArray(np.ascontiguousarray(values, np.float32), ijk=tuple(int(x) for x in index_origin))
     g.transform = vdb.createLinearTransform(m.T.tolist())  # openvdb takes the row-vector (transposed) matrix
     g.name = grid_name
     g.gridClass = grid_class

@@ -1,0 +1,63 @@
+"""Shared fixtures: analytic shapes as real .vdb files (written and read back through the loader)."""
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from isosr_addon.camera import Camera, look_at
+from isosr_addon.volume import import_openvdb, load_volume, volume_from_array
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SHARED = os.path.normpath(os.path.join(ROOT, "..", "shared", "volumes"))
+SPHERE_R = 3.0
+SPHERE_C = (0.2, -0.1, 0.3)
+SPHERE_VOXEL = 0.05
+
+
+def write_level_set_sphere(path, radius=SPHERE_R, centre=SPHERE_C, voxel=SPHERE_VOXEL):
+    vdb = import_openvdb()
+    g = vdb.createLevelSetSphere(radius=radius, center=centre, voxelSize=voxel, halfWidth=3.0)
+    g.name = "ls_sphere"
+    vdb.write(path, grids=[g])
+    return path
+
+
+@pytest.fixture(scope="session")
+def sphere_path(tmp_path_factory):
+    return write_level_set_sphere(str(tmp_path_factory.mktemp("vdb") / "sphere.vdb"))
+
+
+@pytest.fixture(scope="session")
+def sphere(sphere_path):
+    return load_volume(sphere_path)
+
+
+def camera_towards(target, direction, distance, width=64, height=64, fov_deg=40.0, clip_start=1e-3,
+                   clip_end=1e6, **kw):
+    """A camera `distance` away from `target` along `direction`, looking at it."""
+    d = np.asarray(direction, float)
+    d /= np.linalg.norm(d)
+    pos = np.asarray(target, float) + distance * d
+    cam = Camera(matrix_world=look_at(pos, target), width=width, height=height, clip_start=clip_start,
+                 clip_end=clip_end, **kw)
+    return cam.with_fov(math.radians(fov_deg))
+
+
+def block_volume(shape, boxes, voxel=1.0):
+    """A binary fog volume (1 inside the index boxes [lo, hi) given, 0 elsewhere); iso 0.5 puts the surface
+    exactly half a voxel outside the last inside voxel."""
+    v = np.zeros(shape, np.float32)
+    for lo, hi in boxes:
+        v[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] = 1.0
+    return volume_from_array(v, np.diag([voxel, voxel, voxel, 1.0]))
+
+
+@pytest.fixture(scope="session")
+def manifest():
+    path = os.path.join(SHARED, "manifest.json")
+    if not os.path.exists(path):
+        pytest.skip("../shared/volumes is absent")
+    with open(path) as f:
+        return json.load(f)
