@@ -1,0 +1,371 @@
+"""Every numba kernel of the engine, in one module so numba's on-disk cache (keyed on this file) never mixes
+old and new code: trilinear sampling, gradients, ray/box clipping, the isovalue march with brick skipping and
+bisection, the AO rays (definition in ao.py) and the primary ray-caster (raycast.py wraps it).
+
+All positions here are in the volume's array-index space (see volume.py); a ray is p(s) = o + s * d, where
+the caller chooses what the parameter s means (depth for primary rays, world distance for AO rays) and passes
+the step `ds` in that parameter.
+"""
+import math
+
+import numba as nb
+import numpy as np
+
+# No 'nnan'/'ninf': axis-parallel rays divide by zero on purpose and must see inf.
+FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
+jit = nb.njit(cache=True, fastmath=FASTMATH, inline="always", error_model="numpy")
+
+HIT_NONE = 0
+HIT_SURFACE = 1   # a crossing of the isovalue inside the box, refined by bisection
+HIT_BOX = 2       # the ray entered the box already inside the solid: the box face is the surface
+
+BISECTION_STEPS = 10
+GRADIENT_H = 0.5      # central differences at +-0.5 voxel
+AO_OFFSET = 1.0       # AO rays start this many voxels outward along the gradient
+GOLDEN = 0.6180339887498949
+
+
+@jit
+def trilinear(vol, x, y, z):
+    """Trilinear value at array-index position (x, y, z), clamped to the array."""
+    nx, ny, nz = vol.shape
+    x = min(max(x, 0.0), nx - 1.0)
+    y = min(max(y, 0.0), ny - 1.0)
+    z = min(max(z, 0.0), nz - 1.0)
+    i = min(int(x), nx - 2)
+    j = min(int(y), ny - 2)
+    k = min(int(z), nz - 2)
+    fx = x - i
+    fy = y - j
+    fz = z - k
+    c00 = vol[i, j, k] + fx * (vol[i + 1, j, k] - vol[i, j, k])
+    c10 = vol[i, j + 1, k] + fx * (vol[i + 1, j + 1, k] - vol[i, j + 1, k])
+    c01 = vol[i, j, k + 1] + fx * (vol[i + 1, j, k + 1] - vol[i, j, k + 1])
+    c11 = vol[i, j + 1, k + 1] + fx * (vol[i + 1, j + 1, k + 1] - vol[i, j + 1, k + 1])
+    c0 = c00 + fy * (c10 - c00)
+    c1 = c01 + fy * (c11 - c01)
+    return c0 + fz * (c1 - c0)
+
+
+@jit
+def gradient(vol, x, y, z, h):
+    """Central-difference gradient of the trilinear field at +-h voxels, in array-index units."""
+    gx = trilinear(vol, x + h, y, z) - trilinear(vol, x - h, y, z)
+    gy = trilinear(vol, x, y + h, z) - trilinear(vol, x, y - h, z)
+    gz = trilinear(vol, x, y, z + h) - trilinear(vol, x, y, z - h)
+    s = 0.5 / h
+    return gx * s, gy * s, gz * s
+
+
+@jit
+def clip_box(ox, oy, oz, dx, dy, dz, hx, hy, hz):
+    """Slab clip of the ray against the box [0, h]: (s_enter, s_exit, axis of entry, sign of that face)."""
+    s_in = -np.inf
+    s_out = np.inf
+    axis = 0
+    face = -1.0
+    for a in range(3):
+        if a == 0:
+            o, d, h = ox, dx, hx
+        elif a == 1:
+            o, d, h = oy, dy, hy
+        else:
+            o, d, h = oz, dz, hz
+        if d == 0.0:
+            if o < 0.0 or o > h:
+                return 1.0, 0.0, 0, -1.0  # parallel and outside: empty interval
+            continue
+        inv = 1.0 / d
+        t0 = (0.0 - o) * inv
+        t1 = (h - o) * inv
+        f = -1.0
+        if t0 > t1:
+            t0, t1 = t1, t0
+            f = 1.0
+        if t0 > s_in:
+            s_in = t0
+            axis = a
+            face = f
+        if t1 < s_out:
+            s_out = t1
+    return s_in, s_out, axis, face
+
+
+@jit
+def brick_exit(px, py, pz, dx, dy, dz, bi, bj, bk, bsize):
+    """Ray parameter (from p) at which the ray leaves brick (bi, bj, bk) of side bsize."""
+    s = np.inf
+    for a in range(3):
+        if a == 0:
+            p, d, b = px, dx, bi
+        elif a == 1:
+            p, d, b = py, dy, bj
+        else:
+            p, d, b = pz, dz, bk
+        if d > 0.0:
+            s = min(s, ((b + 1) * bsize - p) / d)
+        elif d < 0.0:
+            s = min(s, (b * bsize - p) / d)
+    return max(s, 0.0)
+
+
+@jit
+def march(vol, bstate, bsize, sign, iso, ox, oy, oz, dx, dy, dz, s0, s1, ds, start_outside, nbisect):
+    """First crossing of the isovalue along o + s*d for s in [s0, s1], either direction.
+
+    The ray's starting side is `outside` if start_outside (it comes from outside the box), else the side of
+    the field at s0. Bricks whose whole range lies on the current side are skipped. Returns (s_hit, kind).
+    """
+    g0 = sign * (trilinear(vol, ox + s0 * dx, oy + s0 * dy, oz + s0 * dz) - iso)
+    if start_outside:
+        if g0 <= 0.0:
+            return s0, HIT_BOX
+        out0 = True
+    else:
+        out0 = g0 > 0.0
+    want = 1 if out0 else -1
+    nbx, nby, nbz = bstate.shape
+    inv_b = 1.0 / bsize
+    s_prev = s0
+    n = 1  # samples sit at s0 + n * ds
+    s = s0 + ds
+    while s_prev < s1:
+        if s > s1:
+            s = s1
+        px = ox + s * dx
+        py = oy + s * dy
+        pz = oz + s * dz
+        bi = min(max(int(px * inv_b), 0), nbx - 1)
+        bj = min(max(int(py * inv_b), 0), nby - 1)
+        bk = min(max(int(pz * inv_b), 0), nbz - 1)
+        if bstate[bi, bj, bk] == want:
+            # The whole brick is on our side: jump to where the ray leaves it, back onto the plain march's
+            # sample grid s0 + n*ds, so skipping changes the cost and never the result.
+            s_exit = s + brick_exit(px, py, pz, dx, dy, dz, bi, bj, bk, bsize)
+            s_prev = s_exit
+            n = max(n + 1, int(math.ceil((s_exit - s0) / ds)))
+            s = s0 + n * ds
+            continue
+        g = sign * (trilinear(vol, px, py, pz) - iso)
+        if (g > 0.0) != out0:
+            a = s_prev
+            b = s
+            for _ in range(nbisect):
+                m = 0.5 * (a + b)
+                gm = sign * (trilinear(vol, ox + m * dx, oy + m * dy, oz + m * dz) - iso)
+                if (gm > 0.0) == out0:
+                    a = m
+                else:
+                    b = m
+            return 0.5 * (a + b), HIT_SURFACE
+        s_prev = s
+        n += 1
+        s = s0 + n * ds
+    return s1, HIT_NONE
+
+
+@jit
+def hash01(a, b, c):
+    """Two floats in [0, 1) from three integers (a 32-bit integer hash, PCG-style)."""
+    h = (a * 73856093) ^ (b * 19349663) ^ (c * 83492791)
+    h &= 0xFFFFFFFF
+    h = (h ^ (h >> 16)) * 0x45D9F3B & 0xFFFFFFFF
+    h = (h ^ (h >> 16)) * 0x45D9F3B & 0xFFFFFFFF
+    h = h ^ (h >> 16)
+    h2 = (h * 0x27D4EB2D + 0x165667B1) & 0xFFFFFFFF
+    h2 = (h2 ^ (h2 >> 15)) & 0xFFFFFFFF
+    return (h & 0xFFFFFF) / 16777216.0, (h2 & 0xFFFFFF) / 16777216.0
+
+
+@jit
+def ao_point(vol, bstate, bsize, sign, iso, m_inv, px, py, pz, gx, gy, gz, nx, ny, nz,
+             n_rays, first, total, radius, ao_step, falloff, seed, pix, sub):
+    """Sum of occluded_i * w(d_i) over rays `first .. first+n_rays-1` of a `total`-point lattice.
+
+    p: array-index position; g: outward direction in array-index space (unit); n: outward world normal (unit);
+    m_inv: (3, 3) world -> array-index linear map.
+    """
+    # Orthonormal basis around n (Duff et al. 2017).
+    sgn = 1.0 if nz >= 0.0 else -1.0
+    a = -1.0 / (sgn + nz)
+    b = nx * ny * a
+    tx, ty, tz = 1.0 + sgn * nx * nx * a, sgn * b, -sgn * nx
+    bx, by, bz = b, sgn + ny * ny * a, -ny
+    ox = px + AO_OFFSET * gx
+    oy = py + AO_OFFSET * gy
+    oz = pz + AO_OFFSET * gz
+    hx = vol.shape[0] - 1.0
+    hy = vol.shape[1] - 1.0
+    hz = vol.shape[2] - 1.0
+    r1, r2 = hash01(seed, pix, sub)
+    occl = 0.0
+    for i in range(first, first + n_rays):
+        u1 = (i + 0.5) / total + r1
+        u1 -= math.floor(u1)
+        u2 = i * GOLDEN + r2
+        u2 -= math.floor(u2)
+        r = math.sqrt(u1)
+        phi = 2.0 * math.pi * u2
+        lx = r * math.cos(phi)
+        ly = r * math.sin(phi)
+        lz = math.sqrt(max(1.0 - u1, 0.0))
+        wx = lx * tx + ly * bx + lz * nx
+        wy = lx * ty + ly * by + lz * ny
+        wz = lx * tz + ly * bz + lz * nz
+        # Index-space direction per world unit of distance.
+        dx = m_inv[0, 0] * wx + m_inv[0, 1] * wy + m_inv[0, 2] * wz
+        dy = m_inv[1, 0] * wx + m_inv[1, 1] * wy + m_inv[1, 2] * wz
+        dz = m_inv[2, 0] * wx + m_inv[2, 1] * wy + m_inv[2, 2] * wz
+        s_in, s_out, _, _ = clip_box(ox, oy, oz, dx, dy, dz, hx, hy, hz)
+        s0 = max(s_in, 0.0)
+        s1 = min(s_out, radius)
+        if s0 >= s1:
+            continue
+        dlen = math.sqrt(dx * dx + dy * dy + dz * dz)
+        d, kind = march(vol, bstate, bsize, sign, iso, ox, oy, oz, dx, dy, dz, s0, s1, ao_step / dlen,
+                        False, 8)
+        if kind == HIT_NONE:
+            continue
+        if falloff:
+            q = d / radius
+            w = (1.0 - q * q)
+            occl += w * w
+        else:
+            occl += 1.0
+    return occl
+
+
+@nb.njit(parallel=True, cache=True, fastmath=FASTMATH, error_model="numpy")
+def ao_points_kernel(vol, bstate, bsize, sign, iso, m_inv, p_idx, g_idx, n_world, n_rays, radius, ao_step,
+                      falloff, seed, out):
+    for q in nb.prange(p_idx.shape[0]):
+        occ = ao_point(vol, bstate, bsize, sign, iso, m_inv, p_idx[q, 0], p_idx[q, 1], p_idx[q, 2],
+                       g_idx[q, 0], g_idx[q, 1], g_idx[q, 2], n_world[q, 0], n_world[q, 1], n_world[q, 2],
+                       n_rays, 0, n_rays, radius, ao_step, falloff, seed, q, 0)
+        out[q] = 1.0 - occ / n_rays
+
+
+@nb.njit(parallel=True, cache=True, fastmath=FASTMATH, error_model="numpy")
+def cast_kernel(vol, bstate, bsize, sign, iso, o, m_inv, rot, f, cx, cy, k, step, clip_start, clip_end,
+                 ao_samples, ao_radius, ao_step, ao_falloff, seed,
+                depth_background, ao_background, cov, pos, nrm, vnrm, depth, ao, count):
+    H, W = cov.shape
+    hx = vol.shape[0] - 1.0
+    hy = vol.shape[1] - 1.0
+    hz = vol.shape[2] - 1.0
+    campos_x, campos_y, campos_z = o[3], o[4], o[5]
+    ox, oy, oz = o[0], o[1], o[2]
+    kk = k * k
+    ao_per_sub = max(1, ao_samples // kk) if ao_samples > 0 else 0
+    ao_total = ao_per_sub * kk
+    for r in nb.prange(H):
+        samples = 0
+        for c in range(W):
+            hits = 0
+            apx = apy = apz = 0.0
+            anx = any_ = anz = 0.0
+            avx = avy = avz = 0.0
+            adep = 0.0
+            aao = 0.0
+            for sub in range(kk):
+                sy = sub // k
+                sx = sub - sy * k
+                x = c + (sx + 0.5) / k
+                yup = H - (r + (sy + 0.5) / k)
+                dcx = (x - cx) / f
+                dcy = (yup - cy) / f
+                # world direction per unit depth (camera looks down -Z)
+                dwx = rot[0, 0] * dcx + rot[0, 1] * dcy - rot[0, 2]
+                dwy = rot[1, 0] * dcx + rot[1, 1] * dcy - rot[1, 2]
+                dwz = rot[2, 0] * dcx + rot[2, 1] * dcy - rot[2, 2]
+                dx = m_inv[0, 0] * dwx + m_inv[0, 1] * dwy + m_inv[0, 2] * dwz
+                dy = m_inv[1, 0] * dwx + m_inv[1, 1] * dwy + m_inv[1, 2] * dwz
+                dz = m_inv[2, 0] * dwx + m_inv[2, 1] * dwy + m_inv[2, 2] * dwz
+                s_in, s_out, axis, face = clip_box(ox, oy, oz, dx, dy, dz, hx, hy, hz)
+                s0 = max(s_in, clip_start)
+                s1 = min(s_out, clip_end)
+                if s0 >= s1:
+                    continue
+                dlen = math.sqrt(dx * dx + dy * dy + dz * dz)
+                ds = step / dlen
+                s_hit, kind = march(vol, bstate, bsize, sign, iso, ox, oy, oz, dx, dy, dz, s0, s1, ds,
+                                    s_in >= clip_start, BISECTION_STEPS)
+                samples += int((s_hit - s0) / ds) + 1  # what a plain march would have sampled
+                if kind == HIT_NONE:
+                    continue
+                px = ox + s_hit * dx
+                py = oy + s_hit * dy
+                pz = oz + s_hit * dz
+                if kind == HIT_BOX:
+                    gx = gy = gz = 0.0
+                    if axis == 0:
+                        gx = face
+                    elif axis == 1:
+                        gy = face
+                    else:
+                        gz = face
+                else:
+                    gx, gy, gz = gradient(vol, px, py, pz, GRADIENT_H)
+                    gx *= sign
+                    gy *= sign
+                    gz *= sign
+                gl = math.sqrt(gx * gx + gy * gy + gz * gz)
+                if not gl > 1e-30:  # flat field (e.g. isovalue at the data's extreme): face the viewer
+                    gx, gy, gz, gl = -dx, -dy, -dz, dlen
+                gx /= gl
+                gy /= gl
+                gz /= gl
+                # world normal = M^-T g
+                nx = m_inv[0, 0] * gx + m_inv[1, 0] * gy + m_inv[2, 0] * gz
+                ny = m_inv[0, 1] * gx + m_inv[1, 1] * gy + m_inv[2, 1] * gz
+                nz = m_inv[0, 2] * gx + m_inv[1, 2] * gy + m_inv[2, 2] * gz
+                nl = math.sqrt(nx * nx + ny * ny + nz * nz)
+                nx /= nl
+                ny /= nl
+                nz /= nl
+                hits += 1
+                apx += campos_x + s_hit * dwx
+                apy += campos_y + s_hit * dwy
+                apz += campos_z + s_hit * dwz
+                anx += nx
+                any_ += ny
+                anz += nz
+                avx += rot[0, 0] * nx + rot[1, 0] * ny + rot[2, 0] * nz
+                avy += rot[0, 1] * nx + rot[1, 1] * ny + rot[2, 1] * nz
+                avz += rot[0, 2] * nx + rot[1, 2] * ny + rot[2, 2] * nz
+                adep += s_hit
+                if ao_per_sub > 0:
+                    occ = ao_point(vol, bstate, bsize, sign, iso, m_inv, px, py, pz, gx, gy, gz, nx, ny, nz,
+                                   ao_per_sub, sub * ao_per_sub, ao_total, ao_radius, ao_step, ao_falloff,
+                                   seed, r * W + c, 0)
+                    aao += 1.0 - occ / ao_per_sub
+            if hits == 0:
+                cov[r, c] = 0.0
+                depth[r, c] = depth_background
+                ao[r, c] = ao_background
+                for a in range(3):
+                    pos[r, c, a] = 0.0
+                    nrm[r, c, a] = 0.0
+                    vnrm[r, c, a] = 0.0
+                continue
+            inv = 1.0 / hits
+            cov[r, c] = hits / kk
+            pos[r, c, 0] = apx * inv
+            pos[r, c, 1] = apy * inv
+            pos[r, c, 2] = apz * inv
+            depth[r, c] = adep * inv
+            ao[r, c] = aao * inv
+            ln = math.sqrt(anx * anx + any_ * any_ + anz * anz)
+            lv = math.sqrt(avx * avx + avy * avy + avz * avz)
+            if ln > 1e-12:  # opposite normals inside one pixel can cancel: keep a zero vector then
+                nrm[r, c, 0] = anx / ln
+                nrm[r, c, 1] = any_ / ln
+                nrm[r, c, 2] = anz / ln
+                vnrm[r, c, 0] = avx / lv
+                vnrm[r, c, 1] = avy / lv
+                vnrm[r, c, 2] = avz / lv
+            else:
+                for a in range(3):
+                    nrm[r, c, a] = 0.0
+                    vnrm[r, c, a] = 0.0
+        count[r] = samples
