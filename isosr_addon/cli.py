@@ -139,7 +139,7 @@ def cmd_gbuffer(args) -> int:
 
 
 def cmd_info(args) -> int:
-    from .volume import list_grids, load_volume
+    from .volume import list_grids, load_volume, suggest_isovalue
 
     grids = list_grids(args.volume)
     for name, typ, cls in grids:
@@ -149,26 +149,9 @@ def cmd_info(args) -> int:
     c, r = v.bounding_sphere()
     print(f"loaded {v.grid_name!r}: active bbox {v.active_bbox[0]}..{v.active_bbox[1]}, voxel size "
           f"{tuple(round(float(x), 6) for x in v.voxel_size)}, inside = value {'>=' if v.inside == 'above' else '<='} iso")
-    print(f"values {lo:.6g} .. {hi:.6g}, background {v.background:.6g}, suggested iso {suggest_iso(v):.6g}")
+    print(f"values {lo:.6g} .. {hi:.6g}, background {v.background:.6g}, suggested iso {suggest_isovalue(v):.6g}")
     print(f"bounding sphere centre {tuple(round(float(x), 6) for x in c)} radius {r:.6g}")
     return 0
-
-
-def suggest_iso(volume) -> float:
-    """Otsu threshold over the voxels that differ from the background: a starting isovalue."""
-    import numpy as np
-
-    core = volume.values
-    vals = core[core != volume.background]
-    if vals.size == 0:
-        return float(volume.background)
-    hist, edges = np.histogram(vals, bins=256)
-    p = hist / hist.sum()
-    w0 = np.cumsum(p)
-    mids = 0.5 * (edges[:-1] + edges[1:])
-    mu = np.cumsum(p * mids)
-    between = (mu[-1] * w0 - mu) ** 2 / np.maximum(w0 * (1 - w0), 1e-12)
-    return float(mids[int(np.argmax(between))])
 
 
 def main(argv=None) -> int:

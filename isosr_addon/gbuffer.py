@@ -16,7 +16,8 @@ from .raycast import DEFAULT_STEP, render_gbuffer
 from .shading import shade
 from .volume import Volume
 
-AO_DEFINITION = "isosr-ao-1: 1 - mean(occluded * (1-(d/R)^2)^2), cosine-weighted hemisphere (see isosr_addon/ao.py)"
+AO_DEFINITION = ("isosr-ao-1: 1 - mean(occluded * w(d)), cosine-weighted hemisphere, w = (1-(d/R)^2)^2 "
+                 "with falloff, else 1 (see isosr_addon/ao.py)")
 
 
 def frame_name(frame: int, ext: str) -> str:

@@ -37,10 +37,11 @@ def _check_iso(iso) -> float:
 
 def render_gbuffer(volume: Volume, camera: Camera, iso: float, step: float = DEFAULT_STEP, ssaa: int = 1,
                    ao_samples: int = 0, ao_radius: float | None = None, ao_falloff: bool = True, seed: int = 0,
-                   ao_step: float = AO_STEP) -> GBuffer:
+                   ao_step: float = AO_STEP, skip_empty: bool = True) -> GBuffer:
     """Passes of the isosurface `iso` seen by `camera` (see passes.py); AO only when ao_samples > 0.
 
-    step and ao_step are in voxels; ao_radius in world units (default: ao.default_radius)."""
+    step and ao_step are in voxels; ao_radius in world units (default: ao.default_radius); skip_empty=False
+    marches every sample (the baseline that skipping is measured and tested against)."""
     iso = _check_iso(iso)
     if not (step > 0 and math.isfinite(step)):
         raise IsoSRError(f"step must be a positive number of voxels, got {step}")
@@ -67,7 +68,10 @@ def render_gbuffer(volume: Volume, camera: Camera, iso: float, step: float = DEF
     ao = np.empty((H, W), np.float32)
     count = np.zeros(H, np.int64)
     t0 = time.perf_counter()
-    cast_kernel(volume.values, volume.brick_state(iso), BRICK, volume.sign, iso, o, m_inv, rot,
+    bstate = volume.brick_state(iso)
+    if not skip_empty:
+        bstate = np.zeros_like(bstate)
+    cast_kernel(volume.values, bstate, BRICK, volume.sign, iso, o, m_inv, rot,
                 camera.focal_px, cx, cy, int(ssaa), float(step), float(camera.clip_start),
                 float(camera.clip_end), int(ao_samples), radius, float(ao_step), bool(ao_falloff), int(seed),
                 DEPTH_BACKGROUND, AO_BACKGROUND, cov, pos, nrm, vnrm, depth, ao, count)

@@ -124,6 +124,20 @@ class Volume:
         return state
 
 
+def suggest_isovalue(volume: Volume) -> float:
+    """A starting isovalue: the Otsu threshold (256 bins) over the voxels that differ from the background."""
+    vals = volume.values[volume.values != volume.background]
+    if vals.size == 0:
+        return float(volume.background)
+    hist, edges = np.histogram(vals, bins=256)
+    p = hist / hist.sum()
+    w0 = np.cumsum(p)
+    mids = 0.5 * (edges[:-1] + edges[1:])
+    mu = np.cumsum(p * mids)
+    between = (mu[-1] * w0 - mu) ** 2 / np.maximum(w0 * (1 - w0), 1e-12)
+    return float(mids[int(np.argmax(between))])
+
+
 def _brick_minmax(values: np.ndarray, b: int) -> tuple[np.ndarray, np.ndarray]:
     """Cell min/max (the 2x2x2 voxels of each trilinear cell), then reduced over bricks of b^3 cells."""
     v = values

@@ -49,13 +49,8 @@ def main():
         t_skip, g = median_time(lambda: raycast.render_gbuffer(vol, cam, args.iso, step=0.25), args.runs)
         nominal = g.meta["plain_march_samples"]
         # Baseline: same kernel, no brick marked skippable.
-        orig = vol.brick_state
-        vol.brick_state = lambda iso: np.zeros_like(orig(iso))
-        try:
-            t_plain, g2 = median_time(lambda: raycast.render_gbuffer(vol, cam, args.iso, step=0.25),
-                                      max(1, args.runs // 2 if w > 1000 else args.runs))
-        finally:
-            vol.brick_state = orig
+        t_plain, g2 = median_time(lambda: raycast.render_gbuffer(vol, cam, args.iso, step=0.25, skip_empty=False),
+                                  args.runs)
         both = g.hit & g2.hit
         same = float(np.abs(g.depth[both] - g2.depth[both]).max()) if both.any() else 0.0
         differ = int((g.hit != g2.hit).sum())  # thin features met by one sampling grid and not the other
@@ -66,7 +61,7 @@ def main():
     cam = orbit_path(centre, radius, 1, 480, 270, azimuth_start=30.0, elevation=25.0)[0]
     for n in (16, 64, 128):
         t_ao, _ = median_time(lambda: raycast.render_gbuffer(vol, cam, args.iso, step=0.25, ao_samples=n),
-                              max(1, args.runs // 2))
+                              args.runs)
         rows.append(dict(size="480x270", ao_samples=n, ms_skip=1e3 * t_ao))
     print(f"volume {os.path.basename(args.volume)} iso {args.iso}, step 0.25 voxel, median of {args.runs} runs")
     for r in rows:

@@ -77,7 +77,8 @@ def test_cli_errors_are_one_line(tmp_path, capsys, args, msg):
     code = main(args + ["--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert code == 2 and msg in err and err.startswith("isosr: error:") and "Traceback" not in err
-    assert not any(f.endswith(".exr") for f in os.listdir(tmp_path / "o")) if (tmp_path / "o").exists() else True
+    written = os.listdir(tmp_path / "o") if (tmp_path / "o").exists() else []
+    assert not [f for f in written if f.endswith(".exr")]
 
 
 def test_cli_bad_size_is_an_argparse_error(tmp_path):

@@ -6,9 +6,8 @@ import pytest
 
 from conftest import SHARED
 from isosr_addon.camera import orbit_path
-from isosr_addon.cli import suggest_iso
 from isosr_addon.raycast import render_gbuffer
-from isosr_addon.volume import load_volume
+from isosr_addon.volume import load_volume, suggest_isovalue
 
 ENTRIES = []
 if os.path.exists(os.path.join(SHARED, "manifest.json")):
@@ -32,10 +31,12 @@ def test_renders_with_hits(entry):
     assert np.allclose(vol.voxel_size, entry["voxel_size"], rtol=1e-3)
     if entry.get("otsu_isovalue") is not None:
         iso = entry["otsu_isovalue"]
+        # the manifest's Otsu threshold was computed independently: the Suggest value agrees with it
+        assert abs(suggest_isovalue(vol) - iso) < 0.01 * (entry["value_max"] - entry["value_min"])
     elif vol.grid_class == "level set":
         iso = 0.0
     else:
-        iso = suggest_iso(vol)
+        iso = suggest_isovalue(vol)
     c, r = vol.bounding_sphere()
     cam = orbit_path(c, r, 1, 64, 64, azimuth_start=35.0, elevation=25.0)[0]
     g = render_gbuffer(vol, cam, iso, ao_samples=4)

@@ -18,8 +18,7 @@ def test_skipping_matches_plain_march(iso, elev):
     fast = render_gbuffer(vol, cam, iso, step=0.5)
     state = vol.brick_state(iso)
     assert (state != 0).mean() > 0.2  # skipping really happens here
-    vol.brick_state = lambda _iso: np.zeros_like(state)
-    plain = render_gbuffer(vol, cam, iso, step=0.5)
+    plain = render_gbuffer(vol, cam, iso, step=0.5, skip_empty=False)
     assert np.array_equal(fast.hit, plain.hit) and fast.hit.sum() > 100
     # only the bisection bracket differs: depth within a step / 2^10
     assert np.abs(fast.depth - plain.depth).max() < 0.5 / 1024 * vol.voxel_size.max()

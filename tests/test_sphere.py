@@ -71,6 +71,6 @@ def test_extreme_voxel_sizes_give_same_normalised_passes(tmp_path, sphere, voxel
         assert np.all(np.isfinite(arr))
     assert g1.hit.sum() > 300
     assert np.array_equal(g1.hit, g2.hit)
-    assert np.abs(g2.depth[g1.hit] / scale - g1.depth[g1.hit]).max() < 1e-4 * SPHERE_VOXEL * 100
+    assert np.abs(g2.depth[g1.hit] / scale - g1.depth[g1.hit]).max() < 0.01 * SPHERE_VOXEL
     assert np.abs(g2.normal - g1.normal).max() < 1e-4
     assert np.abs(g2.ao - g1.ao).max() < 1e-3
