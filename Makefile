@@ -17,7 +17,7 @@ setup: $(STAMP)
 
 demo: $(STAMP)
 	$(PY) -m isosr_addon gbuffer demo_data/vtk_nut.vdb --iso 135.44 --size 480x270 \
-		--frames 8 --ao-samples 64 --ssaa 2 --preview --overwrite --out out/demo
+		--frames 8 --ssaa 2 --preview --overwrite --out out/demo
 	@echo "demo: EXR passes and PNG previews in out/demo/"
 
 test: $(STAMP)

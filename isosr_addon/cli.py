@@ -6,13 +6,14 @@ import os
 import sys
 import time
 
+from .ao import DEFAULT_AO_SAMPLES
 from .errors import IsoSRError
 
 EXAMPLES = """
 examples:
-  # 8-frame orbit of the shipped sample at 480x270, with AO and PNG previews
+  # 8-frame orbit of the shipped sample at 480x270, with AO (128 rays) and PNG previews
   python -m isosr_addon gbuffer demo_data/vtk_nut.vdb --iso 135 --size 480x270 --frames 8 \\
-      --ao-samples 128 --preview --out out/nut
+      --preview --out out/nut
   # the same cameras again at 4x the size, antialiased (camera.json is written by every run)
   python -m isosr_addon gbuffer demo_data/vtk_nut.vdb --iso 135 --size 1920x1080 --ssaa 3 \\
       --camera out/nut/camera.json --out out/nut_hr
@@ -20,7 +21,7 @@ examples:
   python -m isosr_addon info demo_data/vtk_nut.vdb
 
 outputs: DIR/0001.exr ... (multilayer, layer ViewLayer: Combined, Depth, Normal, ViewNormal, Mask,
-Ambient Occlusion when --ao-samples > 0, Vector for sequences), DIR/camera.json, DIR/0001.png with --preview.
+Ambient Occlusion unless --ao-samples 0, Vector for sequences), DIR/camera.json, DIR/0001.png with --preview.
 Existing frames are never replaced unless --overwrite is given.
 """
 
@@ -64,7 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     q = g.add_argument_group("quality")
     q.add_argument("--step", type=float, default=0.25, help="march step in voxels (default 0.25)")
     q.add_argument("--ssaa", type=int, default=1, help="k: k x k sub-samples per pixel (default 1)")
-    q.add_argument("--ao-samples", type=int, default=0, help="AO rays per pixel (default 0: no AO pass)")
+    q.add_argument("--ao-samples", type=int, default=DEFAULT_AO_SAMPLES,
+                   help=f"AO rays per pixel (default {DEFAULT_AO_SAMPLES}; 0 leaves the AO pass out)")
     q.add_argument("--ao-radius", type=float,
                    help="AO distance in world units (default 0.1 x the volume's bounding-box diagonal)")
     q.add_argument("--no-ao-falloff", action="store_true", help="count every hit within the radius fully")
