@@ -1,5 +1,4 @@
 """Shared fixtures: analytic shapes as real .vdb files (written and read back through the loader)."""
-import json
 import math
 import os
 
@@ -52,12 +51,3 @@ def block_volume(shape, boxes, voxel=1.0):
     for lo, hi in boxes:
         v[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] = 1.0
     return volume_from_array(v, np.diag([voxel, voxel, voxel, 1.0]))
-
-
-@pytest.fixture(scope="session")
-def manifest():
-    path = os.path.join(SHARED, "manifest.json")
-    if not os.path.exists(path):
-        pytest.skip("../shared/volumes is absent")
-    with open(path) as f:
-        return json.load(f)

@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from conftest import SPHERE_C, SPHERE_R, SPHERE_VOXEL, camera_towards, write_level_set_sphere
+from conftest import SPHERE_C, SPHERE_R, SPHERE_VOXEL, camera_towards
 from isosr_addon.raycast import render_gbuffer
 from isosr_addon.volume import load_volume, save_vdb
 
