@@ -46,6 +46,6 @@ def ao_at_points(volume, iso: float, points, normals, samples: int = DEFAULT_AO_
     r = default_radius(volume) if radius is None else float(radius)
     out = np.empty(len(points), np.float32)
     ao_points_kernel(volume.values, volume.brick_state(iso), BRICK, volume.sign, float(iso),
-                      m_inv, p_idx, g_idx, normals, int(samples), r, float(step), bool(falloff), int(seed), out)
+                     m_inv, p_idx, g_idx, normals, int(samples), r, float(step), bool(falloff), int(seed), out)
     return out
 

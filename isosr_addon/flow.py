@@ -15,14 +15,16 @@ import numpy as np
 from .camera import Camera
 
 
-def screen_flow(position: np.ndarray, coverage: np.ndarray, camera: Camera, other: Camera,
-                fill_depth: float) -> np.ndarray:
-    """(H, W, 2) float32 flow in pixels from `camera`'s frame towards `other`'s, for world positions (H, W, 3)."""
+def flow_points(position: np.ndarray, coverage: np.ndarray, camera: Camera, fill_depth: float) -> np.ndarray:
+    """(H, W, 3) float64 world points whose motion is each pixel's flow: the hit, or the background fill."""
     rays = camera.pixel_directions()
-    pts = np.where((coverage > 0)[..., None], position.astype(np.float64),
-                   camera.position + fill_depth * rays)
-    xy_other, z_other = other.project(pts)
-    H, W = coverage.shape
+    return np.where((coverage > 0)[..., None], position.astype(np.float64), camera.position + fill_depth * rays)
+
+
+def flow_towards(points: np.ndarray, other: Camera) -> np.ndarray:
+    """(H, W, 2) float32 flow in pixels of the points (H, W, 3) of this frame's pixels towards `other`'s frame."""
+    xy_other, z_other = other.project(points)
+    H, W = points.shape[:2]
     x = np.arange(W) + 0.5
     y = H - np.arange(H) - 0.5
     here = np.stack(np.broadcast_arrays(x[None, :], y[:, None]), -1)
@@ -31,15 +33,24 @@ def screen_flow(position: np.ndarray, coverage: np.ndarray, camera: Camera, othe
     return flow.astype(np.float32)
 
 
+def screen_flow(position: np.ndarray, coverage: np.ndarray, camera: Camera, other: Camera,
+                fill_depth: float) -> np.ndarray:
+    """(H, W, 2) float32 flow in pixels from `camera`'s frame towards `other`'s, for world positions (H, W, 3)."""
+    return flow_towards(flow_points(position, coverage, camera, fill_depth), other)
+
+
 def vector_pass(position, coverage, camera: Camera, previous: Camera | None, following: Camera | None,
                 fill_depth: float) -> np.ndarray:
     """(H, W, 4) float32 Cycles Vector pass: XY towards the previous frame, ZW = -(flow towards the next)."""
     H, W = coverage.shape
     out = np.zeros((H, W, 4), np.float32)
+    if previous is None and following is None:
+        return out
+    pts = flow_points(position, coverage, camera, fill_depth)
     if previous is not None:
-        out[..., :2] = screen_flow(position, coverage, camera, previous, fill_depth)
+        out[..., :2] = flow_towards(pts, previous)
     if following is not None:
-        out[..., 2:] = -screen_flow(position, coverage, camera, following, fill_depth)
+        out[..., 2:] = -flow_towards(pts, following)
     return out
 
 

@@ -58,6 +58,16 @@ def gradient(vol, x, y, z, h):
 
 
 @jit
+def component(a, x, y, z):
+    """The a-th of three scalars (numba-friendly indexing of unpacked vectors)."""
+    if a == 0:
+        return x
+    if a == 1:
+        return y
+    return z
+
+
+@jit
 def clip_box(ox, oy, oz, dx, dy, dz, hx, hy, hz):
     """Slab clip of the ray against the box [0, h]: (s_enter, s_exit, axis of entry, sign of that face)."""
     s_in = -np.inf
@@ -65,12 +75,9 @@ def clip_box(ox, oy, oz, dx, dy, dz, hx, hy, hz):
     axis = 0
     face = -1.0
     for a in range(3):
-        if a == 0:
-            o, d, h = ox, dx, hx
-        elif a == 1:
-            o, d, h = oy, dy, hy
-        else:
-            o, d, h = oz, dz, hz
+        o = component(a, ox, oy, oz)
+        d = component(a, dx, dy, dz)
+        h = component(a, hx, hy, hz)
         if d == 0.0:
             if o < 0.0 or o > h:
                 return 1.0, 0.0, 0, -1.0  # parallel and outside: empty interval
@@ -96,12 +103,9 @@ def brick_exit(px, py, pz, dx, dy, dz, bi, bj, bk, bsize):
     """Ray parameter (from p) at which the ray leaves brick (bi, bj, bk) of side bsize."""
     s = np.inf
     for a in range(3):
-        if a == 0:
-            p, d, b = px, dx, bi
-        elif a == 1:
-            p, d, b = py, dy, bj
-        else:
-            p, d, b = pz, dz, bk
+        p = component(a, px, py, pz)
+        d = component(a, dx, dy, dz)
+        b = component(a, bi, bj, bk)
         if d > 0.0:
             s = min(s, ((b + 1) * bsize - p) / d)
         elif d < 0.0:
@@ -165,9 +169,9 @@ def march(vol, bstate, bsize, sign, iso, ox, oy, oz, dx, dy, dz, s0, s1, ds, sta
 
 
 @jit
-def hash01(a, b, c):
-    """Two floats in [0, 1) from three integers (a 32-bit integer hash, PCG-style)."""
-    h = (a * 73856093) ^ (b * 19349663) ^ (c * 83492791)
+def hash01(a, b):
+    """Two floats in [0, 1) from two integers (a 32-bit integer hash, PCG-style)."""
+    h = (a * 73856093) ^ (b * 19349663)
     h &= 0xFFFFFFFF
     h = (h ^ (h >> 16)) * 0x45D9F3B & 0xFFFFFFFF
     h = (h ^ (h >> 16)) * 0x45D9F3B & 0xFFFFFFFF
@@ -179,7 +183,7 @@ def hash01(a, b, c):
 
 @jit
 def ao_point(vol, bstate, bsize, sign, iso, m_inv, px, py, pz, gx, gy, gz, nx, ny, nz,
-             n_rays, first, total, radius, ao_step, falloff, seed, pix, sub):
+             n_rays, first, total, radius, ao_step, falloff, seed, pix):
     """Sum of occluded_i * w(d_i) over rays `first .. first+n_rays-1` of a `total`-point lattice.
 
     p: array-index position; g: outward direction in array-index space (unit); n: outward world normal (unit);
@@ -197,7 +201,7 @@ def ao_point(vol, bstate, bsize, sign, iso, m_inv, px, py, pz, gx, gy, gz, nx, n
     hx = vol.shape[0] - 1.0
     hy = vol.shape[1] - 1.0
     hz = vol.shape[2] - 1.0
-    r1, r2 = hash01(seed, pix, sub)
+    r1, r2 = hash01(seed, pix)
     occl = 0.0
     for i in range(first, first + n_rays):
         u1 = (i + 0.5) / total + r1
@@ -237,24 +241,24 @@ def ao_point(vol, bstate, bsize, sign, iso, m_inv, px, py, pz, gx, gy, gz, nx, n
 
 @nb.njit(parallel=True, cache=True, fastmath=FASTMATH, error_model="numpy")
 def ao_points_kernel(vol, bstate, bsize, sign, iso, m_inv, p_idx, g_idx, n_world, n_rays, radius, ao_step,
-                      falloff, seed, out):
+                     falloff, seed, out):
     for q in nb.prange(p_idx.shape[0]):
         occ = ao_point(vol, bstate, bsize, sign, iso, m_inv, p_idx[q, 0], p_idx[q, 1], p_idx[q, 2],
                        g_idx[q, 0], g_idx[q, 1], g_idx[q, 2], n_world[q, 0], n_world[q, 1], n_world[q, 2],
-                       n_rays, 0, n_rays, radius, ao_step, falloff, seed, q, 0)
+                       n_rays, 0, n_rays, radius, ao_step, falloff, seed, q)
         out[q] = 1.0 - occ / n_rays
 
 
 @nb.njit(parallel=True, cache=True, fastmath=FASTMATH, error_model="numpy")
-def cast_kernel(vol, bstate, bsize, sign, iso, o, m_inv, rot, f, cx, cy, k, step, clip_start, clip_end,
-                 ao_samples, ao_radius, ao_step, ao_falloff, seed,
+def cast_kernel(vol, bstate, bsize, sign, iso, o_idx, cam_pos, m_inv, rot, f, cx, cy, k, step, clip_start,
+                clip_end, ao_samples, ao_radius, ao_step, ao_falloff, seed,
                 depth_background, ao_background, cov, pos, nrm, vnrm, depth, ao, count):
     H, W = cov.shape
     hx = vol.shape[0] - 1.0
     hy = vol.shape[1] - 1.0
     hz = vol.shape[2] - 1.0
-    campos_x, campos_y, campos_z = o[3], o[4], o[5]
-    ox, oy, oz = o[0], o[1], o[2]
+    campos_x, campos_y, campos_z = cam_pos[0], cam_pos[1], cam_pos[2]
+    ox, oy, oz = o_idx[0], o_idx[1], o_idx[2]
     kk = k * k
     ao_per_sub = max(1, ao_samples // kk) if ao_samples > 0 else 0
     ao_total = ao_per_sub * kk
@@ -337,7 +341,7 @@ def cast_kernel(vol, bstate, bsize, sign, iso, o, m_inv, rot, f, cx, cy, k, step
                 if ao_per_sub > 0:
                     occ = ao_point(vol, bstate, bsize, sign, iso, m_inv, px, py, pz, gx, gy, gz, nx, ny, nz,
                                    ao_per_sub, sub * ao_per_sub, ao_total, ao_radius, ao_step, ao_falloff,
-                                   seed, r * W + c, 0)
+                                   seed, r * W + c)
                     aao += 1.0 - occ / ao_per_sub
             if hits == 0:
                 cov[r, c] = 0.0

@@ -56,9 +56,7 @@ def render_gbuffer(volume: Volume, camera: Camera, iso: float, step: float = DEF
     l2w = volume.local_to_world
     m_inv = np.linalg.inv(l2w[:3, :3])
     rot = camera.rotation
-    o = np.empty(6)
-    o[:3] = m_inv @ (camera.position - l2w[:3, 3])
-    o[3:] = camera.position
+    o_idx = m_inv @ (camera.position - l2w[:3, 3])
     cx, cy = camera.principal_point
     cov = np.empty((H, W), np.float32)
     pos = np.empty((H, W, 3), np.float32)
@@ -71,7 +69,7 @@ def render_gbuffer(volume: Volume, camera: Camera, iso: float, step: float = DEF
     bstate = volume.brick_state(iso)
     if not skip_empty:
         bstate = np.zeros_like(bstate)
-    cast_kernel(volume.values, bstate, BRICK, volume.sign, iso, o, m_inv, rot,
+    cast_kernel(volume.values, bstate, BRICK, volume.sign, iso, o_idx, camera.position, m_inv, rot,
                 camera.focal_px, cx, cy, int(ssaa), float(step), float(camera.clip_start),
                 float(camera.clip_end), int(ao_samples), radius, float(ao_step), bool(ao_falloff), int(seed),
                 DEPTH_BACKGROUND, AO_BACKGROUND, cov, pos, nrm, vnrm, depth, ao, count)

@@ -141,10 +141,10 @@ def suggest_isovalue(volume: Volume) -> float:
 def _brick_minmax(values: np.ndarray, b: int) -> tuple[np.ndarray, np.ndarray]:
     """Cell min/max (the 2x2x2 voxels of each trilinear cell), then reduced over bricks of b^3 cells."""
     v = values
-    cmin = np.minimum.reduce([v[i:i + v.shape[0] - 1, j:j + v.shape[1] - 1, k:k + v.shape[2] - 1]
-                              for i in (0, 1) for j in (0, 1) for k in (0, 1)])
-    cmax = np.maximum.reduce([v[i:i + v.shape[0] - 1, j:j + v.shape[1] - 1, k:k + v.shape[2] - 1]
-                              for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+    corners = [v[i:i + v.shape[0] - 1, j:j + v.shape[1] - 1, k:k + v.shape[2] - 1]
+               for i in (0, 1) for j in (0, 1) for k in (0, 1)]
+    cmin = np.minimum.reduce(corners)
+    cmax = np.maximum.reduce(corners)
     nb = [-(-n // b) for n in cmin.shape]
     pad = [(0, nb[a] * b - cmin.shape[a]) for a in range(3)]
     cmin = np.pad(cmin, pad, constant_values=np.inf).reshape(nb[0], b, nb[1], b, nb[2], b)
