@@ -4,7 +4,10 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench clean
+TRAIN_STAMP := $(VENV)/.installed-train
+TRAIN := $(PY) -m isosr_addon.training
+
+.PHONY: setup demo test bench train train-fast clean
 
 $(STAMP): requirements.txt pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -25,6 +28,24 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) scripts/bench_raycast.py
+
+$(TRAIN_STAMP): $(STAMP) requirements-train.txt
+	$(PY) -m pip install --quiet -r requirements-train.txt
+	touch $(TRAIN_STAMP)
+
+# Reproduces the shipped models from scratch: dataset (cached under ~/.cache/isosr, resumable), both networks
+# (checkpointed, resumable), ONNX export with the parity check, evaluation, figures and model cards in models/.
+train: train-fast
+	$(TRAIN) train --arch quality
+	$(TRAIN) export quality
+	$(TRAIN) evaluate
+
+# The fast network alone (under 2 hours on 2 cores, dataset included).
+train-fast: $(TRAIN_STAMP)
+	$(TRAIN) dataset
+	$(TRAIN) train --arch fast
+	$(TRAIN) export fast
+	$(TRAIN) evaluate --networks fast
 
 clean:
 	rm -rf out .pytest_cache

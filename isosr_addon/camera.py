@@ -148,6 +148,22 @@ class Camera:
             cam = cam.with_fov(math.radians(float(d["fov_deg"])))
         return cam
 
+    def crop(self, x0: int, y0: int, width: int, height: int, scale: float = 1.0) -> "Camera":
+        """The camera that sees exactly the window of this image at column x0, row y0 (rows top first) of
+        width x height pixels, rendered `scale` times finer (shift and lens adjusted; used for training crops
+        and tiles)."""
+        if width < 1 or height < 1 or not scale > 0:
+            raise IsoSRError(f"crop window must be at least 1x1 with a positive scale, got {width}x{height}, {scale}")
+        cx, cy = self.principal_point
+        w, h = int(round(width * scale)), int(round(height * scale))
+        f = self.focal_px * w / width
+        # principal point in the window's raster (x right, y up), then in the window's own fit
+        cx_new = (cx - x0) * w / width
+        cy_new = (cy - (self.height - y0 - height)) * h / height
+        # HORIZONTAL fit: lens and both shifts are in units of the window's width
+        return replace(self, width=w, height=h, sensor_fit="HORIZONTAL", lens=f * self.sensor_width / w,
+                       shift_x=(0.5 * w - cx_new) / w, shift_y=(0.5 * h - cy_new) / w)
+
     def with_fov(self, fov: float) -> "Camera":
         """The same camera with `lens` set so the field of view along the fitted side is `fov` radians."""
         if not (0 < fov < math.pi):

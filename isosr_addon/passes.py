@@ -12,7 +12,10 @@ Arrays are (H, W[, C]) float32, rows top first (see camera.py for pixel and came
 | ao            | (H, W)    | ambient occlusion, 1 open .. 0 occluded (ao.py)            | 1                |
 | vector        | (H, W, 4) | Cycles' Vector: XY = raster pos. in t-1 minus in t, ZW = in t minus in t+1, pixels, y up | flow.py |
 
-The network sees `mask = 2 * coverage - 1` in [-1, 1] (`mask_from_coverage`).
+The network sees `mask = 2 * coverage - 1` in [-1, 1] (`mask_from_coverage`) and depth normalized to [0, 1]
+over the bounding sphere's depth span along the whole camera path (`depth_range`, `normalize_depth`; background 1),
+so a render that starts mid-sequence normalizes exactly like one from the start. Network tensors are channels
+first: LR input `LR_CHANNELS` (5, h, w), HR output `HR_CHANNELS` (6, H, W).
 """
 from __future__ import annotations
 
@@ -91,3 +94,39 @@ class GBuffer:
         if self.vector is not None:
             put("Vector", self.vector)
         return ch
+
+
+LR_CHANNELS = ("mask", "view_normal.x", "view_normal.y", "view_normal.z", "depth")
+HR_CHANNELS = LR_CHANNELS + ("ao",)
+
+
+def depth_range(centre, radius: float, cameras) -> tuple[float, float]:
+    """(near, far) world depths spanned by the bounding sphere (centre (3,), radius) over all `cameras`."""
+    centre = np.asarray(centre, np.float64)
+    d = np.array([float(-(centre - c.position) @ c.rotation[:, 2]) for c in cameras])
+    near = max(float(d.min()) - radius, min(c.clip_start for c in cameras))
+    far = max(float(d.max()) + radius, near + 1e-6 * max(radius, 1e-30))
+    return near, far
+
+
+def normalize_depth(depth: np.ndarray, near: float, far: float) -> np.ndarray:
+    """(H, W) world depth -> float32 in [0, 1] over [near, far]; background (and beyond far) -> 1."""
+    d = (np.asarray(depth, np.float64) - near) / (far - near)
+    return np.clip(d, 0.0, 1.0).astype(np.float32)
+
+
+def denormalize_depth(depth01: np.ndarray, near: float, far: float, coverage: np.ndarray | None = None) -> np.ndarray:
+    """Inverse of normalize_depth; where coverage is given and 0 the result is DEPTH_BACKGROUND."""
+    d = (near + np.asarray(depth01, np.float64) * (far - near)).astype(np.float32)
+    if coverage is not None:
+        d[np.asarray(coverage) <= 0] = DEPTH_BACKGROUND
+    return d
+
+
+def network_channels(g: GBuffer, near: float, far: float, with_ao: bool = False) -> np.ndarray:
+    """(5 or 6, H, W) float32 network encoding of a G-buffer: LR_CHANNELS (+ ao with_ao, background 1)."""
+    planes = [mask_from_coverage(g.coverage), *np.moveaxis(np.asarray(g.view_normal, np.float32), -1, 0),
+              normalize_depth(g.depth, near, far)]
+    if with_ao:
+        planes.append(np.ones(g.shape, np.float32) if g.ao is None else np.asarray(g.ao, np.float32))
+    return np.stack(planes).astype(np.float32)

@@ -1,0 +1,125 @@
+"""Super-resolution runtime: classical upscaling, the recurrent warp of the previous output, onnxruntime models.
+
+Tensors are channels first, float32: LR passes (5, h, w) and HR frames (6, H, W) in the network encoding of
+passes.py (LR_CHANNELS / HR_CHANNELS). Flow is (2, h, w) in pixels, y up (flow.py), towards the previous frame.
+"""
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from .errors import IsoSRError
+from .flow import warp
+
+MODELS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "models")
+UPSCALE_METHODS = ("nearest", "bilinear", "bicubic")
+CUBIC_A = -0.75  # PyTorch's and OpenCV's bicubic
+
+
+def _taps(n_out: int, n_in: int, factor: int, method: str) -> tuple[np.ndarray, np.ndarray]:
+    """(n_out, k) source indices (edge-clamped) and weights of a 1-D resize by `factor`, pixel centres aligned
+    (align_corners=False, as torch.nn.functional.interpolate)."""
+    src = (np.arange(n_out) + 0.5) / factor - 0.5
+    if method == "nearest":
+        return np.clip(np.floor((np.arange(n_out) + 0.5) / factor), 0, n_in - 1).astype(np.int64)[:, None], \
+            np.ones((n_out, 1))
+    if method == "bilinear":
+        src = np.maximum(src, 0.0)  # torch clamps negative source coordinates for bilinear
+        i0 = np.floor(src).astype(np.int64)
+        f = src - i0
+        idx = np.stack([i0, i0 + 1], 1)
+        w = np.stack([1 - f, f], 1)
+    elif method == "bicubic":
+        i0 = np.floor(src).astype(np.int64)
+        f = src - i0
+        idx = np.stack([i0 - 1, i0, i0 + 1, i0 + 2], 1)
+        d = np.abs(np.stack([f + 1, f, 1 - f, 2 - f], 1))
+        a = CUBIC_A
+        w = np.where(d <= 1, ((a + 2) * d - (a + 3)) * d * d + 1, ((a * d - 5 * a) * d + 8 * a) * d - 4 * a)
+    else:
+        raise IsoSRError(f"unknown upscaling method {method!r}; use one of {', '.join(UPSCALE_METHODS)}")
+    return np.clip(idx, 0, n_in - 1), w
+
+
+def upscale(x: np.ndarray, factor: int, method: str = "bilinear") -> np.ndarray:
+    """(C, h, w) -> (C, factor*h, factor*w) float32, separable nearest / bilinear / bicubic."""
+    x = np.asarray(x, np.float32)
+    C, h, w = x.shape
+    ri, rw = _taps(h * factor, h, factor, method)
+    ci, cw = _taps(w * factor, w, factor, method)
+    rows = np.einsum("chkw,hk->chw", x[:, ri, :], rw.astype(np.float32))
+    return np.einsum("chwk,wk->chw", rows[:, :, ci], cw.astype(np.float32)).astype(np.float32)
+
+
+def finalize(hr: np.ndarray) -> np.ndarray:
+    """(6, H, W) raw frame -> network encoding: mask clamped to [-1, 1], unit normals, depth and AO in [0, 1]
+    (numpy twin of training.nets.finalize, for the classical upscalers)."""
+    out = np.array(hr, np.float32)
+    out[0] = np.clip(out[0], -1, 1)
+    n = np.linalg.norm(out[1:4], axis=0)
+    out[1:4] /= np.maximum(n, 1e-6)
+    out[4:6] = np.clip(out[4:6], 0, 1)
+    return out
+
+
+def upscale_passes(lr: np.ndarray, lr_ao: np.ndarray | None, factor: int, method: str) -> np.ndarray:
+    """Classical baseline: (5, h, w) LR passes and (h, w) LR AO (None: AO 1) -> finalized (6, H, W)."""
+    ao = np.ones(lr.shape[1:], np.float32) if lr_ao is None else np.asarray(lr_ao, np.float32)
+    return finalize(upscale(np.concatenate([lr, ao[None]], 0), factor, method))
+
+
+def upsample_flow(flow: np.ndarray, factor: int) -> np.ndarray:
+    """(2, h, w) LR flow in LR pixels -> (2, H, W) in HR pixels (bilinear)."""
+    return upscale(flow, factor, "bilinear") * factor
+
+
+def warp_previous(hr: np.ndarray, flow_hr: np.ndarray) -> np.ndarray:
+    """Warp the previous finalized (6, H', W') frame into this one by this frame's (2, H, W) HR flow; the mask
+    goes through coverage so what comes from outside the frame is background (-1), the rest is 0 there."""
+    img = np.moveaxis(np.asarray(hr, np.float32), 0, -1).copy()
+    img[..., 0] = 0.5 * img[..., 0] + 0.5
+    w = warp(img, np.moveaxis(flow_hr, 0, -1), fill=0.0)
+    w[..., 0] = 2.0 * w[..., 0] - 1.0
+    return np.ascontiguousarray(np.moveaxis(w, -1, 0))
+
+
+def model_path(name: str) -> str:
+    """A shipped model's .onnx by name ('fast', 'quality') or a path to an .onnx file."""
+    if name.endswith(".onnx") or os.sep in name:
+        path = name
+    else:
+        path = os.path.join(MODELS_DIR, f"isosr_{name}_x4.onnx")
+    if not os.path.exists(path):
+        shipped = sorted(f[6:-8] for f in os.listdir(MODELS_DIR) if f.startswith("isosr_") and f.endswith("_x4.onnx")) \
+            if os.path.isdir(MODELS_DIR) else []
+        raise IsoSRError(f"model not found: {path} (shipped models: {', '.join(shipped) or 'none'})")
+    return path
+
+
+class SRModel:
+    """One onnxruntime session of a shipped network, reused across frames: run(lr, previous) -> finalized hr."""
+
+    def __init__(self, name_or_path: str, threads: int | None = None):
+        import onnxruntime as ort  # heavy: loaded only when a network is used
+
+        self.path = model_path(name_or_path)
+        card = os.path.splitext(self.path)[0] + ".json"
+        self.card = json.load(open(card)) if os.path.exists(card) else {}
+        self.factor = int(self.card.get("factor", 4))
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts.intra_op_num_threads = threads or os.cpu_count() or 1
+        try:
+            self.session = ort.InferenceSession(self.path, opts, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own exception types
+            raise IsoSRError(f"cannot load model {self.path}: {exc}") from None
+
+    def run(self, lr: np.ndarray, previous: np.ndarray) -> np.ndarray:
+        """lr (5, h, w) or (N, 5, h, w); previous (6, fh, fw) or batched; returns the same rank, float32."""
+        single = lr.ndim == 3
+        feeds = {"lr": np.ascontiguousarray(lr[None] if single else lr, np.float32),
+                 "previous": np.ascontiguousarray(previous[None] if single else previous, np.float32)}
+        out = self.session.run(["hr"], feeds)[0]
+        return out[0] if single else out

@@ -1,0 +1,121 @@
+"""Training side: the dataset generator, and the torch twins of the pipeline's numpy functions."""
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from isosr_addon.training.dataset import DatasetConfig, _covered_window, render_sequence
+
+torch = pytest.importorskip("torch")
+from isosr_addon import shading, sr  # noqa: E402
+from isosr_addon.training import nets  # noqa: E402
+from isosr_addon.training.train import TrainConfig, sequence_loss  # noqa: E402
+
+SMALL = DatasetConfig(frames=3, crop=8, full=32, ao_samples=8, val_ao_samples=8, ssaa=2)
+
+
+@pytest.fixture(scope="module")
+def sequence(sphere):
+    return render_sequence(sphere, SMALL, np.random.default_rng(5), validation=True)
+
+
+def test_sequence_shapes_encodings_and_coverage(sequence):
+    s = sequence
+    assert s["lr"].shape == (3, 5, 8, 8) and s["hr"].shape == (3, 6, 32, 32) and s["flow"].shape == (3, 2, 8, 8)
+    assert np.all(s["flow"][0] == 0) and np.abs(s["flow"][1:]).max() > 0
+    assert (0.5 * s["hr"][0, 0].astype(np.float32) + 0.5).mean() >= SMALL.min_coverage - 0.1
+    for x in (s["lr"], s["hr"].astype(np.float32)):
+        assert np.isfinite(x).all() and x[:, 0].min() >= -1 and x[:, 0].max() <= 1 and x[:, 4].min() >= 0
+    near, far = s["depth_range"]
+    assert 0 < near < far
+    # LR pixels fully covered at 1 spp are covered in the HR block they span (same surface, 4x finer)
+    hr_cov = (0.5 * s["hr"][0, 0].astype(np.float32) + 0.5).reshape(8, 4, 8, 4).mean((1, 3))
+    lr_hit = s["lr"][0, 0] > 0
+    assert hr_cov[lr_hit].mean() > 0.9
+
+
+def test_sequences_are_deterministic_for_a_seed(sphere, sequence):
+    again = render_sequence(sphere, SMALL, np.random.default_rng(5), validation=True)
+    for k in ("lr", "hr", "flow", "lr_ao"):
+        np.testing.assert_array_equal(again[k], sequence[k])
+    other = render_sequence(sphere, SMALL, np.random.default_rng(6), validation=True)
+    assert not np.array_equal(other["lr"], sequence["lr"])
+
+
+def test_covered_window_respects_the_threshold():
+    cov = np.zeros((20, 20), np.float32)
+    cov[10:, 12:] = 1.0
+    x0, y0 = _covered_window(cov, 8, 0.5, np.random.default_rng(0))
+    assert cov[y0:y0 + 8, x0:x0 + 8].mean() >= 0.5
+    assert _covered_window(np.zeros((20, 20)), 8, 0.5, np.random.default_rng(0)) is None
+
+
+def test_torch_twins_match_the_numpy_pipeline():
+    rng = np.random.default_rng(2)
+    x = rng.random((3, 6, 7)).astype(np.float32)
+    for m in sr.UPSCALE_METHODS:
+        kw = {} if m == "nearest" else {"align_corners": False}
+        ref = torch.nn.functional.interpolate(torch.from_numpy(x)[None], scale_factor=4, mode=m, **kw)[0].numpy()
+        np.testing.assert_allclose(sr.upscale(x, 4, m), ref, atol=1e-5)
+    hr = np.concatenate([rng.uniform(-1, 1, (1, 24, 28)), rng.normal(size=(3, 24, 28)),
+                         rng.random((2, 24, 28))]).astype(np.float32)
+    flow = (rng.normal(size=(2, 6, 7)) * 2).astype(np.float32)
+    a = sr.warp_previous(hr, sr.upsample_flow(flow, 4))
+    b = nets.warp_previous(torch.from_numpy(hr)[None], nets.upsample_flow(torch.from_numpy(flow)[None]))[0]
+    np.testing.assert_allclose(a, b.numpy(), atol=1e-5)
+    fin = sr.finalize(hr)
+    np.testing.assert_allclose(nets.finalize(torch.from_numpy(hr)[None])[0].numpy(), fin, atol=1e-6)
+    grey = shading.shade(np.moveaxis(fin[1:4], 0, -1), 0.5 * fin[0] + 0.5, fin[5], color=(1, 1, 1))[..., 0]
+    np.testing.assert_allclose(nets.shade(torch.from_numpy(fin)[None])[0, 0].numpy(), grey, atol=1e-6)
+
+
+class Oracle(torch.nn.Module):
+    """Returns the ground truth of the frame it is called on (what a perfect network would do)."""
+
+    def __init__(self, hr):
+        super().__init__()
+        self.hr, self.t = hr, 0
+
+    def forward(self, lr, previous):
+        out = self.hr[self.t]
+        self.t += 1
+        return out
+
+
+def test_spatial_losses_vanish_for_a_perfect_prediction(sequence):
+    lr = torch.from_numpy(sequence["lr"])[:, None]
+    hr = torch.from_numpy(sequence["hr"].astype(np.float32))[:, None]
+    flow = torch.from_numpy(sequence["flow"])[:, None]
+    cfg = TrainConfig(border=2)
+    _, terms = sequence_loss(Oracle(hr), lr, hr, flow, cfg)
+    assert terms["mask"] == terms["normal"] == terms["depth"] == terms["ao"] == 0.0
+    _, bil = sequence_loss(lambda l, p: nets.finalize(torch.cat([nets.upsample(l), torch.ones_like(
+        nets.upsample(l[:, :1]))], 1)), lr, hr, flow, cfg)
+    assert min(bil["normal"], bil["mask"]) > 1e-4
+
+
+def test_stored_flow_aligns_consecutive_ground_truth_frames():
+    from conftest import block_volume
+    from isosr_addon.training.evaluate import colour
+    from isosr_addon.flow import warp
+    vol = block_volume((40, 40, 40), [((5, 5, 5), (35, 35, 12)), ((12, 8, 12), (20, 30, 30)),
+                                      ((25, 20, 12), (33, 27, 22))])
+    cfg = replace(SMALL, crop=12, full=48, frames=4)
+    s = render_sequence(vol, cfg, np.random.default_rng(3), validation=False)
+    hr = s["hr"].astype(np.float32)
+    for t in range(1, 4):
+        c0, c1 = colour(hr[t - 1]), colour(hr[t])
+        fl = np.moveaxis(sr.upsample_flow(s["flow"][t], 4), 0, -1)
+        inner = (slice(8, -8), slice(8, -8))
+        warped = np.mean((c1 - warp(c0, fl))[inner] ** 2)
+        assert warped < 0.5 * np.mean((c1 - c0)[inner] ** 2)
+
+
+def test_networks_run_at_sizes_not_divisible_by_anything_and_finalize():
+    for arch in nets.ARCHS:
+        net = nets.build({"arch": arch}).eval()
+        with torch.no_grad():
+            out = net(torch.randn(2, 5, 7, 5), torch.zeros(2, 6, 28, 20))
+        assert out.shape == (2, 6, 28, 20)
+        assert out[:, 0].abs().max() <= 1 and out[:, 4:].min() >= 0 and out[:, 4:].max() <= 1
+        np.testing.assert_allclose(out[:, 1:4].norm(dim=1).numpy(), 1.0, atol=1e-4)
