@@ -16,11 +16,11 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
+from .atomic import write_json_atomic
 from .errors import IsoSRError
 
 SENSOR_FITS = ("AUTO", "HORIZONTAL", "VERTICAL")
@@ -228,10 +228,7 @@ def save_camera_path(path: str, cameras: list[Camera], first_frame: int = 1) -> 
     doc = {"format": CAMERA_PATH_FORMAT, "version": 1,
            "width": cameras[0].width, "height": cameras[0].height,
            "frames": [dict(frame=first_frame + i, **c.to_dict()) for i, c in enumerate(cameras)]}
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(doc, f, indent=1)
-    os.replace(tmp, path)
+    write_json_atomic(path, doc)
 
 
 def load_camera_path(path: str, width: int | None = None, height: int | None = None) -> list[Camera]:

@@ -2,12 +2,14 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
 
 from .ao import DEFAULT_AO_SAMPLES
 from .errors import IsoSRError
+from .passes import EXR_PASSES
 
 EXAMPLES = """
 examples:
@@ -26,6 +28,22 @@ Existing frames are never replaced unless --overwrite is given.
 """
 
 
+RENDER_EXAMPLES = """
+examples:
+  # 24-frame orbit at 960x540 through the fast network (LR 240x135), PNG + EXR + timings.json
+  python -m isosr_addon render demo_data/vtk_nut.vdb --iso 135 --size 960x540 --frames 24 --out out/sr
+  # the bilinear baseline on the same cameras
+  python -m isosr_addon render demo_data/vtk_nut.vdb --iso 135 --camera out/sr/camera.json \\
+      --upscale bilinear --out out/bilinear
+  # frames 13..24 only (a chunk of a distributed render), with 4 warm-up frames before 13
+  python -m isosr_addon render demo_data/vtk_nut.vdb --iso 135 --camera out/sr/camera.json \\
+      --start 13 --warmup 4 --out out/chunk
+
+outputs: DIR/NNNN.exr (Combined, Depth, Normal, ViewNormal, Ambient Occlusion, Mask, Vector, or --passes),
+DIR/NNNN.png (shaded), DIR/camera.json, DIR/timings.json (seconds per stage per frame).
+"""
+
+
 def _size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
@@ -36,22 +54,29 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m isosr_addon",
-                                 description="IsoSR: isosurface passes of OpenVDB volumes.")
-    sub = ap.add_subparsers(dest="command", required=True)
-    g = sub.add_parser("gbuffer", help="render isosurface passes (EXR) for a still or a camera path",
-                       description="Ray-cast the isosurface of a VDB grid into Cycles-compatible EXR passes.",
-                       epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
-    g.add_argument("volume", help="path of a .vdb file")
-    g.add_argument("--iso", type=float, required=True,
+def _rgb(text: str) -> tuple[float, float, float]:
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        v = ()
+    if len(v) != 3 or not all(math.isfinite(x) for x in v):
+        raise argparse.ArgumentTypeError(f"expected three numbers like 0.8,0.8,0.8, got {text!r}")
+    return v
+
+
+def _add_volume_args(p) -> None:
+    p.add_argument("volume", help="path of a .vdb file")
+    p.add_argument("--iso", type=float, required=True,
                    help="isovalue in the grid's own units (see `info` for the value range and a suggestion)")
-    g.add_argument("--grid", help="grid name (default: the first float grid)")
-    g.add_argument("--inside", choices=("above", "below"),
+    p.add_argument("--grid", help="grid name (default: the first float grid)")
+    p.add_argument("--inside", choices=("above", "below"),
                    help="inside is value >= iso (above, default for fog volumes) or <= iso (below, level sets)")
-    g.add_argument("--size", type=_size, help="output size WxH (default with --camera: the file's)")
-    g.add_argument("--out", required=True, help="output folder (created if missing)")
-    g.add_argument("--overwrite", action="store_true", help="replace frames that already exist")
+    p.add_argument("--size", type=_size, help="output size WxH (default with --camera: the file's)")
+    p.add_argument("--out", required=True, help="output folder (created if missing)")
+    p.add_argument("--overwrite", action="store_true", help="replace frames that already exist")
+
+
+def _add_camera_args(g) -> None:
     cam = g.add_argument_group("camera: an orbit around the volume's bounding sphere, or a camera file")
     cam.add_argument("--camera", help="JSON camera path (as written to DIR/camera.json by any run)")
     cam.add_argument("--frames", type=int, default=1, help="orbit frames (default 1: a still)")
@@ -62,6 +87,17 @@ def build_parser() -> argparse.ArgumentParser:
                      help="distance from the centre in bounding radii (default: the sphere fills the frame)")
     cam.add_argument("--fov", type=float, default=40.0, help="field of view in degrees along the wider side")
     cam.add_argument("--start-frame", type=int, default=1, help="number of the first frame file (default 1)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m isosr_addon",
+                                 description="IsoSR: isosurface passes of OpenVDB volumes.")
+    sub = ap.add_subparsers(dest="command", required=True)
+    g = sub.add_parser("gbuffer", help="render isosurface passes (EXR) for a still or a camera path",
+                       description="Ray-cast the isosurface of a VDB grid into Cycles-compatible EXR passes.",
+                       epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    _add_volume_args(g)
+    _add_camera_args(g)
     q = g.add_argument_group("quality")
     q.add_argument("--step", type=float, default=0.25, help="march step in voxels (default 0.25)")
     q.add_argument("--ssaa", type=int, default=1, help="k: k x k sub-samples per pixel (default 1)")
@@ -72,6 +108,38 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--no-ao-falloff", action="store_true", help="count every hit within the radius fully")
     q.add_argument("--seed", type=int, default=0, help="seed of the AO sample rotation (default 0)")
     q.add_argument("--preview", action="store_true", help="also write a shaded PNG per frame")
+    r = sub.add_parser("render", help="super-resolved passes and shaded frames (network or classical upscaling)",
+                       description="Ray-cast LR passes, upscale them with a trained network (temporal, "
+                                   "AO inferred) or a classical filter, shade, write EXR + PNG + timings.json.",
+                       epilog=RENDER_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    _add_volume_args(r)
+    _add_camera_args(r)
+    m = r.add_argument_group("super-resolution")
+    m.add_argument("--factor", type=int, default=4, help="upscaling factor (default 4; models exist for 4)")
+    m.add_argument("--model", default="fast", help="fast (default), quality, or the path of an .onnx model")
+    m.add_argument("--upscale", choices=("nearest", "bilinear", "bicubic"),
+                   help="classical upscaling instead of a network (AO rendered at LR and upscaled)")
+    m.add_argument("--no-ao", action="store_true", help="leave AO out (passes and shading)")
+    m.add_argument("--no-temporal", action="store_true", help="every frame from zeros (no warping)")
+    m.add_argument("--start", type=int, help="first frame number to render (default: the path's first)")
+    m.add_argument("--end", type=int, help="last frame number to render (default: the path's last)")
+    m.add_argument("--warmup", type=int, default=4,
+                   help="frames re-rendered before --start so the recurrence matches a full render (default 4)")
+    m.add_argument("--tile", type=int, default=384, help="largest LR tile side before tiling (default 384)")
+    m.add_argument("--step", type=float, default=0.25, help="LR march step in voxels (default 0.25)")
+    m.add_argument("--threads", type=int, help="onnxruntime threads (default: all cores)")
+    sh = r.add_argument_group("shading (Phong x AO, screen space)")
+    sh.add_argument("--color", type=_rgb, default=(0.8, 0.8, 0.8), help="material colour R,G,B (default 0.8,0.8,0.8)")
+    sh.add_argument("--ambient", type=float, default=0.1)
+    sh.add_argument("--diffuse", type=float, default=0.9)
+    sh.add_argument("--specular", type=float, default=0.0)
+    sh.add_argument("--shininess", type=float, default=32.0)
+    sh.add_argument("--ao-strength", type=float, default=1.0, help="0 ignores AO, 1 full AO (default 1)")
+    sh.add_argument("--light", type=_rgb, default=(0.0, 0.0, 1.0),
+                    help="light direction x,y,z in camera space (default 0,0,1: a headlight)")
+    sh.add_argument("--background", type=_rgb, help="opaque background R,G,B (default: transparent Combined)")
+    r.add_argument("--passes", type=lambda t: tuple(x.strip() for x in t.split(",")),
+                   help="EXR passes to write, comma separated (default all: " + ",".join(EXR_PASSES) + ")")
     i = sub.add_parser("info", help="grids, transform and value range of a .vdb file")
     i.add_argument("volume")
     i.add_argument("--grid")
@@ -119,16 +187,9 @@ def cmd_gbuffer(args) -> int:
         print(f"isosr: note: {volume.nonfinite_count} NaN/Inf voxels were treated as background "
               f"({volume.background})", file=sys.stderr)
     cameras = _cameras(args, volume)
-    if os.path.exists(args.out) and not os.path.isdir(args.out):
-        raise IsoSRError(f"--out {args.out} exists and is not a folder")
-    os.makedirs(args.out, exist_ok=True)
     frames = [args.start_frame + i for i in range(len(cameras))]
-    targets = [os.path.join(args.out, frame_name(f, ext)) for f in frames
-               for ext in (("exr", "png") if args.preview else ("exr",))]
-    existing = [p for p in targets if os.path.exists(p)]
-    if existing and not args.overwrite:
-        raise IsoSRError(f"{len(existing)} output file(s) already exist in {args.out} (first: "
-                         f"{os.path.basename(existing[0])}); pass --overwrite to replace them")
+    _check_out(args.out, [frame_name(f, ext) for f in frames for ext in (("exr", "png") if args.preview else ("exr",))],
+               args.overwrite)
     save_camera_path(os.path.join(args.out, "camera.json"), cameras, args.start_frame)
     progress = Progress(len(cameras), "gbuffer")
     for i, frame in enumerate(frames):
@@ -137,6 +198,65 @@ def cmd_gbuffer(args) -> int:
                          ao_falloff=not args.no_ao_falloff, seed=args.seed)
         write_frame(g, args.out, frame, preview=args.preview)
         progress.step(i + 1)
+    return 0
+
+
+def _check_out(out: str, names: list[str], overwrite: bool) -> None:
+    """Create the output folder; refuse to replace existing outputs unless asked."""
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise IsoSRError(f"--out {out} exists and is not a folder")
+    os.makedirs(out, exist_ok=True)
+    existing = [n for n in names if os.path.exists(os.path.join(out, n))]
+    if existing and not overwrite:
+        raise IsoSRError(f"{len(existing)} output file(s) already exist in {out} (first: {existing[0]}); "
+                         f"pass --overwrite to replace them")
+
+
+def cmd_render(args) -> int:
+    from .camera import save_camera_path
+    from .atomic import write_json_atomic
+    from .gbuffer import frame_name, write_frame
+    from .pipeline import Shading, SRRenderer, SRSettings
+    from .volume import load_volume
+
+    if args.passes:
+        unknown = [p for p in args.passes if p not in EXR_PASSES]
+        if unknown:
+            raise IsoSRError(f"unknown pass(es) {', '.join(unknown)}; choose from {', '.join(EXR_PASSES)}")
+    volume = load_volume(args.volume, args.grid, args.inside)
+    cameras = _cameras(args, volume)
+    numbers = [args.start_frame + i for i in range(len(cameras))]
+    start = numbers[0] if args.start is None else args.start
+    end = numbers[-1] if args.end is None else args.end
+    if not (numbers[0] <= start <= end <= numbers[-1]):
+        raise IsoSRError(f"--start/--end must lie within the path's frames {numbers[0]}..{numbers[-1]}, "
+                         f"got {start}..{end}")
+    todo = [n for n in numbers if start <= n <= end]
+    _check_out(args.out, [frame_name(n, e) for n in todo for e in ("exr", "png")], args.overwrite)
+    settings = SRSettings(factor=args.factor, model=args.model, upscale=args.upscale, ao=not args.no_ao,
+                          temporal=not args.no_temporal, warmup=args.warmup, tile=args.tile, step=args.step,
+                          threads=args.threads,
+                          shading=Shading(color=args.color, ambient=args.ambient, diffuse=args.diffuse,
+                                          specular=args.specular, shininess=args.shininess,
+                                          ao_strength=args.ao_strength, light_dir=args.light,
+                                          background=args.background))
+    renderer = SRRenderer(volume, args.iso, cameras, settings)
+    save_camera_path(os.path.join(args.out, "camera.json"), cameras, args.start_frame)
+    progress = Progress(len(todo), "render")
+    timings = []
+    for k, n in enumerate(todo):
+        frame = renderer.render(n - args.start_frame)
+        t0 = time.perf_counter()
+        write_frame(frame.gbuffer, args.out, n, preview=True, combined=frame.combined, passes=args.passes)
+        frame.timings["write"] = time.perf_counter() - t0
+        timings.append(dict(frame=n, camera_cut=frame.cut, **{s: round(v, 6) for s, v in frame.timings.items()}))
+        progress.step(k + 1)
+    stages = sorted({s for t in timings for s in t if s not in ("frame", "camera_cut")})
+    import numpy as np
+    summary = {s: round(float(np.median([t[s] for t in timings if s in t])), 6) for s in stages}
+    write_json_atomic(os.path.join(args.out, "timings.json"),
+                      dict(method=args.upscale or renderer.model.path, factor=args.factor,
+                           size=[cameras[0].width, cameras[0].height], median_seconds=summary, frames=timings))
     return 0
 
 
@@ -159,7 +279,7 @@ def cmd_info(args) -> int:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return {"gbuffer": cmd_gbuffer, "info": cmd_info}[args.command](args)
+        return {"gbuffer": cmd_gbuffer, "render": cmd_render, "info": cmd_info}[args.command](args)
     except IsoSRError as exc:
         print(f"isosr: error: {exc}", file=sys.stderr)
         return 2

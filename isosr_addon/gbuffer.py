@@ -50,16 +50,25 @@ def render_frame(volume: Volume, cameras: list[Camera], index: int, iso: float, 
     return g
 
 
-def write_frame(g: GBuffer, out_dir: str, frame: int, preview: bool = False) -> list[str]:
-    """Write DIR/NNNN.exr (and NNNN.png with preview); returns the paths written."""
-    combined = shade(g.view_normal, g.coverage, g.ao)
+def preview_rgba(combined: np.ndarray) -> np.ndarray:
+    """(H, W, 4) display-ready sRGB of a Combined pass: premultiplied RGBA over mid-grey (reads in any viewer)."""
+    a = combined[..., 3:4]
+    rgb = combined[..., :3] + 0.18 * (1 - a)
+    return np.concatenate([linear_to_srgb(rgb), np.ones_like(a)], -1)
+
+
+def write_frame(g: GBuffer, out_dir: str, frame: int, preview: bool = False, combined: np.ndarray | None = None,
+                passes: tuple[str, ...] | None = None) -> list[str]:
+    """Write DIR/NNNN.exr (and NNNN.png with preview); returns the paths written. combined: the shaded frame
+    (default: shading.shade of the passes); passes: EXR pass names to keep (default all)."""
+    if combined is None:
+        combined = shade(g.view_normal, g.coverage, g.ao)
+    channels = g.exr_channels(combined)
+    if passes is not None:
+        channels = {k: v for k, v in channels.items() if k.split(".")[1] in passes}
     paths = [os.path.join(out_dir, frame_name(frame, "exr"))]
-    write_exr(paths[0], g.exr_channels(combined), dict(g.meta, frame=frame))
+    write_exr(paths[0], channels, dict(g.meta, frame=frame))
     if preview:
-        a = combined[..., 3:4]
-        straight = np.where(a > 0, combined[..., :3] / np.maximum(a, 1e-8), 0.0)
-        # Previews over a mid-grey background so they read in any viewer.
-        rgb = straight * a + 0.18 * (1 - a)
         paths.append(os.path.join(out_dir, frame_name(frame, "png")))
-        write_png(paths[1], np.concatenate([linear_to_srgb(rgb), np.ones_like(a)], -1))
+        write_png(paths[1], preview_rgba(combined))
     return paths

@@ -1,22 +1,40 @@
-"""Screen-space shading of the passes: headlight Lambert (two-sided, as in Weiss et al.) times AO."""
+"""Screen-space shading of the passes (Weiss et al.): Phong with one directional light times AO, over a background.
+
+The one shading function: ground truth, classical baselines, network output, the training loss's torch twin
+(training/nets.py) and the compositor node group all follow it. Camera space: x right, y up, z towards the eye;
+the view direction is +z for every pixel (screen-space shading, as the paper's).
+"""
 from __future__ import annotations
 
 import numpy as np
 
 
 def shade(view_normal: np.ndarray, coverage: np.ndarray, ao: np.ndarray | None = None,
-          color=(0.8, 0.8, 0.8), ambient: float = 0.1, diffuse: float = 0.9, ao_strength: float = 1.0,
-          light_dir=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """(H, W, 4) float32 premultiplied linear RGBA (Blender's Combined with a transparent film).
+          color=(0.8, 0.8, 0.8), ambient: float = 0.1, diffuse: float = 0.9, specular: float = 0.0,
+          shininess: float = 32.0, ao_strength: float = 1.0, light_dir=(0.0, 0.0, 1.0),
+          background=None) -> np.ndarray:
+    """(H, W, 4) float32 linear RGBA: premultiplied with alpha = coverage (Blender's Combined with a transparent
+    film) when background is None, else opaque over the background RGB.
 
-    view_normal (H, W, 3) camera space, coverage (H, W) in [0, 1], ao (H, W) or None; light_dir in camera
-    space (default: a headlight); colour = (ambient + diffuse * |n . l|) * color * (ao_strength*ao + 1 - ao_strength)."""
+    view_normal (H, W, 3), coverage (H, W) in [0, 1], ao (H, W) or None; light_dir in camera space (default: a
+    headlight). rgb = [(ambient + diffuse |n.l|) color + specular max(r.v, 0)^shininess] x
+    (ao_strength ao + 1 - ao_strength), with n turned towards the viewer and r = l mirrored about n."""
     l = np.asarray(light_dir, np.float32)
     l = l / np.linalg.norm(l)
-    ndl = np.abs(np.asarray(view_normal, np.float32) @ l)
-    intensity = ambient + diffuse * ndl
+    n = np.asarray(view_normal, np.float32)
+    ndl = n @ l
+    intensity = (ambient + diffuse * np.abs(ndl))[..., None] * np.asarray(color, np.float32)
+    if specular:
+        facing = np.where(n[..., 2:3] < 0, -n, n)  # two-sided: the side the camera sees
+        fdl = facing @ l
+        r_z = 2.0 * fdl * facing[..., 2] - l[2]   # (r . v) with v = +z
+        lit = (fdl > 0) * np.power(np.clip(r_z, 0.0, 1.0), shininess)   # no highlight from behind
+        intensity = intensity + (specular * lit)[..., None]
     if ao is not None:
-        intensity = intensity * (ao_strength * np.asarray(ao, np.float32) + (1.0 - ao_strength))
-    a = np.clip(np.asarray(coverage, np.float32), 0.0, 1.0)
-    rgb = intensity[..., None] * np.asarray(color, np.float32) * a[..., None]
-    return np.concatenate([rgb, a[..., None]], -1).astype(np.float32)
+        intensity = intensity * (ao_strength * np.asarray(ao, np.float32) + (1.0 - ao_strength))[..., None]
+    a = np.clip(np.asarray(coverage, np.float32), 0.0, 1.0)[..., None]
+    rgb = intensity * a
+    if background is None:
+        return np.concatenate([rgb, a], -1).astype(np.float32)
+    rgb = rgb + np.asarray(background, np.float32)[:3] * (1.0 - a)
+    return np.concatenate([rgb, np.ones_like(a)], -1).astype(np.float32)

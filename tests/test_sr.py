@@ -3,7 +3,6 @@ import numpy as np
 import pytest
 
 from isosr_addon import sr
-from isosr_addon.camera import Camera
 from isosr_addon.errors import IsoSRError
 from isosr_addon.passes import DEPTH_BACKGROUND, denormalize_depth, depth_range, normalize_depth
 

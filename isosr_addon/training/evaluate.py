@@ -22,12 +22,12 @@ import time
 
 import numpy as np
 
+from ..atomic import write_json_atomic
 from ..errors import IsoSRError
 from ..flow import warp
 from ..shading import shade
 from ..sr import MODELS_DIR, SRModel, upsample_flow, upscale_passes, warp_previous
 from .dataset import FACTOR, default_cache_dir, load_split
-from .export import write_json
 
 BORDER = 16
 BASELINES = ("nearest", "bilinear", "bicubic")
@@ -261,7 +261,7 @@ def main(argv=None) -> int:
     if runs:
         plot_training(runs, os.path.join(a.models, "training_curves.png"))
     res.pop("_rec")
-    write_json(os.path.join(a.models, "evaluation.json"), res)
+    write_json_atomic(os.path.join(a.models, "evaluation.json"), res)
     for n in a.networks:
         card_path = os.path.join(a.models, f"isosr_{n}_x4.json")
         card = json.load(open(card_path))
@@ -274,6 +274,6 @@ def main(argv=None) -> int:
             "temporal_error_ground_truth": res["temporal_error"]["ground truth"],
             "command": "python -m isosr_addon.training evaluate",
         }
-        write_json(card_path, card)
+        write_json_atomic(card_path, card)
     print(json.dumps(res["metrics"], indent=1))
     return 0

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from ..ao import AO_RADIUS_FRACTION
+from ..atomic import write_json_atomic
 from ..errors import IsoSRError
 from ..gbuffer import AO_DEFINITION
 from ..passes import HR_CHANNELS, LR_CHANNELS
@@ -130,14 +131,6 @@ def model_card(ck: dict, onnx_name: str, max_diff: float) -> dict:
     }
 
 
-def write_json(path: str, doc: dict) -> None:
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(doc, f, indent=1)
-        f.write("\n")
-    os.replace(tmp, path)
-
-
 def export(checkpoint: str, out_dir: str, cache: str, log=print) -> str:
     net, ck = load_checkpoint(checkpoint)
     name = f"isosr_{ck['net_config']['arch']}_x{nets.FACTOR}.onnx"
@@ -153,7 +146,7 @@ def export(checkpoint: str, out_dir: str, cache: str, log=print) -> str:
         old = json.load(open(card_path))
         if old.get("training", {}).get("steps") == card["training"]["steps"] and "validation" in old:
             card["validation"] = old["validation"]
-    write_json(card_path, card)
+    write_json_atomic(card_path, card)
     log(f"wrote {path} and {card_path} (onnx vs torch max diff {diff:.2e})")
     return path
 

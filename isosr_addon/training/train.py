@@ -94,11 +94,11 @@ def sequence_loss(net, lr, hr, flow, cfg: TrainConfig) -> tuple[torch.Tensor, di
     inner = torch.zeros((1, 1, H, W))
     inner[..., b:H - b, b:W - b] = 1.0
     prev = torch.zeros((N, 6, H, W))
-    prev_shaded = None
+    out = prev_shaded = None   # the previous frame's output, fed back warped
     terms = {k: 0.0 for k in ("mask", "normal", "depth", "ao", "temporal")}
     total = 0.0
     for t in range(T):
-        if t > 0:
+        if out is not None:
             fhr = nets.upsample_flow(flow[t])
             prev = nets.warp_previous(out, fhr)
             prev_shaded = nets.warp(nets.shade(out), fhr)

@@ -1,0 +1,227 @@
+"""The super-resolution render pipeline: LR passes -> flow -> warp of the previous output -> network (or a
+classical upscaler) -> HR passes -> shading. Pure numpy + onnxruntime; Blender and the CLI call `SRRenderer`.
+
+Per frame i of a camera path (HR cameras, W x H):
+- LR camera: the HR frame padded on the right/bottom to a multiple of the factor, seen `factor` times coarser
+  (`Camera.crop`), so LR pixel (r, c) covers exactly HR pixels [f r, f r + f) x [f c, f c + f); outputs are cropped
+  back to W x H.
+- previous output: the last frame's HR output warped by this frame's bilinearly upsampled LR flow
+  (sr.warp_previous); zeros on the first frame, after a camera cut (`is_cut`) and with temporal off.
+- frames requested out of order (or a render that starts mid-path) first re-render up to `warmup` frames before
+  the requested one, so a chunk of a distributed render continues the recurrence like a render from the start.
+- frames whose LR side exceeds `tile` run in overlapping tiles (the overlap covers the network's receptive
+  field, so tiled and untiled outputs agree to float rounding).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .camera import Camera
+from .errors import IsoSRError
+from .flow import screen_flow, vector_pass
+from .gbuffer import centre_depth
+from .passes import (GBuffer, coverage_from_mask, denormalize_depth, depth_range,
+                     network_channels)
+from .raycast import DEFAULT_STEP, render_gbuffer
+from .shading import shade
+from .sr import UPSCALE_METHODS, SRModel, upsample_flow, upscale_passes, warp_previous
+from .volume import Volume
+
+
+@dataclass(frozen=True)
+class Shading:
+    """Parameters of shading.shade (camera-space light; background None = transparent film)."""
+
+    color: tuple = (0.8, 0.8, 0.8)
+    ambient: float = 0.1
+    diffuse: float = 0.9
+    specular: float = 0.0
+    shininess: float = 32.0
+    ao_strength: float = 1.0
+    light_dir: tuple = (0.0, 0.0, 1.0)
+    background: tuple | None = None
+
+    def __call__(self, view_normal, coverage, ao) -> np.ndarray:
+        return shade(view_normal, coverage, ao, color=self.color, ambient=self.ambient, diffuse=self.diffuse,
+                     specular=self.specular, shininess=self.shininess, ao_strength=self.ao_strength,
+                     light_dir=self.light_dir, background=self.background)
+
+
+@dataclass(frozen=True)
+class SRSettings:
+    """What a render computes. model: 'fast', 'quality' or an .onnx path; upscale: a classical method instead."""
+
+    factor: int = 4
+    model: str = "fast"
+    upscale: str | None = None
+    ao: bool = True
+    temporal: bool = True
+    warmup: int = 4
+    tile: int = 384            # largest LR tile side before the network runs in tiles
+    tile_overlap: int = 32     # LR pixels of context on each side of a tile
+    step: float = DEFAULT_STEP
+    lr_ao_samples: int = 64    # classical upscalers: AO rendered at LR with this many rays
+    cut_outside: float = 0.5   # camera cut: this fraction of pixels moves out of the previous frame...
+    cut_coverage: float = 0.3  # ...or the covered fraction changes by more than this
+    threads: int | None = None
+    shading: Shading = field(default_factory=Shading)
+
+
+@dataclass
+class Frame:
+    """One rendered frame: HR passes (passes.py conventions), the shaded Combined, timings in seconds."""
+
+    gbuffer: GBuffer
+    combined: np.ndarray
+    timings: dict
+    cut: bool = False
+
+
+def lr_camera(camera: Camera, factor: int) -> Camera:
+    """The LR camera of an HR camera: its frame padded to a multiple of `factor`, `factor` times coarser."""
+    wp, hp = math.ceil(camera.width / factor) * factor, math.ceil(camera.height / factor) * factor
+    return camera.crop(0, 0, wp, hp, scale=1.0 / factor)
+
+
+def is_cut(flow: np.ndarray, coverage: np.ndarray, prev_coverage: np.ndarray, outside: float,
+           coverage_jump: float) -> bool:
+    """A camera cut between two LR frames: most pixels' flow leaves the previous frame, or coverage jumps."""
+    h, w = coverage.shape
+    col = np.arange(w)[None, :] + flow[0]
+    row = np.arange(h)[:, None] - flow[1]
+    gone = (col < -0.5) | (col > w - 0.5) | (row < -0.5) | (row > h - 0.5)
+    return bool(gone.mean() > outside or abs(float(coverage.mean()) - float(prev_coverage.mean())) > coverage_jump)
+
+
+class SRRenderer:
+    """Renders frames of one camera path; keeps the recurrent state and one onnxruntime session."""
+
+    def __init__(self, volume: Volume, iso: float, cameras: list[Camera], settings: SRSettings = SRSettings()):
+        if not cameras:
+            raise IsoSRError("no cameras to render")
+        if settings.upscale is not None and settings.upscale not in UPSCALE_METHODS:
+            raise IsoSRError(f"unknown upscaling {settings.upscale!r}; use one of {', '.join(UPSCALE_METHODS)}")
+        if settings.warmup < 0:
+            raise IsoSRError(f"warm-up must be 0 or more frames, got {settings.warmup}")
+        self.volume, self.iso, self.cameras, self.settings = volume, float(iso), cameras, settings
+        self.model = None
+        if settings.upscale is None:
+            self.model = SRModel(settings.model, threads=settings.threads)
+            if self.model.factor != settings.factor:
+                raise IsoSRError(f"model {self.model.path} is for {self.model.factor}x, not {settings.factor}x; "
+                                 f"pick --factor {self.model.factor} or another model")
+        centre, radius = volume.bounding_sphere()
+        # one range over the whole path: chunks of a distributed render normalize identically
+        self.near, self.far = depth_range(centre, radius, cameras)
+        self.lr_cameras = [lr_camera(c, settings.factor) for c in cameras]
+        self._state = None   # (index, finalized HR output (6, fH, fW), LR coverage)
+
+    # --- stages -------------------------------------------------------------------------------------------
+    def lr_passes(self, i: int) -> GBuffer:
+        s = self.settings
+        ao = s.lr_ao_samples if (s.ao and self.model is None) else 0
+        return render_gbuffer(self.volume, self.lr_cameras[i], self.iso, step=s.step, ao_samples=ao, seed=i)
+
+    def infer(self, lr: np.ndarray, previous: np.ndarray) -> np.ndarray:
+        """Network on (5, h, w) and (6, fh, fw), in overlapping tiles when the frame is larger than `tile`."""
+        s, f = self.settings, self.settings.factor
+        h, w = lr.shape[1:]
+        if max(h, w) <= s.tile:
+            return self.model.run(lr, previous)
+        out = np.empty((6, h * f, w * f), np.float32)
+        core, ov = s.tile, s.tile_overlap
+        for r0 in range(0, h, core):
+            for c0 in range(0, w, core):
+                r1, c1 = min(r0 + core, h), min(c0 + core, w)
+                a0, b0 = max(r0 - ov, 0), max(c0 - ov, 0)
+                a1, b1 = min(r1 + ov, h), min(c1 + ov, w)
+                res = self.model.run(lr[:, a0:a1, b0:b1], previous[:, a0 * f:a1 * f, b0 * f:b1 * f])
+                out[:, r0 * f:r1 * f, c0 * f:c1 * f] = res[:, (r0 - a0) * f:(r1 - a0) * f, (c0 - b0) * f:(c1 - b0) * f]
+        return out
+
+    def _step(self, i: int) -> tuple[np.ndarray, GBuffer, dict, bool]:
+        """Advance the recurrence to frame i (state must be at i-1 or empty); HR output and LR passes."""
+        s, f = self.settings, self.settings.factor
+        t = {}
+        t0 = time.perf_counter()
+        lr_g = self.lr_passes(i)
+        lr = network_channels(lr_g, self.near, self.far)
+        t["lr_passes"] = time.perf_counter() - t0
+        cut = False
+        if self.model is None:
+            t1 = time.perf_counter()
+            hr = upscale_passes(lr, lr_g.ao if s.ao else None, f, s.upscale)
+            t["upscale"] = time.perf_counter() - t1
+        else:
+            fh, fw = lr.shape[1] * f, lr.shape[2] * f
+            prev = np.zeros((6, fh, fw), np.float32)
+            if s.temporal and self._state is not None and self._state[0] == i - 1:
+                t1 = time.perf_counter()
+                cam, pcam = self.lr_cameras[i], self.lr_cameras[i - 1]
+                flow = np.moveaxis(screen_flow(lr_g.position, lr_g.coverage, cam, pcam,
+                                               centre_depth(self.volume, cam)), -1, 0)
+                t["flow"] = time.perf_counter() - t1
+                cut = is_cut(flow, lr_g.coverage, self._state[2], s.cut_outside, s.cut_coverage)
+                if not cut:
+                    t2 = time.perf_counter()
+                    prev = warp_previous(self._state[1], upsample_flow(flow, f))
+                    t["warp"] = time.perf_counter() - t2
+            t3 = time.perf_counter()
+            hr = self.infer(lr, prev)
+            t["inference"] = time.perf_counter() - t3
+            self._state = (i, hr, lr_g.coverage)
+        return hr, lr_g, t, cut
+
+    def hr_gbuffer(self, hr: np.ndarray, i: int) -> GBuffer:
+        """Passes of a finalized HR output, cropped to the camera's size (world-space normal, depth, position)."""
+        cam = self.cameras[i]
+        H, W = cam.height, cam.width
+        hr = hr[:, :H, :W]
+        cov = coverage_from_mask(hr[0])
+        hit = cov > 0
+        vn = np.where(hit[..., None], np.moveaxis(hr[1:4], 0, -1), 0.0).astype(np.float32)
+        depth = denormalize_depth(hr[4], self.near, self.far, cov)
+        rays = cam.pixel_directions()
+        pos = np.where(hit[..., None], cam.position + np.where(hit, depth, 0.0)[..., None] * rays, 0.0)
+        normal = (vn @ cam.rotation.T).astype(np.float32)
+        ao = np.where(hit, hr[5], 1.0).astype(np.float32) if self.settings.ao else None
+        return GBuffer(coverage=cov, position=pos.astype(np.float32), normal=normal, view_normal=vn,
+                       depth=depth, ao=ao)
+
+    # --- frames -------------------------------------------------------------------------------------------
+    def render(self, i: int, vector: bool | None = None) -> Frame:
+        """Frame i of the path; warms up the recurrence first when the previous frame was not the last one."""
+        if not 0 <= i < len(self.cameras):
+            raise IsoSRError(f"frame index {i} is outside the camera path (0..{len(self.cameras) - 1})")
+        t_start = time.perf_counter()
+        warm = 0
+        if self.model is not None and self.settings.temporal and not (self._state and self._state[0] == i - 1):
+            self._state = None
+            for j in range(max(0, i - self.settings.warmup), i):
+                self._step(j)
+                warm += 1
+        t_warm = time.perf_counter() - t_start
+        hr, lr_g, t, cut = self._step(i)
+        t5 = time.perf_counter()
+        g = self.hr_gbuffer(hr, i)
+        if vector if vector is not None else len(self.cameras) > 1:
+            prev = self.cameras[i - 1] if i > 0 else None
+            nxt = self.cameras[i + 1] if i + 1 < len(self.cameras) else None
+            g.vector = vector_pass(g.position, g.coverage, self.cameras[i], prev, nxt,
+                                   centre_depth(self.volume, self.cameras[i]))
+        t["passes"] = time.perf_counter() - t5
+        t6 = time.perf_counter()
+        combined = self.settings.shading(g.view_normal, g.coverage, g.ao)
+        t["shading"] = time.perf_counter() - t6
+        if warm:
+            t["warmup"] = t_warm
+        t["total"] = time.perf_counter() - t_start
+        s = self.settings
+        g.meta.update(iso=self.iso, factor=s.factor, method=s.upscale or self.model.path, temporal=s.temporal,
+                      depth_range=[self.near, self.far], camera_cut=cut, warmup_frames=warm,
+                      camera=self.cameras[i].to_dict(), volume=self.volume.path)
+        return Frame(gbuffer=g, combined=combined, timings=t, cut=cut)
