@@ -1,0 +1,209 @@
+"""The SR render pipeline: warping, shading, warm-up, tiling, odd sizes, long sequences, the render CLI."""
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from isosr_addon import sr
+from isosr_addon.camera import Camera, look_at, orbit_path
+from isosr_addon.cli import main
+from isosr_addon.exr import read_exr
+from isosr_addon.flow import screen_flow
+from isosr_addon.gbuffer import centre_depth
+from isosr_addon.passes import depth_range, network_channels
+from isosr_addon.pipeline import Shading, SRRenderer, SRSettings, lr_camera
+from isosr_addon.raycast import render_gbuffer
+from isosr_addon.shading import shade
+from isosr_addon.volume import load_volume
+
+from conftest import ROOT, block_volume
+
+DEMO = os.path.join(ROOT, "demo_data", "vtk_nut.vdb")
+ISO = 135.44
+HAVE_FAST = os.path.exists(os.path.join(ROOT, "models", "isosr_fast_x4.onnx"))
+needs_model = pytest.mark.skipif(not HAVE_FAST, reason="models/isosr_fast_x4.onnx not shipped yet")
+
+
+@pytest.fixture(scope="module")
+def nut():
+    return load_volume(DEMO)
+
+
+def orbit(vol, frames, w, h, **kw):
+    c, r = vol.bounding_sphere()
+    return orbit_path(c, r, frames, w, h, **kw)
+
+
+def test_shading_matches_a_hand_computation():
+    n = np.array([[[0, 0, 1], [0.6, 0, 0.8]], [[0, 0, -1], [0, 0, 1]]], np.float32)
+    cov = np.array([[1, 1], [1, 0]], np.float32)
+    ao = np.array([[0.5, 1.0], [1.0, 0.3]], np.float32)
+    s = Shading(color=(1.0, 0.5, 0.25), ambient=0.2, diffuse=0.7, specular=0.5, shininess=4, ao_strength=0.8,
+                background=(0.1, 0.2, 0.3))
+    out = s(n, cov, ao)
+    # pixel (0,0): n = l = v: ambient + diffuse, specular r.v = 1; AO factor 0.8 * 0.5 + 0.2 = 0.6
+    np.testing.assert_allclose(out[0, 0, :3], ((0.2 + 0.7) * np.array([1, .5, .25]) + 0.5) * 0.6, rtol=1e-6)
+    # pixel (0,1): n.l = 0.8, r = 2 (n.l) n - l -> r.v = 2 * 0.8 * 0.8 - 1 = 0.28
+    np.testing.assert_allclose(out[0, 1, :3], (0.2 + 0.7 * 0.8) * np.array([1, .5, .25]) + 0.5 * 0.28 ** 4,
+                               rtol=1e-5)
+    # back face seen from the camera: two-sided, same as the front
+    np.testing.assert_allclose(out[1, 0], out[0, 0] / np.array([0.6, 0.6, 0.6, 1]) * np.array([1, 1, 1, 1]),
+                               rtol=1e-6)
+    # mask -1 (coverage 0): exactly the background
+    np.testing.assert_array_equal(out[1, 1], np.float32([0.1, 0.2, 0.3, 1.0]))
+    transparent = Shading()(n, cov, ao)
+    assert transparent[1, 1].tolist() == [0, 0, 0, 0]
+
+
+def test_lr_camera_pads_odd_sizes_to_whole_blocks():
+    cam = Camera(look_at((5, -3, 2), (0, 0, 0)), width=203, height=117)
+    lr = lr_camera(cam, 4)
+    assert (lr.width, lr.height) == (51, 30)
+    # HR pixel (0, 0)'s direction lies inside LR pixel (0, 0): same top-left corner, 4x coarser
+    hr_dirs, lr_dirs = cam.pixel_directions(), lr.pixel_directions()
+    block = hr_dirs[:4, :4].reshape(-1, 3).mean(0)
+    unit = lambda d: d / np.linalg.norm(d)
+    np.testing.assert_allclose(unit(block), unit(lr_dirs[0, 0]), atol=1e-9)
+
+
+def test_warp_of_the_previous_ground_truth_matches_the_current_on_a_pan():
+    """Identity-like check of the warping: on a sideways pan, the previous frame's HR ground truth warped by the
+    upsampled LR flow equals the current HR ground truth on the pixels visible in both."""
+    vol = block_volume((48, 48, 48), [((6, 6, 6), (42, 42, 14)), ((14, 10, 14), (24, 36, 34)),
+                                      ((28, 22, 14), (38, 30, 26))])
+    c, r = vol.bounding_sphere()
+    pos0 = c + np.array([2.2 * r, -0.8 * r, 1.4 * r])
+    side = np.cross(c - pos0, (0, 0, 1))
+    side /= np.linalg.norm(side)
+    hr_cams = []
+    for dx in (0.0, 0.04 * r):
+        m = look_at(pos0, c)
+        m[:3, 3] += dx * side        # translate only: a pure pan
+        hr_cams.append(Camera(m, width=160, height=120, clip_start=1e-3 * r, clip_end=100 * r).with_fov(0.7))
+    lr_cams = [lr_camera(cam, 4) for cam in hr_cams]
+    near, far = depth_range(c, r, hr_cams)
+    gt = [network_channels(render_gbuffer(vol, cam, 0.5, ssaa=2), near, far) for cam in hr_cams]
+    lr1 = render_gbuffer(vol, lr_cams[1], 0.5)
+    flow = screen_flow(lr1.position, lr1.coverage, lr_cams[1], lr_cams[0], centre_depth(vol, lr_cams[1]))
+    fl = sr.upsample_flow(np.moveaxis(flow, -1, 0), 4)
+    assert np.abs(fl).max() > 3   # the pan moves the image by several HR pixels
+    warped = sr.warp_previous(gt[0], fl)
+    # visible in both: covered now and in the warped previous, away from silhouettes and the frame edge
+    both = (gt[1][0] > 0.99) & (warped[0] > 0.99)
+    both[:8], both[-8:], both[:, :8], both[:, -8:] = False, False, False, False
+    both &= np.isclose(gt[1][4], warped[4], atol=2e-3)   # same surface (not a disocclusion)
+    assert both.mean() > 0.2
+    normal_err = np.abs(warped[1:4] - gt[1][1:4]).sum(0)[both]
+    assert np.median(normal_err) < 1e-3 and np.mean(normal_err < 0.05) > 0.9   # bilinear blur at box edges
+    unwarped = np.abs(gt[0][1:4] - gt[1][1:4]).sum(0)[both]
+    assert np.mean(unwarped > 0.05) > 5 * max(np.mean(normal_err > 0.05), 0.001)
+
+
+@needs_model
+def test_odd_sizes_give_exact_output_sizes(nut):
+    cams = orbit(nut, 2, 203, 117)
+    f = SRRenderer(nut, ISO, cams).render(1)
+    assert f.combined.shape == (117, 203, 4) and f.gbuffer.depth.shape == (117, 203)
+    assert np.isfinite(f.combined).all() and np.isfinite(f.gbuffer.depth).all()
+
+
+@needs_model
+@pytest.mark.parametrize("model", ["fast", "quality"])
+def test_tiled_equals_untiled(nut, model):
+    if not os.path.exists(sr.model_path(model) if model == "fast" else
+                          os.path.join(ROOT, "models", f"isosr_{model}_x4.onnx")):
+        pytest.skip(f"{model} model not shipped")
+    cams = orbit(nut, 3, 300, 220)
+    whole = SRRenderer(nut, ISO, cams, SRSettings(model=model))
+    tiled = SRRenderer(nut, ISO, cams, SRSettings(model=model, tile=24, tile_overlap=32))
+    for i in range(3):   # through the recurrence too
+        a, b = whole.render(i), tiled.render(i)
+        assert np.abs(a.combined - b.combined).max() < 1e-4
+
+
+@needs_model
+def test_warmup_restart_matches_a_render_from_the_start(nut):
+    cams = orbit(nut, 36, 160, 120, azimuth_end=120.0)
+    full = SRRenderer(nut, ISO, cams, SRSettings(warmup=4))
+    frames = [full.render(i) for i in range(20)]
+    chunk = SRRenderer(nut, ISO, cams, SRSettings(warmup=4)).render(19)
+    assert chunk.timings.get("warmup", 0) > 0 and chunk.gbuffer.meta["warmup_frames"] == 4
+    diff = np.abs(chunk.combined - frames[19].combined)
+    assert diff.max() < 0.05 and diff.mean() < 2e-3
+    # without warm-up the restart is further away than with it
+    cold = SRRenderer(nut, ISO, cams, SRSettings(warmup=0)).render(19)
+    assert np.abs(cold.combined - frames[19].combined).mean() >= diff.mean()
+
+
+@needs_model
+def test_a_300_frame_sequence_stays_finite_and_does_not_drift(nut):
+    cams = orbit(nut, 300, 64, 48, azimuth_end=90.0)
+    rec = SRRenderer(nut, ISO, cams, SRSettings(ao=True))
+    fresh = SRRenderer(nut, ISO, cams, SRSettings(temporal=False))
+    gaps = []
+    for i in range(300):
+        f = rec.render(i)
+        assert np.isfinite(f.combined).all() and not f.cut
+        if i % 50 == 49:
+            g = fresh.render(i)
+            gaps.append(float(np.abs(f.combined - g.combined).mean()))
+    # the recurrent state adds detail, it does not run away: late frames are as close as early ones
+    assert max(gaps) < 0.05 and gaps[-1] < 2 * gaps[0] + 0.01
+
+
+@needs_model
+def test_a_camera_cut_restarts_from_zeros(nut):
+    c, r = nut.bounding_sphere()
+    a = orbit_path(c, r, 2, 96, 64, azimuth_start=0, azimuth_end=2)
+    b = orbit_path(c, r, 1, 96, 64, azimuth_start=180, elevation=-40)
+    rend = SRRenderer(nut, ISO, a + b)
+    assert [rend.render(i).cut for i in range(3)] == [False, False, True]
+
+
+def test_render_cli_bilinear_end_to_end_and_only_what_is_asked(tmp_path, nut):
+    out = str(tmp_path / "bil")
+    args = ["render", DEMO, "--iso", str(ISO), "--size", "61x43", "--frames", "3", "--upscale", "bilinear",
+            "--out", out]
+    assert main(args) == 0
+    names = sorted(os.listdir(out))
+    assert names == ["0001.exr", "0001.png", "0002.exr", "0002.png", "0003.exr", "0003.png", "camera.json",
+                     "timings.json"]
+    ch, meta = read_exr(os.path.join(out, "0002.exr"))
+    passes = {k.split(".")[1] for k in ch}
+    assert passes == {"Combined", "Depth", "Normal", "ViewNormal", "Ambient Occlusion", "Mask", "Vector"}
+    assert ch["ViewLayer.Depth.Z"].shape == (43, 61)
+    t = json.load(open(os.path.join(out, "timings.json")))
+    assert [f["frame"] for f in t["frames"]] == [1, 2, 3] and t["median_seconds"]["total"] > 0
+    assert main(args) == 2                          # no silent overwrite
+    # a still without AO: no AO pass, no Vector pass, no flow or warp stage
+    still = str(tmp_path / "still")
+    assert main(["render", DEMO, "--iso", str(ISO), "--size", "40x30", "--upscale", "nearest", "--no-ao",
+                 "--passes", "Combined,Depth,Mask", "--out", still]) == 0
+    ch, _ = read_exr(os.path.join(still, "0001.exr"))
+    assert {k.split(".")[1] for k in ch} == {"Combined", "Depth", "Mask"}
+    t = json.load(open(os.path.join(still, "timings.json")))["frames"][0]
+    assert "flow" not in t and "warp" not in t
+
+
+@needs_model
+def test_render_cli_network_chunk_with_warmup(tmp_path):
+    out = str(tmp_path / "chunk")
+    assert main(["render", DEMO, "--iso", str(ISO), "--size", "80x60", "--frames", "10", "--start", "7",
+                 "--warmup", "3", "--out", out]) == 0
+    assert sorted(n for n in os.listdir(out) if n.endswith(".exr")) == [f"{i:04d}.exr" for i in (7, 8, 9, 10)]
+    t = json.load(open(os.path.join(out, "timings.json")))["frames"]
+    assert "warmup" in t[0] and "warmup" not in t[1]
+
+
+def test_render_cli_errors_are_clear(tmp_path, capsys):
+    assert main(["render", DEMO, "--iso", str(ISO), "--size", "40x30", "--model", "missing",
+                 "--out", str(tmp_path / "m")]) == 2
+    assert "model not found" in capsys.readouterr().err
+    assert main(["render", DEMO, "--iso", str(ISO), "--size", "40x30", "--frames", "3", "--start", "9",
+                 "--upscale", "bilinear", "--out", str(tmp_path / "s")]) == 2
+    assert "--start" in capsys.readouterr().err
+    assert main(["render", DEMO, "--iso", str(ISO), "--size", "40x30", "--passes", "Depth,Bogus",
+                 "--upscale", "bilinear", "--out", str(tmp_path / "p")]) == 2
+    assert "Bogus" in capsys.readouterr().err
