@@ -1,6 +1,5 @@
 """The SR render pipeline: warping, shading, warm-up, tiling, odd sizes, long sequences, the render CLI."""
 import json
-import math
 import os
 
 import numpy as np
@@ -15,7 +14,6 @@ from isosr_addon.gbuffer import centre_depth
 from isosr_addon.passes import depth_range, network_channels
 from isosr_addon.pipeline import Shading, SRRenderer, SRSettings, lr_camera
 from isosr_addon.raycast import render_gbuffer
-from isosr_addon.shading import shade
 from isosr_addon.volume import load_volume
 
 from conftest import ROOT, block_volume

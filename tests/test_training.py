@@ -96,7 +96,7 @@ def test_spatial_losses_vanish_for_a_perfect_prediction(sequence):
 
 def test_stored_flow_aligns_consecutive_ground_truth_frames():
     from conftest import block_volume
-    from isosr_addon.training.evaluate import colour
+    from isosr_addon.metrics import colour
     from isosr_addon.flow import warp
     vol = block_volume((40, 40, 40), [((5, 5, 5), (35, 35, 12)), ((12, 8, 12), (20, 30, 30)),
                                       ((25, 20, 12), (33, 27, 22))])

@@ -25,58 +25,13 @@ import numpy as np
 from ..atomic import write_json_atomic
 from ..errors import IsoSRError
 from ..flow import warp
-from ..shading import shade
+from ..metrics import colour, frame_metrics
 from ..sr import MODELS_DIR, SRModel, upsample_flow, upscale_passes, warp_previous
 from .dataset import FACTOR, default_cache_dir, load_split
 
 BORDER = 16
 BASELINES = ("nearest", "bilinear", "bicubic")
 NETWORKS = ("fast", "quality")
-
-
-def _gauss(sigma: float = 1.5, radius: int = 5) -> np.ndarray:
-    x = np.arange(-radius, radius + 1)
-    k = np.exp(-0.5 * (x / sigma) ** 2)
-    return k / k.sum()
-
-
-def _blur(img: np.ndarray) -> np.ndarray:
-    k = _gauss()
-    r = len(k) // 2
-    p = np.pad(img, r, mode="reflect")
-    rows = sum(k[i] * p[i:i + img.shape[0], :] for i in range(len(k)))
-    return sum(k[i] * rows[:, i:i + img.shape[1]] for i in range(len(k)))
-
-
-def ssim_map(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(H, W) SSIM map (Wang et al. 2004: Gaussian window sigma 1.5, data range 1)."""
-    a, b = a.astype(np.float64), b.astype(np.float64)
-    c1, c2 = 0.01 ** 2, 0.03 ** 2
-    ma, mb = _blur(a), _blur(b)
-    va, vb, cab = _blur(a * a) - ma * ma, _blur(b * b) - mb * mb, _blur(a * b) - ma * mb
-    return ((2 * ma * mb + c1) * (2 * cab + c2)) / ((ma * ma + mb * mb + c1) * (va + vb + c2))
-
-
-def masked_psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
-    """PSNR (peak 1) of the squared error averaged over `mask` (and over channels for (C, H, W))."""
-    err = (a - b) ** 2
-    if err.ndim == 3:
-        err = err.mean(0)
-    mse = float(err[mask].mean()) if mask.any() else 0.0
-    return 10 * np.log10(1.0 / max(mse, 1e-12))
-
-
-def masked_ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
-    if a.ndim == 3:
-        return float(np.mean([masked_ssim(x, y, mask) for x, y in zip(a, b)]))
-    return float(ssim_map(a, b)[mask].mean())
-
-
-def colour(hr: np.ndarray) -> np.ndarray:
-    """(H, W) grey level of the shaded frame (shading.shade over black, colour channel / material)."""
-    cov = np.clip(0.5 * hr[0] + 0.5, 0, 1)
-    rgba = shade(np.moveaxis(hr[1:4], 0, -1), cov, hr[5], color=(1.0, 1.0, 1.0))
-    return rgba[..., 0]
 
 
 def run_sequence(method, lr: np.ndarray, lr_ao: np.ndarray, flow: np.ndarray) -> np.ndarray:
@@ -90,26 +45,6 @@ def run_sequence(method, lr: np.ndarray, lr_ao: np.ndarray, flow: np.ndarray) ->
                 warp_previous(out[-1], upsample_flow(flow[t], FACTOR))
             out.append(method.run(lr[t], prev))
     return np.stack(out)
-
-
-def frame_metrics(pred: np.ndarray, gt: np.ndarray, border: int) -> dict:
-    sl = (slice(border, gt.shape[-2] - border), slice(border, gt.shape[-1] - border))
-    p, g = pred[(slice(None),) + sl], gt[(slice(None),) + sl]
-    covered = g[0] > -1.0
-    full = np.ones_like(covered)
-    n01 = lambda x: 0.5 * x + 0.5
-    cp, cg = colour(p), colour(g)
-    return {
-        "normal_psnr": masked_psnr(n01(p[1:4]), n01(g[1:4]), covered),
-        "normal_ssim": masked_ssim(n01(p[1:4]), n01(g[1:4]), covered),
-        "depth_psnr": masked_psnr(p[4], g[4], covered),
-        "depth_ssim": masked_ssim(p[4], g[4], covered),
-        "ao_psnr": masked_psnr(p[5], g[5], covered),
-        "ao_ssim": masked_ssim(p[5], g[5], covered),
-        "colour_psnr": masked_psnr(cp, cg, full),
-        "colour_ssim": masked_ssim(cp, cg, full),
-        "mask_psnr": masked_psnr(n01(p[0]), n01(g[0]), full),
-    }
 
 
 def errors_for_rec(pred: np.ndarray, gt: np.ndarray, border: int) -> tuple[np.ndarray, np.ndarray]:
@@ -237,6 +172,21 @@ def plot_training(runs: dict[str, list[dict]], path: str) -> None:
     plt.close(fig)
 
 
+def markdown_table(res: dict) -> str:
+    """The metrics as a markdown table (written to models/evaluation.md)."""
+    cols = [("normal_psnr", "normal PSNR"), ("normal_ssim", "normal SSIM"), ("depth_psnr", "depth PSNR"),
+            ("depth_ssim", "depth SSIM"), ("ao_psnr", "AO PSNR"), ("ao_ssim", "AO SSIM"),
+            ("colour_psnr", "colour PSNR"), ("colour_ssim", "colour SSIM")]
+    lines = ["| method | " + " | ".join(c[1] for c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for m, row in res["metrics"].items():
+        lines.append(f"| {m} | " + " | ".join(f"{row[k]:.2f}" if "psnr" in k else f"{row[k]:.3f}" for k, _ in cols)
+                     + " |")
+    t = res["temporal_error"]
+    lines += ["", "Temporal error, mean over frames 1..9 of |colour(t) - warped colour(t-1)|: "
+              + ", ".join(f"{m} {np.mean(v):.4f}" for m, v in t.items()) + "."]
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m isosr_addon.training evaluate", description=__doc__.split("\n")[0])
     ap.add_argument("--cache", default=default_cache_dir())
@@ -262,6 +212,11 @@ def main(argv=None) -> int:
         plot_training(runs, os.path.join(a.models, "training_curves.png"))
     res.pop("_rec")
     write_json_atomic(os.path.join(a.models, "evaluation.json"), res)
+    with open(os.path.join(a.models, "evaluation.md"), "w") as f:
+        f.write(f"Validation ({', '.join(res['validation_volumes'])}; {res['frames']} frames of "
+                f"{res['hr_size'][0]}x{res['hr_size'][1]}, border {res['border_px']} px left out; ground truth "
+                f"{res['ground_truth']}). Command: `python -m isosr_addon.training evaluate`.\n\n")
+        f.write(markdown_table(res))
     for n in a.networks:
         card_path = os.path.join(a.models, f"isosr_{n}_x4.json")
         card = json.load(open(card_path))

@@ -71,6 +71,33 @@ def parity_inputs(cache: str, count: int = 4) -> tuple[np.ndarray, np.ndarray]:
     return lr, prev
 
 
+def conv_flops(onnx_path: str, h: int = 64, w: int = 64) -> int:
+    """Multiply-adds x 2 of every Conv in the graph for one (1, 5, h, w) LR input (shapes by ONNX inference)."""
+    import onnx
+    from onnx import shape_inference
+
+    model = onnx.load(onnx_path)
+    dims = {"lr": (1, 5, h, w), "previous": (1, 6, h * nets.FACTOR, w * nets.FACTOR)}
+    for inp in model.graph.input:
+        for d, v in zip(inp.type.tensor_type.shape.dim, dims[inp.name]):
+            d.ClearField("dim_param")
+            d.dim_value = v
+    del model.graph.value_info[:]
+    model = shape_inference.infer_shapes(model, data_prop=True)
+    shapes = {v.name: [d.dim_value for d in v.type.tensor_type.shape.dim]
+              for v in list(model.graph.value_info) + list(model.graph.output)}
+    weights = {t.name: list(t.dims) for t in model.graph.initializer}
+    total = 0
+    for node in model.graph.node:
+        if node.op_type == "Conv":
+            cout, cin_g, kh, kw = weights[node.input[1]]
+            out = shapes[node.output[0]]
+            if not all(out):
+                raise IsoSRError(f"shape inference left {node.output[0]} unknown")
+            total += 2 * cout * cin_g * kh * kw * out[2] * out[3]
+    return total
+
+
 def git_commit() -> str:
     root = os.path.dirname(MODELS_DIR)
     try:
@@ -131,6 +158,12 @@ def model_card(ck: dict, onnx_name: str, max_diff: float) -> dict:
     }
 
 
+def add_flops(card: dict, onnx_path: str) -> dict:
+    card["flops_per_lr_pixel"] = round(conv_flops(onnx_path) / (64 * 64))
+    card["flops_note"] = "2 x multiply-adds of the Conv nodes per LR pixel (ONNX shape inference at 64x64 LR)"
+    return card
+
+
 def export(checkpoint: str, out_dir: str, cache: str, log=print) -> str:
     net, ck = load_checkpoint(checkpoint)
     name = f"isosr_{ck['net_config']['arch']}_x{nets.FACTOR}.onnx"
@@ -141,7 +174,7 @@ def export(checkpoint: str, out_dir: str, cache: str, log=print) -> str:
     if not diff <= PARITY_TOLERANCE:
         raise IsoSRError(f"onnxruntime and torch disagree by {diff:.3g} (> {PARITY_TOLERANCE}) for {path}")
     card_path = path[:-5] + ".json"
-    card = model_card(ck, name, diff)
+    card = add_flops(model_card(ck, name, diff), path)
     if os.path.exists(card_path):  # keep the validation section of an earlier evaluation of the same weights
         old = json.load(open(card_path))
         if old.get("training", {}).get("steps") == card["training"]["steps"] and "validation" in old:

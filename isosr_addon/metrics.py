@@ -1,0 +1,73 @@
+"""Image metrics shared by the training evaluation and the bench: masked PSNR / SSIM and the grey shaded colour."""
+from __future__ import annotations
+
+import numpy as np
+
+from .shading import shade
+
+
+def _gauss(sigma: float = 1.5, radius: int = 5) -> np.ndarray:
+    x = np.arange(-radius, radius + 1)
+    k = np.exp(-0.5 * (x / sigma) ** 2)
+    return k / k.sum()
+
+
+def _blur(img: np.ndarray) -> np.ndarray:
+    k = _gauss()
+    r = len(k) // 2
+    p = np.pad(img, r, mode="reflect")
+    rows = sum(k[i] * p[i:i + img.shape[0], :] for i in range(len(k)))
+    return sum(k[i] * rows[:, i:i + img.shape[1]] for i in range(len(k)))
+
+
+def ssim_map(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(H, W) SSIM map (Wang et al. 2004: Gaussian window sigma 1.5, data range 1)."""
+    a, b = a.astype(np.float64), b.astype(np.float64)
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    ma, mb = _blur(a), _blur(b)
+    va, vb, cab = _blur(a * a) - ma * ma, _blur(b * b) - mb * mb, _blur(a * b) - ma * mb
+    return ((2 * ma * mb + c1) * (2 * cab + c2)) / ((ma * ma + mb * mb + c1) * (va + vb + c2))
+
+
+def masked_psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+    """PSNR (peak 1) of the squared error averaged over `mask` (and over channels for (C, H, W))."""
+    err = (a - b) ** 2
+    if err.ndim == 3:
+        err = err.mean(0)
+    mse = float(err[mask].mean()) if mask.any() else 0.0
+    return 10 * np.log10(1.0 / max(mse, 1e-12))
+
+
+def masked_ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+    if a.ndim == 3:
+        return float(np.mean([masked_ssim(x, y, mask) for x, y in zip(a, b)]))
+    return float(ssim_map(a, b)[mask].mean())
+
+
+def colour(hr: np.ndarray) -> np.ndarray:
+    """(H, W) grey level of the shaded frame (shading.shade over black, colour channel / material)."""
+    cov = np.clip(0.5 * hr[0] + 0.5, 0, 1)
+    rgba = shade(np.moveaxis(hr[1:4], 0, -1), cov, hr[5], color=(1.0, 1.0, 1.0))
+    return rgba[..., 0]
+
+
+def frame_metrics(pred: np.ndarray, gt: np.ndarray, border: int = 0) -> dict:
+    """PSNR/SSIM per pass of a (6, H, W) frame in the network encoding (passes.HR_CHANNELS) against the ground
+    truth: normal, depth, AO over the pixels the ground truth covers; colour and mask over the whole window."""
+    sl = (slice(border, gt.shape[-2] - border), slice(border, gt.shape[-1] - border))
+    p, g = pred[(slice(None),) + sl], gt[(slice(None),) + sl]
+    covered = g[0] > -1.0
+    full = np.ones_like(covered)
+    n01 = lambda x: 0.5 * x + 0.5
+    cp, cg = colour(p), colour(g)
+    return {
+        "normal_psnr": masked_psnr(n01(p[1:4]), n01(g[1:4]), covered),
+        "normal_ssim": masked_ssim(n01(p[1:4]), n01(g[1:4]), covered),
+        "depth_psnr": masked_psnr(p[4], g[4], covered),
+        "depth_ssim": masked_ssim(p[4], g[4], covered),
+        "ao_psnr": masked_psnr(p[5], g[5], covered),
+        "ao_ssim": masked_ssim(p[5], g[5], covered),
+        "colour_psnr": masked_psnr(cp, cg, full),
+        "colour_ssim": masked_ssim(cp, cg, full),
+        "mask_psnr": masked_psnr(n01(p[0]), n01(g[0]), full),
+    }
