@@ -64,6 +64,16 @@ def _rgb(text: str) -> tuple[float, float, float]:
     return v
 
 
+def _ints(text: str) -> tuple[int, ...]:
+    try:
+        v = tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected integers like 16,64,256, got {text!r}") from None
+    if any(x < 0 for x in v):
+        raise argparse.ArgumentTypeError(f"counts must not be negative, got {text!r}")
+    return tuple(x for x in v if x > 0)
+
+
 def _add_volume_args(p) -> None:
     p.add_argument("volume", help="path of a .vdb file")
     p.add_argument("--iso", type=float, required=True,
@@ -140,6 +150,20 @@ def build_parser() -> argparse.ArgumentParser:
     sh.add_argument("--background", type=_rgb, help="opaque background R,G,B (default: transparent Combined)")
     r.add_argument("--passes", type=lambda t: tuple(x.strip() for x in t.split(",")),
                    help="EXR passes to write, comma separated (default all: " + ",".join(EXR_PASSES) + ")")
+    b = sub.add_parser("bench", help="the speed/accuracy trade: every method timed and scored on the same frames",
+                       description="Time reference ray-casts (several AO ray counts), classical upscaling, the "
+                                   "networks and Cycles on the same frames; score them against the reference. "
+                                   "Writes DIR/bench.json, bench.md, bench.png.")
+    _add_volume_args(b)
+    _add_camera_args(b)
+    b.set_defaults(frames=3, azimuth_end=None)
+    b.add_argument("--runs", type=int, default=3, help="timing runs per method (default 3)")
+    b.add_argument("--slow-seconds", type=float, default=120.0,
+                   help="a method stops repeating runs once it has spent this long (default 120)")
+    b.add_argument("--ao-counts", type=_ints, default=(16, 64, 256), help="reference AO rays (default 16,64,256)")
+    b.add_argument("--cycles-samples", type=_ints, default=(1, 4, 16, 64),
+                   help="Cycles samples per pixel (default 1,4,16,64; 0 skips Cycles)")
+    b.add_argument("--networks", type=lambda t: tuple(x for x in t.split(",") if x), default=("fast", "quality"))
     i = sub.add_parser("info", help="grids, transform and value range of a .vdb file")
     i.add_argument("volume")
     i.add_argument("--grid")
@@ -260,6 +284,23 @@ def cmd_render(args) -> int:
     return 0
 
 
+def cmd_bench(args) -> int:
+    from .bench import run_bench, write_report
+    from .volume import load_volume
+
+    if args.azimuth_end is None:   # a short arc: consecutive frames a few degrees apart, like an animation
+        args.azimuth_end = args.azimuth_start + 3.0 * args.frames
+    volume = load_volume(args.volume, args.grid, args.inside)
+    cameras = _cameras(args, volume)
+    _check_out(args.out, ["bench.json", "bench.md", "bench.png"], args.overwrite)
+    result = run_bench(volume, args.iso, cameras, ao_counts=args.ao_counts or (16, 64, 256),
+                       networks=args.networks, cycles_samples=args.cycles_samples, runs=args.runs,
+                       slow_seconds=args.slow_seconds, log=lambda m: print(m, file=sys.stderr, flush=True))
+    write_report(result, args.out)
+    print(open(os.path.join(args.out, "bench.md")).read())
+    return 0
+
+
 def cmd_info(args) -> int:
     from .volume import list_grids, load_volume, suggest_isovalue
 
@@ -279,7 +320,7 @@ def cmd_info(args) -> int:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return {"gbuffer": cmd_gbuffer, "render": cmd_render, "info": cmd_info}[args.command](args)
+        return {"gbuffer": cmd_gbuffer, "render": cmd_render, "bench": cmd_bench, "info": cmd_info}[args.command](args)
     except IsoSRError as exc:
         print(f"isosr: error: {exc}", file=sys.stderr)
         return 2
