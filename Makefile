@@ -18,12 +18,12 @@ $(STAMP): requirements.txt pyproject.toml
 
 setup: $(STAMP)
 
-demo: $(STAMP)
-	$(PY) -m isosr_addon gbuffer demo_data/vtk_nut.vdb --iso 135.44 --size 480x270 \
-		--frames 8 --ssaa 2 --preview --overwrite --out out/demo
-	@echo "demo: EXR passes and PNG previews in out/demo/"
+# The main job on the shipped sample volume: fast network vs bilinear vs reference, animation (scripts/demo.py).
+demo: $(TRAIN_STAMP)
+	$(PY) scripts/demo.py
 
-test: $(STAMP)
+# Tests need the training extra too: ONNX-vs-PyTorch parity and the torch twins of the pipeline's functions.
+test: $(TRAIN_STAMP)
 	$(PY) -m pytest -q tests
 
 bench: $(STAMP)

@@ -1,0 +1,41 @@
+"""The bench: Pareto front logic, and a tiny end-to-end run (classical methods and Cycles, no network needed)."""
+import json
+import os
+
+import numpy as np
+
+from isosr_addon.bench import pareto, run_bench, write_report
+from isosr_addon.camera import orbit_path
+from isosr_addon.volume import load_volume
+
+from conftest import ROOT
+
+
+def row(name, secs, psnr, kind="raycast"):
+    return {"method": name, "kind": kind, "seconds_per_frame": secs, "metrics": {"colour_psnr": psnr}}
+
+
+def test_pareto_front_keeps_only_unbeaten_methods():
+    rows = [row("ref", 10, 99, "reference"), row("slow good", 5, 40), row("fast bad", 0.1, 20),
+            row("dominated", 1.0, 19), row("middle", 0.5, 30), row("tie slower", 0.6, 30)]
+    assert pareto(rows) == ["slow good", "fast bad", "middle"]
+
+
+def test_tiny_bench_end_to_end(tmp_path):
+    vol = load_volume(os.path.join(ROOT, "demo_data", "vtk_nut.vdb"))
+    c, r = vol.bounding_sphere()
+    cams = orbit_path(c, r, 2, 48, 32, azimuth_start=0, azimuth_end=6)
+    res = run_bench(vol, 135.44, cams, ao_counts=(4, 16), networks=(), classical=("nearest", "bilinear"),
+                    cycles_samples=(1, 2), runs=1, log=lambda m: None)
+    names = [r["method"] for r in res["rows"]]
+    assert names == ["reference (2x2 spp, AO 16)", "raycast AO 4", "raycast AO 16", "raycast no AO",
+                     "LR + nearest", "LR + bilinear", "Cycles 1 spp", "Cycles 2 spp"]
+    m = {r["method"]: r["metrics"] for r in res["rows"]}
+    assert m[names[0]]["normal_psnr"] >= 100          # the reference against itself
+    assert m["LR + bilinear"]["normal_psnr"] > m["LR + nearest"]["normal_psnr"]
+    # Cycles sees the same isosurface from the same camera: silhouettes and normals agree closely
+    assert m["Cycles 2 spp"]["mask_psnr"] > 15 and m["Cycles 2 spp"]["normal_psnr"] > 15
+    assert all(r["seconds_per_frame"] > 0 and np.isfinite(r["speedup_vs_reference"]) for r in res["rows"])
+    write_report(res, str(tmp_path))
+    assert json.load(open(tmp_path / "bench.json"))["pareto_colour_psnr"]
+    assert (tmp_path / "bench.png").stat().st_size > 1000 and "LR + bilinear" in (tmp_path / "bench.md").read_text()
