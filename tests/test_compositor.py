@@ -13,8 +13,8 @@ def test_node_group_matches_python_shading(tmp_path, sphere):
     from nodes.shading_group import GROUP_NAME, build_shading_group
 
     bpy.ops.wm.read_homefile(use_empty=True)
-    # a sphere with a box-cut view so some pixels face away from the light and AO varies
-    cams = [camera_towards(SPHERE_C, (1, 0.4, 0.3), 8.0, width=40, height=30)] * 2
+    # a sphere on the background; AO is ramped across the frame so the AO term varies
+    cams = [camera_towards(SPHERE_C, (1, 0.4, 0.3), 12.0, width=40, height=30)] * 2
     g = render_frame(sphere, cams, 1, 0.0, ao_samples=16, ssaa=2)
     g.ao = (g.ao * np.linspace(0.3, 1.0, g.ao.shape[1])[None, :]).astype(np.float32)   # varied AO
     path = write_frame(g, str(tmp_path), 1)[0]
