@@ -1,17 +1,15 @@
-"""IsoSR Blender extension entry point: register/unregister (minimal until the extension issue lands)."""
+"""IsoSR Blender extension entry point: one register/unregister for the operators, engine and node groups."""
 
 
 def register():
-    from .operators import CLASSES
-    import bpy
+    from . import nodes, operators
 
-    for cls in CLASSES:
-        bpy.utils.register_class(cls)
+    operators.register()
+    nodes.register()
 
 
 def unregister():
-    from .operators import CLASSES
-    import bpy
+    from . import nodes, operators
 
-    for cls in reversed(CLASSES):
-        bpy.utils.unregister_class(cls)
+    nodes.unregister()
+    operators.unregister()

@@ -1,1 +1,113 @@
-"""Compositor node groups built from Python (the Blender-extension issue fills this in)."""
+"""Compositor node groups built from Python, their Add-menu entry and the compositor set-up operator."""
+import bpy
+
+from .shading_group import GROUP_NAME, build_shading_group
+
+
+def _compositor_tree(context):
+    space = context.space_data
+    return getattr(space, "edit_tree", None) if getattr(space, "tree_type", "") == "CompositorNodeTree" else None
+
+
+class ISOSR_OT_add_shading_node(bpy.types.Operator):
+    """Add the IsoSR Shading node group (screen-space Phong x AO from View Normal, AO, Alpha)"""
+    bl_idname = "isosr.add_shading_node"
+    bl_label = "IsoSR Shading"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return _compositor_tree(context) is not None
+
+    def execute(self, context):
+        tree = _compositor_tree(context)
+        node = tree.nodes.new("CompositorNodeGroup")
+        node.node_tree = build_shading_group(bpy)
+        node.location = context.space_data.cursor_location
+        return {"FINISHED"}
+
+
+def setup_compositor(scene, exr_path: str | None = None, passes_dir: str | None = None):
+    """Wire Render Layers (or an Image node on an EXR sequence written by the CLI) -> IsoSR Shading -> output,
+    plus a File Output node with the passes when passes_dir is given. Returns the compositor tree."""
+    tree = scene.compositing_node_group
+    if tree is None:
+        tree = bpy.data.node_groups.new("IsoSR Compositing", "CompositorNodeTree")
+        scene.compositing_node_group = tree
+    if not any(s.in_out == "OUTPUT" for s in tree.interface.items_tree):
+        tree.interface.new_socket(name="Image", in_out="OUTPUT", socket_type="NodeSocketColor")
+    if exr_path:
+        src = tree.nodes.new("CompositorNodeImage")
+        img = bpy.data.images.load(exr_path, check_existing=True)
+        src.image = img
+        normal, ao = src.outputs["ViewNormal"], src.outputs["Ambient Occlusion"]
+    else:
+        src = tree.nodes.new("CompositorNodeRLayers")
+        src.scene = scene
+        normal = src.outputs.get("ViewNormal") or src.outputs["Normal"]
+        ao = src.outputs.get("AO") or src.outputs["Ambient Occlusion"]
+    shading = tree.nodes.new("CompositorNodeGroup")
+    shading.node_tree = build_shading_group(bpy)
+    shading.location = (300, 0)
+    tree.links.new(normal, shading.inputs["View Normal"])
+    tree.links.new(ao, shading.inputs["AO"])
+    tree.links.new(src.outputs["Alpha"], shading.inputs["Alpha"])
+    tree.links.new(src.outputs["Depth"], shading.inputs["Depth"])
+    out = next((n for n in tree.nodes if n.bl_idname == "NodeGroupOutput"), None) or tree.nodes.new("NodeGroupOutput")
+    out.location = (600, 0)
+    tree.links.new(shading.outputs["Image"], out.inputs[0])
+    if passes_dir:
+        fo = tree.nodes.new("CompositorNodeOutputFile")
+        fo.location = (600, -250)
+        fo.directory = passes_dir
+        fo.format.media_type = "MULTI_LAYER_IMAGE"
+        for name, typ, sock in (("Shaded", "RGBA", shading.outputs["Image"]), ("Depth", "FLOAT", src.outputs["Depth"]),
+                                ("ViewNormal", "VECTOR", normal), ("AO", "FLOAT", ao)):
+            fo.file_output_items.new(typ, name)
+            tree.links.new(sock, fo.inputs[name])
+    return tree
+
+
+class ISOSR_OT_setup_compositor(bpy.types.Operator):
+    """Wire Render Layers -> IsoSR Shading -> compositor output, and a File Output node for the passes"""
+    bl_idname = "isosr.setup_compositor"
+    bl_label = "Set Up IsoSR Compositing"
+    bl_options = {"REGISTER", "UNDO"}
+
+    exr_path: bpy.props.StringProperty(name="EXR", subtype="FILE_PATH", default="",
+                                       description="Re-shade an EXR (sequence) written by the CLI instead of "
+                                                   "the render's passes")
+    passes_dir: bpy.props.StringProperty(name="Passes Folder", subtype="DIR_PATH", default="")
+
+    def execute(self, context):
+        try:
+            setup_compositor(context.scene, bpy.path.abspath(self.exr_path) or None,
+                             bpy.path.abspath(self.passes_dir) or None)
+        except (RuntimeError, KeyError) as exc:
+            self.report({"ERROR"}, f"IsoSR: cannot set up the compositor: {exc}")
+            return {"CANCELLED"}
+        return {"FINISHED"}
+
+
+def _menu(self, context):
+    if _compositor_tree(context) is not None:
+        self.layout.separator()
+        self.layout.operator(ISOSR_OT_add_shading_node.bl_idname, icon="NODE_MATERIAL")
+
+
+CLASSES = (ISOSR_OT_add_shading_node, ISOSR_OT_setup_compositor)
+
+
+def register():
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+    bpy.types.NODE_MT_add.append(_menu)
+
+
+def unregister():
+    bpy.types.NODE_MT_add.remove(_menu)
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)
+
+
+__all__ = ["GROUP_NAME", "build_shading_group", "setup_compositor", "register", "unregister"]

@@ -1,4 +1,26 @@
-"""Blender operators, properties, panels, render engine and handlers (the Blender-extension issue fills this in).
+"""Blender glue: settings, render engine, operators, panels, handlers. `register()`/`unregister()` of the whole
+extension go through here (the package root's __init__ calls them)."""
+from . import engine, handlers, ops, panels, properties
 
-Kept empty of registrations for now: the core engine in `isosr_addon` is usable without Blender's UI."""
-CLASSES = ()
+MODULES = (properties, engine, ops, panels)
+CLASSES = properties.CLASSES + engine.CLASSES + ops.CLASSES + panels.CLASSES
+
+
+def register():
+    import bpy
+
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+    properties.register()
+    engine.register()
+    handlers.register()
+
+
+def unregister():
+    import bpy
+
+    handlers.unregister()
+    engine.unregister()
+    properties.unregister()
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)

@@ -51,3 +51,18 @@ def block_volume(shape, boxes, voxel=1.0):
     for lo, hi in boxes:
         v[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] = 1.0
     return volume_from_array(v, np.diag([voxel, voxel, voxel, 1.0]))
+
+
+def import_addon():
+    """The repository as the Blender add-on package `isosr` (as Blender imports an extension), not yet registered."""
+    import importlib.util
+    import sys
+
+    if "isosr" in sys.modules:
+        return sys.modules["isosr"]
+    spec = importlib.util.spec_from_file_location("isosr", os.path.join(ROOT, "__init__.py"),
+                                                  submodule_search_locations=[ROOT])
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["isosr"] = mod
+    spec.loader.exec_module(mod)
+    return mod

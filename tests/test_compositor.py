@@ -10,7 +10,7 @@ from isosr_addon.shading import shade
 def test_node_group_matches_python_shading(tmp_path, sphere):
     import bpy
 
-    from nodes.shading_group import GROUP_NAME, build_shading_group
+    from nodes.shading_group import GROUP_NAME, build_shading_group  # bpy-only module, no add-on import
 
     bpy.ops.wm.read_homefile(use_empty=True)
     # a sphere on the background; AO is ramped across the frame so the AO term varies

@@ -1,0 +1,116 @@
+"""Blender scene -> core engine objects (camera, volume, settings) and the cached render job. Thin glue: every
+convention lives in isosr_addon; heavy modules (numba, onnxruntime) are imported here only when a render runs."""
+from __future__ import annotations
+
+import os
+import tempfile
+
+import bpy
+import numpy as np
+
+from ..isosr_addon.camera import Camera
+from ..isosr_addon.errors import IsoSRError
+
+_VOLUMES: dict = {}      # (path, mtime, grid, inside) -> Volume
+_JOB: dict = {}          # "job" -> RenderJob of the last render
+
+
+def camera_from_object(obj, scene, matrix=None) -> Camera:
+    """Our Camera for a Blender camera object at the scene's output size (resolution percentage applied)."""
+    if obj is None or obj.type != "CAMERA":
+        raise IsoSRError("the scene has no camera: add one and make it the scene camera")
+    d = obj.data
+    if d.type != "PERSP":
+        raise IsoSRError(f"camera {obj.name!r} is {d.type.lower()}: IsoSR renders perspective cameras only")
+    r = scene.render
+    w = max(1, int(r.resolution_x * r.resolution_percentage / 100))
+    h = max(1, int(r.resolution_y * r.resolution_percentage / 100))
+    m = np.array(matrix if matrix is not None else obj.matrix_world, np.float64)
+    return Camera(matrix_world=m, width=w, height=h, lens=d.lens, sensor_width=d.sensor_width,
+                  sensor_height=d.sensor_height, sensor_fit=d.sensor_fit, shift_x=d.shift_x, shift_y=d.shift_y,
+                  clip_start=d.clip_start, clip_end=d.clip_end)
+
+
+def volume_file(settings, depsgraph=None) -> tuple[str, str | None]:
+    """(path of the VDB for the current frame, grid name or None); volumes without a file (geometry nodes,
+    Mesh to Volume) are saved to a temporary VDB from their evaluated grids."""
+    obj = settings.volume_object
+    if obj is None:
+        raise IsoSRError("choose a Volume object in IsoSR's settings (Properties > Render > IsoSR)")
+    grid = settings.grid or None
+    vd = obj.data
+    path = bpy.path.abspath(vd.grids.frame_filepath or vd.filepath) if (vd.filepath or vd.grids.frame_filepath) \
+        else ""
+    if path and os.path.exists(path):
+        return path, grid
+    if path and not obj.modifiers:
+        raise IsoSRError(f"the VDB file of {obj.name!r} is missing: {path}")
+    if depsgraph is None:
+        depsgraph = bpy.context.evaluated_depsgraph_get()
+    ev = obj.evaluated_get(depsgraph).data
+    if not ev.grids.load() or len(ev.grids) == 0:
+        raise IsoSRError(f"volume {obj.name!r} has no grids to render")
+    tmp = os.path.join(tempfile.gettempdir(), f"isosr_{obj.name_full.replace(os.sep, '_')}_{os.getpid()}.vdb")
+    ev.grids.save(tmp)
+    return tmp, grid
+
+
+def load_volume_cached(path: str, grid: str | None, inside: str):
+    from ..isosr_addon.volume import load_volume
+
+    key = (path, os.path.getmtime(path), grid, inside)
+    if key not in _VOLUMES:
+        _VOLUMES.clear()   # one volume at a time: they can be large
+        _VOLUMES[key] = load_volume(path, grid, None if inside == "AUTO" else inside.lower())
+    return _VOLUMES[key]
+
+
+def shading_for(settings, transparent: bool):
+    from ..isosr_addon.pipeline import Shading
+
+    return Shading(color=tuple(settings.color), ambient=settings.ambient, diffuse=settings.diffuse,
+                   specular=settings.specular, shininess=settings.shininess, ao_strength=settings.ao_strength,
+                   light_dir=tuple(settings.light), background=None if transparent else tuple(settings.background))
+
+
+def sr_settings(settings, transparent: bool):
+    from ..isosr_addon.pipeline import SRSettings
+
+    net = {"FAST": ("fast", None), "QUALITY": ("quality", None), "BILINEAR": ("fast", "bilinear")}[settings.model]
+    return SRSettings(factor=int(settings.factor), model=net[0], upscale=net[1], ao=settings.ao,
+                      temporal=settings.temporal, warmup=settings.warmup,
+                      shading=shading_for(settings, transparent))
+
+
+class RenderJob:
+    """One SRRenderer over the scene's frame range, rebuilt when anything it depends on changes."""
+
+    def __init__(self, key, volume, iso, cameras, frame_start, settings):
+        from ..isosr_addon.pipeline import SRRenderer
+
+        self.key, self.frame_start = key, frame_start
+        self.renderer = SRRenderer(volume, iso, cameras, settings)
+
+    def render(self, frame: int):
+        return self.renderer.render(frame - self.frame_start)
+
+
+def job_for(scene, cameras: list[Camera], depsgraph=None) -> RenderJob:
+    """The cached job for this scene state (volume file, settings, cameras of the frame range)."""
+    s = scene.isosr
+    path, grid = volume_file(s, depsgraph)
+    transparent = bool(scene.render.film_transparent)
+    settings = sr_settings(s, transparent)
+    key = (path, os.path.getmtime(path), grid, s.inside, s.iso, settings,
+           tuple(c.matrix_world.tobytes() + bytes(str((c.width, c.height, c.lens, c.shift_x, c.shift_y)), "ascii")
+                 for c in cameras), scene.frame_start)
+    job = _JOB.get("job")
+    if job is None or job.key != key:
+        volume = load_volume_cached(path, grid, s.inside)
+        _JOB["job"] = RenderJob(key, volume, s.iso, cameras, scene.frame_start, settings)
+    return _JOB["job"]
+
+
+def clear_caches():
+    _VOLUMES.clear()
+    _JOB.clear()

@@ -1,0 +1,130 @@
+"""The "IsoSR" render engine: F12, Render Animation and `blender -b scene.blend -a` render through the pipeline.
+
+Combined is the shaded frame (premultiplied over a transparent film, or over IsoSR's background); Depth, Normal
+(world), AO, ViewNormal, Coverage and Mask are registered passes, so Render Layers, File Output and multilayer
+EXR output see them like Cycles' (Depth, Normal and AO follow the view layer's pass toggles). The recurrent state
+lives in the cached job (bridge.py): frames rendered in order continue it, others warm up first.
+"""
+import traceback
+
+import bpy
+import numpy as np
+
+from ..isosr_addon.errors import IsoSRError
+from ..isosr_addon.passes import mask_from_coverage
+from . import bridge
+
+# (name, channels, channel ids, type) as RenderEngine.register_pass takes them
+EXTRA_PASSES = (("ViewNormal", 3, "XYZ", "VECTOR"), ("Coverage", 1, "X", "VALUE"), ("Mask", 1, "X", "VALUE"))
+_PATH = {"dirty": True, "cameras": None, "range": None}
+
+
+def mark_path_dirty():
+    _PATH["dirty"] = True
+
+
+class IsoSREngine(bpy.types.RenderEngine):
+    bl_idname = "ISOSR"
+    bl_label = "IsoSR"
+    bl_use_postprocess = True
+    bl_use_preview = False
+
+    def update_render_passes(self, scene=None, renderlayer=None):
+        self.register_pass(scene, renderlayer, "Combined", 4, "RGBA", "COLOR")
+        if renderlayer.use_pass_z:
+            self.register_pass(scene, renderlayer, "Depth", 1, "Z", "VALUE")
+        if renderlayer.use_pass_normal:
+            self.register_pass(scene, renderlayer, "Normal", 3, "XYZ", "VECTOR")
+        if renderlayer.use_pass_ambient_occlusion:
+            self.register_pass(scene, renderlayer, "AO", 3, "RGB", "COLOR")
+        for p in EXTRA_PASSES:
+            self.register_pass(scene, renderlayer, *p)
+
+    def _path_cameras(self, scene, depsgraph):
+        """Cameras of every frame in the scene's range (evaluated with frame_set, as for motion blur)."""
+        rng = (scene.frame_start, scene.frame_end, scene.frame_step)
+        if not _PATH["dirty"] and _PATH["range"] == rng and _PATH["cameras"] is not None:
+            return _PATH["cameras"]
+        current, sub = scene.frame_current, scene.frame_subframe
+        cams = []
+        try:
+            for f in range(scene.frame_start, scene.frame_end + 1):
+                self.frame_set(f, 0.0)   # re-evaluates `depsgraph`; the original objects keep their state
+                cams.append(bridge.camera_from_object(scene.camera.evaluated_get(depsgraph), scene))
+        finally:
+            self.frame_set(current, sub)
+        _PATH.update(dirty=False, cameras=cams, range=rng)
+        return cams
+
+    def render(self, depsgraph):
+        scene = depsgraph.scene
+        try:
+            self._render(scene, depsgraph)
+        except IsoSRError as exc:
+            self.report({"ERROR"}, f"IsoSR: {exc}")
+        except Exception as exc:  # noqa: BLE001 - a render must end with a report, not a traceback
+            traceback.print_exc()   # for bug reports, in the console only
+            self.report({"ERROR"}, f"IsoSR: render failed ({type(exc).__name__}: {exc}); details in the console")
+
+    def _render(self, scene, depsgraph):
+        if scene.camera is None:
+            raise IsoSRError("the scene has no camera: add one and make it the scene camera")
+        frame = scene.frame_current
+        if scene.frame_start <= frame <= scene.frame_end:
+            cameras = self._path_cameras(scene, depsgraph)
+            job = bridge.job_for(scene, cameras, depsgraph)
+            index_frame = frame
+        else:   # a still outside the range: a path of one camera
+            cameras = [bridge.camera_from_object(scene.camera, scene)]
+            job = bridge.job_for(scene, cameras, depsgraph)
+            index_frame = job.frame_start
+        if self.test_break():
+            return
+        self.update_stats("IsoSR", f"frame {frame}: rendering (the first render compiles the ray-caster)")
+        out = job.render(index_frame)
+        self.update_progress(0.9)
+        g = out.gbuffer
+        H, W = g.coverage.shape
+        res = self.begin_result(0, 0, W, H)
+        layer = res.layers[0]
+        vl = scene.view_layers[0] if len(scene.view_layers) else None
+
+        def put(name, arr):
+            p = layer.passes.find_by_name(name, "")
+            if p is not None:
+                a = np.ascontiguousarray(np.flipud(np.asarray(arr, np.float32)))   # Blender rows: bottom first
+                p.rect.foreach_set(a.reshape(-1))
+
+        put("Combined", out.combined)
+        if vl is None or vl.use_pass_z:
+            put("Depth", g.depth)
+        if vl is None or vl.use_pass_normal:
+            put("Normal", g.normal)
+        if g.ao is not None and (vl is None or vl.use_pass_ambient_occlusion):
+            put("AO", np.repeat(g.ao[..., None], 3, -1))
+        put("ViewNormal", g.view_normal)
+        put("Coverage", g.coverage)
+        put("Mask", mask_from_coverage(g.coverage))
+        self.end_result(res)
+        self.update_progress(1.0)
+
+
+def engine_panels():
+    """Built-in panels that also make sense for IsoSR (output, format, frame range, passes)."""
+    names = ("RENDER_PT_format", "RENDER_PT_frame_range", "RENDER_PT_output", "RENDER_PT_color_management",
+             "VIEWLAYER_PT_layer_passes", "VIEWLAYER_PT_layer_passes_data", "RENDER_PT_post_processing",
+             "DATA_PT_camera", "DATA_PT_lens", "DATA_PT_camera_display")
+    return [getattr(bpy.types, n) for n in names if hasattr(bpy.types, n)]
+
+
+CLASSES = (IsoSREngine,)
+
+
+def register():
+    for p in engine_panels():
+        p.COMPAT_ENGINES.add("ISOSR")
+
+
+def unregister():
+    for p in engine_panels():
+        p.COMPAT_ENGINES.discard("ISOSR")

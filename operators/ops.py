@@ -1,0 +1,169 @@
+"""IsoSR operators: Suggest isovalue, Render Frame / Render Animation to the output folder (modal with progress
+and ESC in the UI, synchronous in background mode), and compositor set-up."""
+import os
+import traceback
+
+import bpy
+
+from ..isosr_addon.errors import IsoSRError
+from . import bridge
+
+
+def _report_errors(op, fn):
+    """Run fn(); IsoSRError and anything unexpected become an operator report, never a traceback."""
+    try:
+        return fn()
+    except IsoSRError as exc:
+        op.report({"ERROR"}, f"IsoSR: {exc}")
+    except Exception as exc:  # noqa: BLE001
+        traceback.print_exc()
+        op.report({"ERROR"}, f"IsoSR: {type(exc).__name__}: {exc} (details in the console)")
+    return {"CANCELLED"}
+
+
+class ISOSR_OT_suggest_iso(bpy.types.Operator):
+    """Set the isovalue from the grid's histogram (Otsu threshold of the non-background voxels)"""
+    bl_idname = "isosr.suggest_iso"
+    bl_label = "Suggest Isovalue"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        def run():
+            from ..isosr_addon.volume import suggest_isovalue
+
+            s = context.scene.isosr
+            path, grid = bridge.volume_file(s)
+            vol = bridge.load_volume_cached(path, grid, s.inside)
+            s.iso = suggest_isovalue(vol)
+            if not s.grid:
+                s.grid = vol.grid_name
+            self.report({"INFO"}, f"IsoSR: isovalue {s.iso:.6g} (grid {vol.grid_name!r})")
+            return {"FINISHED"}
+        return _report_errors(self, run)
+
+
+def _scene_cameras(scene, frames):
+    """Cameras of `frames` (frame_set per frame, then back to the current frame)."""
+    current = scene.frame_current
+    cams = []
+    try:
+        for f in frames:
+            scene.frame_set(f)
+            cams.append(bridge.camera_from_object(scene.camera, scene))
+    finally:
+        scene.frame_set(current)
+    return cams
+
+
+class _RenderToFolder:
+    """Shared by Render Frame and Render Animation: frames through the pipeline into the output folder."""
+
+    bl_options = {"REGISTER"}
+    _timer = None
+
+    def frames(self, scene):
+        raise NotImplementedError
+
+    def _prepare(self, context):
+        from ..isosr_addon.gbuffer import frame_name
+
+        scene = context.scene
+        if scene.camera is None:
+            raise IsoSRError("the scene has no camera: add one and make it the scene camera")
+        self.scene = scene
+        self.todo = list(self.frames(scene))
+        path_frames = list(range(scene.frame_start, scene.frame_end + 1))
+        if not all(f in path_frames for f in self.todo):
+            path_frames = self.todo
+        cams = _scene_cameras(scene, path_frames)
+        # the job's frame_start is the scene's: reuse it only when the path is the scene range
+        self.job = bridge.RenderJob(None, bridge.load_volume_cached(*bridge.volume_file(scene.isosr),
+                                                                     scene.isosr.inside),
+                                    scene.isosr.iso, cams, path_frames[0],
+                                    bridge.sr_settings(scene.isosr, scene.render.film_transparent))
+        self.out = bpy.path.abspath(scene.isosr.output_dir)
+        os.makedirs(self.out, exist_ok=True)
+        self.frame_name = frame_name
+        self.done = 0
+
+    def _render_one(self):
+        from ..isosr_addon.gbuffer import write_frame
+
+        f = self.todo[self.done]
+        frame = self.job.render(f)
+        write_frame(frame.gbuffer, self.out, f, preview=True, combined=frame.combined)
+        self.done += 1
+
+    def execute(self, context):
+        def run():
+            self._prepare(context)
+            wm = context.window_manager
+            wm.progress_begin(0, len(self.todo))
+            try:
+                while self.done < len(self.todo):
+                    self._render_one()
+                    wm.progress_update(self.done)
+            finally:
+                wm.progress_end()
+            self.report({"INFO"}, f"IsoSR: {self.done} frame(s) written to {self.out}")
+            return {"FINISHED"}
+        return _report_errors(self, run)
+
+    def invoke(self, context, event):
+        if bpy.app.background or context.window is None:
+            return self.execute(context)
+
+        def start():
+            self._prepare(context)
+            wm = context.window_manager
+            wm.progress_begin(0, len(self.todo))
+            self._timer = wm.event_timer_add(0.01, window=context.window)
+            wm.modal_handler_add(self)
+            context.workspace.status_text_set("IsoSR: rendering (Esc cancels; finished frames are kept)")
+            return {"RUNNING_MODAL"}
+        return _report_errors(self, start)
+
+    def _finish(self, context, cancelled):
+        wm = context.window_manager
+        wm.event_timer_remove(self._timer)
+        wm.progress_end()
+        context.workspace.status_text_set(None)
+        verb = "cancelled after" if cancelled else "wrote"
+        self.report({"WARNING" if cancelled else "INFO"}, f"IsoSR: {verb} {self.done} frame(s) in {self.out}")
+        return {"CANCELLED" if cancelled else "FINISHED"}
+
+    def modal(self, context, event):
+        if event.type == "ESC":
+            return self._finish(context, True)
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        try:
+            self._render_one()
+        except Exception as exc:  # noqa: BLE001
+            if not isinstance(exc, IsoSRError):
+                traceback.print_exc()
+            self.report({"ERROR"}, f"IsoSR: {exc}")
+            return self._finish(context, True)
+        context.window_manager.progress_update(self.done)
+        return self._finish(context, False) if self.done == len(self.todo) else {"RUNNING_MODAL"}
+
+
+class ISOSR_OT_render_frame(_RenderToFolder, bpy.types.Operator):
+    """Render the current frame through IsoSR into the output folder (EXR passes + PNG)"""
+    bl_idname = "isosr.render_frame"
+    bl_label = "Render Frame"
+
+    def frames(self, scene):
+        return [scene.frame_current]
+
+
+class ISOSR_OT_render_animation(_RenderToFolder, bpy.types.Operator):
+    """Render the scene's frame range through IsoSR into the output folder (EXR passes + PNG)"""
+    bl_idname = "isosr.render_animation"
+    bl_label = "Render Animation"
+
+    def frames(self, scene):
+        return range(scene.frame_start, scene.frame_end + 1, scene.frame_step)
+
+
+CLASSES = (ISOSR_OT_suggest_iso, ISOSR_OT_render_frame, ISOSR_OT_render_animation)

@@ -1,0 +1,57 @@
+"""Scene settings of IsoSR (`scene.isosr`). Output size, frame range and camera are the scene's own."""
+import bpy
+from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty,
+                       PointerProperty, StringProperty)
+
+
+def _is_volume(self, obj):
+    return obj.type == "VOLUME"
+
+
+class IsoSRSettings(bpy.types.PropertyGroup):
+    volume_object: PointerProperty(name="Volume", type=bpy.types.Object, poll=_is_volume,
+                                   description="Volume object whose VDB grid is rendered as an isosurface")
+    grid: StringProperty(name="Grid", default="", description="Grid name (empty: the first float grid)")
+    iso: FloatProperty(name="Isovalue", default=0.5, precision=4,
+                       description="Isovalue in the grid's own units (Suggest picks one from the histogram)")
+    inside: EnumProperty(name="Inside", default="AUTO", items=[
+        ("AUTO", "Auto", "Fog volumes: value >= iso; level sets: value <= iso"),
+        ("ABOVE", "Above", "Inside is value >= iso"),
+        ("BELOW", "Below", "Inside is value <= iso")])
+    source: EnumProperty(name="G-buffer", default="RAYCAST", items=[
+        ("RAYCAST", "IsoSR ray-caster", "Ray-cast the grid directly (fast, exact isosurface)"),
+        ("CYCLES", "Cycles", "Render a Volume to Mesh isosurface with Cycles at low resolution")])
+    factor: EnumProperty(name="Factor", default="4", items=[("4", "4x", "Render at 1/4 size and upscale 4x")])
+    model: EnumProperty(name="Upscaler", default="FAST", items=[
+        ("FAST", "Fast", "Fast network (CPU friendly)"),
+        ("QUALITY", "Quality", "Quality network (the paper's, slower)"),
+        ("BILINEAR", "Bilinear", "No network: bilinear upscaling, AO ray-cast at low resolution")])
+    ao: BoolProperty(name="Ambient Occlusion", default=True)
+    ao_strength: FloatProperty(name="AO Strength", default=1.0, min=0.0, max=1.0)
+    temporal: BoolProperty(name="Temporal", default=True,
+                           description="Feed the previous frame back (warped) for stable, detailed animation")
+    warmup: IntProperty(name="Warm-up Frames", default=4, min=0, max=64,
+                        description="Frames re-rendered before a render that starts mid-sequence")
+    color: FloatVectorProperty(name="Color", subtype="COLOR", size=3, min=0, max=1, default=(0.8, 0.8, 0.8))
+    light: FloatVectorProperty(name="Light", subtype="DIRECTION", size=3, default=(0.0, 0.0, 1.0),
+                               description="Light direction in camera space (0, 0, 1: a headlight)")
+    ambient: FloatProperty(name="Ambient", default=0.1, min=0.0, max=1.0)
+    diffuse: FloatProperty(name="Diffuse", default=0.9, min=0.0, max=1.0)
+    specular: FloatProperty(name="Specular", default=0.0, min=0.0, max=1.0)
+    shininess: FloatProperty(name="Shininess", default=32.0, min=1.0, max=512.0)
+    background: FloatVectorProperty(name="Background", subtype="COLOR", size=3, min=0, max=1,
+                                    default=(0.18, 0.18, 0.18),
+                                    description="Used when Film > Transparent is off")
+    output_dir: StringProperty(name="Output", subtype="DIR_PATH", default="//isosr/",
+                               description="Folder for the Render Animation button's frames (EXR + PNG)")
+
+
+CLASSES = (IsoSRSettings,)
+
+
+def register():
+    bpy.types.Scene.isosr = PointerProperty(type=IsoSRSettings)
+
+
+def unregister():
+    del bpy.types.Scene.isosr

@@ -1,0 +1,125 @@
+"""The Blender add-on through the bpy module: registration, the IsoSR render engine on a saved .blend rendered as
+an animation (what `blender -b scene.blend -a` does), the operators, and clear error reports."""
+import os
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, import_addon
+
+bpy = pytest.importorskip("bpy")
+DEMO = os.path.join(ROOT, "demo_data", "vtk_nut.vdb")
+ISO = 135.44
+HAVE_FAST = os.path.exists(os.path.join(ROOT, "models", "isosr_fast_x4.onnx"))
+
+
+@pytest.fixture
+def addon():
+    mod = import_addon()
+    bpy.ops.wm.read_homefile(use_empty=True)
+    mod.register()
+    yield mod
+    mod.unregister()
+
+
+def build_scene(tmp_path, model="BILINEAR", frames=3):
+    from mathutils import Matrix
+
+    from isosr_addon.camera import orbit_path
+    from isosr_addon.volume import load_volume
+
+    scene = bpy.context.scene
+    vd = bpy.data.volumes.new("nut")
+    vd.filepath = DEMO
+    vol = bpy.data.objects.new("nut", vd)
+    scene.collection.objects.link(vol)
+    cam = bpy.data.objects.new("cam", bpy.data.cameras.new("cam"))
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+    v = load_volume(DEMO)
+    c, r = v.bounding_sphere()
+    path = orbit_path(c, r, frames, 64, 48, azimuth_start=0, azimuth_end=8 * (frames - 1), fov_deg=40)
+    cam.data.lens = path[0].lens
+    cam.data.sensor_fit = "AUTO"
+    cam.data.clip_start, cam.data.clip_end = path[0].clip_start, path[0].clip_end
+    for i, pc in enumerate(path):
+        cam.matrix_world = Matrix(pc.matrix_world.tolist())
+        cam.keyframe_insert("location", frame=i + 1)
+        cam.keyframe_insert("rotation_euler", frame=i + 1)
+    scene.frame_start, scene.frame_end = 1, frames
+    r_ = scene.render
+    r_.engine = "ISOSR"
+    r_.resolution_x, r_.resolution_y, r_.resolution_percentage = 64, 48, 100
+    r_.film_transparent = True
+    r_.image_settings.media_type = "MULTI_LAYER_IMAGE"
+    r_.image_settings.color_depth = "32"
+    r_.filepath = str(tmp_path / "frames" / "f_")
+    vl = scene.view_layers[0]
+    vl.use_pass_z = vl.use_pass_normal = vl.use_pass_ambient_occlusion = True
+    s = scene.isosr
+    s.volume_object, s.iso, s.model = vol, ISO, model
+    s.output_dir = str(tmp_path / "ops") + os.sep
+    blend = str(tmp_path / "scene.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=blend)
+    return blend, path
+
+
+def test_register_unregister_register_leaves_nothing_behind():
+    mod = import_addon()
+    bpy.ops.wm.read_homefile(use_empty=True)
+    for _ in range(2):
+        mod.register()
+        assert hasattr(bpy.types, "ISOSR_PT_render") and hasattr(bpy.types.Scene, "isosr")
+        assert "ISOSR" in bpy.types.RENDER_PT_format.COMPAT_ENGINES
+        mod.unregister()
+        assert not hasattr(bpy.types, "ISOSR_PT_render") and not hasattr(bpy.types, "ISOSR_OT_render_frame")
+        assert not hasattr(bpy.types.Scene, "isosr")
+        assert "ISOSR" not in bpy.types.RENDER_PT_format.COMPAT_ENGINES
+        names = {getattr(f, "__name__", "") for f in bpy.app.handlers.render_init + bpy.app.handlers.load_post}
+        assert not names & {"on_render_init", "on_load_post"}
+        draw_funcs = getattr(bpy.types.NODE_MT_add.draw, "_draw_funcs", [])
+        assert not any(getattr(f, "__module__", "").startswith("isosr") for f in draw_funcs)
+
+
+@pytest.mark.parametrize("model", ["BILINEAR"] + (["FAST"] if HAVE_FAST else []))
+def test_engine_renders_a_saved_blend_as_an_animation_with_passes(addon, tmp_path, model):
+    from isosr_addon.exr import read_exr
+    from isosr_addon.pipeline import Shading, SRRenderer, SRSettings
+    from isosr_addon.volume import load_volume
+
+    blend, path = build_scene(tmp_path, model)
+    bpy.ops.wm.open_mainfile(filepath=blend)
+    bpy.ops.render.render(animation=True)
+    files = sorted(os.listdir(tmp_path / "frames"))
+    assert files == ["f_0001.exr", "f_0002.exr", "f_0003.exr"]
+    ch, _ = read_exr(str(tmp_path / "frames" / "f_0003.exr"))
+    passes = {k.split(".")[1] for k in ch}
+    assert {"Combined", "Depth", "Normal", "AO", "ViewNormal", "Coverage", "Mask"} <= passes
+    # the engine's frame 3 equals the core pipeline's on the same cameras (rows top first in both)
+    settings = SRSettings(model="fast", upscale="bilinear" if model == "BILINEAR" else None,
+                          shading=Shading(background=None))
+    ref = SRRenderer(load_volume(DEMO), ISO, path, settings)
+    frames = [ref.render(i) for i in range(3)]
+    cov = ch["ViewLayer.Coverage.X"]
+    assert cov.shape == (48, 64) and 0.02 < cov.mean() < 0.9
+    np.testing.assert_allclose(cov, frames[2].gbuffer.coverage, atol=1e-4)
+    hit = frames[2].gbuffer.coverage > 0
+    np.testing.assert_allclose(ch["ViewLayer.Depth.Z"][hit], frames[2].gbuffer.depth[hit], rtol=1e-4)
+    np.testing.assert_allclose(ch["ViewLayer.Combined.A"], frames[2].combined[..., 3], atol=1e-4)
+    np.testing.assert_allclose(ch["ViewLayer.Combined.R"], frames[2].combined[..., 0], atol=1e-3)
+
+
+def test_render_animation_operator_writes_frames_and_reports_errors(addon, tmp_path):
+    blend, _ = build_scene(tmp_path, "BILINEAR", frames=2)
+    bpy.ops.wm.open_mainfile(filepath=blend)
+    assert bpy.ops.isosr.render_animation() == {"FINISHED"}
+    assert sorted(os.listdir(tmp_path / "ops")) == ["0001.exr", "0001.png", "0002.exr", "0002.png"]
+    bpy.ops.isosr.suggest_iso()
+    assert bpy.context.scene.isosr.iso == pytest.approx(ISO, rel=0.05)
+    bpy.context.scene.camera = None
+    with pytest.raises(RuntimeError, match="no camera"):
+        bpy.ops.isosr.render_frame()
+    bpy.context.scene.isosr.volume_object.data.filepath = str(tmp_path / "missing.vdb")
+    bpy.context.scene.camera = bpy.data.objects["cam"]
+    with pytest.raises(RuntimeError, match="missing"):
+        bpy.ops.isosr.render_frame()
