@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 TRAIN_STAMP := $(VENV)/.installed-train
 TRAIN := $(PY) -m isosr_addon.training
 
-.PHONY: setup demo test bench train train-fast clean
+.PHONY: setup demo test bench train train-fast extension clean
 
 $(STAMP): requirements.txt pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -46,6 +46,11 @@ train-fast: $(TRAIN_STAMP)
 	$(TRAIN) train --arch fast
 	$(TRAIN) export fast
 	$(TRAIN) evaluate --networks fast
+
+# Per-platform extension zips in dist/ (wheels for cp311 + cp313 on linux-x64, windows-x64, macos-arm64), built and
+# validated with Blender's own blender_ext.py, each checked to hold its platform's wheels.
+extension: $(STAMP)
+	$(PY) scripts/extension.py dist
 
 clean:
 	rm -rf out .pytest_cache
