@@ -21,8 +21,9 @@ from .passes import DEPTH_BACKGROUND, GBuffer
 SCENE = "IsoSR Cycles reference"
 
 
-def build_scene(vdb_path: str, grid: str, iso: float, ao_radius: float):
-    """A new scene with the VDB, a Volume-to-Mesh helper at `iso`, a camera and Cycles' AO/Normal/Depth passes."""
+def build_scene(vdb_path: str, grid: str, iso: float, ao_radius: float, ao: bool = True, matrix=None):
+    """A new scene with the VDB, a Volume-to-Mesh helper at `iso`, a camera and Cycles' Normal/Depth (and AO)
+    passes; the user's scenes are left untouched."""
     import bpy
 
     scene = bpy.data.scenes.new(SCENE)
@@ -33,9 +34,14 @@ def build_scene(vdb_path: str, grid: str, iso: float, ao_radius: float):
         raise IsoSRError(f"Blender does not see grid {grid!r} in {vdb_path}")
     vol_obj = bpy.data.objects.new("isosr_volume", vd)
     scene.collection.objects.link(vol_obj)
+    if matrix is not None:
+        from mathutils import Matrix
+
+        vol_obj.matrix_world = Matrix([list(r) for r in np.asarray(matrix, float)])
     vol_obj.hide_render = True
     mesh_obj = bpy.data.objects.new("isosr_isosurface", bpy.data.meshes.new("isosr_isosurface"))
     scene.collection.objects.link(mesh_obj)
+    mesh_obj.matrix_world = vol_obj.matrix_world   # the modifier's mesh is in the volume object's space
     mod = mesh_obj.modifiers.new("isosurface", "VOLUME_TO_MESH")
     mod.object = vol_obj
     mod.grid_name = grid
@@ -58,7 +64,7 @@ def build_scene(vdb_path: str, grid: str, iso: float, ao_radius: float):
     scene.render.film_transparent = True
     scene.render.resolution_percentage = 100
     vl = scene.view_layers[0]
-    vl.use_pass_ambient_occlusion = True
+    vl.use_pass_ambient_occlusion = bool(ao)
     vl.use_pass_normal = True
     vl.use_pass_z = True
     scene.render.image_settings.media_type = "MULTI_LAYER_IMAGE"
@@ -107,7 +113,8 @@ def _gbuffer(ch: dict, camera: Camera) -> GBuffer:
     cov = _pass(ch, "Combined", "A")[..., 0].astype(np.float32)
     normal = _pass(ch, "Normal", "XYZ").astype(np.float32)
     depth = _pass(ch, "Depth", "Z")[..., 0].astype(np.float32)
-    ao = _pass(ch, "Ambient Occlusion", "R")[..., 0].astype(np.float32)
+    has_ao = "ViewLayer.Ambient Occlusion.R" in ch
+    ao = _pass(ch, "Ambient Occlusion", "R")[..., 0].astype(np.float32) if has_ao else None
     hit = cov > 0
     # Cycles averages normals over the pixel's samples: renormalize, zero on background
     n = np.linalg.norm(normal, axis=-1, keepdims=True)
@@ -116,7 +123,7 @@ def _gbuffer(ch: dict, camera: Camera) -> GBuffer:
     depth = np.where(hit, depth, DEPTH_BACKGROUND).astype(np.float32)
     pos = np.where(hit[..., None], camera.position + np.where(hit, depth, 0)[..., None] * camera.pixel_directions(),
                    0.0).astype(np.float32)
-    ao = np.where(hit, ao, 1.0).astype(np.float32)
+    ao = np.where(hit, ao, 1.0).astype(np.float32) if ao is not None else None
     return GBuffer(coverage=cov, position=pos, normal=normal, view_normal=view_normal, depth=depth, ao=ao,
                    meta={"source": "cycles"})
 

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .ao import default_radius
 from .camera import Camera
 from .errors import IsoSRError
 from .flow import screen_flow, vector_pass
@@ -68,6 +69,8 @@ class SRSettings:
     cut_outside: float = 0.5   # camera cut: this fraction of pixels moves out of the previous frame...
     cut_coverage: float = 0.3  # ...or the covered fraction changes by more than this
     threads: int | None = None
+    source: str = "raycast"    # LR passes from the ray-caster, or "cycles" (Volume to Mesh, needs bpy)
+    cycles_samples: int = 4
     shading: Shading = field(default_factory=Shading)
 
 
@@ -105,6 +108,8 @@ class SRRenderer:
             raise IsoSRError("no cameras to render")
         if settings.upscale is not None and settings.upscale not in UPSCALE_METHODS:
             raise IsoSRError(f"unknown upscaling {settings.upscale!r}; use one of {', '.join(UPSCALE_METHODS)}")
+        if settings.source not in ("raycast", "cycles"):
+            raise IsoSRError(f"unknown G-buffer source {settings.source!r}; use raycast or cycles")
         if settings.warmup < 0:
             raise IsoSRError(f"warm-up must be 0 or more frames, got {settings.warmup}")
         self.volume, self.iso, self.cameras, self.settings = volume, float(iso), cameras, settings
@@ -119,12 +124,29 @@ class SRRenderer:
         self.near, self.far = depth_range(centre, radius, cameras)
         self.lr_cameras = [lr_camera(c, settings.factor) for c in cameras]
         self._state = None   # (index, finalized HR output (6, fH, fW), LR coverage)
+        self._cycles = None  # the Cycles route's scene, built on first use
 
     # --- stages -------------------------------------------------------------------------------------------
     def lr_passes(self, i: int) -> GBuffer:
         s = self.settings
         ao = s.lr_ao_samples if (s.ao and self.model is None) else 0
+        if s.source == "cycles":
+            from . import cycles_ref
+
+            if self._cycles is None:
+                self._cycles = cycles_ref.build_scene(self.volume.path, self.volume.grid_name, self.iso,
+                                                      default_radius(self.volume), ao=bool(ao),
+                                                      matrix=self.volume.object_matrix)
+            return cycles_ref.render(self._cycles, self.lr_cameras[i], s.cycles_samples)[0]
         return render_gbuffer(self.volume, self.lr_cameras[i], self.iso, step=s.step, ao_samples=ao, seed=i)
+
+    def close(self) -> None:
+        """Remove the Cycles route's temporary scene (the user's scenes are never touched)."""
+        if self._cycles is not None:
+            from . import cycles_ref
+
+            cycles_ref.remove_scene(self._cycles)
+            self._cycles = None
 
     def infer(self, lr: np.ndarray, previous: np.ndarray) -> np.ndarray:
         """Network on (5, h, w) and (6, fh, fw), in overlapping tiles when the frame is larger than `tile`."""

@@ -65,6 +65,9 @@ class Volume:
     path: str = ""
     active_bbox: tuple = ((0, 0, 0), (0, 0, 0))  # VDB index (min, max), inclusive
     nonfinite_count: int = 0
+    # A Blender object's matrix_world, already folded into index_to_world (identity outside Blender); the Cycles
+    # route places its Volume-to-Mesh helper with it.
+    object_matrix: np.ndarray = field(default_factory=lambda: np.eye(4))
     _bricks: tuple | None = field(default=None, repr=False)
 
     @property

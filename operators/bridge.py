@@ -55,14 +55,22 @@ def volume_file(settings, depsgraph=None) -> tuple[str, str | None]:
     return tmp, grid
 
 
-def load_volume_cached(path: str, grid: str | None, inside: str):
+def load_volume_cached(path: str, grid: str | None, inside: str, obj=None):
+    """The grid (loaded once per file version) placed by the volume object's matrix_world."""
+    from dataclasses import replace
+
     from ..isosr_addon.volume import load_volume
 
     key = (path, os.path.getmtime(path), grid, inside)
     if key not in _VOLUMES:
         _VOLUMES.clear()   # one volume at a time: they can be large
         _VOLUMES[key] = load_volume(path, grid, None if inside == "AUTO" else inside.lower())
-    return _VOLUMES[key]
+    v = _VOLUMES[key]
+    m = np.eye(4) if obj is None else np.array(obj.matrix_world, np.float64)
+    if np.allclose(m, np.eye(4)):
+        return v
+    # values and brick tables are shared; only the placement differs
+    return replace(v, index_to_world=m @ v.index_to_world, object_matrix=m, _bricks=v.bricks())
 
 
 def shading_for(settings, transparent: bool):
@@ -78,7 +86,7 @@ def sr_settings(settings, transparent: bool):
 
     net = {"FAST": ("fast", None), "QUALITY": ("quality", None), "BILINEAR": ("fast", "bilinear")}[settings.model]
     return SRSettings(factor=int(settings.factor), model=net[0], upscale=net[1], ao=settings.ao,
-                      temporal=settings.temporal, warmup=settings.warmup,
+                      temporal=settings.temporal, warmup=settings.warmup, source=settings.source.lower(),
                       shading=shading_for(settings, transparent))
 
 
@@ -102,15 +110,27 @@ def job_for(scene, cameras: list[Camera], depsgraph=None) -> RenderJob:
     transparent = bool(scene.render.film_transparent)
     settings = sr_settings(s, transparent)
     key = (path, os.path.getmtime(path), grid, s.inside, s.iso, settings,
+           np.array(s.volume_object.matrix_world).tobytes(),
            tuple(c.matrix_world.tobytes() + bytes(str((c.width, c.height, c.lens, c.shift_x, c.shift_y)), "ascii")
                  for c in cameras), scene.frame_start)
     job = _JOB.get("job")
     if job is None or job.key != key:
-        volume = load_volume_cached(path, grid, s.inside)
+        volume = load_volume_cached(path, grid, s.inside, s.volume_object)
+        if job is not None:
+            job.renderer.close()
         _JOB["job"] = RenderJob(key, volume, s.iso, cameras, scene.frame_start, settings)
     return _JOB["job"]
 
 
+def close_temporary():
+    """Remove temporary scenes of the cached job (the recurrent state stays for the next render)."""
+    job = _JOB.get("job")
+    if job is not None:
+        job.renderer.close()
+
+
 def clear_caches():
+    job = _JOB.pop("job", None)
+    if job is not None:
+        job.renderer.close()
     _VOLUMES.clear()
-    _JOB.clear()

@@ -5,9 +5,24 @@ from bpy.app.handlers import persistent
 from . import bridge, engine
 
 
+def _ours(scene) -> bool:
+    """The Cycles route's own nested renders fire these handlers too: they must not react to them."""
+    from ..isosr_addon.cycles_ref import SCENE
+
+    return scene is not None and scene.name.startswith(SCENE)
+
+
 @persistent
 def on_render_init(scene, *_):
-    engine.mark_path_dirty()
+    if not _ours(scene):
+        engine.mark_path_dirty()
+
+
+@persistent
+def on_render_end(scene, *_):
+    """After a render job (complete or cancelled): drop the Cycles route's temporary scene, keep the state."""
+    if not _ours(scene):
+        bridge.close_temporary()
 
 
 @persistent
@@ -16,7 +31,8 @@ def on_load_post(*_):
     engine.mark_path_dirty()
 
 
-HANDLERS = ((bpy.app.handlers.render_init, on_render_init), (bpy.app.handlers.load_post, on_load_post))
+HANDLERS = ((bpy.app.handlers.render_init, on_render_init), (bpy.app.handlers.render_complete, on_render_end),
+            (bpy.app.handlers.render_cancel, on_render_end), (bpy.app.handlers.load_post, on_load_post))
 
 
 def register():

@@ -33,7 +33,7 @@ class ISOSR_OT_suggest_iso(bpy.types.Operator):
 
             s = context.scene.isosr
             path, grid = bridge.volume_file(s)
-            vol = bridge.load_volume_cached(path, grid, s.inside)
+            vol = bridge.load_volume_cached(path, grid, s.inside, s.volume_object)
             s.iso = suggest_isovalue(vol)
             if not s.grid:
                 s.grid = vol.grid_name
@@ -78,7 +78,8 @@ class _RenderToFolder:
         cams = _scene_cameras(scene, path_frames)
         # the job's frame_start is the scene's: reuse it only when the path is the scene range
         self.job = bridge.RenderJob(None, bridge.load_volume_cached(*bridge.volume_file(scene.isosr),
-                                                                     scene.isosr.inside),
+                                                                     scene.isosr.inside,
+                                                                     scene.isosr.volume_object),
                                     scene.isosr.iso, cams, path_frames[0],
                                     bridge.sr_settings(scene.isosr, scene.render.film_transparent))
         self.out = bpy.path.abspath(scene.isosr.output_dir)
@@ -105,6 +106,7 @@ class _RenderToFolder:
                     wm.progress_update(self.done)
             finally:
                 wm.progress_end()
+                self.job.renderer.close()
             self.report({"INFO"}, f"IsoSR: {self.done} frame(s) written to {self.out}")
             return {"FINISHED"}
         return _report_errors(self, run)
@@ -126,6 +128,7 @@ class _RenderToFolder:
     def _finish(self, context, cancelled):
         wm = context.window_manager
         wm.event_timer_remove(self._timer)
+        self.job.renderer.close()
         wm.progress_end()
         context.workspace.status_text_set(None)
         verb = "cancelled after" if cancelled else "wrote"

@@ -81,15 +81,19 @@ def test_register_unregister_register_leaves_nothing_behind():
         assert not any(getattr(f, "__module__", "").startswith("isosr") for f in draw_funcs)
 
 
-@pytest.mark.parametrize("model", ["BILINEAR"] + (["FAST"] if HAVE_FAST else []))
-def test_engine_renders_a_saved_blend_as_an_animation_with_passes(addon, tmp_path, model):
+@pytest.mark.parametrize("model,source", [("BILINEAR", "RAYCAST"), ("BILINEAR", "CYCLES")]
+                         + ([("FAST", "RAYCAST")] if HAVE_FAST else []))
+def test_engine_renders_a_saved_blend_as_an_animation_with_passes(addon, tmp_path, model, source):
     from isosr_addon.exr import read_exr
     from isosr_addon.pipeline import Shading, SRRenderer, SRSettings
     from isosr_addon.volume import load_volume
 
     blend, path = build_scene(tmp_path, model)
     bpy.ops.wm.open_mainfile(filepath=blend)
+    bpy.context.scene.isosr.source = source
+    scenes = set(bpy.data.scenes.keys())
     bpy.ops.render.render(animation=True)
+    assert set(bpy.data.scenes.keys()) == scenes        # the Cycles route's scene is gone after the job
     files = sorted(os.listdir(tmp_path / "frames"))
     assert files == ["f_0001.exr", "f_0002.exr", "f_0003.exr"]
     ch, _ = read_exr(str(tmp_path / "frames" / "f_0003.exr"))
@@ -97,7 +101,7 @@ def test_engine_renders_a_saved_blend_as_an_animation_with_passes(addon, tmp_pat
     assert {"Combined", "Depth", "Normal", "AO", "ViewNormal", "Coverage", "Mask"} <= passes
     # the engine's frame 3 equals the core pipeline's on the same cameras (rows top first in both)
     settings = SRSettings(model="fast", upscale="bilinear" if model == "BILINEAR" else None,
-                          shading=Shading(background=None))
+                          shading=Shading(background=None), source=source.lower())
     ref = SRRenderer(load_volume(DEMO), ISO, path, settings)
     frames = [ref.render(i) for i in range(3)]
     cov = ch["ViewLayer.Coverage.X"]
