@@ -140,6 +140,14 @@ class SRRenderer:
             return cycles_ref.render(self._cycles, self.lr_cameras[i], s.cycles_samples)[0]
         return render_gbuffer(self.volume, self.lr_cameras[i], self.iso, step=s.step, ao_samples=ao, seed=i)
 
+    def set_volume(self, volume: Volume) -> None:
+        """Continue with another volume (the next file of a VDB sequence): the recurrent state and the depth
+        normalization of the path are kept, the Cycles route rebuilds its mesh."""
+        if volume is self.volume:
+            return
+        self.volume = volume
+        self.close()
+
     def close(self) -> None:
         """Remove the Cycles route's temporary scene (the user's scenes are never touched)."""
         if self._cycles is not None:

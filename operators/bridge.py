@@ -38,9 +38,10 @@ def volume_file(settings, depsgraph=None) -> tuple[str, str | None]:
     if obj is None:
         raise IsoSRError("choose a Volume object in IsoSR's settings (Properties > Render > IsoSR)")
     grid = settings.grid or None
-    vd = obj.data
-    path = bpy.path.abspath(vd.grids.frame_filepath or vd.filepath) if (vd.filepath or vd.grids.frame_filepath) \
-        else ""
+    # the evaluated volume knows the current frame's file of a VDB sequence
+    vd = obj.evaluated_get(depsgraph).data if depsgraph is not None else obj.data
+    file = vd.grids.frame_filepath or vd.filepath
+    path = bpy.path.abspath(file, library=obj.data.library) if file else ""
     if path and os.path.exists(path):
         return path, grid
     if path and not obj.modifiers:
@@ -109,11 +110,15 @@ def job_for(scene, cameras: list[Camera], depsgraph=None) -> RenderJob:
     path, grid = volume_file(s, depsgraph)
     transparent = bool(scene.render.film_transparent)
     settings = sr_settings(s, transparent)
-    key = (path, os.path.getmtime(path), grid, s.inside, s.iso, settings,
-           np.array(s.volume_object.matrix_world).tobytes(),
+    sequence = bool(s.volume_object.data.is_sequence)
+    # a VDB sequence keeps its job (and recurrent state) while the file changes from frame to frame
+    source = (s.volume_object.name_full, "sequence") if sequence else (path, os.path.getmtime(path))
+    key = (source, grid, s.inside, s.iso, settings, np.array(s.volume_object.matrix_world).tobytes(),
            tuple(c.matrix_world.tobytes() + bytes(str((c.width, c.height, c.lens, c.shift_x, c.shift_y)), "ascii")
                  for c in cameras), scene.frame_start)
     job = _JOB.get("job")
+    if job is not None and job.key == key and sequence:
+        job.renderer.set_volume(load_volume_cached(path, grid, s.inside, s.volume_object))
     if job is None or job.key != key:
         volume = load_volume_cached(path, grid, s.inside, s.volume_object)
         if job is not None:

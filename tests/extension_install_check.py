@@ -20,7 +20,6 @@ for banned in ("numba", "onnxruntime", "OpenEXR", "llvmlite", "isosr_addon"):
 
 bpy.ops.wm.read_homefile(use_empty=True)
 bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
-import addon_utils  # noqa: E402
 
 enabled = [m for m in bpy.context.preferences.addons.keys() if m.endswith(".isosr")]
 assert enabled, f"extension not enabled: {list(bpy.context.preferences.addons.keys())}"

@@ -127,3 +127,33 @@ def test_render_animation_operator_writes_frames_and_reports_errors(addon, tmp_p
     bpy.context.scene.camera = bpy.data.objects["cam"]
     with pytest.raises(RuntimeError, match="missing"):
         bpy.ops.isosr.render_frame()
+
+
+def test_vdb_sequences_render_each_frames_file_and_keep_the_job(addon, tmp_path):
+    """A Blender VDB sequence (nut_0001.vdb ... moving 3 voxels a frame): each frame shows its own file."""
+    from isosr_addon.exr import read_exr
+    from isosr_addon.pipeline import SRRenderer, SRSettings
+    from isosr_addon.volume import load_volume, save_vdb
+
+    src = load_volume(DEMO)
+    core = src.values[1:-1, 1:-1, 1:-1]
+    seq = []
+    for f in (1, 2, 3):
+        m = src.index_to_world.copy()
+        m[:3, 3] += (src.index_origin + np.array([3.0 * (f - 1), 0, 0]))
+        p = str(tmp_path / f"nut_{f:04d}.vdb")
+        save_vdb(p, core, m)
+        seq.append(p)
+    blend, path = build_scene(tmp_path, "BILINEAR")
+    bpy.ops.wm.open_mainfile(filepath=blend)
+    vd = bpy.data.objects["nut"].data
+    vd.filepath = seq[0]
+    vd.is_sequence = True
+    vd.frame_start, vd.frame_duration = 1, 3
+    bpy.ops.render.render(animation=True)
+    for f in (1, 3):
+        ch, _ = read_exr(str(tmp_path / "frames" / f"f_{f:04d}.exr"))
+        ref = SRRenderer(load_volume(seq[f - 1]), ISO, path, SRSettings(upscale="bilinear")).render(f - 1)
+        np.testing.assert_allclose(ch["ViewLayer.Coverage.X"], ref.gbuffer.coverage, atol=1e-4)
+    first = SRRenderer(load_volume(seq[0]), ISO, path, SRSettings(upscale="bilinear")).render(2)
+    assert np.abs(first.gbuffer.coverage - ch["ViewLayer.Coverage.X"]).mean() > 0.005   # the file did change
