@@ -60,9 +60,11 @@ def setup_compositor(scene, exr_path: str | None = None, passes_dir: str | None 
         fo = tree.nodes.new("CompositorNodeOutputFile")
         fo.location = (600, -250)
         fo.directory = passes_dir
+        fo.file_name = "isosr_passes_"
         fo.format.media_type = "MULTI_LAYER_IMAGE"
         for name, typ, sock in (("Shaded", "RGBA", shading.outputs["Image"]), ("Depth", "FLOAT", src.outputs["Depth"]),
-                                ("ViewNormal", "VECTOR", normal), ("AO", "FLOAT", ao)):
+                                ("ViewNormal", "VECTOR", normal), ("AO", "FLOAT", ao),
+                                ("Alpha", "FLOAT", src.outputs["Alpha"])):
             fo.file_output_items.new(typ, name)
             tree.links.new(sock, fo.inputs[name])
     return tree

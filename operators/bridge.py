@@ -15,6 +15,14 @@ _VOLUMES: dict = {}      # (path, mtime, grid, inside) -> Volume
 _JOB: dict = {}          # "job" -> RenderJob of the last render
 
 
+def kernels_compiled() -> bool:
+    """Whether numba's on-disk cache of the ray-caster exists (else the first render compiles it, ~1 min)."""
+    from .. import isosr_addon
+
+    cache = os.path.join(os.path.dirname(isosr_addon.__file__), "__pycache__")
+    return os.path.isdir(cache) and any(f.startswith("kernels.") and f.endswith(".nbi") for f in os.listdir(cache))
+
+
 def camera_from_object(obj, scene, matrix=None) -> Camera:
     """Our Camera for a Blender camera object at the scene's output size (resolution percentage applied)."""
     if obj is None or obj.type != "CAMERA":

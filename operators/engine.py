@@ -80,7 +80,10 @@ class IsoSREngine(bpy.types.RenderEngine):
             index_frame = job.frame_start
         if self.test_break():
             return
-        self.update_stats("IsoSR", f"frame {frame}: rendering (the first render compiles the ray-caster)")
+        if not bridge.kernels_compiled():
+            self.update_stats("IsoSR", "compiling the ray-caster (once after installing, about a minute)")
+        else:
+            self.update_stats("IsoSR", f"frame {frame}")
         out = job.render(index_frame)
         self.update_progress(0.9)
         g = out.gbuffer

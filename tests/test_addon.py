@@ -157,3 +157,32 @@ def test_vdb_sequences_render_each_frames_file_and_keep_the_job(addon, tmp_path)
         np.testing.assert_allclose(ch["ViewLayer.Coverage.X"], ref.gbuffer.coverage, atol=1e-4)
     first = SRRenderer(load_volume(seq[0]), ISO, path, SRSettings(upscale="bilinear")).render(2)
     assert np.abs(first.gbuffer.coverage - ch["ViewLayer.Coverage.X"]).mean() > 0.005   # the file did change
+
+
+def test_compositor_setup_reshades_the_engines_passes(addon, tmp_path):
+    """Render Layers (IsoSR engine) -> IsoSR Shading -> output equals shading.shade on the same passes."""
+    from isosr_addon.exr import read_exr
+    from isosr_addon.shading import shade
+
+    blend, _ = build_scene(tmp_path, "BILINEAR", frames=1)
+    bpy.ops.wm.open_mainfile(filepath=blend)
+    scene = bpy.context.scene
+    addon.nodes.setup_compositor(scene, passes_dir=str(tmp_path / "passes") + os.sep)
+    r = scene.render
+    r.image_settings.media_type = "IMAGE"
+    r.image_settings.file_format = "OPEN_EXR"
+    r.filepath = str(tmp_path / "shaded.exr")
+    bpy.ops.render.render(write_still=True)
+    out, _ = read_exr(str(tmp_path / "shaded.exr"))
+    passes = sorted(os.listdir(tmp_path / "passes"))
+    assert passes, "the File Output node wrote nothing"
+    ch, _ = read_exr(str(tmp_path / "passes" / passes[0]))
+    assert passes[0].startswith("isosr_passes_")
+    vn = np.stack([ch[f"ViewNormal.{c}"] for c in "XYZ"], -1)
+    ao, cov = ch["AO.V"], ch["Alpha.V"]
+    assert 0.02 < cov.mean() < 0.9   # (the nut is convex: AO 1; test_compositor.py varies AO)
+    got = np.stack([out[c] for c in "RGB"], -1)
+    s = scene.isosr
+    expect = shade(vn, cov, ao, color=tuple(s.color), background=tuple(s.background))
+    np.testing.assert_allclose(np.stack([ch[f"Shaded.{c}"] for c in "RGB"], -1), expect[..., :3], atol=1e-3)
+    np.testing.assert_allclose(got, expect[..., :3], atol=2e-3)   # the composite output file is half float
