@@ -9,7 +9,8 @@ Methods, each rendering all frames of the path in order (networks carry their re
 - `Cycles k spp`: Cycles on the Volume-to-Mesh isosurface, AO pass with the same distance.
 Timing: median over frames and runs of the seconds per frame (a method's runs stop early once it has spent
 `slow_seconds`). Accuracy: frame_metrics (metrics.py) against the reference. Cycles' AO has no distance falloff,
-so its AO and colour are also scored against its own converged render (the most samples) in `ao_vs_own`.
+so its AO and colour are also scored against the reference rendered without falloff (`ao_vs_own`): that is the
+AO error the network's is matched with.
 """
 from __future__ import annotations
 
@@ -129,6 +130,9 @@ def run_bench(volume, iso: float, cameras, ao_counts=(16, 64, 256), networks=("f
             scene = None
             log("Cycles: bpy is not available, skipped")
         if scene is not None:
+            # Cycles' AO has no distance falloff: its AO is also scored against our reference without falloff
+            no_falloff = [enc(render_gbuffer(volume, cameras[i], iso, ssaa=2, ao_samples=top, ao_falloff=False,
+                                             seed=i)) for i in range(N)]
             cycles_ref.render(scene, cameras[0].with_size(8, 8), 1)   # Volume to Mesh once, outside the timing
             for k in sorted(cycles_samples):
                 secs, outs, n = _median_time(lambda i: cycles_ref.render(scene, cameras[i], k)[0], N, runs,
@@ -137,19 +141,37 @@ def run_bench(volume, iso: float, cameras, ao_counts=(16, 64, 256), networks=("f
             cycles_ref.remove_scene(scene)
 
     reference = rows[0]["frames"]
-    own_cycles = next((r["frames"] for r in reversed(rows) if r["kind"] == "cycles"), None)
     ref_secs = rows[0]["seconds_per_frame"]
     for r in rows:
         per = [frame_metrics(p, g) for p, g in zip(r["frames"], reference)]
         r["metrics"] = {k: round(float(np.mean([m[k] for m in per])), 3) for k in per[0]}
-        if r["kind"] == "cycles" and own_cycles is not None:
-            own = [frame_metrics(p, g) for p, g in zip(r["frames"], own_cycles)]
+        if r["kind"] == "cycles":
+            own = [frame_metrics(p, g) for p, g in zip(r["frames"], no_falloff)]
             r["ao_vs_own"] = {k: round(float(np.mean([m[k] for m in own])), 3) for k in ("ao_psnr", "colour_psnr")}
         r["speedup_vs_reference"] = ref_secs / r["seconds_per_frame"]
         r.pop("frames")
     return dict(rows=rows, peak_conv_gflops_per_s=peak_conv_gflops(),
                 machine=f"{platform.machine()}, {os.cpu_count()} cores",
                 size=[cameras[0].width, cameras[0].height], frames=N, runs=runs, iso=iso, volume=volume.path)
+
+
+def targets(rows) -> dict:
+    """Per network: speed-up over the reference, and over the cheapest Cycles sample count whose AO error (against
+    its own converged render) is at most the network's (against the reference); None when no count matches."""
+    out = {}
+    cycles = sorted((r for r in rows if r["kind"] == "cycles" and "ao_vs_own" in r),
+                    key=lambda r: r["seconds_per_frame"])
+    for r in rows:
+        if r["kind"] != "network":
+            continue
+        match = next((c for c in cycles if c["ao_vs_own"]["ao_psnr"] >= r["metrics"]["ao_psnr"]), None)
+        out[r["method"]] = {
+            "speedup_vs_reference": round(r["speedup_vs_reference"], 2),
+            "matching_cycles": match["method"] if match else None,
+            "speedup_vs_matching_cycles": round(match["seconds_per_frame"] / r["seconds_per_frame"], 2)
+            if match else None,
+        }
+    return out
 
 
 def pareto(rows, key="colour_psnr") -> list[str]:
@@ -170,6 +192,7 @@ def pareto(rows, key="colour_psnr") -> list[str]:
 def write_report(result: dict, out: str) -> None:
     os.makedirs(out, exist_ok=True)
     result["pareto_colour_psnr"] = pareto(result["rows"])
+    result["targets"] = targets(result["rows"])
     write_json_atomic(os.path.join(out, "bench.json"), result)
     cols = ["normal_psnr", "depth_psnr", "ao_psnr", "colour_psnr", "colour_ssim"]
     lines = [f"Bench: {os.path.basename(result['volume'])} iso {result['iso']}, {result['size'][0]}x"
@@ -188,8 +211,13 @@ def write_report(result: dict, out: str) -> None:
                       f"{result['peak_conv_gflops_per_s']:.1f} GFLOP/s."]
     cyc = [r for r in result["rows"] if r["kind"] == "cycles" and "ao_vs_own" in r]
     if cyc:
-        lines += ["", "Cycles AO against its own converged render (its AO has no falloff): "
+        lines += ["", "Cycles AO against the reference rendered without falloff (Cycles' AO definition): "
                   + ", ".join(f"{r['method']} {r['ao_vs_own']['ao_psnr']:.2f} dB" for r in cyc) + "."]
+    for name, t in result["targets"].items():
+        cyc = (f"{t['speedup_vs_matching_cycles']:.1f}x faster than {t['matching_cycles']}, the cheapest Cycles "
+               f"render whose AO is at least as accurate") if t["matching_cycles"] else \
+            "no Cycles sample count in the run matches its AO error"
+        lines.append(f"- {name}: {t['speedup_vs_reference']:.1f}x faster than the reference; {cyc}.")
     lines += ["", "`*`: on the Pareto front of time vs colour PSNR."]
     with open(os.path.join(out, "bench.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
