@@ -373,3 +373,49 @@ def cast_kernel(vol, bstate, bsize, sign, iso, o_idx, cam_pos, m_inv, rot, f, cx
                     nrm[r, c, a] = 0.0
                     vnrm[r, c, a] = 0.0
         count[r] = samples
+
+
+@nb.njit(parallel=True, cache=True, fastmath=FASTMATH, error_model="numpy")
+def warp_previous_kernel(prev, flow_lr, factor, out):
+    """The recurrent warp (sr.warp_previous of sr.upsample_flow, fused): out (C, H, W) = prev (C, H', W')
+    sampled bilinearly at each HR pixel + its flow, the flow bilinearly upsampled from flow_lr (2, h, w) in LR
+    pixels (y up); channel 0 is a mask in [-1, 1] sampled as coverage, so what comes from outside is -1; the
+    other channels are 0 there."""
+    C, H, W = out.shape
+    Hs, Ws = prev.shape[1], prev.shape[2]
+    h, w = flow_lr.shape[1], flow_lr.shape[2]
+    for r in nb.prange(H):
+        # LR source row of this HR row (align_corners=False, negatives clamped like torch's bilinear)
+        sy = max((r + 0.5) / factor - 0.5, 0.0)
+        y0 = min(int(sy), h - 1)
+        y1 = min(y0 + 1, h - 1)
+        wy = sy - y0
+        for c in range(W):
+            sx = max((c + 0.5) / factor - 0.5, 0.0)
+            x0 = min(int(sx), w - 1)
+            x1 = min(x0 + 1, w - 1)
+            wx = sx - x0
+            fx = ((flow_lr[0, y0, x0] * (1 - wx) + flow_lr[0, y0, x1] * wx) * (1 - wy)
+                  + (flow_lr[0, y1, x0] * (1 - wx) + flow_lr[0, y1, x1] * wx) * wy) * factor
+            fy = ((flow_lr[1, y0, x0] * (1 - wx) + flow_lr[1, y0, x1] * wx) * (1 - wy)
+                  + (flow_lr[1, y1, x0] * (1 - wx) + flow_lr[1, y1, x1] * wx) * wy) * factor
+            col = c + fx
+            row = r - fy
+            if not (col >= -0.5 and col <= Ws - 0.5 and row >= -0.5 and row <= Hs - 0.5):
+                out[0, r, c] = -1.0
+                for ch in range(1, C):
+                    out[ch, r, c] = 0.0
+                continue
+            cc = min(max(col, 0.0), Ws - 1.0)
+            rr = min(max(row, 0.0), Hs - 1.0)
+            c0 = min(int(cc), max(Ws - 2, 0))
+            r0 = min(int(rr), max(Hs - 2, 0))
+            c1 = min(c0 + 1, Ws - 1)
+            r1 = min(r0 + 1, Hs - 1)
+            fc = cc - c0
+            fr = rr - r0
+            for ch in range(C):
+                a = prev[ch, r0, c0] * (1 - fc) + prev[ch, r0, c1] * fc
+                b = prev[ch, r1, c0] * (1 - fc) + prev[ch, r1, c1] * fc
+                v = a * (1 - fr) + b * fr
+                out[ch, r, c] = v   # the mask interpolates linearly: 2 * lerp(0.5 m + 0.5) - 1 = lerp(m)

@@ -29,7 +29,7 @@ from .passes import (GBuffer, coverage_from_mask, denormalize_depth, depth_range
                      network_channels)
 from .raycast import DEFAULT_STEP, render_gbuffer
 from .shading import shade
-from .sr import UPSCALE_METHODS, SRModel, upsample_flow, upscale_passes, warp_previous
+from .sr import UPSCALE_METHODS, SRModel, upscale_passes, warp_previous_lr
 from .volume import Volume
 
 
@@ -198,7 +198,7 @@ class SRRenderer:
                 cut = is_cut(flow, lr_g.coverage, self._state[2], s.cut_outside, s.cut_coverage)
                 if not cut:
                     t2 = time.perf_counter()
-                    prev = warp_previous(self._state[1], upsample_flow(flow, f))
+                    prev = warp_previous_lr(self._state[1], flow, f)
                     t["warp"] = time.perf_counter() - t2
             t3 = time.perf_counter()
             hr = self.infer(lr, prev)
@@ -206,8 +206,9 @@ class SRRenderer:
             self._state = (i, hr, lr_g.coverage)
         return hr, lr_g, t, cut
 
-    def hr_gbuffer(self, hr: np.ndarray, i: int) -> GBuffer:
-        """Passes of a finalized HR output, cropped to the camera's size (world-space normal, depth, position)."""
+    def hr_gbuffer(self, hr: np.ndarray, i: int, with_position: bool = True) -> GBuffer:
+        """Passes of a finalized HR output, cropped to the camera's size (world-space normal, depth, and the
+        world position when with_position, else None: only the Vector pass needs it)."""
         cam = self.cameras[i]
         H, W = cam.height, cam.width
         hr = hr[:, :H, :W]
@@ -215,11 +216,14 @@ class SRRenderer:
         hit = cov > 0
         vn = np.where(hit[..., None], np.moveaxis(hr[1:4], 0, -1), 0.0).astype(np.float32)
         depth = denormalize_depth(hr[4], self.near, self.far, cov)
-        rays = cam.pixel_directions()
-        pos = np.where(hit[..., None], cam.position + np.where(hit, depth, 0.0)[..., None] * rays, 0.0)
-        normal = (vn @ cam.rotation.T).astype(np.float32)
+        pos = None
+        if with_position:
+            rays = cam.pixel_directions()
+            pos = np.where(hit[..., None], cam.position + np.where(hit, depth, 0.0)[..., None] * rays,
+                           0.0).astype(np.float32)
+        normal = (vn @ cam.rotation.T.astype(np.float32)).astype(np.float32)
         ao = np.where(hit, hr[5], 1.0).astype(np.float32) if self.settings.ao else None
-        return GBuffer(coverage=cov, position=pos.astype(np.float32), normal=normal, view_normal=vn,
+        return GBuffer(coverage=cov, position=pos, normal=normal, view_normal=vn,
                        depth=depth, ao=ao)
 
     # --- frames -------------------------------------------------------------------------------------------
@@ -237,8 +241,9 @@ class SRRenderer:
         t_warm = time.perf_counter() - t_start
         hr, lr_g, t, cut = self._step(i)
         t5 = time.perf_counter()
-        g = self.hr_gbuffer(hr, i)
-        if vector if vector is not None else len(self.cameras) > 1:
+        want_vector = vector if vector is not None else len(self.cameras) > 1
+        g = self.hr_gbuffer(hr, i, with_position=want_vector)
+        if want_vector:
             prev = self.cameras[i - 1] if i > 0 else None
             nxt = self.cameras[i + 1] if i + 1 < len(self.cameras) else None
             g.vector = vector_pass(g.position, g.coverage, self.cameras[i], prev, nxt,

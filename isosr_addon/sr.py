@@ -85,6 +85,17 @@ def warp_previous(hr: np.ndarray, flow_hr: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.moveaxis(w, -1, 0))
 
 
+def warp_previous_lr(hr: np.ndarray, flow_lr: np.ndarray, factor: int) -> np.ndarray:
+    """warp_previous(hr, upsample_flow(flow_lr, factor)) in one parallel pass (what the pipeline runs)."""
+    from .kernels import warp_previous_kernel
+
+    H, W = flow_lr.shape[1] * factor, flow_lr.shape[2] * factor
+    out = np.empty((hr.shape[0], H, W), np.float32)
+    warp_previous_kernel(np.ascontiguousarray(hr, np.float32), np.ascontiguousarray(flow_lr, np.float32),
+                         int(factor), out)
+    return out
+
+
 def model_path(name: str) -> str:
     """A shipped model's .onnx by name ('fast', 'quality') or a path to an .onnx file."""
     if name.endswith(".onnx") or os.sep in name:

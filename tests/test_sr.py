@@ -96,3 +96,14 @@ def test_crop_camera_sees_exactly_its_window(sphere):
     d_lr = cam.pixel_directions()[5:17, 9:25]
     unit = lambda d: d / np.linalg.norm(d, axis=-1, keepdims=True)
     np.testing.assert_allclose(unit(d_hr), unit(d_lr), atol=1e-6)
+
+
+def test_fused_warp_kernel_equals_warp_of_the_upsampled_flow():
+    rng = np.random.default_rng(4)
+    hr = np.concatenate([rng.uniform(-1, 1, (1, 36, 44)), rng.normal(size=(5, 36, 44))]).astype(np.float32)
+    flow = (rng.normal(size=(2, 9, 11)) * 3).astype(np.float32)
+    flow[:, 0, 0] = (40.0, -30.0)   # far outside: background comes in
+    a = sr.warp_previous_lr(hr, flow, 4)
+    b = sr.warp_previous(hr, sr.upsample_flow(flow, 4))
+    np.testing.assert_allclose(a, b, atol=2e-5)
+    assert (a[0] == -1).any()
