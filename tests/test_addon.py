@@ -123,8 +123,12 @@ def test_render_animation_operator_writes_frames_and_reports_errors(addon, tmp_p
     bpy.context.scene.camera = None
     with pytest.raises(RuntimeError, match="no camera"):
         bpy.ops.isosr.render_frame()
-    bpy.context.scene.isosr.volume_object.data.filepath = str(tmp_path / "missing.vdb")
     bpy.context.scene.camera = bpy.data.objects["cam"]
+    bpy.context.scene.isosr.grid = "temperature"
+    with pytest.raises(RuntimeError, match="temperature"):
+        bpy.ops.isosr.render_frame()
+    bpy.context.scene.isosr.grid = ""
+    bpy.context.scene.isosr.volume_object.data.filepath = str(tmp_path / "missing.vdb")
     with pytest.raises(RuntimeError, match="missing"):
         bpy.ops.isosr.render_frame()
 
