@@ -138,6 +138,8 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--tile", type=int, default=384, help="largest LR tile side before tiling (default 384)")
     m.add_argument("--step", type=float, default=0.25, help="LR march step in voxels (default 0.25)")
     m.add_argument("--threads", type=int, help="onnxruntime threads (default: all cores)")
+    m.add_argument("--source", choices=("raycast", "cycles"), default="raycast",
+                   help="LR passes from the ray-caster (default) or from Cycles on a Volume to Mesh isosurface")
     sh = r.add_argument_group("shading (Phong x AO, screen space)")
     sh.add_argument("--color", type=_rgb, default=(0.8, 0.8, 0.8), help="material colour R,G,B (default 0.8,0.8,0.8)")
     sh.add_argument("--ambient", type=float, default=0.1)
@@ -238,7 +240,6 @@ def _check_out(out: str, names: list[str], overwrite: bool) -> None:
 
 def cmd_render(args) -> int:
     from .camera import save_camera_path
-    from .atomic import write_json_atomic
     from .gbuffer import frame_name, write_frame
     from .pipeline import Shading, SRRenderer, SRSettings
     from .volume import load_volume
@@ -259,7 +260,7 @@ def cmd_render(args) -> int:
     _check_out(args.out, [frame_name(n, e) for n in todo for e in ("exr", "png")], args.overwrite)
     settings = SRSettings(factor=args.factor, model=args.model, upscale=args.upscale, ao=not args.no_ao,
                           temporal=not args.no_temporal, warmup=args.warmup, tile=args.tile, step=args.step,
-                          threads=args.threads,
+                          threads=args.threads, source=args.source,
                           shading=Shading(color=args.color, ambient=args.ambient, diffuse=args.diffuse,
                                           specular=args.specular, shininess=args.shininess,
                                           ao_strength=args.ao_strength, light_dir=args.light,
@@ -268,20 +269,31 @@ def cmd_render(args) -> int:
     save_camera_path(os.path.join(args.out, "camera.json"), cameras, args.start_frame)
     progress = Progress(len(todo), "render")
     timings = []
-    for k, n in enumerate(todo):
-        frame = renderer.render(n - args.start_frame)
-        t0 = time.perf_counter()
-        write_frame(frame.gbuffer, args.out, n, preview=True, combined=frame.combined, passes=args.passes)
-        frame.timings["write"] = time.perf_counter() - t0
-        timings.append(dict(frame=n, camera_cut=frame.cut, **{s: round(v, 6) for s, v in frame.timings.items()}))
-        progress.step(k + 1)
-    stages = sorted({s for t in timings for s in t if s not in ("frame", "camera_cut")})
+    try:
+        for k, n in enumerate(todo):
+            frame = renderer.render(n - args.start_frame)
+            t0 = time.perf_counter()
+            write_frame(frame.gbuffer, args.out, n, preview=True, combined=frame.combined, passes=args.passes)
+            frame.timings["write"] = time.perf_counter() - t0
+            timings.append(dict(frame=n, camera_cut=frame.cut, **{s: round(v, 6) for s, v in frame.timings.items()}))
+            progress.step(k + 1)
+    finally:   # also when cancelled: the finished frames' timings are kept with them
+        renderer.close()
+        if timings:
+            _write_timings(args, renderer, cameras, timings)
+    return 0
+
+
+def _write_timings(args, renderer, cameras, timings) -> None:
     import numpy as np
+
+    from .atomic import write_json_atomic
+
+    stages = sorted({s for t in timings for s in t if s not in ("frame", "camera_cut")})
     summary = {s: round(float(np.median([t[s] for t in timings if s in t])), 6) for s in stages}
     write_json_atomic(os.path.join(args.out, "timings.json"),
-                      dict(method=args.upscale or renderer.model.path, factor=args.factor,
+                      dict(method=args.upscale or renderer.model.path, factor=args.factor, source=args.source,
                            size=[cameras[0].width, cameras[0].height], median_seconds=summary, frames=timings))
-    return 0
 
 
 def cmd_bench(args) -> int:
