@@ -115,7 +115,7 @@ class SRRenderer:
         self.volume, self.iso, self.cameras, self.settings = volume, float(iso), cameras, settings
         self.model = None
         if settings.upscale is None:
-            self.model = SRModel(settings.model, threads=settings.threads)
+            self.model = SRModel.shared(settings.model, threads=settings.threads)
             if self.model.factor != settings.factor:
                 raise IsoSRError(f"model {self.model.path} is for {self.model.factor}x, not {settings.factor}x; "
                                  f"pick --factor {self.model.factor} or another model")

@@ -110,7 +110,18 @@ def model_path(name: str) -> str:
 
 
 class SRModel:
-    """One onnxruntime session of a shipped network, reused across frames: run(lr, previous) -> finalized hr."""
+    """One onnxruntime session of a shipped network, reused across frames: run(lr, previous) -> finalized hr.
+    `SRModel.shared(...)` returns one instance per (file, threads) for the whole process."""
+
+    _shared: dict = {}
+
+    @classmethod
+    def shared(cls, name_or_path: str, threads: int | None = None) -> "SRModel":
+        path = model_path(name_or_path)
+        key = (os.path.abspath(path), os.path.getmtime(path), threads)
+        if key not in cls._shared:
+            cls._shared[key] = cls(path, threads)
+        return cls._shared[key]
 
     def __init__(self, name_or_path: str, threads: int | None = None):
         import onnxruntime as ort  # heavy: loaded only when a network is used
