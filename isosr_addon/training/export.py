@@ -110,7 +110,19 @@ def git_commit() -> str:
         return "unknown"
 
 
-def model_card(ck: dict, onnx_name: str, max_diff: float) -> dict:
+def cpu_name() -> str:
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or platform.machine()
+
+
+def model_card(ck: dict, onnx_name: str, max_diff: float, note: str | None = None) -> dict:
     tc, dc = ck["train_config"], ck["dataset_config"]
     train_seqs = sum(d["sequences"] for d in ck["datasets"])
     return {
@@ -149,7 +161,8 @@ def model_card(ck: dict, onnx_name: str, max_diff: float) -> dict:
             "steps": ck["step"],
             "epochs": round(ck["step"] * tc["batch"] / max(train_seqs, 1), 2),
             "wall_time_s": round(ck["seconds"]),
-            "hardware": ck["hardware"],
+            "hardware": ck["hardware"] if ck["device"] != "cpu" else f"{cpu_name()} ({ck['hardware']})",
+            "note": note,
             "final_loss": ck["history"][-1] if ck["history"] else None,
         },
         "code_commit": git_commit(),
@@ -164,7 +177,7 @@ def add_flops(card: dict, onnx_path: str) -> dict:
     return card
 
 
-def export(checkpoint: str, out_dir: str, cache: str, log=print) -> str:
+def export(checkpoint: str, out_dir: str, cache: str, log=print, note: str | None = None) -> str:
     net, ck = load_checkpoint(checkpoint)
     name = f"isosr_{ck['net_config']['arch']}_x{nets.FACTOR}.onnx"
     path = os.path.join(out_dir, name)
@@ -174,7 +187,7 @@ def export(checkpoint: str, out_dir: str, cache: str, log=print) -> str:
     if not diff <= PARITY_TOLERANCE:
         raise IsoSRError(f"onnxruntime and torch disagree by {diff:.3g} (> {PARITY_TOLERANCE}) for {path}")
     card_path = path[:-5] + ".json"
-    card = add_flops(model_card(ck, name, diff), path)
+    card = add_flops(model_card(ck, name, diff, note), path)
     if os.path.exists(card_path):  # keep the validation section of an earlier evaluation of the same weights
         old = json.load(open(card_path))
         if old.get("training", {}).get("steps") == card["training"]["steps"] and "validation" in old:
@@ -190,12 +203,13 @@ def main(argv=None) -> int:
     ap.add_argument("--checkpoint", help="default: ~/.cache/isosr/runs/ARCH/final.pt")
     ap.add_argument("--out", default=MODELS_DIR)
     ap.add_argument("--cache", default=default_cache_dir())
+    ap.add_argument("--note", help="a line for the card's training section (how the run was done)")
     a = ap.parse_args(argv)
     ckpt = a.checkpoint or os.path.join(default_run_dir(a.arch), "final.pt")
     try:
         if not os.path.exists(ckpt):
             raise IsoSRError(f"no checkpoint {ckpt}: train first (python -m isosr_addon.training train --arch {a.arch})")
-        export(ckpt, a.out, a.cache)
+        export(ckpt, a.out, a.cache, note=a.note)
     except IsoSRError as exc:
         print(f"isosr: error: {exc}", file=sys.stderr)
         return 2
