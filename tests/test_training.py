@@ -119,3 +119,38 @@ def test_networks_run_at_sizes_not_divisible_by_anything_and_finalize():
         assert out.shape == (2, 6, 28, 20)
         assert out[:, 0].abs().max() <= 1 and out[:, 4:].min() >= 0 and out[:, 4:].max() <= 1
         np.testing.assert_allclose(out[:, 1:4].norm(dim=1).numpy(), 1.0, atol=1e-4)
+
+
+def test_dataset_generation_training_and_resume_end_to_end(tmp_path, sphere_path):
+    """The one-command path on a tiny manifest: shards are written once (cached on a rerun), training
+    checkpoints, a rerun resumes instead of starting over, and a fresh run replays the same batches."""
+    import json
+    import shutil
+
+    from isosr_addon.training.dataset import generate, load_split
+    from isosr_addon.training.train import train
+
+    vols = tmp_path / "volumes"
+    vols.mkdir()
+    shutil.copy(sphere_path, vols / "ball.vdb")
+    shutil.copy(sphere_path, vols / "vtk_nut.vdb")        # a validation name
+    (vols / "manifest.json").write_text(json.dumps([
+        {"name": "ball", "file": "ball.vdb", "sha256": "x"}, {"name": "vtk_nut", "file": "vtk_nut.vdb"}]))
+    cfg = replace(SMALL, train_sequences=3, val_sequences=1)
+    logs = []
+    generate(str(vols), str(tmp_path / "cache"), cfg, log=logs.append)
+    generate(str(vols), str(tmp_path / "cache"), cfg, log=logs.append)
+    assert logs == ["train ball: 3 sequences in " + logs[0].split(" in ")[1], "val vtk_nut: 1 sequences in "
+                    + logs[1].split(" in ")[1], "train ball: cached", "val vtk_nut: cached"]
+    data, metas = load_split(str(tmp_path / "cache"), "train")
+    assert data["lr"].shape == (3, 3, 5, 8, 8) and metas[0]["volume"] == "ball"
+
+    tc = TrainConfig(arch="fast", steps=4, batch=2, frames=3, checkpoint_every=2, border=4)
+    run = str(tmp_path / "run")
+    first = train(tc, str(tmp_path / "cache"), run, threads=1, log=lambda m: None)
+    assert first["step"] == 4 and len(first["history"]) == 4
+    msgs = []
+    again = train(tc, str(tmp_path / "cache"), run, threads=1, log=msgs.append)
+    assert any("resumed fast at step 4" in m for m in msgs) and again["history"] == first["history"]
+    fresh = train(tc, str(tmp_path / "cache"), str(tmp_path / "run2"), threads=1, log=lambda m: None)
+    assert [h["loss"] for h in fresh["history"]] == [h["loss"] for h in first["history"]]

@@ -187,7 +187,7 @@ def train(cfg: TrainConfig, cache: str, run_dir: str, threads: int | None = None
         seconds += time.perf_counter() - t0
         history.append(dict(step=step, loss=float(loss.detach()), seconds=seconds, **terms))
         if step % 10 == 0 or step == 1:
-            log(f"{cfg.arch} step {step}/{cfg.steps} loss {float(loss):.4f} "
+            log(f"{cfg.arch} step {step}/{cfg.steps} loss {history[-1]['loss']:.4f} "
                 + " ".join(f"{k} {v:.4f}" for k, v in terms.items()) + f" ({seconds:.0f} s)")
         if step % cfg.checkpoint_every == 0:
             checkpoint()
