@@ -66,8 +66,8 @@ class SRSettings:
     tile_overlap: int = 32     # LR pixels of context on each side of a tile
     step: float = DEFAULT_STEP
     lr_ao_samples: int = 64    # classical upscalers: AO rendered at LR with this many rays
-    cut_outside: float = 0.5   # camera cut: this fraction of pixels moves out of the previous frame...
-    cut_coverage: float = 0.3  # ...or the covered fraction changes by more than this
+    cut_outside: float = 0.5   # camera cut: the camera turns > 30 degrees or moves > 0.3 x its distance, or
+    cut_coverage: float = 0.3  # this fraction of pixels moves out of the frame, or coverage changes this much
     threads: int | None = None
     source: str = "raycast"    # LR passes from the ray-caster, or "cycles" (Volume to Mesh, needs bpy)
     cycles_samples: int = 4
@@ -90,9 +90,17 @@ def lr_camera(camera: Camera, factor: int) -> Camera:
     return camera.crop(0, 0, wp, hp, scale=1.0 / factor)
 
 
+def camera_jump(cam: Camera, prev: Camera, centre, max_degrees: float = 30.0, max_move: float = 0.3) -> bool:
+    """The camera turned by more than max_degrees or moved by more than max_move x its distance to `centre`."""
+    r = cam.rotation.T @ prev.rotation
+    angle = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(r) - 1.0) / 2.0))))
+    dist = max(float(np.linalg.norm(cam.position - np.asarray(centre))), 1e-30)
+    return angle > max_degrees or float(np.linalg.norm(cam.position - prev.position)) > max_move * dist
+
+
 def is_cut(flow: np.ndarray, coverage: np.ndarray, prev_coverage: np.ndarray, outside: float,
            coverage_jump: float) -> bool:
-    """A camera cut between two LR frames: most pixels' flow leaves the previous frame, or coverage jumps."""
+    """A cut seen in the images: most pixels' flow leaves the previous frame, or coverage jumps."""
     h, w = coverage.shape
     col = np.arange(w)[None, :] + flow[0]
     row = np.arange(h)[:, None] - flow[1]
@@ -195,7 +203,8 @@ class SRRenderer:
                 flow = np.moveaxis(screen_flow(lr_g.position, lr_g.coverage, cam, pcam,
                                                centre_depth(self.volume, cam)), -1, 0)
                 t["flow"] = time.perf_counter() - t1
-                cut = is_cut(flow, lr_g.coverage, self._state[2], s.cut_outside, s.cut_coverage)
+                cut = camera_jump(cam, pcam, self.volume.bounding_sphere()[0]) or \
+                    is_cut(flow, lr_g.coverage, self._state[2], s.cut_outside, s.cut_coverage)
                 if not cut:
                     t2 = time.perf_counter()
                     prev = warp_previous_lr(self._state[1], flow, f)
