@@ -62,6 +62,7 @@ class SRSettings:
     ao: bool = True
     temporal: bool = True
     warmup: int = 4
+    max_gap: int = 1           # continue the recurrence from a frame up to this many frames back (frame steps)
     tile: int = 384            # largest LR tile side before the network runs in tiles
     tile_overlap: int = 32     # LR pixels of context on each side of a tile
     step: float = DEFAULT_STEP
@@ -197,9 +198,9 @@ class SRRenderer:
         else:
             fh, fw = lr.shape[1] * f, lr.shape[2] * f
             prev = np.zeros((6, fh, fw), np.float32)
-            if s.temporal and self._state is not None and self._state[0] == i - 1:
+            if s.temporal and self._continues(i):
                 t1 = time.perf_counter()
-                cam, pcam = self.lr_cameras[i], self.lr_cameras[i - 1]
+                cam, pcam = self.lr_cameras[i], self.lr_cameras[self._state[0]]
                 flow = np.moveaxis(screen_flow(lr_g.position, lr_g.coverage, cam, pcam,
                                                centre_depth(self.volume, cam)), -1, 0)
                 t["flow"] = time.perf_counter() - t1
@@ -214,6 +215,10 @@ class SRRenderer:
             t["inference"] = time.perf_counter() - t3
             self._state = (i, hr, lr_g.coverage)
         return hr, lr_g, t, cut
+
+    def _continues(self, i: int) -> bool:
+        """Whether frame i follows the recurrent state (the last frame rendered is 1..max_gap frames before)."""
+        return self._state is not None and 0 < i - self._state[0] <= max(1, self.settings.max_gap)
 
     def hr_gbuffer(self, hr: np.ndarray, i: int, with_position: bool = True) -> GBuffer:
         """Passes of a finalized HR output, cropped to the camera's size (world-space normal, depth, and the
@@ -242,9 +247,12 @@ class SRRenderer:
             raise IsoSRError(f"frame index {i} is outside the camera path (0..{len(self.cameras) - 1})")
         t_start = time.perf_counter()
         warm = 0
-        if self.model is not None and self.settings.temporal and not (self._state and self._state[0] == i - 1):
+        if self.model is not None and self.settings.temporal and not self._continues(i):
             self._state = None
-            for j in range(max(0, i - self.settings.warmup), i):
+            step = max(1, self.settings.max_gap)
+            for j in range(i - step * (self.settings.warmup // step), i, step):
+                if j < 0:
+                    continue
                 self._step(j)
                 warm += 1
         t_warm = time.perf_counter() - t_start

@@ -90,12 +90,13 @@ def shading_for(settings, transparent: bool):
                    light_dir=tuple(settings.light), background=None if transparent else tuple(settings.background))
 
 
-def sr_settings(settings, transparent: bool):
+def sr_settings(settings, transparent: bool, frame_step: int = 1):
     from ..isosr_addon.pipeline import SRSettings
 
     net = {"FAST": ("fast", None), "QUALITY": ("quality", None), "BILINEAR": ("fast", "bilinear")}[settings.model]
     return SRSettings(factor=int(settings.factor), model=net[0], upscale=net[1], ao=settings.ao,
                       temporal=settings.temporal, warmup=settings.warmup, source=settings.source.lower(),
+                      max_gap=max(1, frame_step),
                       shading=shading_for(settings, transparent))
 
 
@@ -117,7 +118,7 @@ def job_for(scene, cameras: list[Camera], depsgraph=None) -> RenderJob:
     s = scene.isosr
     path, grid = volume_file(s, depsgraph)
     transparent = bool(scene.render.film_transparent)
-    settings = sr_settings(s, transparent)
+    settings = sr_settings(s, transparent, scene.frame_step)
     sequence = bool(s.volume_object.data.is_sequence)
     # a VDB sequence keeps its job (and recurrent state) while the file changes from frame to frame
     source = (s.volume_object.name_full, "sequence") if sequence else (path, os.path.getmtime(path))

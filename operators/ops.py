@@ -81,7 +81,8 @@ class _RenderToFolder:
                                                                      scene.isosr.inside,
                                                                      scene.isosr.volume_object),
                                     scene.isosr.iso, cams, path_frames[0],
-                                    bridge.sr_settings(scene.isosr, scene.render.film_transparent))
+                                    bridge.sr_settings(scene.isosr, scene.render.film_transparent,
+                                                       scene.frame_step))
         self.out = bpy.path.abspath(scene.isosr.output_dir)
         os.makedirs(self.out, exist_ok=True)
         self.frame_name = frame_name

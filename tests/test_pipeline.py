@@ -205,3 +205,15 @@ def test_render_cli_errors_are_clear(tmp_path, capsys):
     assert main(["render", DEMO, "--iso", str(ISO), "--size", "40x30", "--passes", "Depth,Bogus",
                  "--upscale", "bilinear", "--out", str(tmp_path / "p")]) == 2
     assert "Bogus" in capsys.readouterr().err
+
+
+@needs_model
+def test_frame_steps_continue_the_recurrence_without_re_rendering(nut):
+    """Blender's frame_step 2 renders 1, 3, 5...: with max_gap 2 each frame follows the last one directly."""
+    cams = orbit(nut, 7, 64, 48, azimuth_end=30.0)
+    stepped = SRRenderer(nut, ISO, cams, SRSettings(max_gap=2))
+    plain = SRRenderer(nut, ISO, cams, SRSettings(max_gap=1, warmup=4))
+    a = [stepped.render(i) for i in (0, 2, 4, 6)]
+    b = [plain.render(i) for i in (0, 2, 4, 6)]
+    assert all("warmup" not in f.timings and "warp" in f.timings for f in a[1:])
+    assert all(f.gbuffer.meta["warmup_frames"] > 0 for f in b[1:])
