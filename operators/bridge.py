@@ -39,13 +39,19 @@ def camera_from_object(obj, scene, matrix=None) -> Camera:
                   clip_start=d.clip_start, clip_end=d.clip_end)
 
 
+def volume_settings(settings):
+    """The chosen Volume object's own settings (grid, iso, inside), with a clear error when none is chosen."""
+    obj = settings.volume_object
+    if obj is None:
+        raise IsoSRError("choose a Volume object in IsoSR's settings (Properties > Render > IsoSR)")
+    return obj.data.isosr
+
+
 def volume_file(settings, depsgraph=None) -> tuple[str, str | None]:
     """(path of the VDB for the current frame, grid name or None); volumes without a file (geometry nodes,
     Mesh to Volume) are saved to a temporary VDB from their evaluated grids."""
     obj = settings.volume_object
-    if obj is None:
-        raise IsoSRError("choose a Volume object in IsoSR's settings (Properties > Render > IsoSR)")
-    grid = settings.grid or None
+    grid = volume_settings(settings).grid or None
     # the evaluated volume knows the current frame's file of a VDB sequence
     vd = obj.evaluated_get(depsgraph).data if depsgraph is not None else obj.data
     file = vd.grids.frame_filepath or vd.filepath
@@ -116,23 +122,24 @@ class RenderJob:
 def job_for(scene, cameras: list[Camera], depsgraph=None) -> RenderJob:
     """The cached job for this scene state (volume file, settings, cameras of the frame range)."""
     s = scene.isosr
+    vs = volume_settings(s)
     path, grid = volume_file(s, depsgraph)
     transparent = bool(scene.render.film_transparent)
     settings = sr_settings(s, transparent, scene.frame_step)
     sequence = bool(s.volume_object.data.is_sequence)
     # a VDB sequence keeps its job (and recurrent state) while the file changes from frame to frame
     source = (s.volume_object.name_full, "sequence") if sequence else (path, os.path.getmtime(path))
-    key = (source, grid, s.inside, s.iso, settings, np.array(s.volume_object.matrix_world).tobytes(),
+    key = (source, grid, vs.inside, vs.iso, settings, np.array(s.volume_object.matrix_world).tobytes(),
            tuple(c.matrix_world.tobytes() + bytes(str((c.width, c.height, c.lens, c.shift_x, c.shift_y)), "ascii")
                  for c in cameras), scene.frame_start)
     job = _JOB.get("job")
     if job is not None and job.key == key and sequence:
-        job.renderer.set_volume(load_volume_cached(path, grid, s.inside, s.volume_object))
+        job.renderer.set_volume(load_volume_cached(path, grid, vs.inside, s.volume_object))
     if job is None or job.key != key:
-        volume = load_volume_cached(path, grid, s.inside, s.volume_object)
+        volume = load_volume_cached(path, grid, vs.inside, s.volume_object)
         if job is not None:
             job.renderer.close()
-        _JOB["job"] = RenderJob(key, volume, s.iso, cameras, scene.frame_start, settings)
+        _JOB["job"] = RenderJob(key, volume, vs.iso, cameras, scene.frame_start, settings)
     return _JOB["job"]
 
 

@@ -32,12 +32,13 @@ class ISOSR_OT_suggest_iso(bpy.types.Operator):
             from ..isosr_addon.volume import suggest_isovalue
 
             s = context.scene.isosr
+            vs = bridge.volume_settings(s)
             path, grid = bridge.volume_file(s)
-            vol = bridge.load_volume_cached(path, grid, s.inside, s.volume_object)
-            s.iso = suggest_isovalue(vol)
-            if not s.grid:
-                s.grid = vol.grid_name
-            self.report({"INFO"}, f"IsoSR: isovalue {s.iso:.6g} (grid {vol.grid_name!r})")
+            vol = bridge.load_volume_cached(path, grid, vs.inside, s.volume_object)
+            vs.iso = suggest_isovalue(vol)
+            if not vs.grid:
+                vs.grid = vol.grid_name
+            self.report({"INFO"}, f"IsoSR: isovalue {vs.iso:.6g} (grid {vol.grid_name!r})")
             return {"FINISHED"}
         return _report_errors(self, run)
 
@@ -77,10 +78,10 @@ class _RenderToFolder:
             path_frames = self.todo
         cams = _scene_cameras(scene, path_frames)
         # the job's frame_start is the scene's: reuse it only when the path is the scene range
-        self.job = bridge.RenderJob(None, bridge.load_volume_cached(*bridge.volume_file(scene.isosr),
-                                                                     scene.isosr.inside,
+        vs = bridge.volume_settings(scene.isosr)
+        self.job = bridge.RenderJob(None, bridge.load_volume_cached(*bridge.volume_file(scene.isosr), vs.inside,
                                                                      scene.isosr.volume_object),
-                                    scene.isosr.iso, cams, path_frames[0],
+                                    vs.iso, cams, path_frames[0],
                                     bridge.sr_settings(scene.isosr, scene.render.film_transparent,
                                                        scene.frame_step))
         self.out = bpy.path.abspath(scene.isosr.output_dir)

@@ -2,14 +2,20 @@
 import bpy
 
 
+def draw_volume(layout, vs):
+    col = layout.column()
+    col.prop(vs, "grid")
+    row = col.row(align=True)
+    row.prop(vs, "iso")
+    row.operator("isosr.suggest_iso", text="", icon="AUTO")
+    col.prop(vs, "inside")
+
+
 def draw_settings(layout, s, render_buttons=True):
     col = layout.column()
     col.prop(s, "volume_object")
-    col.prop(s, "grid")
-    row = col.row(align=True)
-    row.prop(s, "iso")
-    row.operator("isosr.suggest_iso", text="", icon="AUTO")
-    col.prop(s, "inside")
+    if s.volume_object is not None:
+        draw_volume(col, s.volume_object.data.isosr)
     col.separator()
     col.prop(s, "source")
     col.prop(s, "factor")
@@ -80,8 +86,11 @@ class ISOSR_PT_volume(bpy.types.Panel):
         s = context.scene.isosr
         self.layout.use_property_split = True
         if s.volume_object != context.object:
-            self.layout.label(text=f"IsoSR renders {s.volume_object.name if s.volume_object else 'no volume'}",
-                              icon="INFO")
+            # this volume's own isosurface settings, and how to make it the one IsoSR renders
+            draw_volume(self.layout, context.object.data.isosr)
+            self.layout.label(text=f"IsoSR renders {s.volume_object.name if s.volume_object else 'no volume'}: "
+                                   "pick this one in Render > IsoSR", icon="INFO")
+            return
         draw_settings(self.layout, s)
 
 

@@ -8,9 +8,8 @@ def _is_volume(self, obj):
     return obj.type == "VOLUME"
 
 
-class IsoSRSettings(bpy.types.PropertyGroup):
-    volume_object: PointerProperty(name="Volume", type=bpy.types.Object, poll=_is_volume,
-                                   description="Volume object whose VDB grid is rendered as an isosurface")
+class IsoSRVolumeSettings(bpy.types.PropertyGroup):
+    """What belongs to the volume itself (`volume.isosr` on the Volume data): which grid and which isosurface."""
     grid: StringProperty(name="Grid", default="", description="Grid name (empty: the first float grid)")
     iso: FloatProperty(name="Isovalue", default=0.5, precision=4,
                        description="Isovalue in the grid's own units (Suggest picks one from the histogram)")
@@ -18,6 +17,12 @@ class IsoSRSettings(bpy.types.PropertyGroup):
         ("AUTO", "Auto", "Fog volumes: value >= iso; level sets: value <= iso"),
         ("ABOVE", "Above", "Inside is value >= iso"),
         ("BELOW", "Below", "Inside is value <= iso")])
+
+
+class IsoSRSettings(bpy.types.PropertyGroup):
+    """How the scene renders (`scene.isosr`); grid and isovalue are the chosen volume's (`volume.isosr`)."""
+    volume_object: PointerProperty(name="Volume", type=bpy.types.Object, poll=_is_volume,
+                                   description="Volume object whose VDB grid is rendered as an isosurface")
     source: EnumProperty(name="G-buffer", default="RAYCAST", items=[
         ("RAYCAST", "IsoSR ray-caster", "Ray-cast the grid directly (fast, exact isosurface)"),
         ("CYCLES", "Cycles", "Render a Volume to Mesh isosurface with Cycles at low resolution")])
@@ -46,12 +51,14 @@ class IsoSRSettings(bpy.types.PropertyGroup):
                                description="Folder for the Render Animation button's frames (EXR + PNG)")
 
 
-CLASSES = (IsoSRSettings,)
+CLASSES = (IsoSRVolumeSettings, IsoSRSettings)
 
 
 def register():
+    bpy.types.Volume.isosr = PointerProperty(type=IsoSRVolumeSettings)
     bpy.types.Scene.isosr = PointerProperty(type=IsoSRSettings)
 
 
 def unregister():
     del bpy.types.Scene.isosr
+    del bpy.types.Volume.isosr

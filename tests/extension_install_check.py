@@ -46,7 +46,7 @@ r.image_settings.media_type = "MULTI_LAYER_IMAGE"
 r.image_settings.color_depth = "32"
 r.filepath = os.path.join(out_dir, "still.exr")
 scene.isosr.volume_object = vol
-scene.isosr.iso = 135.44
+vd.isosr.iso = 135.44
 scene.isosr.model = "FAST"
 bpy.ops.render.render(write_still=True)
 import OpenEXR  # noqa: E402  (now from the extension's own site-packages)

@@ -57,7 +57,8 @@ def build_scene(tmp_path, model="BILINEAR", frames=3):
     vl = scene.view_layers[0]
     vl.use_pass_z = vl.use_pass_normal = vl.use_pass_ambient_occlusion = True
     s = scene.isosr
-    s.volume_object, s.iso, s.model = vol, ISO, model
+    s.volume_object, s.model = vol, model
+    vol.data.isosr.iso = ISO
     s.output_dir = str(tmp_path / "ops") + os.sep
     blend = str(tmp_path / "scene.blend")
     bpy.ops.wm.save_as_mainfile(filepath=blend)
@@ -73,7 +74,7 @@ def test_register_unregister_register_leaves_nothing_behind():
         assert "ISOSR" in bpy.types.RENDER_PT_format.COMPAT_ENGINES
         mod.unregister()
         assert not hasattr(bpy.types, "ISOSR_PT_render") and not hasattr(bpy.types, "ISOSR_OT_render_frame")
-        assert not hasattr(bpy.types.Scene, "isosr")
+        assert not hasattr(bpy.types.Scene, "isosr") and not hasattr(bpy.types.Volume, "isosr")
         assert "ISOSR" not in bpy.types.RENDER_PT_format.COMPAT_ENGINES
         names = {getattr(f, "__name__", "") for f in bpy.app.handlers.render_init + bpy.app.handlers.load_post}
         assert not names & {"on_render_init", "on_load_post"}
@@ -119,15 +120,15 @@ def test_render_animation_operator_writes_frames_and_reports_errors(addon, tmp_p
     assert bpy.ops.isosr.render_animation() == {"FINISHED"}
     assert sorted(os.listdir(tmp_path / "ops")) == ["0001.exr", "0001.png", "0002.exr", "0002.png"]
     bpy.ops.isosr.suggest_iso()
-    assert bpy.context.scene.isosr.iso == pytest.approx(ISO, rel=0.05)
+    assert bpy.data.objects["nut"].data.isosr.iso == pytest.approx(ISO, rel=0.05)
     bpy.context.scene.camera = None
     with pytest.raises(RuntimeError, match="no camera"):
         bpy.ops.isosr.render_frame()
     bpy.context.scene.camera = bpy.data.objects["cam"]
-    bpy.context.scene.isosr.grid = "temperature"
+    bpy.data.objects["nut"].data.isosr.grid = "temperature"
     with pytest.raises(RuntimeError, match="temperature"):
         bpy.ops.isosr.render_frame()
-    bpy.context.scene.isosr.grid = ""
+    bpy.data.objects["nut"].data.isosr.grid = ""
     bpy.context.scene.isosr.volume_object.data.filepath = str(tmp_path / "missing.vdb")
     with pytest.raises(RuntimeError, match="missing"):
         bpy.ops.isosr.render_frame()
@@ -190,3 +191,41 @@ def test_compositor_setup_reshades_the_engines_passes(addon, tmp_path):
     expect = shade(vn, cov, ao, color=tuple(s.color), background=tuple(s.background))
     np.testing.assert_allclose(np.stack([ch[f"Shaded.{c}"] for c in "RGB"], -1), expect[..., :3], atol=1e-3)
     np.testing.assert_allclose(got, expect[..., :3], atol=2e-3)   # the composite output file is half float
+
+
+class _Layout:
+    """Stands in for bpy's UILayout (not constructible headless): checks that every drawn property exists."""
+
+    use_property_split = False
+
+    def __init__(self, seen):
+        self.seen = seen
+
+    def column(self, **_):
+        return self
+
+    row = column
+
+    def separator(self, **_):
+        pass
+
+    def label(self, **_):
+        pass
+
+    def prop(self, data, name, **_):
+        assert name in data.bl_rna.properties, f"{type(data).__name__} has no property {name!r}"
+        self.seen.append(name)
+
+    def operator(self, idname, **_):
+        mod, op = idname.split(".")
+        assert hasattr(getattr(bpy.ops, mod), op), idname
+        self.seen.append(idname)
+
+
+def test_panels_draw_existing_properties_and_operators(addon, tmp_path):
+    build_scene(tmp_path, "BILINEAR", frames=1)
+    panels = addon.operators.panels
+    seen = []
+    panels.draw_settings(_Layout(seen), bpy.context.scene.isosr)
+    panels.draw_shading(_Layout(seen), bpy.context.scene.isosr)
+    assert {"iso", "grid", "model", "isosr.render_animation", "isosr.suggest_iso", "background"} <= set(seen)
