@@ -64,5 +64,16 @@ def import_addon():
                                                   submodule_search_locations=[ROOT])
     mod = importlib.util.module_from_spec(spec)
     sys.modules["isosr"] = mod
+    # The add-on imports the core as `isosr.isosr_addon`; alias it to the `isosr_addon` the tests use, so there
+    # is one copy of each module (one IsoSRError) and numba's disk cache never records a second module name
+    # for the same kernels file (a cache written under one name cannot be loaded under the other).
+    import pkgutil
+
+    import isosr_addon
+    for info in pkgutil.iter_modules(isosr_addon.__path__):
+        if not info.ispkg and info.name != "__main__":
+            importlib.import_module(f"isosr_addon.{info.name}")
+    for name in [n for n in sys.modules if n == "isosr_addon" or n.startswith("isosr_addon.")]:
+        sys.modules["isosr." + name] = sys.modules[name]
     spec.loader.exec_module(mod)
     return mod
