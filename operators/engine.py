@@ -81,7 +81,7 @@ class IsoSREngine(bpy.types.RenderEngine):
         if self.test_break():
             return
         if not bridge.kernels_compiled():
-            self.update_stats("IsoSR", "compiling the ray-caster (once after installing, about a minute)")
+            self.update_stats("IsoSR", "compiling the ray-caster (once after installing, up to a minute)")
         else:
             self.update_stats("IsoSR", f"frame {frame}")
         out = job.render(index_frame)

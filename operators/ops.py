@@ -123,7 +123,7 @@ class _RenderToFolder:
             wm.progress_begin(0, len(self.todo))
             self._timer = wm.event_timer_add(0.01, window=context.window)
             wm.modal_handler_add(self)
-            first = "" if bridge.kernels_compiled() else ", compiling the ray-caster first (once, about a minute)"
+            first = "" if bridge.kernels_compiled() else ", compiling the ray-caster first (once, up to a minute)"
             context.workspace.status_text_set(f"IsoSR: rendering{first} (Esc cancels; finished frames are kept)")
             return {"RUNNING_MODAL"}
         return _report_errors(self, start)
