@@ -229,3 +229,35 @@ def test_panels_draw_existing_properties_and_operators(addon, tmp_path):
     panels.draw_settings(_Layout(seen), bpy.context.scene.isosr)
     panels.draw_shading(_Layout(seen), bpy.context.scene.isosr)
     assert {"iso", "grid", "model", "isosr.render_animation", "isosr.suggest_iso", "background"} <= set(seen)
+
+
+def test_a_volume_without_a_file_is_rendered_from_its_evaluated_grids(addon, tmp_path):
+    """A Mesh to Volume object (no VDB on disk) goes to the ray-caster through a temporary VDB: a 2 m cube seen
+    from 6 m along +X has its front face at depth 5."""
+    from mathutils import Matrix
+
+    from isosr_addon.camera import look_at
+    from isosr_addon.exr import read_exr
+
+    scene = bpy.context.scene
+    bpy.ops.mesh.primitive_cube_add(size=2.0)
+    cube = bpy.context.active_object
+    cube.hide_render = True
+    vol = bpy.data.objects.new("gen", bpy.data.volumes.new("gen"))
+    scene.collection.objects.link(vol)
+    m = vol.modifiers.new("m2v", "MESH_TO_VOLUME")
+    m.object, m.resolution_mode, m.voxel_size = cube, "VOXEL_SIZE", 0.05
+    vol.data.isosr.iso = 0.02   # Mesh to Volume's fog rises from 0 at the mesh inwards: a low iso is the mesh
+    cam = bpy.data.objects.new("cam", bpy.data.cameras.new("cam"))
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+    cam.matrix_world = Matrix(look_at((6.0, 0.0, 0.0), (0.0, 0.0, 0.0)).tolist())
+    r = scene.render
+    r.resolution_x, r.resolution_y, r.resolution_percentage = 48, 32, 100
+    s = scene.isosr
+    s.volume_object, s.model = vol, "BILINEAR"
+    s.output_dir = str(tmp_path) + os.sep
+    assert bpy.ops.isosr.render_frame() == {"FINISHED"}
+    ch, _ = read_exr(str(tmp_path / f"{scene.frame_current:04d}.exr"))
+    depth = ch["ViewLayer.Depth.Z"]
+    assert abs(float(depth[14:18, 22:26].mean()) - 5.0) < 0.05   # one voxel
