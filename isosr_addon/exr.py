@@ -6,6 +6,7 @@ import os
 
 import numpy as np
 
+from .atomic import atomic_write
 from .errors import IsoSRError
 
 # Blender's own multilayer writer sets this attribute; its reader accepts files with it as multilayer.
@@ -23,15 +24,8 @@ def write_exr(path: str, channels: dict[str, np.ndarray], meta: dict | None = No
     if meta:
         header[META_KEY] = json.dumps(meta, sort_keys=True, default=_jsonable)
     chans = {name: np.ascontiguousarray(arr, np.float32) for name, arr in channels.items()}
-    tmp = os.path.join(os.path.dirname(os.path.abspath(path)), f".{os.path.basename(path)}.tmp{os.getpid()}.exr")
-    try:
-        with OpenEXR.File(header, chans) as f:
-            f.write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    with atomic_write(path, ".exr") as tmp, OpenEXR.File(header, chans) as f:
+        f.write(tmp)
 
 
 def read_exr(path: str) -> tuple[dict[str, np.ndarray], dict]:

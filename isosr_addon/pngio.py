@@ -1,12 +1,12 @@
 """Minimal 8-bit RGBA PNG writer (stdlib zlib only), atomic, for previews."""
 from __future__ import annotations
 
-import os
 import struct
 import zlib
 
 import numpy as np
 
+from .atomic import atomic_write
 
 def linear_to_srgb(x: np.ndarray) -> np.ndarray:
     """Linear light in [0, 1] -> sRGB-encoded [0, 1] (the standard piecewise curve)."""
@@ -25,7 +25,5 @@ def write_png(path: str, rgba: np.ndarray) -> None:
 
     png = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 6, 0, 0, 0))
            + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
-    tmp = os.path.join(os.path.dirname(os.path.abspath(path)), f".{os.path.basename(path)}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
+    with atomic_write(path) as tmp, open(tmp, "wb") as f:
         f.write(png)
-    os.replace(tmp, path)

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .atomic import atomic_write
 from .errors import IsoSRError
 
 PAD = 1
@@ -272,6 +273,5 @@ def save_vdb(path: str, values, index_to_world=None, background: float = 0.0, gr
     g.transform = vdb.createLinearTransform(m.T.tolist())  # openvdb takes the row-vector (transposed) matrix
     g.name = grid_name
     g.gridClass = grid_class
-    tmp = f"{path}.tmp{os.getpid()}"
-    vdb.write(tmp, grids=[g])
-    os.replace(tmp, path)
+    with atomic_write(path, ".vdb") as tmp:
+        vdb.write(tmp, grids=[g])

@@ -15,6 +15,7 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
+from isosr_addon.atomic import atomic_write  # noqa: E402
 from isosr_addon.camera import orbit_path  # noqa: E402
 from isosr_addon.cli import main as cli  # noqa: E402
 from isosr_addon.gbuffer import preview_rgba  # noqa: E402
@@ -78,8 +79,8 @@ def main():
         frames = [Image.fromarray((read_png(os.path.join(OUT, "fast", f"{i:04d}.png"))[..., :3] * 255 + 0.5)
                                   .astype(np.uint8)) for i in range(1, FRAMES + 1)]
         gif = os.path.join(OUT, "animation.gif")
-        frames[0].save(gif + ".tmp.gif", save_all=True, append_images=frames[1:], duration=80, loop=0)
-        os.replace(gif + ".tmp.gif", gif)
+        with atomic_write(gif, ".gif") as tmp:
+            frames[0].save(tmp, save_all=True, append_images=frames[1:], duration=80, loop=0)
         print(f"demo: {gif}")
     print(f"demo: outputs in {OUT}/")
     return 0

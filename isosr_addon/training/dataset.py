@@ -29,6 +29,7 @@ import numpy as np
 
 from ..ao import DEFAULT_AO_SAMPLES
 from ..camera import Camera, look_at
+from ..atomic import atomic_write
 from ..errors import IsoSRError
 from ..flow import screen_flow
 from ..gbuffer import centre_depth
@@ -196,9 +197,8 @@ def generate_shard(entry: dict, volumes_dir: str, cfg: DatasetConfig, split: str
     meta = dict(config=asdict(cfg), volume=entry["name"], file=entry["file"], sha256=entry.get("sha256"),
                 split=split, sequences=len(seqs), seconds=time.perf_counter() - t0)
     os.makedirs(os.path.dirname(path), exist_ok=True)
-    tmp = f"{path}.tmp{os.getpid()}.npz"
-    np.savez(tmp, meta=np.array(json.dumps(meta)), **arrays)
-    os.replace(tmp, path)
+    with atomic_write(path, ".npz") as tmp:   # np.savez appends .npz to names without it
+        np.savez(tmp, meta=np.array(json.dumps(meta)), **arrays)
     log(f"{split} {entry['name']}: {len(seqs)} sequences in {meta['seconds']:.0f} s")
 
 

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from ..ao import AO_RADIUS_FRACTION
-from ..atomic import write_json_atomic
+from ..atomic import atomic_write, write_json_atomic
 from ..errors import IsoSRError
 from ..gbuffer import AO_DEFINITION
 from ..passes import HR_CHANNELS, LR_CHANNELS
@@ -38,15 +38,13 @@ def export_onnx(net: nets.SRNet, path: str) -> None:
     """Write `net` as ONNX: inputs lr (n, 5, h, w), previous (n, 6, 4h, 4w); output hr (n, 6, 4h, 4w)."""
     n, h, w = torch.export.Dim("n", min=1, max=64), torch.export.Dim("h", min=2), torch.export.Dim("w", min=2)
     args = (torch.zeros(2, 5, 8, 12), torch.zeros(2, 6, 32, 48))
-    tmp = f"{path}.tmp{os.getpid()}.onnx"
-    with warnings.catch_warnings():
+    with atomic_write(path, ".onnx") as tmp, warnings.catch_warnings():
         warnings.simplefilter("ignore")
         prog = torch.onnx.export(net, args, dynamo=True, opset_version=OPSET, input_names=["lr", "previous"],
                                  output_names=["hr"], verbose=False,
                                  dynamic_shapes={"lr": {0: n, 2: h, 3: w},
                                                  "previous": {0: n, 2: nets.FACTOR * h, 3: nets.FACTOR * w}})
         prog.save(tmp, external_data=False)
-    os.replace(tmp, path)
 
 
 def parity(net: nets.SRNet, onnx_path: str, lr: np.ndarray, previous: np.ndarray) -> float:

@@ -19,6 +19,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
+from ..atomic import atomic_write
 from ..errors import IsoSRError
 from . import nets
 from .dataset import default_cache_dir, load_split
@@ -130,9 +131,8 @@ def learning_rate(cfg: TrainConfig, step: int) -> float:
 
 
 def _save(path: str, obj) -> None:
-    tmp = f"{path}.tmp{os.getpid()}"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with atomic_write(path) as tmp:
+        torch.save(obj, tmp)
 
 
 def train(cfg: TrainConfig, cache: str, run_dir: str, threads: int | None = None, log=print) -> dict:
