@@ -10,6 +10,7 @@ import time
 from .ao import DEFAULT_AO_SAMPLES
 from .errors import IsoSRError
 from .passes import EXR_PASSES
+from .shading import Shading
 
 EXAMPLES = """
 examples:
@@ -141,13 +142,15 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--source", choices=("raycast", "cycles"), default="raycast",
                    help="LR passes from the ray-caster (default) or from Cycles on a Volume to Mesh isosurface")
     sh = r.add_argument_group("shading (Phong x AO, screen space)")
-    sh.add_argument("--color", type=_rgb, default=(0.8, 0.8, 0.8), help="material colour R,G,B (default 0.8,0.8,0.8)")
-    sh.add_argument("--ambient", type=float, default=0.1)
-    sh.add_argument("--diffuse", type=float, default=0.9)
-    sh.add_argument("--specular", type=float, default=0.0)
-    sh.add_argument("--shininess", type=float, default=32.0)
-    sh.add_argument("--ao-strength", type=float, default=1.0, help="0 ignores AO, 1 full AO (default 1)")
-    sh.add_argument("--light", type=_rgb, default=(0.0, 0.0, 1.0),
+    d = Shading()
+    sh.add_argument("--color", type=_rgb, default=d.color,
+                    help=f"material colour R,G,B (default {','.join(map(str, d.color))})")
+    sh.add_argument("--ambient", type=float, default=d.ambient)
+    sh.add_argument("--diffuse", type=float, default=d.diffuse)
+    sh.add_argument("--specular", type=float, default=d.specular)
+    sh.add_argument("--shininess", type=float, default=d.shininess)
+    sh.add_argument("--ao-strength", type=float, default=d.ao_strength, help="0 ignores AO, 1 full AO (default 1)")
+    sh.add_argument("--light", type=_rgb, default=d.light_dir,
                     help="light direction x,y,z in camera space (default 0,0,1: a headlight)")
     sh.add_argument("--background", type=_rgb, help="opaque background R,G,B (default: transparent Combined)")
     r.add_argument("--passes", type=lambda t: tuple(x.strip() for x in t.split(",")),
@@ -241,7 +244,7 @@ def _check_out(out: str, names: list[str], overwrite: bool) -> None:
 def cmd_render(args) -> int:
     from .camera import save_camera_path
     from .gbuffer import frame_name, write_frame
-    from .pipeline import Shading, SRRenderer, SRSettings
+    from .pipeline import SRRenderer, SRSettings
     from .volume import load_volume
 
     if args.passes:

@@ -13,7 +13,7 @@ from .flow import vector_pass
 from .passes import GBuffer
 from .pngio import linear_to_srgb, write_png
 from .raycast import DEFAULT_STEP, render_gbuffer
-from .shading import shade
+from .shading import DEFAULT_BACKGROUND, shade
 from .volume import Volume
 
 AO_DEFINITION = ("isosr-ao-1: 1 - mean(occluded * w(d)), cosine-weighted hemisphere, w = (1-(d/R)^2)^2 "
@@ -53,7 +53,7 @@ def render_frame(volume: Volume, cameras: list[Camera], index: int, iso: float, 
 def preview_rgba(combined: np.ndarray) -> np.ndarray:
     """(H, W, 4) display-ready sRGB of a Combined pass: premultiplied RGBA over mid-grey (reads in any viewer)."""
     a = combined[..., 3:4]
-    rgb = combined[..., :3] + 0.18 * (1 - a)
+    rgb = combined[..., :3] + np.asarray(DEFAULT_BACKGROUND, np.float32) * (1 - a)
     return np.concatenate([linear_to_srgb(rgb), np.ones_like(a)], -1)
 
 

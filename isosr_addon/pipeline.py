@@ -28,28 +28,9 @@ from .gbuffer import centre_depth
 from .passes import (GBuffer, coverage_from_mask, denormalize_depth, depth_range,
                      network_channels)
 from .raycast import DEFAULT_STEP, render_gbuffer
-from .shading import shade
+from .shading import Shading
 from .sr import UPSCALE_METHODS, SRModel, upscale_passes, warp_previous_lr
 from .volume import Volume
-
-
-@dataclass(frozen=True)
-class Shading:
-    """Parameters of shading.shade (camera-space light; background None = transparent film)."""
-
-    color: tuple = (0.8, 0.8, 0.8)
-    ambient: float = 0.1
-    diffuse: float = 0.9
-    specular: float = 0.0
-    shininess: float = 32.0
-    ao_strength: float = 1.0
-    light_dir: tuple = (0.0, 0.0, 1.0)
-    background: tuple | None = None
-
-    def __call__(self, view_normal, coverage, ao) -> np.ndarray:
-        return shade(view_normal, coverage, ao, color=self.color, ambient=self.ambient, diffuse=self.diffuse,
-                     specular=self.specular, shininess=self.shininess, ao_strength=self.ao_strength,
-                     light_dir=self.light_dir, background=self.background)
 
 
 @dataclass(frozen=True)

@@ -6,13 +6,38 @@ the view direction is +z for every pixel (screen-space shading, as the paper's).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
+
+# What previews and an opaque film sit on when no background is chosen (mid-grey, reads in any viewer).
+DEFAULT_BACKGROUND = (0.18, 0.18, 0.18)
+
+
+@dataclass(frozen=True)
+class Shading:
+    """Parameters of `shade`, and their defaults for every front end (CLI, Blender settings, compositor group):
+    camera-space light; background None = transparent film."""
+
+    color: tuple = (0.8, 0.8, 0.8)
+    ambient: float = 0.1
+    diffuse: float = 0.9
+    specular: float = 0.0
+    shininess: float = 32.0
+    ao_strength: float = 1.0
+    light_dir: tuple = (0.0, 0.0, 1.0)
+    background: tuple | None = None
+
+    def __call__(self, view_normal, coverage, ao) -> np.ndarray:
+        return shade(view_normal, coverage, ao, color=self.color, ambient=self.ambient, diffuse=self.diffuse,
+                     specular=self.specular, shininess=self.shininess, ao_strength=self.ao_strength,
+                     light_dir=self.light_dir, background=self.background)
 
 
 def shade(view_normal: np.ndarray, coverage: np.ndarray, ao: np.ndarray | None = None,
-          color=(0.8, 0.8, 0.8), ambient: float = 0.1, diffuse: float = 0.9, specular: float = 0.0,
-          shininess: float = 32.0, ao_strength: float = 1.0, light_dir=(0.0, 0.0, 1.0),
-          background=None) -> np.ndarray:
+          color=Shading.color, ambient: float = Shading.ambient, diffuse: float = Shading.diffuse,
+          specular: float = Shading.specular, shininess: float = Shading.shininess,
+          ao_strength: float = Shading.ao_strength, light_dir=Shading.light_dir, background=None) -> np.ndarray:
     """(H, W, 4) float32 linear RGBA: premultiplied with alpha = coverage (Blender's Combined with a transparent
     film) when background is None, else opaque over the background RGB.
 

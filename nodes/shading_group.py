@@ -7,17 +7,20 @@ with the Python function on the same passes.
 """
 from __future__ import annotations
 
+from ..isosr_addon.shading import DEFAULT_BACKGROUND, Shading
+
 GROUP_NAME = "IsoSR Shading"
-# (name, socket type, default) of the parameter inputs; defaults are those of isosr_addon.shading.shade
+_S = Shading()
+# (name, socket type, default) of the parameter inputs; defaults are isosr_addon.shading's
 PARAMETERS = (
-    ("Color", "NodeSocketColor", (0.8, 0.8, 0.8, 1.0)),
-    ("Ambient", "NodeSocketFloat", 0.1),
-    ("Diffuse", "NodeSocketFloat", 0.9),
-    ("Specular", "NodeSocketFloat", 0.0),
-    ("Shininess", "NodeSocketFloat", 32.0),
-    ("AO Strength", "NodeSocketFloat", 1.0),
-    ("Light Direction", "NodeSocketVector", (0.0, 0.0, 1.0)),
-    ("Background", "NodeSocketColor", (0.18, 0.18, 0.18, 1.0)),
+    ("Color", "NodeSocketColor", (*_S.color, 1.0)),
+    ("Ambient", "NodeSocketFloat", _S.ambient),
+    ("Diffuse", "NodeSocketFloat", _S.diffuse),
+    ("Specular", "NodeSocketFloat", _S.specular),
+    ("Shininess", "NodeSocketFloat", _S.shininess),
+    ("AO Strength", "NodeSocketFloat", _S.ao_strength),
+    ("Light Direction", "NodeSocketVector", _S.light_dir),
+    ("Background", "NodeSocketColor", (*DEFAULT_BACKGROUND, 1.0)),
 )
 PASSES = (("View Normal", "NodeSocketVector", (0.0, 0.0, 1.0)), ("AO", "NodeSocketFloat", 1.0),
           ("Alpha", "NodeSocketFloat", 1.0), ("Depth", "NodeSocketFloat", 0.0))

@@ -3,6 +3,10 @@ import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty,
                        PointerProperty, StringProperty)
 
+from ..isosr_addon.shading import DEFAULT_BACKGROUND, Shading
+
+_S = Shading()   # the shading defaults, defined once in the core
+
 
 def _is_volume(self, obj):
     return obj.type == "VOLUME"
@@ -32,20 +36,20 @@ class IsoSRSettings(bpy.types.PropertyGroup):
         ("QUALITY", "Quality", "Quality network (the paper's, slower)"),
         ("BILINEAR", "Bilinear", "No network: bilinear upscaling, AO ray-cast at low resolution")])
     ao: BoolProperty(name="Ambient Occlusion", default=True)
-    ao_strength: FloatProperty(name="AO Strength", default=1.0, min=0.0, max=1.0)
+    ao_strength: FloatProperty(name="AO Strength", default=_S.ao_strength, min=0.0, max=1.0)
     temporal: BoolProperty(name="Temporal", default=True,
                            description="Feed the previous frame back (warped) for stable, detailed animation")
     warmup: IntProperty(name="Warm-up Frames", default=4, min=0, max=64,
                         description="Frames re-rendered before a render that starts mid-sequence")
-    color: FloatVectorProperty(name="Color", subtype="COLOR", size=3, min=0, max=1, default=(0.8, 0.8, 0.8))
-    light: FloatVectorProperty(name="Light", subtype="DIRECTION", size=3, default=(0.0, 0.0, 1.0),
+    color: FloatVectorProperty(name="Color", subtype="COLOR", size=3, min=0, max=1, default=_S.color)
+    light: FloatVectorProperty(name="Light", subtype="DIRECTION", size=3, default=_S.light_dir,
                                description="Light direction in camera space (0, 0, 1: a headlight)")
-    ambient: FloatProperty(name="Ambient", default=0.1, min=0.0, max=1.0)
-    diffuse: FloatProperty(name="Diffuse", default=0.9, min=0.0, max=1.0)
-    specular: FloatProperty(name="Specular", default=0.0, min=0.0, max=1.0)
-    shininess: FloatProperty(name="Shininess", default=32.0, min=1.0, max=512.0)
+    ambient: FloatProperty(name="Ambient", default=_S.ambient, min=0.0, max=1.0)
+    diffuse: FloatProperty(name="Diffuse", default=_S.diffuse, min=0.0, max=1.0)
+    specular: FloatProperty(name="Specular", default=_S.specular, min=0.0, max=1.0)
+    shininess: FloatProperty(name="Shininess", default=_S.shininess, min=1.0, max=512.0)
     background: FloatVectorProperty(name="Background", subtype="COLOR", size=3, min=0, max=1,
-                                    default=(0.18, 0.18, 0.18),
+                                    default=DEFAULT_BACKGROUND,
                                     description="Used when Film > Transparent is off")
     output_dir: StringProperty(name="Output", subtype="DIR_PATH", default="//isosr/",
                                description="Folder for the Render Animation button's frames (EXR + PNG)")

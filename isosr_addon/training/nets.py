@@ -12,6 +12,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..shading import Shading
+
 FACTOR = 4
 AO_PRIOR = 0.8  # initial AO output (the data's typical value), so early steps are spent on geometry
 
@@ -143,7 +145,7 @@ def warp_previous(hr: torch.Tensor, flow_hr: torch.Tensor) -> torch.Tensor:
     return torch.cat([2 * w[:, 0:1] - 1, w[:, 1:]], 1)
 
 
-def shade(hr: torch.Tensor, ambient: float = 0.1, diffuse: float = 0.9) -> torch.Tensor:
+def shade(hr: torch.Tensor, ambient: float = Shading.ambient, diffuse: float = Shading.diffuse) -> torch.Tensor:
     """(N, 1, H, W) grey of shading.shade on the HR encoding: headlight, two-sided, times AO, over black."""
     cov = (0.5 * hr[:, 0:1] + 0.5).clamp(0, 1)
     intensity = (ambient + diffuse * hr[:, 3:4].abs()) * hr[:, 5:6]
