@@ -53,6 +53,27 @@ def block_volume(shape, boxes, voxel=1.0):
     return volume_from_array(v, np.diag([voxel, voxel, voxel, 1.0]))
 
 
+def compositor_tree(bpy, scene):
+    """A new compositor tree with one Image output, set as the scene's compositor."""
+    tree = bpy.data.node_groups.new("comp", "CompositorNodeTree")
+    tree.interface.new_socket(name="Image", in_out="OUTPUT", socket_type="NodeSocketColor")
+    scene.compositing_node_group = tree
+    return tree
+
+
+def render_composite(bpy, scene, path, width, height):
+    """Render the scene's compositor to a 32-bit EXR at width x height; its channels (read_exr)."""
+    from isosr_addon.exr import read_exr
+
+    r = scene.render
+    r.resolution_x, r.resolution_y, r.resolution_percentage = width, height, 100
+    r.image_settings.file_format = "OPEN_EXR"
+    r.image_settings.color_depth = "32"
+    r.filepath = path
+    bpy.ops.render.render(write_still=True)
+    return read_exr(path)[0]
+
+
 def import_addon():
     """The repository as the Blender add-on package `isosr` (as Blender imports an extension), not yet registered."""
     import importlib.util

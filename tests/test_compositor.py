@@ -1,8 +1,7 @@
 """The "IsoSR Shading" compositor node group re-shades saved passes exactly like the Python shading function."""
 import numpy as np
 
-from conftest import SPHERE_C, camera_towards
-from isosr_addon.exr import read_exr
+from conftest import SPHERE_C, camera_towards, import_addon, render_composite
 from isosr_addon.gbuffer import render_frame, write_frame
 from isosr_addon.shading import shade
 
@@ -10,7 +9,11 @@ from isosr_addon.shading import shade
 def test_node_group_matches_python_shading(tmp_path, sphere):
     import bpy
 
-    from nodes.shading_group import GROUP_NAME, build_shading_group  # bpy-only module, no add-on import
+    import importlib
+
+    import_addon()
+    nodes = importlib.import_module("isosr.nodes")
+    GROUP_NAME, build_shading_group = nodes.GROUP_NAME, nodes.build_shading_group
 
     bpy.ops.wm.read_homefile(use_empty=True)
     # a sphere on the background; AO is ramped across the frame so the AO term varies
@@ -23,32 +26,17 @@ def test_node_group_matches_python_shading(tmp_path, sphere):
     expect = shade(g.view_normal, g.coverage, g.ao, **params)
 
     scene = bpy.context.scene
-    tree = bpy.data.node_groups.new("comp", "CompositorNodeTree")
-    tree.interface.new_socket(name="Image", in_out="OUTPUT", socket_type="NodeSocketColor")
-    scene.compositing_node_group = tree
-    img = tree.nodes.new("CompositorNodeImage")
-    img.image = bpy.data.images.load(path)
-    group = tree.nodes.new("CompositorNodeGroup")
-    group.node_tree = build_shading_group(bpy)
+    # the set-up operator's EXR route: Image node on the CLI's EXR -> IsoSR Shading -> output
+    tree = nodes.setup_compositor(scene, exr_path=path)
+    group = next(n for n in tree.nodes if n.bl_idname == "CompositorNodeGroup")
     assert bpy.data.node_groups[GROUP_NAME] is group.node_tree
-    tree.links.new(img.outputs["ViewNormal"], group.inputs["View Normal"])
-    tree.links.new(img.outputs["Ambient Occlusion"], group.inputs["AO"])
-    tree.links.new(img.outputs["Alpha"], group.inputs["Alpha"])
-    tree.links.new(img.outputs["Depth"], group.inputs["Depth"])
     group.inputs["Color"].default_value = (*params["color"], 1.0)
     for name, key in (("Ambient", "ambient"), ("Diffuse", "diffuse"), ("Specular", "specular"),
                       ("Shininess", "shininess"), ("AO Strength", "ao_strength")):
         group.inputs[name].default_value = params[key]
     group.inputs["Light Direction"].default_value = params["light_dir"]
     group.inputs["Background"].default_value = (*params["background"], 1.0)
-    tree.links.new(group.outputs["Image"], tree.nodes.new("NodeGroupOutput").inputs[0])
-    r = scene.render
-    r.resolution_x, r.resolution_y, r.resolution_percentage = 40, 30, 100
-    r.image_settings.file_format = "OPEN_EXR"
-    r.image_settings.color_depth = "32"
-    r.filepath = str(tmp_path / "shaded.exr")
-    bpy.ops.render.render(write_still=True)
-    out, _ = read_exr(str(tmp_path / "shaded.exr"))
+    out = render_composite(bpy, scene, str(tmp_path / "shaded.exr"), 40, 30)
     got = np.stack([out[c] for c in "RGB"], -1)
     # every term shows in this frame: highlights, AO and the background
     no_spec = shade(g.view_normal, g.coverage, g.ao, **dict(params, specular=0.0))

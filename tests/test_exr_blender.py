@@ -1,8 +1,7 @@
 """EXRs written by the CLI open in Blender as passes, with the values and orientation we wrote."""
 import numpy as np
 
-from conftest import SPHERE_C, camera_towards
-from isosr_addon.exr import read_exr
+from conftest import SPHERE_C, camera_towards, compositor_tree, render_composite
 from isosr_addon.gbuffer import render_frame, write_frame
 
 
@@ -14,9 +13,7 @@ def test_blender_reads_the_passes(tmp_path, sphere):
     g = render_frame(sphere, cams, 1, 0.0, ao_samples=8)
     path = write_frame(g, str(tmp_path), 2)[0]
     scene = bpy.context.scene
-    tree = bpy.data.node_groups.new("probe", "CompositorNodeTree")
-    tree.interface.new_socket(name="Image", in_out="OUTPUT", socket_type="NodeSocketColor")
-    scene.compositing_node_group = tree
+    tree = compositor_tree(bpy, scene)
     node = tree.nodes.new("CompositorNodeImage")
     node.image = bpy.data.images.load(path)
     names = {o.name for o in node.outputs}
@@ -24,11 +21,6 @@ def test_blender_reads_the_passes(tmp_path, sphere):
             "Vector"} <= names
     # The compositor passes Depth through unchanged: same values, same row order.
     tree.links.new(node.outputs["Depth"], tree.nodes.new("NodeGroupOutput").inputs[0])
-    scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = 24, 16, 100
-    scene.render.image_settings.file_format = "OPEN_EXR"
-    scene.render.image_settings.color_depth = "32"
-    scene.render.filepath = str(tmp_path / "composited.exr")
-    bpy.ops.render.render(write_still=True)
-    out, _ = read_exr(str(tmp_path / "composited.exr"))
+    out = render_composite(bpy, scene, str(tmp_path / "composited.exr"), 24, 16)
     assert g.hit.sum() > 20
     assert np.array_equal(out["R"], g.depth)
