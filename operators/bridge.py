@@ -2,6 +2,7 @@
 convention lives in isosr_addon; heavy modules (numba, onnxruntime) are imported here only when a render runs."""
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 
@@ -119,27 +120,36 @@ class RenderJob:
         return self.renderer.render(frame - self.frame_start)
 
 
+def new_job(scene, cameras: list[Camera], frame_start: int, depsgraph=None, key=None, file=None) -> RenderJob:
+    """A render job for the scene's settings over `cameras` (the path starting at frame_start); `file`: the
+    (path, grid) of volume_file when the caller has it already (file-less volumes are saved once)."""
+    s = scene.isosr
+    vs = volume_settings(s)
+    path, grid = file or volume_file(s, depsgraph)
+    volume = load_volume_cached(path, grid, vs.inside, s.volume_object)
+    return RenderJob(key, volume, vs.iso, cameras, frame_start,
+                     sr_settings(s, bool(scene.render.film_transparent), scene.frame_step))
+
+
 def job_for(scene, cameras: list[Camera], depsgraph=None) -> RenderJob:
     """The cached job for this scene state (volume file, settings, cameras of the frame range)."""
     s = scene.isosr
     vs = volume_settings(s)
     path, grid = volume_file(s, depsgraph)
-    transparent = bool(scene.render.film_transparent)
-    settings = sr_settings(s, transparent, scene.frame_step)
     sequence = bool(s.volume_object.data.is_sequence)
     # a VDB sequence keeps its job (and recurrent state) while the file changes from frame to frame
     source = (s.volume_object.name_full, "sequence") if sequence else (path, os.path.getmtime(path))
-    key = (source, grid, vs.inside, vs.iso, settings, np.array(s.volume_object.matrix_world).tobytes(),
-           tuple(c.matrix_world.tobytes() + bytes(str((c.width, c.height, c.lens, c.shift_x, c.shift_y)), "ascii")
-                 for c in cameras), scene.frame_start)
+    key = (source, grid, vs.inside, vs.iso, sr_settings(s, bool(scene.render.film_transparent), scene.frame_step),
+           np.array(s.volume_object.matrix_world).tobytes(),
+           json.dumps([c.to_dict() for c in cameras], sort_keys=True), scene.frame_start)
     job = _JOB.get("job")
-    if job is not None and job.key == key and sequence:
-        job.renderer.set_volume(load_volume_cached(path, grid, vs.inside, s.volume_object))
-    if job is None or job.key != key:
-        volume = load_volume_cached(path, grid, vs.inside, s.volume_object)
-        if job is not None:
-            job.renderer.close()
-        _JOB["job"] = RenderJob(key, volume, vs.iso, cameras, scene.frame_start, settings)
+    if job is not None and job.key == key:
+        if sequence:
+            job.renderer.set_volume(load_volume_cached(path, grid, vs.inside, s.volume_object))
+        return job
+    if job is not None:
+        job.renderer.close()
+    _JOB["job"] = new_job(scene, cameras, scene.frame_start, depsgraph, key, file=(path, grid))
     return _JOB["job"]
 
 

@@ -66,27 +66,14 @@ class _RenderToFolder:
         raise NotImplementedError
 
     def _prepare(self, context):
-        from ..isosr_addon.gbuffer import frame_name
-
         scene = context.scene
-        if scene.camera is None:
-            raise IsoSRError("the scene has no camera: add one and make it the scene camera")
-        self.scene = scene
         self.todo = list(self.frames(scene))
         path_frames = list(range(scene.frame_start, scene.frame_end + 1))
         if not all(f in path_frames for f in self.todo):
             path_frames = self.todo
-        cams = _scene_cameras(scene, path_frames)
-        # the job's frame_start is the scene's: reuse it only when the path is the scene range
-        vs = bridge.volume_settings(scene.isosr)
-        self.job = bridge.RenderJob(None, bridge.load_volume_cached(*bridge.volume_file(scene.isosr), vs.inside,
-                                                                     scene.isosr.volume_object),
-                                    vs.iso, cams, path_frames[0],
-                                    bridge.sr_settings(scene.isosr, scene.render.film_transparent,
-                                                       scene.frame_step))
+        self.job = bridge.new_job(scene, _scene_cameras(scene, path_frames), path_frames[0])
         self.out = bpy.path.abspath(scene.isosr.output_dir)
         os.makedirs(self.out, exist_ok=True)
-        self.frame_name = frame_name
         self.done = 0
 
     def _render_one(self):

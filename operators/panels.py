@@ -42,8 +42,8 @@ def draw_shading(layout, s):
         col.prop(s, p)
 
 
-class ISOSR_PT_render(bpy.types.Panel):
-    bl_label = "IsoSR"
+class _RenderTab:
+    """Properties > Render, shown while the render engine is IsoSR."""
     bl_space_type = "PROPERTIES"
     bl_region_type = "WINDOW"
     bl_context = "render"
@@ -53,18 +53,18 @@ class ISOSR_PT_render(bpy.types.Panel):
     def poll(cls, context):
         return context.engine in cls.COMPAT_ENGINES
 
+
+class ISOSR_PT_render(_RenderTab, bpy.types.Panel):
+    bl_label = "IsoSR"
+
     def draw(self, context):
         self.layout.use_property_split = True
         draw_settings(self.layout, context.scene.isosr)
 
 
-class ISOSR_PT_render_shading(bpy.types.Panel):
+class ISOSR_PT_render_shading(_RenderTab, bpy.types.Panel):
     bl_label = "Shading"
     bl_parent_id = "ISOSR_PT_render"
-    bl_space_type = "PROPERTIES"
-    bl_region_type = "WINDOW"
-    bl_context = "render"
-    COMPAT_ENGINES = {"ISOSR"}
 
     def draw(self, context):
         self.layout.use_property_split = True
@@ -72,7 +72,7 @@ class ISOSR_PT_render_shading(bpy.types.Panel):
 
 
 class ISOSR_PT_volume(bpy.types.Panel):
-    """On the Volume data tab: make this volume IsoSR's and render it."""
+    """On the Volume data tab: this volume's isosurface settings, and IsoSR's when it is the one rendered."""
     bl_label = "IsoSR Isosurface"
     bl_space_type = "PROPERTIES"
     bl_region_type = "WINDOW"
