@@ -54,6 +54,17 @@ def vector_pass(position, coverage, camera: Camera, previous: Camera | None, fol
     return out
 
 
+def flow_targets(flow: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where each pixel's flow (H, W, 2) lands in a height x width frame: continuous array coordinates
+    (col, row) of pixel centres, each (H, W), and whether that is inside the frame."""
+    H, W = flow.shape[:2]
+    # raster (x, y up) -> continuous array coordinates (col, row) of pixel centres
+    col = np.arange(W)[None, :] + flow[..., 0]
+    row = np.arange(H)[:, None] - flow[..., 1]
+    inside = (col >= -0.5) & (col <= width - 0.5) & (row >= -0.5) & (row <= height - 0.5)
+    return col, row, inside
+
+
 def warp(image: np.ndarray, flow: np.ndarray, fill=0.0) -> np.ndarray:
     """Backward warp: out[pixel] = image bilinearly sampled at pixel + flow (pixels, y up).
 
@@ -63,12 +74,8 @@ def warp(image: np.ndarray, flow: np.ndarray, fill=0.0) -> np.ndarray:
     squeeze = img.ndim == 2
     if squeeze:
         img = img[..., None]
-    H, W = flow.shape[:2]
     Hs, Ws = img.shape[:2]
-    # raster (x, y up) -> continuous array coordinates (col, row) of pixel centres
-    col = np.arange(W)[None, :] + flow[..., 0]
-    row = np.arange(H)[:, None] - flow[..., 1]
-    inside = (col >= -0.5) & (col <= Ws - 0.5) & (row >= -0.5) & (row <= Hs - 0.5)
+    col, row, inside = flow_targets(flow, Hs, Ws)
     c = np.clip(col, 0, Ws - 1)
     r = np.clip(row, 0, Hs - 1)
     c0 = np.minimum(np.floor(c).astype(np.int64), max(Ws - 2, 0))

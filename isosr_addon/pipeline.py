@@ -23,7 +23,7 @@ import numpy as np
 from .ao import default_radius
 from .camera import Camera
 from .errors import IsoSRError
-from .flow import screen_flow, vector_pass
+from .flow import flow_targets, screen_flow, vector_pass
 from .gbuffer import centre_depth
 from .passes import (GBuffer, coverage_from_mask, denormalize_depth, depth_range,
                      network_channels)
@@ -83,11 +83,9 @@ def camera_jump(cam: Camera, prev: Camera, centre, max_degrees: float = 30.0, ma
 def is_cut(flow: np.ndarray, coverage: np.ndarray, prev_coverage: np.ndarray, outside: float,
            coverage_jump: float) -> bool:
     """A cut seen in the images: most pixels' flow leaves the previous frame, or coverage jumps."""
-    h, w = coverage.shape
-    col = np.arange(w)[None, :] + flow[0]
-    row = np.arange(h)[:, None] - flow[1]
-    gone = (col < -0.5) | (col > w - 0.5) | (row < -0.5) | (row > h - 0.5)
-    return bool(gone.mean() > outside or abs(float(coverage.mean()) - float(prev_coverage.mean())) > coverage_jump)
+    inside = flow_targets(np.moveaxis(flow, 0, -1), *coverage.shape)[2]
+    return bool(1.0 - inside.mean() > outside or
+                abs(float(coverage.mean()) - float(prev_coverage.mean())) > coverage_jump)
 
 
 class SRRenderer:
