@@ -9,8 +9,8 @@ Methods, each rendering all frames of the path in order (networks carry their re
 - `Cycles k spp`: Cycles on the Volume-to-Mesh isosurface, AO pass with the same distance.
 Timing: median over frames and runs of the seconds per frame (a method's runs stop early once it has spent
 `slow_seconds`). Accuracy: frame_metrics (metrics.py) against the reference. Cycles' AO has no distance falloff,
-so its AO and colour are also scored against the reference rendered without falloff (`ao_vs_own`): that is the
-AO error the network's is matched with.
+so its AO and colour are also scored against the reference rendered without falloff (`vs_no_falloff`): that is
+the AO error the network's is matched with.
 """
 from __future__ import annotations
 
@@ -146,8 +146,8 @@ def run_bench(volume, iso: float, cameras, ao_counts=(16, 64, 256), networks=("f
         per = [frame_metrics(p, g) for p, g in zip(r["frames"], reference)]
         r["metrics"] = {k: round(float(np.mean([m[k] for m in per])), 3) for k in per[0]}
         if r["kind"] == "cycles":
-            own = [frame_metrics(p, g) for p, g in zip(r["frames"], no_falloff)]
-            r["ao_vs_own"] = {k: round(float(np.mean([m[k] for m in own])), 3) for k in ("ao_psnr", "colour_psnr")}
+            own = [frame_metrics(p, g, ssim=False) for p, g in zip(r["frames"], no_falloff)]
+            r["vs_no_falloff"] = {k: round(float(np.mean([m[k] for m in own])), 3) for k in ("ao_psnr", "colour_psnr")}
         r["speedup_vs_reference"] = ref_secs / r["seconds_per_frame"]
         r.pop("frames")
     return dict(rows=rows, peak_conv_gflops_per_s=peak_conv_gflops(),
@@ -157,14 +157,15 @@ def run_bench(volume, iso: float, cameras, ao_counts=(16, 64, 256), networks=("f
 
 def targets(rows) -> dict:
     """Per network: speed-up over the reference, and over the cheapest Cycles sample count whose AO error (against
-    its own converged render) is at most the network's (against the reference); None when no count matches."""
+    the reference without falloff, Cycles' definition) is at most the network's (against the reference); None
+    when no count matches."""
     out = {}
-    cycles = sorted((r for r in rows if r["kind"] == "cycles" and "ao_vs_own" in r),
+    cycles = sorted((r for r in rows if r["kind"] == "cycles" and "vs_no_falloff" in r),
                     key=lambda r: r["seconds_per_frame"])
     for r in rows:
         if r["kind"] != "network":
             continue
-        match = next((c for c in cycles if c["ao_vs_own"]["ao_psnr"] >= r["metrics"]["ao_psnr"]), None)
+        match = next((c for c in cycles if c["vs_no_falloff"]["ao_psnr"] >= r["metrics"]["ao_psnr"]), None)
         out[r["method"]] = {
             "speedup_vs_reference": round(r["speedup_vs_reference"], 2),
             "matching_cycles": match["method"] if match else None,
@@ -209,10 +210,10 @@ def write_report(result: dict, out: str) -> None:
     if result.get("peak_conv_gflops_per_s"):
         lines += ["", f"Measured peak of onnxruntime on a 64->64 3x3 convolution at 512x512: "
                       f"{result['peak_conv_gflops_per_s']:.1f} GFLOP/s."]
-    cyc = [r for r in result["rows"] if r["kind"] == "cycles" and "ao_vs_own" in r]
+    cyc = [r for r in result["rows"] if r["kind"] == "cycles" and "vs_no_falloff" in r]
     if cyc:
         lines += ["", "Cycles AO against the reference rendered without falloff (Cycles' AO definition): "
-                  + ", ".join(f"{r['method']} {r['ao_vs_own']['ao_psnr']:.2f} dB" for r in cyc) + "."]
+                  + ", ".join(f"{r['method']} {r['vs_no_falloff']['ao_psnr']:.2f} dB" for r in cyc) + "."]
     for name, t in result["targets"].items():
         cyc = (f"{t['speedup_vs_matching_cycles']:.1f}x faster than {t['matching_cycles']}, the cheapest Cycles "
                f"render whose AO is at least as accurate") if t["matching_cycles"] else \

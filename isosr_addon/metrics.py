@@ -51,23 +51,22 @@ def colour(hr: np.ndarray) -> np.ndarray:
     return rgba[..., 0]
 
 
-def frame_metrics(pred: np.ndarray, gt: np.ndarray, border: int = 0) -> dict:
-    """PSNR/SSIM per pass of a (6, H, W) frame in the network encoding (passes.HR_CHANNELS) against the ground
-    truth: normal, depth, AO over the pixels the ground truth covers; colour and mask over the whole window."""
+def frame_metrics(pred: np.ndarray, gt: np.ndarray, border: int = 0, ssim: bool = True) -> dict:
+    """PSNR (and SSIM unless ssim=False, the slow part) per pass of a (6, H, W) frame in the network encoding
+    (passes.HR_CHANNELS) against the ground truth: normal, depth, AO over the pixels the ground truth covers;
+    colour and mask over the whole window."""
     sl = (slice(border, gt.shape[-2] - border), slice(border, gt.shape[-1] - border))
     p, g = pred[(slice(None),) + sl], gt[(slice(None),) + sl]
     covered = g[0] > -1.0
     full = np.ones_like(covered)
     n01 = lambda x: 0.5 * x + 0.5
     cp, cg = colour(p), colour(g)
-    return {
-        "normal_psnr": masked_psnr(n01(p[1:4]), n01(g[1:4]), covered),
-        "normal_ssim": masked_ssim(n01(p[1:4]), n01(g[1:4]), covered),
-        "depth_psnr": masked_psnr(p[4], g[4], covered),
-        "depth_ssim": masked_ssim(p[4], g[4], covered),
-        "ao_psnr": masked_psnr(p[5], g[5], covered),
-        "ao_ssim": masked_ssim(p[5], g[5], covered),
-        "colour_psnr": masked_psnr(cp, cg, full),
-        "colour_ssim": masked_ssim(cp, cg, full),
-        "mask_psnr": masked_psnr(n01(p[0]), n01(g[0]), full),
-    }
+    pairs = {"normal": (n01(p[1:4]), n01(g[1:4]), covered), "depth": (p[4], g[4], covered),
+             "ao": (p[5], g[5], covered), "colour": (cp, cg, full)}
+    out = {}
+    for name, (a, b, mask) in pairs.items():
+        out[f"{name}_psnr"] = masked_psnr(a, b, mask)
+        if ssim:
+            out[f"{name}_ssim"] = masked_ssim(a, b, mask)
+    out["mask_psnr"] = masked_psnr(n01(p[0]), n01(g[0]), full)
+    return out
