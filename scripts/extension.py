@@ -40,7 +40,7 @@ def download() -> list[str]:
     p = pins()
     reqs = [f"{name}=={p[name.lower()]}" for name in PACKAGES]
     for py in PYTHONS:
-        for plat, tags in PLATFORMS.items():
+        for tags in PLATFORMS.values():
             cmd = [sys.executable, "-m", "pip", "download", "--quiet", "--only-binary=:all:", "--no-deps",
                    "--python-version", py, "--implementation", "cp", "--abi", f"cp{py}", "-d", CACHE]
             for t in tags:
