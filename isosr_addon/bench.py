@@ -6,6 +6,8 @@ Methods, each rendering all frames of the path in order (networks carry their re
 - `raycast AO k`: ray-caster at full size, 1 sample per pixel, k AO rays; `raycast no AO`: without AO;
 - `LR + nearest|bilinear|bicubic`: pipeline with classical upscaling (AO rendered at LR with 64 rays);
 - `LR + fast|quality`: pipeline with the network (LR passes + flow + warp + inference + shading);
+- `HR + AO ...` (`--sr ao`): geometry ray-cast at full size, AO at 1/4 size upscaled (bilinear, or jittered,
+  accumulated and joint-bilateral filtered; aosr.py), 8 AO rays per sample;
 - `Cycles k spp`: Cycles on the Volume-to-Mesh isosurface, AO pass with the same distance.
 Timing: median over frames and runs of the seconds per frame (a method's runs stop early once it has spent
 `slow_seconds`). Accuracy: frame_metrics (metrics.py) against the reference. Cycles' AO has no distance falloff,
@@ -74,9 +76,23 @@ def peak_conv_gflops(threads: int | None = None, repeats: int = 5) -> float | No
     return 2 * c * c * 9 * s * s / float(np.median(ts)) / 1e9
 
 
+AO_SR_METHODS = {   # --sr ao at equal rays: the classical baseline and the accumulating joint bilateral
+    "HR + AO bilinear (LR AO 8)": SRSettings(sr="ao", ao_upscale="bilinear", ao_rays=8),
+    "HR + AO bilateral (8 rays, temporal)": SRSettings(sr="ao", ao_upscale="bilateral", ao_rays=8),
+}
+
+
+def pipeline_methods(classical=("nearest", "bilinear", "bicubic"), networks=("fast", "quality"),
+                     ao_sr=tuple(AO_SR_METHODS)) -> list[tuple[str, str, SRSettings]]:
+    """(method name, kind, settings) of every pipeline method the bench runs."""
+    return ([(f"LR + {m}", "classical", SRSettings(upscale=m)) for m in classical] +
+            [(f"LR + {m}", "network", SRSettings(model=m)) for m in networks] +
+            [(m, "ao-sr", AO_SR_METHODS[m]) for m in ao_sr])
+
+
 def run_bench(volume, iso: float, cameras, ao_counts=(16, 64, 256), networks=("fast", "quality"),
               classical=("nearest", "bilinear", "bicubic"), cycles_samples=(1, 4, 16, 64), runs: int = 3,
-              slow_seconds: float = 120.0, log=print) -> dict:
+              slow_seconds: float = 120.0, log=print, ao_sr=tuple(AO_SR_METHODS)) -> dict:
     N = len(cameras)
     centre, radius = volume.bounding_sphere()
     near, far = depth_range(centre, radius, cameras)
@@ -100,8 +116,7 @@ def run_bench(volume, iso: float, cameras, ao_counts=(16, 64, 256), networks=("f
     add("raycast no AO", "raycast", secs, [enc(g) for g in outs], n)
 
     flops = {}
-    for label, settings in [(m, SRSettings(upscale=m)) for m in classical] + \
-                           [(m, SRSettings(model=m)) for m in networks]:
+    for label, kind, settings in pipeline_methods(classical, networks, ao_sr):
         rend = SRRenderer(volume, iso, cameras, settings)
         if rend.model is not None:
             flops[label] = rend.model.card.get("flops_per_lr_pixel")
@@ -119,8 +134,7 @@ def run_bench(volume, iso: float, cameras, ao_counts=(16, 64, 256), networks=("f
             lr = rend.lr_cameras[0]
             extra["gflops_per_frame"] = flops[label] * lr.width * lr.height / 1e9
             extra["achieved_gflops_per_s"] = extra["gflops_per_frame"] / stages["inference"]
-        add(f"LR + {label}", "network" if rend.model is not None else "classical", secs,
-            [enc(g) for g in outs], n, extra)
+        add(label, kind, secs, [enc(g) for g in outs], n, extra)
 
     if cycles_samples:
         try:
@@ -233,7 +247,7 @@ def _plot(result: dict, path: str) -> None:
     except ImportError:
         return
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    marks = {"reference": "*", "raycast": "o", "classical": "s", "network": "D", "cycles": "^"}
+    marks = {"reference": "*", "raycast": "o", "classical": "s", "network": "D", "cycles": "^", "ao-sr": "P"}
     for r in result["rows"]:
         if r["kind"] == "reference":
             continue

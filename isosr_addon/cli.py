@@ -36,6 +36,9 @@ examples:
   # the bilinear baseline on the same cameras
   python -m isosr_addon render demo_data/vtk_nut.vdb --iso 135 --camera out/sr/camera.json \\
       --upscale bilinear --out out/bilinear
+  # exact geometry at full size, AO sampled at 1/4 size (8 rays, jittered) and upscaled over frames
+  python -m isosr_addon render demo_data/vtk_nut.vdb --iso 135 --camera out/sr/camera.json --sr ao \
+      --out out/ao
   # frames 13..24 only (a chunk of a distributed render), with 4 warm-up frames before 13
   python -m isosr_addon render demo_data/vtk_nut.vdb --iso 135 --camera out/sr/camera.json \\
       --start 13 --warmup 4 --out out/chunk
@@ -130,6 +133,17 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--model", default="fast", help="fast (default), quality, or the path of an .onnx model")
     m.add_argument("--upscale", choices=("nearest", "bilinear", "bicubic"),
                    help="classical upscaling instead of a network (AO rendered at LR and upscaled)")
+    m.add_argument("--sr", choices=("geometry", "ao"), default="geometry",
+                   help="what is super-resolved: geometry (default: every pass from the LR ray-cast) or ao (mask, "
+                        "normals, depth ray-cast at full size; only AO sampled at 1/factor and upscaled)")
+    m.add_argument("--ao-upscale", choices=("bilateral", "bilinear"), default="bilateral",
+                   help="--sr ao: joint bilateral of jittered samples accumulated over frames (default), or "
+                        "LR-ray-cast AO upsampled bilinearly")
+    m.add_argument("--ao-rays", type=int, default=8, help="--sr ao: AO rays per sample (default 8)")
+    m.add_argument("--ssaa", type=int, default=1, help="--sr ao: k x k sub-samples per pixel of the geometry "
+                                                       "(default 1)")
+    m.add_argument("--accumulate", type=int, default=1,
+                   help="--sr ao: jittered AO sub-frames per frame (default 1; 16 samples every pixel of a still)")
     m.add_argument("--no-ao", action="store_true", help="leave AO out (passes and shading)")
     m.add_argument("--no-temporal", action="store_true", help="every frame from zeros (no warping)")
     m.add_argument("--start", type=int, help="first frame number to render (default: the path's first)")
@@ -261,9 +275,18 @@ def cmd_render(args) -> int:
                          f"got {start}..{end}")
     todo = [n for n in numbers if start <= n <= end]
     _check_out(args.out, [frame_name(n, e) for n in todo for e in ("exr", "png")], args.overwrite)
+    if args.sr == "geometry":
+        given = [f"--{o}" for o, v, d in (("ssaa", args.ssaa, 1), ("accumulate", args.accumulate, 1)) if v != d]
+        if given:
+            raise IsoSRError(f"{', '.join(given)}: only with --sr ao (the geometry networks run one LR frame "
+                             f"per frame)")
+    elif args.source != "raycast" or args.upscale:
+        raise IsoSRError("--sr ao ray-casts the geometry at full size: leave out --source and --upscale "
+                         "(--ao-upscale picks the AO upscaler)")
     settings = SRSettings(factor=args.factor, model=args.model, upscale=args.upscale, ao=not args.no_ao,
                           temporal=not args.no_temporal, warmup=args.warmup, tile=args.tile, step=args.step,
-                          threads=args.threads, source=args.source,
+                          threads=args.threads, source=args.source, sr=args.sr, ao_upscale=args.ao_upscale,
+                          ao_rays=args.ao_rays, ssaa=args.ssaa, accumulate=args.accumulate,
                           shading=Shading(color=args.color, ambient=args.ambient, diffuse=args.diffuse,
                                           specular=args.specular, shininess=args.shininess,
                                           ao_strength=args.ao_strength, light_dir=args.light,
@@ -295,7 +318,7 @@ def _write_timings(args, renderer, cameras, timings) -> None:
     stages = sorted({s for t in timings for s in t if s not in ("frame", "camera_cut")})
     summary = {s: round(float(np.median([t[s] for t in timings if s in t])), 6) for s in stages}
     write_json_atomic(os.path.join(args.out, "timings.json"),
-                      dict(method=args.upscale or renderer.model.path, factor=args.factor, source=args.source,
+                      dict(method=renderer.method, factor=args.factor, source=args.source,
                            size=[cameras[0].width, cameras[0].height], median_seconds=summary, frames=timings))
 
 

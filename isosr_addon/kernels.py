@@ -419,3 +419,101 @@ def warp_previous_kernel(prev, flow_lr, factor, out):
                 b = prev[ch, r1, c0] * (1 - fc) + prev[ch, r1, c1] * fc
                 v = a * (1 - fr) + b * fr
                 out[ch, r, c] = v   # the mask interpolates linearly: 2 * lerp(0.5 m + 0.5) - 1 = lerp(m)
+
+
+@nb.njit(parallel=True, cache=True, fastmath=FASTMATH, error_model="numpy")
+def reproject_history_kernel(pos, nrm, cov, depth, focal, prev_pos, prev_nrm, prev_cov, prev_value, prev_count,
+                             rot_prev, cam_prev, f_prev, cx_prev, cy_prev, plane_tol, normal_tol, max_count,
+                             value, count):
+    """Carry a per-pixel accumulation (value, sample count) of the previous frame into this one through the
+    exact geometry (aosr.py): each covered pixel's world point projected into the previous camera, the previous
+    buffers sampled bilinearly there, a tap kept only where it shows the same surface (its point within
+    plane_tol pixel footprints of this pixel's tangent plane, normals' dot product above normal_tol). value is
+    the count-weighted mean of the kept taps, count their bilinear mean (rejected taps count 0) capped at
+    max_count; uncovered pixels get 0, 0."""
+    H, W = cov.shape
+    Hp, Wp = prev_cov.shape
+    for r in nb.prange(H):
+        for c in range(W):
+            value[r, c] = 0.0
+            count[r, c] = 0.0
+            if cov[r, c] <= 0.0:
+                continue
+            px, py, pz = pos[r, c, 0], pos[r, c, 1], pos[r, c, 2]
+            nx, ny, nz = nrm[r, c, 0], nrm[r, c, 1], nrm[r, c, 2]
+            # camera space of the previous camera: R^T (p - o)
+            qx, qy, qz = px - cam_prev[0], py - cam_prev[1], pz - cam_prev[2]
+            xc = rot_prev[0, 0] * qx + rot_prev[1, 0] * qy + rot_prev[2, 0] * qz
+            yc = rot_prev[0, 1] * qx + rot_prev[1, 1] * qy + rot_prev[2, 1] * qz
+            zc = rot_prev[0, 2] * qx + rot_prev[1, 2] * qy + rot_prev[2, 2] * qz
+            if not -zc > 0.0:
+                continue
+            col = cx_prev + f_prev * xc / -zc - 0.5
+            row = Hp - (cy_prev + f_prev * yc / -zc) - 0.5
+            if not (col > -1.0 and col < Wp and row > -1.0 and row < Hp):
+                continue
+            foot = plane_tol * depth[r, c] / focal   # pixel footprint: world units per pixel at this depth
+            c0 = int(math.floor(col))
+            r0 = int(math.floor(row))
+            fc = col - c0
+            fr = row - r0
+            wsum = 0.0
+            vsum = 0.0
+            csum = 0.0
+            for t in range(4):
+                rr = r0 + t // 2
+                cc = c0 + t % 2
+                wb = (fr if t // 2 else 1.0 - fr) * (fc if t % 2 else 1.0 - fc)
+                wsum += wb
+                if rr < 0 or rr >= Hp or cc < 0 or cc >= Wp or prev_cov[rr, cc] <= 0.0 or wb <= 0.0:
+                    continue
+                dist = abs(nx * (prev_pos[rr, cc, 0] - px) + ny * (prev_pos[rr, cc, 1] - py)
+                           + nz * (prev_pos[rr, cc, 2] - pz))
+                ndot = nx * prev_nrm[rr, cc, 0] + ny * prev_nrm[rr, cc, 1] + nz * prev_nrm[rr, cc, 2]
+                if dist > foot or ndot < normal_tol:
+                    continue
+                vsum += wb * prev_count[rr, cc] * prev_value[rr, cc]
+                csum += wb * prev_count[rr, cc]
+            if csum > 0.0:
+                value[r, c] = vsum / csum   # count-weighted: a tap without samples adds nothing
+                count[r, c] = min(csum / wsum, max_count)
+
+
+@nb.njit(parallel=True, cache=True, fastmath=FASTMATH, error_model="numpy")
+def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, sigma_min, plane_tol,
+                     normal_power, background, out):
+    """Joint bilateral filter of sparse, accumulated samples (value, count) guided by the exact HR geometry
+    (aosr.py): out[p] = sum_q w(p, q) count_q value_q / sum_q w(p, q) count_q over covered q within `radius`
+    pixels; w = spatial Gaussian (sigma0 / sqrt(1 + count_p), at least sigma_min, pixels) x exp(-(distance of
+    q's point from p's tangent plane / (plane_tol pixel footprints))^2) x max(n_p . n_q, 0)^normal_power, plus
+    1e-6 of the spatial weight so a pixel whose neighbours all differ still takes their mean; `background`
+    where nothing is covered or sampled nearby."""
+    H, W = cov.shape
+    for r in nb.prange(H):
+        for c in range(W):
+            if cov[r, c] <= 0.0:
+                out[r, c] = background
+                continue
+            px, py, pz = pos[r, c, 0], pos[r, c, 1], pos[r, c, 2]
+            nx, ny, nz = nrm[r, c, 0], nrm[r, c, 1], nrm[r, c, 2]
+            foot = plane_tol * depth[r, c] / focal
+            inv_foot2 = 1.0 / max(foot * foot, 1e-300)
+            sigma = max(sigma_min, sigma0 / math.sqrt(1.0 + count[r, c]))
+            inv2s2 = 0.5 / (sigma * sigma)
+            rad = min(radius, int(math.ceil(2.5 * sigma)))
+            num = 0.0
+            den = 0.0
+            for rr in range(max(r - rad, 0), min(r + rad + 1, H)):
+                dy = rr - r
+                for cc in range(max(c - rad, 0), min(c + rad + 1, W)):
+                    k = count[rr, cc]
+                    if k <= 0.0 or cov[rr, cc] <= 0.0:
+                        continue
+                    dx = cc - c
+                    ws = math.exp(-(dx * dx + dy * dy) * inv2s2) * k
+                    d = nx * (pos[rr, cc, 0] - px) + ny * (pos[rr, cc, 1] - py) + nz * (pos[rr, cc, 2] - pz)
+                    nd = nx * nrm[rr, cc, 0] + ny * nrm[rr, cc, 1] + nz * nrm[rr, cc, 2]
+                    wg = math.exp(-d * d * inv_foot2) * max(nd, 0.0) ** normal_power + 1e-6
+                    num += ws * wg * value[rr, cc]
+                    den += ws * wg
+            out[r, c] = num / den if den > 0.0 else background

@@ -11,6 +11,10 @@ Per frame i of a camera path (HR cameras, W x H):
   the requested one, so a chunk of a distributed render continues the recurrence like a render from the start.
 - frames whose LR side exceeds `tile` run in overlapping tiles (the overlap covers the network's receptive
   field, so tiled and untiled outputs agree to float rounding).
+
+A mode is a strategy: `sr="geometry"` (the above: LR passes super-resolved) or `sr="ao"` (`AOStrategy`: the
+geometry ray-cast at full size, only the AO sampled sparsely and upscaled, aosr.py); both share the warm-up,
+the Vector pass and the shading of `SRRenderer.render`.
 """
 from __future__ import annotations
 
@@ -20,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import aosr
 from .ao import default_radius
 from .camera import Camera
 from .errors import IsoSRError
@@ -38,6 +43,7 @@ class SRSettings:
     """What a render computes. model: 'fast', 'quality' or an .onnx path; upscale: a classical method instead."""
 
     factor: int = 4
+    sr: str = "geometry"       # what is super-resolved: "geometry" (all passes) or "ao" (AO only, aosr.py)
     model: str = "fast"
     upscale: str | None = None
     ao: bool = True
@@ -54,6 +60,15 @@ class SRSettings:
     source: str = "raycast"    # LR passes from the ray-caster, or "cycles" (Volume to Mesh, needs bpy)
     cycles_samples: int = 4
     shading: Shading = field(default_factory=Shading)
+    # sr="ao": HR geometry with ssaa x ssaa samples; AO upscaled by ao_upscale from one sample per block per
+    # sub-frame (ao_rays rays each), `accumulate` jittered sub-frames per frame
+    ao_upscale: str = "bilateral"
+    ao_rays: int = 8
+    ssaa: int = 1
+    accumulate: int = 1
+    ao_filter: aosr.FilterSettings = field(default_factory=aosr.FilterSettings)
+
+SR_MODES = ("geometry", "ao")
 
 
 @dataclass
@@ -100,9 +115,12 @@ class SRRenderer:
             raise IsoSRError(f"unknown G-buffer source {settings.source!r}; use raycast or cycles")
         if settings.warmup < 0:
             raise IsoSRError(f"warm-up must be 0 or more frames, got {settings.warmup}")
+        if settings.sr not in SR_MODES:
+            raise IsoSRError(f"unknown super-resolution mode {settings.sr!r}; use one of {', '.join(SR_MODES)}")
         self.volume, self.iso, self.cameras, self.settings = volume, float(iso), cameras, settings
         self.model = None
-        if settings.upscale is None:
+        self._ao = AOStrategy(self) if settings.sr == "ao" else None
+        if settings.upscale is None and self._ao is None:
             self.model = SRModel.shared(settings.model, threads=settings.threads)
             if self.model.factor != settings.factor:
                 raise IsoSRError(f"model {self.model.path} is for {self.model.factor}x, not {settings.factor}x; "
@@ -197,7 +215,24 @@ class SRRenderer:
 
     def _continues(self, i: int) -> bool:
         """Whether frame i follows the recurrent state (the last frame rendered is 1..max_gap frames before)."""
-        return self._state is not None and 0 < i - self._state[0] <= max(1, self.settings.max_gap)
+        last = self._ao.last if self._ao is not None else (self._state[0] if self._state is not None else None)
+        return last is not None and 0 < i - last <= max(1, self.settings.max_gap)
+
+    @property
+    def recurrent(self) -> bool:
+        """Whether frames depend on the previous one (a network's recurrence, or AO accumulation)."""
+        return self.settings.temporal and (self.model is not None or
+                                           (self._ao is not None and self.settings.ao_upscale == "bilateral"))
+
+    def _frame(self, i: int, with_position: bool) -> tuple[GBuffer, dict, bool]:
+        """Frame i's HR passes (the recurrence advanced to i), timings and whether it was a camera cut."""
+        if self._ao is not None:
+            return self._ao.step(i)
+        hr, _, t, cut = self._step(i)
+        t5 = time.perf_counter()
+        g = self.hr_gbuffer(hr, i, with_position=with_position)
+        t["passes"] = time.perf_counter() - t5
+        return g, t, cut
 
     def hr_gbuffer(self, hr: np.ndarray, i: int, with_position: bool = True) -> GBuffer:
         """Passes of a finalized HR output, cropped to the camera's size (world-space normal, depth, and the
@@ -226,25 +261,29 @@ class SRRenderer:
             raise IsoSRError(f"frame index {i} is outside the camera path (0..{len(self.cameras) - 1})")
         t_start = time.perf_counter()
         warm = 0
-        if self.model is not None and self.settings.temporal and not self._continues(i):
+        if self.recurrent and not self._continues(i):
             self._state = None
+            if self._ao is not None:
+                self._ao.reset()
             step = max(1, self.settings.max_gap)
             for j in range(i - step * (self.settings.warmup // step), i, step):
                 if j < 0:
                     continue
-                self._step(j)
+                if self._ao is not None:
+                    self._ao.step(j)
+                else:
+                    self._step(j)
                 warm += 1
         t_warm = time.perf_counter() - t_start
-        hr, lr_g, t, cut = self._step(i)
-        t5 = time.perf_counter()
         want_vector = vector if vector is not None else len(self.cameras) > 1
-        g = self.hr_gbuffer(hr, i, with_position=want_vector)
+        g, t, cut = self._frame(i, want_vector)
+        t5 = time.perf_counter()
         if want_vector:
             prev = self.cameras[i - 1] if i > 0 else None
             nxt = self.cameras[i + 1] if i + 1 < len(self.cameras) else None
             g.vector = vector_pass(g.position, g.coverage, self.cameras[i], prev, nxt,
                                    centre_depth(self.volume, self.cameras[i]))
-        t["passes"] = time.perf_counter() - t5
+        t["passes"] = t.get("passes", 0.0) + time.perf_counter() - t5
         t6 = time.perf_counter()
         combined = self.settings.shading(g.view_normal, g.coverage, g.ao)
         t["shading"] = time.perf_counter() - t6
@@ -252,7 +291,78 @@ class SRRenderer:
             t["warmup"] = t_warm
         t["total"] = time.perf_counter() - t_start
         s = self.settings
-        g.meta.update(iso=self.iso, factor=s.factor, method=s.upscale or self.model.path, temporal=s.temporal,
+        g.meta.update(iso=self.iso, factor=s.factor, method=self.method, temporal=s.temporal,
                       depth_range=[self.near, self.far], camera_cut=cut, warmup_frames=warm,
                       camera=self.cameras[i].to_dict(), volume=self.volume.path)
         return Frame(gbuffer=g, combined=combined, timings=t, cut=cut)
+
+    @property
+    def method(self) -> str:
+        """What produced the frames, as written to the EXR header and timings.json."""
+        s = self.settings
+        if self._ao is not None:
+            return f"ao:{s.ao_upscale}"
+        return s.upscale or self.model.path
+
+
+class AOStrategy:
+    """`sr="ao"`: mask, normals and depth ray-cast at full size; AO either sampled at one jittered HR pixel per
+    block and accumulated + joint-bilateral filtered (ao_upscale "bilateral", aosr.py), or ray-cast at the LR
+    pixel centres and upsampled bilinearly ("bilinear", the classical baseline at equal rays)."""
+
+    def __init__(self, renderer: SRRenderer):
+        s = renderer.settings
+        if s.ao_upscale not in aosr.AO_UPSCALERS:
+            raise IsoSRError(f"unknown AO upscaling {s.ao_upscale!r}; use one of {', '.join(aosr.AO_UPSCALERS)}")
+        for name, what in (("factor", "the AO upscaling factor"), ("ao_rays", "AO rays per sample"),
+                           ("accumulate", "sub-frames to accumulate"), ("ssaa", "supersampling")):
+            v = getattr(s, name)
+            if int(v) != v or not 1 <= v <= 256:
+                raise IsoSRError(f"{what} must be an integer from 1 to 256, got {v}")
+        self.r = renderer
+        self.last = None
+        self._prev = None   # (GBuffer, value, count) of frame `last`
+
+    def reset(self) -> None:
+        self.last, self._prev = None, None
+
+    def step(self, i: int) -> tuple[GBuffer, dict, bool]:
+        r, s, f = self.r, self.r.settings, self.r.settings.factor
+        cam = r.cameras[i]
+        t = {}
+        t0 = time.perf_counter()
+        g = render_gbuffer(r.volume, cam, r.iso, step=s.step, ssaa=s.ssaa)
+        t["hr_passes"] = time.perf_counter() - t0
+        cut = False
+        if not s.ao:
+            return g, t, cut
+        t1 = time.perf_counter()
+        if s.ao_upscale == "bilinear":
+            lr = render_gbuffer(r.volume, r.lr_cameras[i], r.iso, step=s.step, ao_samples=s.ao_rays, seed=i)
+            t["ao_samples"] = time.perf_counter() - t1
+            t2 = time.perf_counter()
+            g.ao = aosr.bilinear_ao(lr.ao, lr.coverage, g.coverage, f)
+            t["ao_upscale"] = time.perf_counter() - t2
+            self.last = i
+            return g, t, cut
+        value = np.zeros(g.shape, np.float32)
+        count = np.zeros(g.shape, np.float32)
+        if s.temporal and self._prev is not None and r._continues(i):
+            pcam = r.cameras[self.last]
+            cut = camera_jump(cam, pcam, r.volume.bounding_sphere()[0])
+            if not cut:
+                value, count = aosr.reproject(g, cam, self._prev[0], pcam, self._prev[1], self._prev[2],
+                                              s.ao_filter)
+            t["reproject"] = time.perf_counter() - t1
+        t2 = time.perf_counter()
+        for a in range(s.accumulate):
+            sub = i * s.accumulate + a   # jitter phase and AO seed: distinct per sub-frame, fixed per frame index
+            rows, cols = aosr.sample_pixels(g.coverage, f, sub)
+            aosr.add_samples(value, count, rows, cols, aosr.sample_ao(r.volume, r.iso, g, rows, cols, s.ao_rays,
+                                                                      seed=sub))
+        t["ao_samples"] = time.perf_counter() - t2
+        t3 = time.perf_counter()
+        g.ao = aosr.bilateral(g, cam, value, count, f, s.ao_filter)
+        t["ao_upscale"] = time.perf_counter() - t3
+        self.last, self._prev = i, (g, value, count)
+        return g, t, cut

@@ -29,10 +29,14 @@ def test_tiny_bench_end_to_end(tmp_path):
                     cycles_samples=(1, 2), runs=1, log=lambda m: None)
     names = [r["method"] for r in res["rows"]]
     assert names == ["reference (2x2 spp, AO 16)", "raycast AO 4", "raycast AO 16", "raycast no AO",
-                     "LR + nearest", "LR + bilinear", "Cycles 1 spp", "Cycles 2 spp"]
+                     "LR + nearest", "LR + bilinear", "HR + AO bilinear (LR AO 8)",
+                     "HR + AO bilateral (8 rays, temporal)", "Cycles 1 spp", "Cycles 2 spp"]
     m = {r["method"]: r["metrics"] for r in res["rows"]}
     assert m[names[0]]["normal_psnr"] >= 100          # the reference against itself
     assert m["LR + bilinear"]["normal_psnr"] > m["LR + nearest"]["normal_psnr"]
+    # --sr ao ray-casts the geometry at full size: its normals are the full-size ray-cast's, exactly
+    for name in ("HR + AO bilinear (LR AO 8)", "HR + AO bilateral (8 rays, temporal)"):
+        assert m[name]["normal_psnr"] == m["raycast no AO"]["normal_psnr"]
     # Cycles sees the same isosurface from the same camera: silhouettes and normals agree closely
     assert m["Cycles 2 spp"]["mask_psnr"] > 15 and m["Cycles 2 spp"]["normal_psnr"] > 15
     assert all(r["seconds_per_frame"] > 0 and np.isfinite(r["speedup_vs_reference"]) for r in res["rows"])

@@ -1,0 +1,134 @@
+"""AO super-resolution: exact full-resolution geometry, ambient occlusion sampled sparsely and upscaled.
+
+The mode this CPU favours (`render --sr ao`): the primary ray-cast is cheap at full size and the AO rays are what
+costs, so the mask, normals and depth are ray-cast at full size and AO is computed at one HR pixel of each
+factor x factor block per frame, then accumulated over frames and filtered to full size, guided by the geometry.
+
+- **Jitter** (`jitter_order`): frame i samples the block's pixel at phase i mod factor^2 of the ordered-dither
+  (Bayer) order, so a still camera has sampled every HR pixel exactly once after factor^2 frames, and every
+  run of 4 consecutive phases covers each 2x2 quadrant of the block (Halton(2,3) truncated to the 4x4 grid
+  misses cells). Where that pixel misses the surface, the block's next covered pixel in the same order is
+  sampled instead, so silhouettes keep their samples (`sample_pixels`).
+- **Samples**: AO by ao.py's definition at the pixel's exact hit point and normal, `rays` rays, re-stratified
+  every frame (the frame index is the seed).
+- **Accumulation** (`reproject`): the previous frame's (value, count) buffers are carried through the exact
+  geometry: each pixel's world point projected into the previous camera, taps of another surface rejected
+  (tangent-plane distance and normal tests), the count capped at `history` samples; then this frame's samples
+  are averaged in. AO is a property of the surface, not of the view, so history stays valid while the camera
+  moves; disocclusions start empty.
+- **Filter** (`bilateral`): joint bilateral upsampling (Kopf et al. 2007) of the accumulated samples, weighted
+  by their counts, with the geometry's tangent planes and normals as the range terms; the spatial width
+  shrinks as a pixel's own history grows, so a still camera converges to per-pixel samples.
+
+Arrays: HR passes as in passes.py; value, count (H, W) float32 (count in samples of `rays` rays each).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .ao import ao_at_points
+from .camera import Camera
+from .kernels import bilateral_kernel, reproject_history_kernel
+from .passes import AO_BACKGROUND, GBuffer
+
+AO_UPSCALERS = ("bilateral", "bilinear")
+
+
+def bayer(n: int) -> np.ndarray:
+    """(n, n) int ordered-dither matrix (n a power of 2): the rank of each cell in the jitter sequence."""
+    m = np.zeros((1, 1), np.int64)
+    while m.shape[0] < n:
+        m = np.block([[4 * m, 4 * m + 2], [4 * m + 3, 4 * m + 1]])
+    return m
+
+
+def jitter_order(factor: int) -> np.ndarray:
+    """(factor^2,) int: cell indices (row * factor + col within a block) in sampling order, each once."""
+    n = factor * factor
+    if factor & (factor - 1) == 0:
+        return np.argsort(bayer(factor).ravel(), kind="stable")
+    stride = next(s for s in range(n // 2 + 1, n + 1) if np.gcd(s, n) == 1)  # spreads the cells out
+    return (np.arange(n) * stride) % n
+
+
+def sample_pixels(coverage: np.ndarray, factor: int, phase: int) -> tuple[np.ndarray, np.ndarray]:
+    """HR (rows, cols) int64 of this frame's AO samples: per factor x factor block the pixel of jitter phase
+    `phase`, or the block's next covered pixel in jitter order; blocks without coverage have none."""
+    H, W = coverage.shape
+    h, w = -(-H // factor), -(-W // factor)
+    cov = np.zeros((h * factor, w * factor), bool)
+    cov[:H, :W] = coverage > 0
+    order = np.roll(jitter_order(factor), -(phase % (factor * factor)))
+    cells = cov.reshape(h, factor, w, factor).transpose(0, 2, 1, 3).reshape(h, w, factor * factor)[..., order]
+    has = cells.any(-1)
+    cell = order[np.argmax(cells, -1)][has]
+    br, bc = np.nonzero(has)
+    return br * factor + cell // factor, bc * factor + cell % factor
+
+
+def sample_ao(volume, iso: float, g: GBuffer, rows: np.ndarray, cols: np.ndarray, rays: int, seed: int,
+              radius: float | None = None) -> np.ndarray:
+    """AO (N,) float32 at the HR pixels (rows, cols) of the passes g, `rays` rays each (ao.py's definition);
+    pixels whose supersampled normals cancel out (no direction) count as open."""
+    n = g.normal[rows, cols]
+    ok = np.linalg.norm(n, axis=1) > 0.5
+    out = np.full(len(rows), AO_BACKGROUND, np.float32)
+    if ok.any():
+        out[ok] = ao_at_points(volume, iso, g.position[rows, cols][ok], n[ok], samples=rays, radius=radius,
+                               seed=seed)
+    return out
+
+
+@dataclass(frozen=True)
+class FilterSettings:
+    """Weights of the reprojection and the bilateral filter (pixels; footprints = world size of one pixel)."""
+
+    history: float = 8.0        # most samples a pixel's history may count (limits blur of repeated warps)
+    sigma: float = 0.6          # spatial width at an empty history, in units of the factor
+    sigma_min: float = 0.5      # pixels
+    plane_tol: float = 2.0      # tangent-plane distance, in pixel footprints
+    normal_power: float = 8.0
+    reproject_normal: float = 0.9
+
+
+def reproject(g: GBuffer, camera: Camera, prev: GBuffer, prev_camera: Camera, value: np.ndarray,
+              count: np.ndarray, fs: FilterSettings = FilterSettings()) -> tuple[np.ndarray, np.ndarray]:
+    """(value, count) of the previous frame (passes prev, prev_camera) carried into this one (g, camera)."""
+    v = np.empty(g.shape, np.float32)
+    k = np.empty(g.shape, np.float32)
+    cx, cy = prev_camera.principal_point
+    reproject_history_kernel(g.position, g.normal, g.coverage, g.depth, float(camera.focal_px), prev.position,
+                             prev.normal, prev.coverage, value, count, prev_camera.rotation,
+                             prev_camera.position, float(prev_camera.focal_px), float(cx), float(cy),
+                             float(fs.plane_tol), float(fs.reproject_normal), float(fs.history), v, k)
+    return v, k
+
+
+def add_samples(value: np.ndarray, count: np.ndarray, rows, cols, ao: np.ndarray) -> None:
+    """Average one new sample per (row, col) into the accumulation, in place."""
+    k = count[rows, cols]
+    value[rows, cols] = (value[rows, cols] * k + ao) / (k + 1.0)
+    count[rows, cols] = k + 1.0
+
+
+def bilateral(g: GBuffer, camera: Camera, value: np.ndarray, count: np.ndarray, factor: int,
+              fs: FilterSettings = FilterSettings()) -> np.ndarray:
+    """(H, W) float32 HR AO: the accumulated samples filtered by the joint bilateral kernel (AO 1 off the surface)."""
+    out = np.empty(g.shape, np.float32)
+    bilateral_kernel(value, count, g.position, g.normal, g.coverage, g.depth, float(camera.focal_px),
+                     int(factor), float(fs.sigma * factor), float(fs.sigma_min), float(fs.plane_tol),
+                     float(fs.normal_power), AO_BACKGROUND, out)
+    return out
+
+
+def bilinear_ao(lr_ao: np.ndarray, lr_coverage: np.ndarray, coverage: np.ndarray, factor: int) -> np.ndarray:
+    """(H, W) HR AO from LR AO at the LR pixel centres, upsampled bilinearly and normalized by coverage (the
+    background's AO does not bleed into the surface): the classical baseline at equal rays."""
+    from .sr import upscale
+
+    H, W = coverage.shape
+    up = upscale(np.stack([lr_ao * lr_coverage, lr_coverage]), factor, "bilinear")[:, :H, :W]
+    ao = np.where(up[1] > 1e-6, up[0] / np.maximum(up[1], 1e-6), AO_BACKGROUND)
+    return np.where(coverage > 0, np.clip(ao, 0.0, 1.0), AO_BACKGROUND).astype(np.float32)

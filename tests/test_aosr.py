@@ -1,0 +1,170 @@
+"""AO super-resolution (`--sr ao`, aosr.py): jitter, sample placement, reprojection, the joint bilateral filter,
+and the accumulation converging on a still camera, against per-pixel ray-cast AO."""
+import os
+
+import numpy as np
+import pytest
+
+from isosr_addon import aosr
+from isosr_addon.ao import ao_at_points
+from isosr_addon.camera import orbit_path
+from isosr_addon.errors import IsoSRError
+from isosr_addon.exr import read_exr
+from isosr_addon.passes import GBuffer
+from isosr_addon.pipeline import SRRenderer, SRSettings
+from isosr_addon.raycast import render_gbuffer
+from isosr_addon.volume import load_volume
+
+from conftest import ROOT, block_volume, camera_towards
+
+NUT = os.path.join(ROOT, "demo_data", "vtk_nut.vdb")
+NUT_ISO = 135.44
+
+
+@pytest.mark.parametrize("factor", [2, 3, 4])
+def test_jitter_visits_every_cell_once_and_spreads(factor):
+    order = aosr.jitter_order(factor)
+    assert sorted(order.tolist()) == list(range(factor * factor))
+    if factor == 4:   # every run of 4 phases covers the four 2x2 quadrants of the block
+        for k in range(0, 16, 4):
+            quads = {(c // 4 // 2, c % 4 // 2) for c in order[k:k + 4]}
+            assert quads == {(0, 0), (0, 1), (1, 0), (1, 1)}
+
+
+def test_samples_lie_at_the_claimed_pixels_and_cover_a_still_frame():
+    cov = np.ones((12, 16), np.float32)
+    seen = np.zeros(cov.shape, int)
+    for phase in range(16):
+        rows, cols = aosr.sample_pixels(cov, 4, phase)
+        cell = aosr.jitter_order(4)[phase]
+        assert len(rows) == 12 and np.all(rows % 4 == cell // 4) and np.all(cols % 4 == cell % 4)
+        seen[rows, cols] += 1
+    assert np.all(seen == 1)   # after 16 phases every HR pixel was sampled exactly once
+    # a block whose phase pixel misses the surface samples its next covered pixel in jitter order instead
+    cov[:4, :4] = 0
+    cov[3, 2] = 1
+    rows, cols = aosr.sample_pixels(cov, 4, 0)
+    assert (3, 2) in set(zip(rows.tolist(), cols.tolist())) and len(rows) == 12
+    # sizes not divisible by the factor: samples stay inside the frame, every pixel is reached
+    cov = np.ones((10, 18), np.float32)
+    seen = np.zeros(cov.shape, int)
+    for phase in range(16):
+        rows, cols = aosr.sample_pixels(cov, 4, phase)
+        assert rows.max() < 10 and cols.max() < 18
+        seen[rows, cols] += 1
+    assert seen.min() >= 1
+
+
+def test_sample_ao_is_ao_at_the_pixels_hit_point():
+    vol = load_volume(NUT)
+    cam = orbit_path(*vol.bounding_sphere(), 1, 64, 48)[0]
+    g = render_gbuffer(vol, cam, NUT_ISO)
+    rows, cols = aosr.sample_pixels(g.coverage, 4, 5)
+    got = aosr.sample_ao(vol, NUT_ISO, g, rows, cols, 16, seed=3)
+    want = ao_at_points(vol, NUT_ISO, g.position[rows, cols], g.normal[rows, cols], samples=16, seed=3)
+    np.testing.assert_array_equal(got, want)
+
+
+def plane_gbuffer(z_left=1.0, z_right=2.0, h=16, w=32):
+    """Two fronto-parallel planes side by side (a depth step at the middle column), normals to the camera."""
+    z = np.where(np.arange(w)[None, :] < w // 2, z_left, z_right) * np.ones((h, 1))
+    pos = np.stack([np.arange(w)[None, :] * 0.01 * z, np.arange(h)[:, None] * 0.01 * z, -z], -1)
+    nrm = np.zeros((h, w, 3), np.float32)
+    nrm[..., 2] = 1.0
+    return GBuffer(coverage=np.ones((h, w), np.float32), position=pos.astype(np.float32), normal=nrm,
+                   view_normal=nrm, depth=z.astype(np.float32))
+
+
+def test_bilateral_keeps_constants_and_does_not_bleed_across_depth_edges():
+    g = plane_gbuffer()
+    cam = camera_towards((0, 0, 0), (0, 0, 1), 5.0, width=32, height=16)
+    value = np.where(np.arange(32)[None, :] < 16, 0.2, 0.8) * np.ones((16, 1), np.float32)
+    count = np.zeros((16, 32), np.float32)
+    rows, cols = aosr.sample_pixels(g.coverage, 4, 0)
+    count[rows, cols] = 1.0
+    out = aosr.bilateral(g, cam, value.astype(np.float32), count, 4)
+    # each side is reconstructed from its own samples only: the depth step stops the kernel
+    np.testing.assert_allclose(out[:, :16], 0.2, atol=1e-4)
+    np.testing.assert_allclose(out[:, 16:], 0.8, atol=1e-4)
+    # the bilinear baseline bleeds across the same edge
+    lr = value[::4, ::4]
+    bl = aosr.bilinear_ao(lr, np.ones_like(lr), g.coverage, 4)
+    assert abs(bl[8, 15] - 0.2) > 0.05
+    g.coverage[:, :4] = 0      # off the surface: AO background
+    out = aosr.bilateral(g, cam, value.astype(np.float32), count, 4)
+    assert np.all(out[:, :4] == 1.0) and np.all(np.isfinite(out))
+
+
+def test_reproject_keeps_the_same_surface_and_drops_another():
+    vol = load_volume(NUT)
+    cams = orbit_path(*vol.bounding_sphere(), 2, 96, 64, azimuth_start=30, azimuth_end=33)
+    g0, g1 = (render_gbuffer(vol, c, NUT_ISO) for c in cams)
+    hit0 = g0.coverage > 0
+    value = np.where(hit0, 0.25, 0.0).astype(np.float32)
+    count = hit0.astype(np.float32) * 3
+    v, k = aosr.reproject(g0, cams[0], g0, cams[0], value, count)    # a still camera: the identity
+    np.testing.assert_allclose(v[hit0], 0.25, atol=1e-6)
+    np.testing.assert_allclose(k[hit0], 3.0, atol=1e-4)
+    v, k = aosr.reproject(g1, cams[1], g0, cams[0], value, count)    # 3 degrees on: almost all carried over
+    hit1 = g1.coverage > 0
+    assert (k[hit1] > 0).mean() > 0.9 and np.allclose(v[k > 0], 0.25, atol=1e-5)
+    assert np.all(k <= aosr.FilterSettings().history)
+    moved = GBuffer(**{**g0.__dict__, "position": g0.position - 50.0 * g0.normal})   # another surface behind
+    v, k = aosr.reproject(g0, cams[0], moved, cams[0], value, count)
+    assert np.all(k == 0) and np.all(v == 0)
+
+
+def corner_scene():
+    """A block standing on a slab: AO darkens the concave contact, the camera looks down at it."""
+    vol = block_volume((40, 40, 30), [((2, 2, 2), (38, 38, 8)), ((14, 14, 8), (26, 26, 20))])
+    cam = camera_towards((20, 20, 8), (1.0, 0.7, 0.9), 60.0, width=96, height=72, fov_deg=45.0)
+    return vol, cam
+
+
+def test_accumulation_on_a_still_converges_towards_per_pixel_ao():
+    vol, cam = corner_scene()
+    ref = render_gbuffer(vol, cam, 0.5, ao_samples=256)
+    hit = ref.coverage > 0
+    assert ref.ao[hit].min() < 0.8 and (ref.ao[hit] < 0.95).mean() > 0.05   # real occlusion to resolve
+    err = lambda ao: float(np.mean((ao[hit] - ref.ao[hit]) ** 2))
+    still = [cam] * 16
+    for temporal, expect in ((True, "better"), (False, "same")):
+        rend = SRRenderer(vol, 0.5, still, SRSettings(sr="ao", temporal=temporal))
+        errs = [err(rend.render(i, vector=False).gbuffer.ao) for i in range(16)]
+        if expect == "better":   # at least 3 dB better, with every covered pixel sampled once
+            assert errs[-1] < 0.5 * errs[0], errs
+            assert np.all(rend._ao._prev[2][hit] >= 1.0 - 1e-4)
+        else:
+            assert 0.5 * errs[0] < errs[-1] < 2.0 * errs[0], errs
+    # --accumulate 16 on one frame does what 16 frames of a still camera do
+    acc = SRRenderer(vol, 0.5, [cam], SRSettings(sr="ao", accumulate=16)).render(0).gbuffer.ao
+    assert err(acc) < 0.5 * errs[0]
+    # the geometry is the full-resolution ray-cast's, exactly
+    g = SRRenderer(vol, 0.5, [cam], SRSettings(sr="ao")).render(0).gbuffer
+    np.testing.assert_array_equal(g.depth, ref.depth)
+    np.testing.assert_array_equal(g.view_normal, ref.view_normal)
+
+
+def test_ao_mode_rejects_bad_settings():
+    vol, cam = corner_scene()
+    for kw in ({"ao_upscale": "nearest"}, {"ao_rays": 0}, {"accumulate": 0}, {"factor": 0}, {"ssaa": 1.5},
+               {"sr": "everything"}):
+        with pytest.raises(IsoSRError):
+            SRRenderer(vol, 0.5, [cam], SRSettings(**{"sr": "ao", **kw}))
+
+
+def test_render_cli_ao_mode_writes_exact_geometry(tmp_path):
+    from isosr_addon.cli import main
+
+    out, ref = tmp_path / "ao", tmp_path / "gb"
+    args = [NUT, "--iso", str(NUT_ISO), "--size", "90x50", "--frames", "3"]
+    assert main(["render", *args, "--sr", "ao", "--out", str(out)]) == 0
+    assert main(["gbuffer", *args, "--ao-samples", "0", "--out", str(ref)]) == 0
+    for n in (1, 2, 3):
+        a, _ = read_exr(str(out / f"{n:04d}.exr"))
+        b, _ = read_exr(str(ref / f"{n:04d}.exr"))
+        np.testing.assert_array_equal(a["ViewLayer.Depth.Z"], b["ViewLayer.Depth.Z"])
+        np.testing.assert_array_equal(a["ViewLayer.Normal.X"], b["ViewLayer.Normal.X"])
+        ao = a["ViewLayer.Ambient Occlusion.R"]
+        assert np.all(np.isfinite(ao)) and ao.min() >= 0 and ao.max() <= 1
+    assert main(["render", *args, "--accumulate", "4", "--out", str(tmp_path / "x")]) == 2
