@@ -33,7 +33,7 @@ from .camera import Camera
 from .kernels import bilateral_kernel, reproject_history_kernel
 from .passes import AO_BACKGROUND, GBuffer
 
-AO_UPSCALERS = ("bilateral", "bilinear")
+AO_UPSCALERS = ("bilateral", "network", "bilinear")
 
 
 def bayer(n: int) -> np.ndarray:
@@ -86,10 +86,10 @@ class FilterSettings:
     """Weights of the reprojection and the bilateral filter (pixels; footprints = world size of one pixel)."""
 
     history: float = 8.0        # most samples a pixel's history may count (limits blur of repeated warps)
-    sigma: float = 0.6          # spatial width at an empty history, in units of the factor
+    sigma: float = 0.4          # spatial width at an empty history, in units of the factor
     sigma_min: float = 0.5      # pixels
     plane_tol: float = 2.0      # tangent-plane distance, in pixel footprints
-    normal_power: float = 8.0
+    normal_power: int = 8       # a power of 2
     reproject_normal: float = 0.9
 
 
@@ -119,7 +119,7 @@ def bilateral(g: GBuffer, camera: Camera, value: np.ndarray, count: np.ndarray, 
     out = np.empty(g.shape, np.float32)
     bilateral_kernel(value, count, g.position, g.normal, g.coverage, g.depth, float(camera.focal_px),
                      int(factor), float(fs.sigma * factor), float(fs.sigma_min), float(fs.plane_tol),
-                     float(fs.normal_power), AO_BACKGROUND, out)
+                     int(fs.normal_power), AO_BACKGROUND, out)
     return out
 
 
@@ -132,3 +132,101 @@ def bilinear_ao(lr_ao: np.ndarray, lr_coverage: np.ndarray, coverage: np.ndarray
     up = upscale(np.stack([lr_ao * lr_coverage, lr_coverage]), factor, "bilinear")[:, :H, :W]
     ao = np.where(up[1] > 1e-6, up[0] / np.maximum(up[1], 1e-6), AO_BACKGROUND)
     return np.where(coverage > 0, np.clip(ao, 0.0, 1.0), AO_BACKGROUND).astype(np.float32)
+
+
+# --- the AO network (ao_upscale "network"): a residual over the bilateral result, run at LR -----------------
+NET_COUNT_CAP = 4.0        # history counts above this look the same to the network
+NET_RELIEF = 8.0           # depth relief within a block, in pixel footprints, mapped to [-1, 1]
+NET_PLANES = ("coverage", "view_normal.x", "view_normal.y", "view_normal.z", "relief", "ao_bilateral",
+              "history")
+
+
+def space_to_depth(x: np.ndarray, f: int) -> np.ndarray:
+    """(C, f h, f w) -> (C f^2, h, w): channel c * f^2 + dy * f + dx holds pixel (f r + dy, f c + dx)."""
+    C, H, W = x.shape
+    return x.reshape(C, H // f, f, W // f, f).transpose(0, 2, 4, 1, 3).reshape(C * f * f, H // f, W // f)
+
+
+def depth_to_space(x: np.ndarray, f: int) -> np.ndarray:
+    """Inverse of space_to_depth: (C f^2, h, w) -> (C, f h, f w)."""
+    C, h, w = x.shape[0] // (f * f), x.shape[1], x.shape[2]
+    return x.reshape(C, f, f, h, w).transpose(0, 3, 1, 4, 2).reshape(C, h * f, w * f)
+
+
+def net_features(g: GBuffer, camera: Camera, ao: np.ndarray, count: np.ndarray, factor: int,
+                 multiple: int = 4) -> np.ndarray:
+    """(len(NET_PLANES) f^2, h, w) float32 network input: the HR planes of NET_PLANES folded to LR by
+    space_to_depth, the HR frame padded (uncovered) to a multiple of factor x `multiple` (the network halves LR
+    twice). relief: depth minus the block's mean covered depth, in pixel footprints / NET_RELIEF, clipped."""
+    H, W = g.shape
+    f, m = factor, factor * multiple
+    Hp, Wp = -(-H // m) * m, -(-W // m) * m
+    planes = np.zeros((len(NET_PLANES), Hp, Wp), np.float32)
+    cov = np.clip(g.coverage, 0, 1).astype(np.float32)
+    hit = cov > 0
+    planes[0, :H, :W] = cov
+    planes[1:4, :H, :W] = np.moveaxis(np.where(hit[..., None], g.view_normal, 0.0), -1, 0)
+    depth = np.where(hit, g.depth, 0.0).astype(np.float64)
+    blocks = lambda a: a.reshape(Hp // f, f, Wp // f, f)
+    dsum, dcount = np.zeros((Hp, Wp)), np.zeros((Hp, Wp))
+    dsum[:H, :W], dcount[:H, :W] = depth, hit
+    mean = blocks(dsum).sum((1, 3)) / np.maximum(blocks(dcount).sum((1, 3)), 1)
+    mean_hr = np.repeat(np.repeat(mean, f, 0), f, 1)[:H, :W]
+    foot = np.maximum(np.where(hit, g.depth, 1.0) / camera.focal_px, 1e-30)
+    planes[4, :H, :W] = np.where(hit, np.clip((depth - mean_hr) / foot / NET_RELIEF, -1, 1), 0.0)
+    planes[5, :H, :W] = np.where(hit, ao, 1.0)
+    planes[6, :H, :W] = np.minimum(count, NET_COUNT_CAP) / NET_COUNT_CAP
+    return space_to_depth(planes, f)
+
+
+def apply_residual(ao: np.ndarray, residual: np.ndarray, coverage: np.ndarray, factor: int) -> np.ndarray:
+    """(H, W) AO: the bilateral result plus the network's (f^2, h, w) residual unfolded, clipped to [0, 1], AO
+    background off the surface."""
+    H, W = ao.shape
+    r = depth_to_space(residual, factor)[0, :H, :W]
+    return np.where(coverage > 0, np.clip(ao + r, 0.0, 1.0), AO_BACKGROUND).astype(np.float32)
+
+
+class AONet:
+    """One onnxruntime session of the AO network (input `features` (n, C, h, w), output `residual`
+    (n, factor^2, h, w)); one per model file and thread count for the process."""
+
+    _shared: dict = {}
+
+    @classmethod
+    def shared(cls, path: str, threads: int | None = None) -> "AONet":
+        import os
+
+        key = (os.path.abspath(path), os.path.getmtime(path), threads)
+        if key not in cls._shared:
+            cls._shared[key] = cls(path, threads)
+        return cls._shared[key]
+
+    def __init__(self, path: str, threads: int | None = None):
+        import json
+        import os
+
+        import onnxruntime as ort
+
+        from .errors import IsoSRError
+
+        card_path = os.path.splitext(path)[0] + ".json"
+        try:
+            self.card = json.load(open(card_path))
+        except (OSError, ValueError) as exc:
+            raise IsoSRError(f"AO model card {card_path} is missing or not JSON ({exc}); reinstall the add-on") \
+                from None
+        self.factor = int(self.card["factor"])
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = threads or os.cpu_count() or 1
+        try:
+            self.session = ort.InferenceSession(path, opts, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own exception types
+            raise IsoSRError(f"cannot load AO model {path}: {exc}") from None
+        shape = self.session.get_inputs()[0].shape
+        if shape[1] != len(NET_PLANES) * self.factor ** 2:
+            raise IsoSRError(f"AO model {path} takes {shape[1]} input channels, not the "
+                             f"{len(NET_PLANES) * self.factor ** 2} this version feeds it; reinstall the add-on")
+
+    def run(self, features: np.ndarray) -> np.ndarray:
+        return self.session.run(["residual"], {"features": np.ascontiguousarray(features[None], np.float32)})[0][0]

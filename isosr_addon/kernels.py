@@ -483,13 +483,15 @@ def reproject_history_kernel(pos, nrm, cov, depth, focal, prev_pos, prev_nrm, pr
 def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, sigma_min, plane_tol,
                      normal_power, background, out):
     """Joint bilateral filter of sparse, accumulated samples (value, count) guided by the exact HR geometry
-    (aosr.py): out[p] = sum_q w(p, q) count_q value_q / sum_q w(p, q) count_q over covered q within `radius`
-    pixels; w = spatial Gaussian (sigma0 / sqrt(1 + count_p), at least sigma_min, pixels) x exp(-(distance of
-    q's point from p's tangent plane / (plane_tol pixel footprints))^2) x max(n_p . n_q, 0)^normal_power, plus
-    1e-6 of the spatial weight so a pixel whose neighbours all differ still takes their mean; `background`
-    where nothing is covered or sampled nearby."""
+    (aosr.py): out[p] = sum_q w(p, q) count_q value_q / sum_q w(p, q) count_q over covered q within
+    min(radius, ceil(2 sigma)) pixels; w = spatial Gaussian (sigma = sigma0 / sqrt(1 + count_p), at least
+    sigma_min, pixels) x (1 - x/4)^4 for x = (distance of q's point from p's tangent plane / (plane_tol pixel
+    footprints))^2 (exp(-x) near 0, exactly 0 from x = 4: no exp per tap) x max(n_p . n_q, 0)^normal_power
+    (normal_power a power of 2), plus 1e-6 of the spatial weight so a pixel whose neighbours all differ still
+    takes their mean; `background` where nothing is covered or sampled nearby."""
     H, W = cov.shape
     for r in nb.prange(H):
+        gauss = np.empty(2 * radius + 1)
         for c in range(W):
             if cov[r, c] <= 0.0:
                 out[r, c] = background
@@ -499,21 +501,30 @@ def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, 
             foot = plane_tol * depth[r, c] / focal
             inv_foot2 = 1.0 / max(foot * foot, 1e-300)
             sigma = max(sigma_min, sigma0 / math.sqrt(1.0 + count[r, c]))
-            inv2s2 = 0.5 / (sigma * sigma)
-            rad = min(radius, int(math.ceil(2.5 * sigma)))
+            rad = min(radius, int(math.ceil(2.0 * sigma)))
+            for k in range(-rad, rad + 1):   # separable spatial weights: one exp per offset, not per tap
+                gauss[k + rad] = math.exp(-0.5 * k * k / (sigma * sigma))
             num = 0.0
             den = 0.0
             for rr in range(max(r - rad, 0), min(r + rad + 1, H)):
-                dy = rr - r
+                gy = gauss[rr - r + rad]
                 for cc in range(max(c - rad, 0), min(c + rad + 1, W)):
                     k = count[rr, cc]
                     if k <= 0.0 or cov[rr, cc] <= 0.0:
                         continue
-                    dx = cc - c
-                    ws = math.exp(-(dx * dx + dy * dy) * inv2s2) * k
+                    ws = gy * gauss[cc - c + rad] * k
                     d = nx * (pos[rr, cc, 0] - px) + ny * (pos[rr, cc, 1] - py) + nz * (pos[rr, cc, 2] - pz)
-                    nd = nx * nrm[rr, cc, 0] + ny * nrm[rr, cc, 1] + nz * nrm[rr, cc, 2]
-                    wg = math.exp(-d * d * inv_foot2) * max(nd, 0.0) ** normal_power + 1e-6
-                    num += ws * wg * value[rr, cc]
-                    den += ws * wg
+                    x = d * d * inv_foot2
+                    wg = 0.0
+                    if x < 4.0:
+                        wn = max(nx * nrm[rr, cc, 0] + ny * nrm[rr, cc, 1] + nz * nrm[rr, cc, 2], 0.0)
+                        p = normal_power
+                        while p > 1:
+                            wn *= wn
+                            p //= 2
+                        t = 1.0 - 0.25 * x
+                        t *= t
+                        wg = t * t * wn
+                    num += ws * (wg + 1e-6) * value[rr, cc]
+                    den += ws * (wg + 1e-6)
             out[r, c] = num / den if den > 0.0 else background

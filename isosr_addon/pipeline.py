@@ -63,6 +63,7 @@ class SRSettings:
     # sr="ao": HR geometry with ssaa x ssaa samples; AO upscaled by ao_upscale from one sample per block per
     # sub-frame (ao_rays rays each), `accumulate` jittered sub-frames per frame
     ao_upscale: str = "bilateral"
+    ao_model: str = "ao"       # ao_upscale "network": a shipped AO model's name or an .onnx path
     ao_rays: int = 8
     ssaa: int = 1
     accumulate: int = 1
@@ -222,7 +223,7 @@ class SRRenderer:
     def recurrent(self) -> bool:
         """Whether frames depend on the previous one (a network's recurrence, or AO accumulation)."""
         return self.settings.temporal and (self.model is not None or
-                                           (self._ao is not None and self.settings.ao_upscale == "bilateral"))
+                                           (self._ao is not None and self.settings.ao_upscale != "bilinear"))
 
     def _frame(self, i: int, with_position: bool) -> tuple[GBuffer, dict, bool]:
         """Frame i's HR passes (the recurrence advanced to i), timings and whether it was a camera cut."""
@@ -307,8 +308,9 @@ class SRRenderer:
 
 class AOStrategy:
     """`sr="ao"`: mask, normals and depth ray-cast at full size; AO either sampled at one jittered HR pixel per
-    block and accumulated + joint-bilateral filtered (ao_upscale "bilateral", aosr.py), or ray-cast at the LR
-    pixel centres and upsampled bilinearly ("bilinear", the classical baseline at equal rays)."""
+    block and accumulated + joint-bilateral filtered (ao_upscale "bilateral", aosr.py; "network" adds the AO
+    network's residual), or ray-cast at the LR pixel centres and upsampled bilinearly ("bilinear", the classical
+    baseline at equal rays)."""
 
     def __init__(self, renderer: SRRenderer):
         s = renderer.settings
@@ -319,6 +321,13 @@ class AOStrategy:
             v = getattr(s, name)
             if int(v) != v or not 1 <= v <= 256:
                 raise IsoSRError(f"{what} must be an integer from 1 to 256, got {v}")
+        self.net = None
+        if s.ao_upscale == "network":
+            from .sr import model_path
+
+            self.net = aosr.AONet.shared(model_path(s.ao_model), threads=s.threads)
+            if self.net.factor != s.factor:
+                raise IsoSRError(f"AO model {s.ao_model} is for factor {self.net.factor}, not {s.factor}")
         self.r = renderer
         self.last = None
         self._prev = None   # (GBuffer, value, count) of frame `last`
@@ -364,5 +373,10 @@ class AOStrategy:
         t3 = time.perf_counter()
         g.ao = aosr.bilateral(g, cam, value, count, f, s.ao_filter)
         t["ao_upscale"] = time.perf_counter() - t3
+        if self.net is not None:   # a residual over the bilateral result, read from the HR geometry
+            t4 = time.perf_counter()
+            residual = self.net.run(aosr.net_features(g, cam, g.ao, count, f))
+            g.ao = aosr.apply_residual(g.ao, residual, g.coverage, f)
+            t["inference"] = time.perf_counter() - t4
         self.last, self._prev = i, (g, value, count)
         return g, t, cut

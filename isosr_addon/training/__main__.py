@@ -1,8 +1,8 @@
-"""`python -m isosr_addon.training dataset|train|export|evaluate ...`"""
+"""`python -m isosr_addon.training dataset|train|export|evaluate ...`, and `... ao dataset|train|export` (aonet.py)."""
 import importlib
 import sys
 
-COMMANDS = {"dataset": "dataset", "train": "train", "export": "export", "evaluate": "evaluate"}
+COMMANDS = {"dataset": "dataset", "train": "train", "export": "export", "evaluate": "evaluate", "ao": "aonet"}
 
 if __name__ == "__main__":
     if len(sys.argv) < 2 or sys.argv[1] not in COMMANDS:

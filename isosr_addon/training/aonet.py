@@ -1,0 +1,343 @@
+"""The AO network of `--sr ao --ao-upscale network`: data, training (checkpointed, resumable), ONNX export + card.
+
+    python -m isosr_addon.training ao dataset      # sequences of the training volumes -> ~/.cache/isosr/aonet/
+    python -m isosr_addon.training ao train        # resumes from the last checkpoint
+    python -m isosr_addon.training ao export       # models/isosr_ao_x4.onnx + .json card
+
+Data (numpy + numba only, so it runs anywhere): per sequence a random training volume and isovalue, a smooth
+camera path (training.dataset.sequence_cameras; a quarter of them still) on a virtual 1024x1024 frame, and a
+fixed 192x192 HR window of it (origin on the 4-pixel block grid, so sampling matches a full-frame render). The
+pipeline's own AO strategy (`SRRenderer`, sr="ao", bilateral) runs over the sequence; at frames SAMPLE_FRAMES
+the network's input (aosr.net_features, exactly what the runtime feeds it) and the ground truth (AO of the
+full-size ray-cast, `gt_rays` rays, per pixel) are stored.
+
+Network: a small U-Net at LR (levels 1, 1/2, 1/4 of LR, additive skips), 1x1 in, 3x3 out to factor^2 channels
+of a residual over the bilateral AO (zero-initialised: it starts as the bilateral filter). Loss over covered
+pixels: L1 on AO + L1 on the shaded grey level (ambient + diffuse |n_z|) x AO (shading.py's default headlight).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from .. import aosr
+from ..atomic import atomic_write, write_json_atomic
+from ..errors import IsoSRError
+from ..pipeline import SRRenderer, SRSettings
+from ..raycast import render_gbuffer
+from ..shading import Shading
+from ..volume import load_volume
+from .dataset import VALIDATION_VOLUMES, _covered_window, default_volumes_dir, iso_range, sequence_cameras
+
+FACTOR = 4
+SAMPLE_FRAMES = (0, 5, 11, 19)   # early and late in the accumulation (the 16-phase jitter cycle)
+CHANNELS = len(aosr.NET_PLANES) * FACTOR * FACTOR
+
+
+def cache_dir() -> str:
+    return os.path.join(os.environ.get("ISOSR_CACHE", os.path.expanduser("~/.cache/isosr")), "aonet")
+
+
+@dataclass(frozen=True)
+class AODataConfig:
+    seed: int = 0
+    sequences_per_volume: int = 10
+    frames: int = 20
+    window: int = 192          # HR window side (LR 48)
+    virtual: int = 1024        # HR side of the frame the window is taken from
+    min_coverage: float = 0.3
+    gt_rays: int = 64
+    ao_rays: int = 8
+    still_fraction: float = 0.25
+    version: int = 1
+
+
+def render_ao_sequence(volume, cfg: AODataConfig, rng: np.random.Generator, tries: int = 20) -> dict | None:
+    """Inputs (S, C, h, w) float16 and ground truth (S, H, W) float16 + coverage, view_normal z for one
+    sequence, or None when no covered window was found."""
+    lo, hi = iso_range(volume)
+    for _ in range(tries):
+        iso = float(rng.uniform(lo, hi))
+        cams = sequence_cameras(rng, volume, cfg.frames, cfg.virtual)
+        if rng.random() < cfg.still_fraction:
+            cams = [cams[0]] * cfg.frames
+        q = FACTOR * 4   # window origin on the grid of the network's coarsest level
+        preview = render_gbuffer(volume, cams[0].crop(0, 0, cfg.virtual, cfg.virtual, scale=1 / q), iso)
+        win = _covered_window(preview.coverage, cfg.window // q, cfg.min_coverage, rng)
+        if win is None:
+            continue
+        x0, y0 = win[0] * q, win[1] * q
+        crops = [c.crop(x0, y0, cfg.window, cfg.window) for c in cams]
+        rend = SRRenderer(volume, iso, crops, SRSettings(sr="ao", ao_rays=cfg.ao_rays, warmup=0))
+        feats, gts, covs, nz = [], [], [], []
+        for i in range(cfg.frames):
+            frame = rend.render(i, vector=False)
+            if i in SAMPLE_FRAMES:
+                g = frame.gbuffer
+                value, count = rend._ao._prev[1], rend._ao._prev[2]
+                feats.append(aosr.net_features(g, crops[i], g.ao, count, FACTOR).astype(np.float16))
+                gt = render_gbuffer(volume, crops[i], iso, ao_samples=cfg.gt_rays, seed=1000 + i)
+                gts.append(gt.ao.astype(np.float16))
+                covs.append(g.coverage.astype(np.float16))
+                nz.append(g.view_normal[..., 2].astype(np.float16))
+        return dict(features=np.stack(feats), gt=np.stack(gts), coverage=np.stack(covs), normal_z=np.stack(nz))
+    return None
+
+
+def make_dataset(cfg: AODataConfig, volumes_dir: str, out: str, log=print) -> list[str]:
+    """One .npz shard per training volume (skipped when present with the same config); their paths."""
+    os.makedirs(out, exist_ok=True)
+    manifest = json.load(open(os.path.join(volumes_dir, "manifest.json")))
+    paths = []
+    for k, entry in enumerate(manifest):
+        if entry["name"] in VALIDATION_VOLUMES:
+            continue
+        path = os.path.join(out, f"{entry['name']}.npz")
+        paths.append(path)
+        if os.path.exists(path):
+            with np.load(path) as z:
+                if json.loads(str(z["config"])) == asdict(cfg):
+                    continue
+        t0 = time.time()
+        vol = load_volume(os.path.join(volumes_dir, entry["file"]))
+        rng = np.random.default_rng([cfg.seed, k])
+        seqs = [s for s in (render_ao_sequence(vol, cfg, rng) for _ in range(cfg.sequences_per_volume)) if s]
+        if not seqs:
+            log(f"{entry['name']}: no covered window found, skipped")
+            paths.pop()
+            continue
+        arrays = {key: np.concatenate([s[key] for s in seqs]) for key in seqs[0]}
+        with atomic_write(path, ".npz") as tmp:
+            with open(tmp, "wb") as f:
+                np.savez(f, config=json.dumps(asdict(cfg)), **arrays)
+        log(f"{entry['name']}: {len(arrays['gt'])} samples in {time.time() - t0:.0f} s")
+    return paths
+
+
+def load_data(paths: list[str]) -> dict:
+    parts = [dict(np.load(p)) for p in paths]
+    return {k: np.concatenate([p[k] for p in parts]) for k in ("features", "gt", "coverage", "normal_z")}
+
+
+# --- the network (torch) ------------------------------------------------------------------------------------
+def build_net(ch: int = 24):
+    import torch
+    from torch import nn
+
+    class AONetTorch(nn.Module):
+        """features (n, CHANNELS, h, w), h and w multiples of 4 -> residual (n, FACTOR^2, h, w)."""
+
+        def __init__(self):
+            super().__init__()
+            c1, c2, c3 = ch, ch + 8, 2 * ch
+            conv = lambda i, o, s=1: nn.Conv2d(i, o, 3, stride=s, padding=1)
+            self.inp = nn.Conv2d(CHANNELS, c1, 1)
+            self.e1 = conv(c1, c1)
+            self.d1, self.e2 = conv(c1, c2, 2), conv(c2, c2)
+            self.d2, self.e3 = conv(c2, c3, 2), conv(c3, c3)
+            self.u2, self.m2 = nn.Conv2d(c3, c2, 1), conv(c2, c2)
+            self.u1, self.m1 = nn.Conv2d(c2, c1, 1), conv(c1, c1)
+            self.out = conv(c1, FACTOR * FACTOR)
+            nn.init.zeros_(self.out.weight)
+            nn.init.zeros_(self.out.bias)
+
+        def forward(self, x):
+            relu = torch.relu
+            up = lambda t: torch.repeat_interleave(torch.repeat_interleave(t, 2, 2), 2, 3)
+            a = relu(self.e1(relu(self.inp(x))))
+            b = relu(self.e2(relu(self.d1(a))))
+            c = relu(self.e3(relu(self.d2(b))))
+            b = relu(self.m2(b + up(self.u2(c))))
+            a = relu(self.m1(a + up(self.u1(b))))
+            return self.out(a)
+
+    return AONetTorch()
+
+
+def unfold(t, f: int = FACTOR):
+    """torch twin of aosr.depth_to_space for (n, f^2, h, w) -> (n, f h, f w)."""
+    n, _, h, w = t.shape
+    return t.reshape(n, f, f, h, w).permute(0, 3, 1, 4, 2).reshape(n, h * f, w * f)
+
+
+@dataclass(frozen=True)
+class AOTrainConfig:
+    steps: int = 3000
+    batch: int = 8
+    lr: float = 2e-3
+    lr_final: float = 2e-5
+    w_colour: float = 1.0
+    seed: int = 0
+    checkpoint_every: int = 100
+    held_out: float = 0.1
+
+
+def loss_terms(net, feats, gt, cov, nz, shading: Shading = Shading()):
+    import torch
+
+    bil = unfold(feats[:, 5 * FACTOR * FACTOR:6 * FACTOR * FACTOR])
+    pred = torch.clamp(bil + unfold(net(feats)), 0.0, 1.0)
+    m = (cov > 0).float()
+    denom = m.sum().clamp_min(1.0)
+    grey = shading.ambient + shading.diffuse * nz.abs()
+    l_ao = ((pred - gt).abs() * m).sum() / denom
+    l_col = ((pred - gt).abs() * grey * m).sum() / denom
+    l_bil = ((bil - gt).abs() * m).sum() / denom
+    return l_ao, l_col, l_bil
+
+
+def train(cfg: AOTrainConfig, data_paths: list[str], run_dir: str, threads: int | None = None, log=print) -> str:
+    """Train (resuming from run_dir/last.pt when its config matches); returns the checkpoint path."""
+    import math
+
+    import torch
+
+    if threads:
+        torch.set_num_threads(threads)
+    data = load_data(data_paths)
+    n = len(data["gt"])
+    rng = np.random.default_rng(cfg.seed)
+    order = rng.permutation(n)
+    n_val = max(1, int(cfg.held_out * n))
+    val_idx, train_idx = order[:n_val], order[n_val:]
+    torch.manual_seed(cfg.seed)
+    net = build_net()
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    os.makedirs(run_dir, exist_ok=True)
+    ckpt = os.path.join(run_dir, "last.pt")
+    step, history = 0, []
+    if os.path.exists(ckpt):
+        ck = torch.load(ckpt, map_location="cpu", weights_only=True)
+        if ck["config"] == json.dumps(asdict(cfg)):
+            net.load_state_dict(ck["model"])
+            opt.load_state_dict(ck["optimizer"])
+            step, history = int(ck["step"]), json.loads(ck["history"])
+            log(f"resumed at step {step}")
+    tensors = lambda idx: [torch.from_numpy(data[k][idx].astype(np.float32))
+                           for k in ("features", "gt", "coverage", "normal_z")]
+
+    def save():
+        with atomic_write(ckpt, ".pt") as tmp:
+            torch.save(dict(model=net.state_dict(), optimizer=opt.state_dict(), step=step,
+                            config=json.dumps(asdict(cfg)), history=json.dumps(history)), tmp)
+
+    def validate():
+        net.eval()
+        with torch.no_grad():
+            vals = [loss_terms(net, *tensors(val_idx[i:i + 16])) for i in range(0, len(val_idx), 16)]
+        net.train()
+        return [float(np.mean([v[k].item() for v in vals])) for k in range(3)]
+
+    t0 = time.time()
+    while step < cfg.steps:
+        for group in opt.param_groups:   # cosine decay
+            group["lr"] = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * step / cfg.steps))
+        idx = rng.choice(train_idx, cfg.batch, replace=False)
+        feats, gt, cov, nz = tensors(idx)
+        if rng.random() < 0.5:   # mirror x: columns of blocks and of sub-pixels reversed, normal.x negated
+            feats, gt, cov, nz = (mirror_x(feats), gt.flip(-1), cov.flip(-1), nz.flip(-1))
+        l_ao, l_col, _ = loss_terms(net, feats, gt, cov, nz)
+        loss = l_ao + cfg.w_colour * l_col
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        step += 1
+        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+            v = validate()
+            history.append(dict(step=step, train_ao_l1=float(l_ao), val_ao_l1=v[0], val_colour_l1=v[1],
+                                val_bilateral_ao_l1=v[2], seconds=round(time.time() - t0, 1)))
+            log(f"step {step}: val AO L1 {v[0]:.5f} (bilateral {v[2]:.5f}), colour L1 {v[1]:.5f}")
+            save()
+    return ckpt
+
+
+def mirror_x(feats):
+    """Mirror folded features left-right: LR columns reversed, sub-pixel columns reversed, normal.x negated."""
+    n, C, h, w = feats.shape
+    f = FACTOR
+    x = feats.reshape(n, C // (f * f), f, f, h, w).flip(-1).flip(3)
+    x = x.reshape(n, C, h, w).clone()
+    nx = aosr.NET_PLANES.index("view_normal.x")
+    x[:, nx * f * f:(nx + 1) * f * f] *= -1
+    return x
+
+
+def export(ckpt: str, out_dir: str, data_paths: list[str], log=print) -> str:
+    """models/isosr_ao_x4.onnx and its card; checks onnxruntime against torch on stored inputs."""
+    import torch
+
+    import onnxruntime as ort
+
+    from .export import OPSET, cpu_name, git_commit
+
+    ck = torch.load(ckpt, map_location="cpu", weights_only=True)
+    net = build_net()
+    net.load_state_dict(ck["model"])
+    net.eval()
+    path = os.path.join(out_dir, f"isosr_ao_x{FACTOR}.onnx")
+    h, w = torch.export.Dim("h", min=1), torch.export.Dim("w", min=1)
+    with atomic_write(path, ".onnx") as tmp:
+        prog = torch.onnx.export(net, (torch.zeros(1, CHANNELS, 16, 24),), dynamo=True, opset_version=OPSET,
+                                 input_names=["features"], output_names=["residual"],
+                                 dynamic_shapes={"x": {2: 4 * h, 3: 4 * w}})
+        prog.save(tmp, external_data=False)
+    data = load_data(data_paths[:2])
+    x = data["features"][:4].astype(np.float32)
+    sess = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
+    with torch.no_grad():
+        diff = float(np.abs(sess.run(["residual"], {"features": x})[0] - net(torch.from_numpy(x)).numpy()).max())
+    if not diff < 1e-3:
+        raise IsoSRError(f"ONNX export differs from torch by {diff}")
+    history = json.loads(ck["history"])
+    card = dict(name="isosr_ao_x4", factor=FACTOR, kind="ao-residual", inputs=list(aosr.NET_PLANES),
+                input_channels=CHANNELS, parameters=int(sum(p.numel() for p in net.parameters())),
+                train_config=json.loads(ck["config"]), data_config=json.loads(str(np.load(data_paths[0])["config"])),
+                training_volumes=[os.path.splitext(os.path.basename(p))[0] for p in data_paths],
+                held_out_volumes=list(VALIDATION_VOLUMES), final=history[-1] if history else None,
+                onnx_max_abs_diff=diff, opset=OPSET, commit=git_commit(), cpu=cpu_name(),
+                machine=f"{platform.machine()}, {os.cpu_count()} cores")
+    write_json_atomic(os.path.splitext(path)[0] + ".json", card)
+    log(f"wrote {path} ({card['parameters']} parameters, ONNX vs torch {diff:.2e})")
+    return path
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m isosr_addon.training ao")
+    ap.add_argument("step", choices=("dataset", "train", "export"))
+    ap.add_argument("--volumes", default=default_volumes_dir())
+    ap.add_argument("--cache", default=cache_dir())
+    ap.add_argument("--sequences", type=int, default=AODataConfig.sequences_per_volume)
+    ap.add_argument("--steps", type=int, default=AOTrainConfig.steps)
+    ap.add_argument("--threads", type=int)
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "..", "..", "models"))
+    args = ap.parse_args(argv)
+    data_dir = os.path.join(args.cache, "data")
+    dcfg = AODataConfig(sequences_per_volume=args.sequences)
+    try:
+        if args.step == "dataset":
+            make_dataset(dcfg, args.volumes, data_dir)
+            return 0
+        paths = sorted(os.path.join(data_dir, p) for p in os.listdir(data_dir) if p.endswith(".npz")) \
+            if os.path.isdir(data_dir) else []
+        if not paths:
+            raise IsoSRError(f"no AO training data in {data_dir}: run `python -m isosr_addon.training ao dataset`")
+        run = os.path.join(args.cache, "run")
+        if args.step == "train":
+            train(AOTrainConfig(steps=args.steps), paths, run, args.threads)
+        else:
+            export(os.path.join(run, "last.pt"), os.path.normpath(args.out), paths)
+        return 0
+    except IsoSRError as exc:
+        print(f"isosr: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

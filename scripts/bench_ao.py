@@ -1,0 +1,153 @@
+"""Full-resolution geometry with super-resolved AO (`--sr ao`) against its baselines, on whole frames of the
+held-out (validation) volumes, a slow orbit, scored against the reference (ray-caster, 2x2 spp, 256 AO rays).
+
+Every pipeline method renders all frames in order (the accumulation and the networks carry their state); the
+reference and the full-resolution ray-casts (no state) render only the scored frames. Seconds per frame: the
+median over the frames rendered. Scores: frame_metrics (metrics.py) averaged over the scored frames, split into
+frames before the 16-phase jitter cycle completes and frames 17+.
+
+    python scripts/bench_ao.py [--size 1920x1080] [--frames 32] [--volumes engine,tooth,...] --out bench/ao_sr_1080.json
+    python scripts/bench_ao.py --table bench/ao_sr_1080.json     # the README table from the JSON
+"""
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+from isosr_addon.atomic import atomic_write, write_json_atomic  # noqa: E402
+from isosr_addon.bench import pareto  # noqa: E402
+from isosr_addon.camera import orbit_path  # noqa: E402
+from isosr_addon.metrics import frame_metrics  # noqa: E402
+from isosr_addon.passes import depth_range, network_channels  # noqa: E402
+from isosr_addon.pipeline import SRRenderer, SRSettings  # noqa: E402
+from isosr_addon.raycast import render_gbuffer  # noqa: E402
+from isosr_addon.training.dataset import VALIDATION_VOLUMES  # noqa: E402
+from isosr_addon.volume import load_volume  # noqa: E402
+
+SHARED = os.path.normpath(os.path.join(ROOT, "..", "shared", "volumes"))
+PIPELINE = {
+    "HR + AO bilinear (LR AO 8)": SRSettings(sr="ao", ao_upscale="bilinear", ao_rays=8),
+    "HR + AO bilateral, one frame (8 rays)": SRSettings(sr="ao", ao_rays=8, temporal=False),
+    "HR + AO bilateral, temporal (8 rays)": SRSettings(sr="ao", ao_rays=8),
+    "HR + AO bilateral, temporal (1/2 size, 8 rays)": SRSettings(sr="ao", ao_rays=8, factor=2),
+    "LR + bilinear (LR AO 64)": SRSettings(upscale="bilinear"),
+    "LR + fast network": SRSettings(model="fast"),
+}
+RAYCAST_AO = (8, 16, 64)
+KEYS = ("normal_psnr", "ao_psnr", "colour_psnr", "colour_ssim")
+
+
+def reference(vol, name: str, iso: float, cam, i: int, enc) -> np.ndarray:
+    """The reference frame (2x2 spp, 256 AO rays) in the network encoding, cached outside the work tree (it
+    is deterministic: same volume, camera and seed give the same frame)."""
+    import hashlib
+
+    key = hashlib.sha256(json.dumps([name, iso, cam.to_dict(), i]).encode()).hexdigest()[:20]
+    path = os.path.join(os.environ.get("ISOSR_CACHE", os.path.expanduser("~/.cache/isosr")), "bench-ref",
+                        f"{key}.npy")
+    if os.path.exists(path):
+        return np.load(path)
+    frame = enc(render_gbuffer(vol, cam, iso, ssaa=2, ao_samples=256, seed=i))
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with atomic_write(path, ".npy") as tmp:
+        np.save(tmp, frame)
+    return frame
+
+
+def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], log) -> dict:
+    entry = {m["name"]: m for m in json.load(open(os.path.join(SHARED, "manifest.json")))}[name]
+    vol = load_volume(os.path.join(SHARED, entry["file"]))
+    iso = float(entry["otsu_isovalue"])
+    c, r = vol.bounding_sphere()
+    cams = orbit_path(c, r, frames, *size, azimuth_start=30.0, azimuth_end=30.0 + degrees * (frames - 1),
+                      elevation=25.0)
+    near, far = depth_range(c, r, cams)
+    enc = lambda g: network_channels(g, near, far, with_ao=True)
+    ref = {i: reference(vol, name, iso, cams[i], i, enc) for i in scored}
+    rows = []
+
+    def add(method, kind, secs, outs):
+        per = {i: frame_metrics(outs[i], ref[i]) for i in scored}
+        score = lambda idx: {k: round(float(np.mean([per[i][k] for i in idx])), 3) for k in KEYS} if idx else {}
+        rows.append(dict(method=method, kind=kind, seconds_per_frame=round(secs, 4),
+                         metrics=score(scored), metrics_before_17=score([i for i in scored if i < 16]),
+                         metrics_17_on=score([i for i in scored if i >= 16])))
+        log(f"{name} {method}: {secs:.3f} s/frame, AO {rows[-1]['metrics']['ao_psnr']:.2f} dB, "
+            f"colour {rows[-1]['metrics']['colour_psnr']:.2f} dB")
+
+    for k in (0,) + RAYCAST_AO:
+        outs, ts = {}, []
+        for i in scored:
+            t0 = time.perf_counter()
+            outs[i] = enc(render_gbuffer(vol, cams[i], iso, ao_samples=k, seed=i))
+            ts.append(time.perf_counter() - t0)
+        add(f"raycast AO {k}" if k else "raycast no AO", "raycast", float(np.median(ts)), outs)
+    for method, settings in PIPELINE.items():
+        rend = SRRenderer(vol, iso, cams, settings)
+        outs, ts = {}, []
+        for i in range(frames):
+            t0 = time.perf_counter()
+            g = rend.render(i, vector=False).gbuffer
+            ts.append(time.perf_counter() - t0)
+            if i in ref:
+                outs[i] = enc(g)
+        add(method, "ao-sr" if settings.sr == "ao" else "geometry-sr", float(np.median(ts)), outs)
+    front = pareto(rows)
+    return dict(volume=name, iso=iso, rows=rows, pareto_colour_psnr=front,
+                covered_fraction=round(float(np.mean([(ref[i][0] > -1).mean() for i in scored])), 4))
+
+
+def table(doc: dict) -> str:
+    """Markdown: per volume, seconds per frame and the frames-17+ scores of every method."""
+    lines = [f"{doc['size'][0]}x{doc['size'][1]}, {doc['frames']}-frame orbit {doc['degrees_per_frame']} degrees "
+             f"apart, scored frames {', '.join(str(i + 1) for i in doc['scored_frames'])} (17+: "
+             f"{', '.join(str(i + 1) for i in doc['scored_frames'] if i >= 16)}); {doc['machine']}. "
+             "`*`: on the time-vs-colour front of its volume.", "",
+             "| volume | method | s/frame | normal PSNR | AO PSNR (17+) | colour PSNR (17+) | colour SSIM (17+) | "
+             "AO PSNR (1-16) |", "|---" * 8 + "|"]
+    for v in doc["volumes"]:
+        for r in v["rows"]:
+            m, e = r["metrics_17_on"], r["metrics_before_17"]
+            star = " *" if r["method"] in v["pareto_colour_psnr"] else ""
+            early = f"{e['ao_psnr']:.2f}" if e else "-"
+            lines.append(f"| {v['volume']} | {r['method']}{star} | {r['seconds_per_frame']:.3f} | "
+                         f"{m['normal_psnr']:.2f} | {m['ao_psnr']:.2f} | {m['colour_psnr']:.2f} | "
+                         f"{m['colour_ssim']:.4f} | {early} |")
+    return "\n".join(lines)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--size", default="1920x1080")
+    ap.add_argument("--frames", type=int, default=32)
+    ap.add_argument("--degrees", type=float, default=1.0, help="orbit degrees per frame (default 1)")
+    ap.add_argument("--volumes", default=",".join(VALIDATION_VOLUMES))
+    ap.add_argument("--scored", default="1,9,17,21,25,29,32", help="frame numbers scored (1-based)")
+    ap.add_argument("--out")
+    ap.add_argument("--table", help="print the markdown table of a JSON this script wrote")
+    args = ap.parse_args()
+    if args.table:
+        print(table(json.load(open(args.table))))
+        return 0
+    size = tuple(int(x) for x in args.size.split("x"))
+    scored = [int(x) - 1 for x in args.scored.split(",") if 0 < int(x) <= args.frames]
+    log = lambda m: print(m, file=sys.stderr, flush=True)
+    doc = dict(size=list(size), frames=args.frames, degrees_per_frame=args.degrees, scored_frames=scored,
+               machine=f"{platform.machine()}, {os.cpu_count()} cores", command=" ".join(sys.argv), volumes=[])
+    for name in args.volumes.split(","):
+        doc["volumes"].append(evaluate(name, size, args.frames, args.degrees, scored, log))
+        if args.out:   # after each volume: a stopped run keeps what it finished
+            write_json_atomic(args.out, doc)
+    print(table(doc))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
