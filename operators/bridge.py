@@ -100,11 +100,15 @@ def shading_for(settings, transparent: bool):
 def sr_settings(settings, transparent: bool, frame_step: int = 1):
     from ..isosr_addon.pipeline import SRSettings
 
-    net = {"FAST": ("fast", None), "QUALITY": ("quality", None), "BILINEAR": ("fast", "bilinear")}[settings.model]
-    return SRSettings(factor=int(settings.factor), model=net[0], upscale=net[1], ao=settings.ao,
-                      temporal=settings.temporal, warmup=settings.warmup, source=settings.source.lower(),
-                      max_gap=max(1, frame_step),
-                      shading=shading_for(settings, transparent))
+    mode = {"FAST": dict(model="fast"), "QUALITY": dict(model="quality"), "BILINEAR": dict(upscale="bilinear"),
+            "AO_BILATERAL": dict(sr="ao", ao_upscale="bilateral"),
+            "AO_NETWORK": dict(sr="ao", ao_upscale="network")}[settings.model]
+    if mode.get("sr") == "ao" and settings.source != "RAYCAST":
+        raise IsoSRError("the full-res geometry modes ray-cast the volume: set G-buffer to IsoSR ray-caster")
+    return SRSettings(factor=int(settings.factor), ao=settings.ao, temporal=settings.temporal,
+                      warmup=settings.warmup, source=settings.source.lower(), max_gap=max(1, frame_step),
+                      ao_rays=settings.ao_rays, accumulate=settings.accumulate,
+                      shading=shading_for(settings, transparent), **mode)
 
 
 class RenderJob:

@@ -20,6 +20,11 @@ def draw_settings(layout, s, render_buttons=True):
     col.prop(s, "source")
     col.prop(s, "factor")
     col.prop(s, "model")
+    if s.model.startswith("AO_"):
+        sub = col.column()
+        sub.active = s.ao
+        sub.prop(s, "ao_rays")
+        sub.prop(s, "accumulate")
     col.prop(s, "ao")
     sub = col.column()
     sub.active = s.ao

@@ -34,7 +34,17 @@ class IsoSRSettings(bpy.types.PropertyGroup):
     model: EnumProperty(name="Upscaler", default="FAST", items=[
         ("FAST", "Fast", "Fast network (CPU friendly)"),
         ("QUALITY", "Quality", "Quality network (the paper's, slower)"),
-        ("BILINEAR", "Bilinear", "No network: bilinear upscaling, AO ray-cast at low resolution")])
+        ("BILINEAR", "Bilinear", "No network: bilinear upscaling, AO ray-cast at low resolution"),
+        ("AO_BILATERAL", "Full-res Geometry, AO Upscaled",
+         "Geometry ray-cast at full size (exact); only AO sampled at 1/4 size, jittered, accumulated over "
+         "frames and upscaled by a joint bilateral filter"),
+        ("AO_NETWORK", "Full-res Geometry, AO Network",
+         "As Full-res Geometry, AO Upscaled, with the AO network's correction on top")])
+    ao_rays: IntProperty(name="AO Rays", default=8, min=1, max=256,
+                         description="Full-res geometry modes: AO rays per sample (one sample per 4x4 pixels)")
+    accumulate: IntProperty(name="Accumulate", default=1, min=1, max=64,
+                            description="Full-res geometry modes: jittered AO sub-frames per frame (16 samples "
+                                        "every pixel of a still)")
     ao: BoolProperty(name="Ambient Occlusion", default=True)
     ao_strength: FloatProperty(name="AO Strength", default=_S.ao_strength, min=0.0, max=1.0)
     temporal: BoolProperty(name="Temporal", default=True,

@@ -82,7 +82,7 @@ def test_register_unregister_register_leaves_nothing_behind():
         assert not any(getattr(f, "__module__", "").startswith("isosr") for f in draw_funcs)
 
 
-@pytest.mark.parametrize("model,source", [("BILINEAR", "RAYCAST"), ("BILINEAR", "CYCLES")]
+@pytest.mark.parametrize("model,source", [("BILINEAR", "RAYCAST"), ("BILINEAR", "CYCLES"), ("AO_BILATERAL", "RAYCAST")]
                          + ([("FAST", "RAYCAST")] if HAVE_FAST else []))
 def test_engine_renders_a_saved_blend_as_an_animation_with_passes(addon, tmp_path, model, source):
     from isosr_addon.exr import read_exr
@@ -101,8 +101,8 @@ def test_engine_renders_a_saved_blend_as_an_animation_with_passes(addon, tmp_pat
     passes = {k.split(".")[1] for k in ch}
     assert {"Combined", "Depth", "Normal", "AO", "ViewNormal", "Coverage", "Mask"} <= passes
     # the engine's frame 3 equals the core pipeline's on the same cameras (rows top first in both)
-    settings = SRSettings(model="fast", upscale="bilinear" if model == "BILINEAR" else None,
-                          shading=Shading(background=None), source=source.lower())
+    mode = {"BILINEAR": dict(upscale="bilinear"), "FAST": {}, "AO_BILATERAL": dict(sr="ao")}[model]
+    settings = SRSettings(shading=Shading(background=None), source=source.lower(), **mode)
     ref = SRRenderer(load_volume(DEMO), ISO, path, settings)
     frames = [ref.render(i) for i in range(3)]
     cov = ch["ViewLayer.Coverage.X"]

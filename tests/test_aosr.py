@@ -168,3 +168,26 @@ def test_render_cli_ao_mode_writes_exact_geometry(tmp_path):
         ao = a["ViewLayer.Ambient Occlusion.R"]
         assert np.all(np.isfinite(ao)) and ao.min() >= 0 and ao.max() <= 1
     assert main(["render", *args, "--accumulate", "4", "--out", str(tmp_path / "x")]) == 2
+
+
+def test_space_to_depth_round_trip_and_layout():
+    x = np.arange(2 * 8 * 12, dtype=np.float32).reshape(2, 8, 12)
+    s2d = aosr.space_to_depth(x, 4)
+    assert s2d.shape == (32, 2, 3)
+    assert s2d[1 * 16 + 2 * 4 + 3, 1, 2] == x[1, 4 + 2, 8 + 3]    # channel c f^2 + dy f + dx at (f r + dy, f c + dx)
+    np.testing.assert_array_equal(aosr.depth_to_space(s2d, 4), x)
+
+
+def test_net_features_pad_and_encode_the_passes():
+    vol, cam = corner_scene()
+    cam = cam.with_size(70, 50)   # not a multiple of 16: padded
+    rend = SRRenderer(vol, 0.5, [cam], SRSettings(sr="ao"))
+    g = rend.render(0, vector=False).gbuffer
+    feats = aosr.net_features(g, cam, g.ao, rend._ao._prev[2], 4)
+    assert feats.shape == (len(aosr.NET_PLANES) * 16, 16, 20) and np.all(np.isfinite(feats))   # HR 64x80
+    planes = aosr.depth_to_space(feats, 4)
+    np.testing.assert_array_equal(planes[0, :50, :70], g.coverage)
+    assert np.all(planes[0, 50:] == 0) and np.all(planes[0, :, 70:] == 0)
+    np.testing.assert_array_equal(planes[5, :50, :70], np.where(g.coverage > 0, g.ao, 1.0))
+    assert np.abs(planes[4]).max() <= 1.0 and 0 < planes[6].max() <= 1.0
+    assert np.abs(planes[4][planes[0] > 0]).max() > 0.01   # the block relief is there to be read

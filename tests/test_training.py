@@ -154,3 +154,30 @@ def test_dataset_generation_training_and_resume_end_to_end(tmp_path, sphere_path
     assert any("resumed fast at step 4" in m for m in msgs) and again["history"] == first["history"]
     fresh = train(tc, str(tmp_path / "cache"), str(tmp_path / "run2"), threads=1, log=lambda m: None)
     assert [h["loss"] for h in fresh["history"]] == [h["loss"] for h in first["history"]]
+
+
+def test_ao_network_mirror_and_zero_start():
+    """The AO network's training mirror of folded features equals the features of the mirrored image, and an
+    untrained network (zero-initialised output) returns the bilateral result exactly."""
+    from isosr_addon import aosr
+    from isosr_addon.passes import GBuffer
+    from isosr_addon.pipeline import SRRenderer, SRSettings
+    from isosr_addon.training import aonet
+
+    from test_aosr import corner_scene
+
+    vol, cam = corner_scene()
+    cam = cam.with_size(64, 48)
+    rend = SRRenderer(vol, 0.5, [cam], SRSettings(sr="ao"))
+    g = rend.render(0, vector=False).gbuffer
+    count = rend._ao._prev[2]
+    flip = np.array([-1, 1, 1], np.float32)
+    m = GBuffer(coverage=g.coverage[:, ::-1], position=g.position[:, ::-1], normal=g.normal[:, ::-1],
+                view_normal=g.view_normal[:, ::-1] * flip, depth=g.depth[:, ::-1])
+    f = aosr.net_features(g, cam, g.ao, count, 4)
+    fm = aosr.net_features(m, cam, g.ao[:, ::-1], count[:, ::-1], 4)
+    np.testing.assert_allclose(aonet.mirror_x(torch.from_numpy(f[None])).numpy()[0], fm, atol=1e-6)
+    res = aonet.build_net()(torch.from_numpy(f[None])).detach().numpy()[0]
+    assert res.shape == (16, 12, 16)
+    np.testing.assert_array_equal(aosr.apply_residual(g.ao, res, g.coverage, 4),
+                                  np.where(g.coverage > 0, np.clip(g.ao, 0, 1), 1.0))
