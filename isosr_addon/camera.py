@@ -24,6 +24,7 @@ from .atomic import write_json_atomic
 from .errors import IsoSRError
 
 SENSOR_FITS = ("AUTO", "HORIZONTAL", "VERTICAL")
+MAX_SIDE = 16384   # pixels per image side (as --size)
 CAMERA_PATH_FORMAT = "isosr-camera-path"
 
 
@@ -50,8 +51,11 @@ class Camera:
             raise IsoSRError("camera matrix_world must be a finite 4x4 matrix")
         if abs(np.linalg.det(m[:3, :3])) < 1e-300:
             raise IsoSRError("camera matrix_world is singular (zero scale)")
-        if int(self.width) < 1 or int(self.height) < 1:
-            raise IsoSRError(f"image size must be at least 1x1, got {self.width}x{self.height}")
+        if not (1 <= int(self.width) <= MAX_SIDE and 1 <= int(self.height) <= MAX_SIDE):
+            raise IsoSRError(f"image size must be from 1x1 to {MAX_SIDE}x{MAX_SIDE}, got {self.width}x{self.height}")
+        for name in ("shift_x", "shift_y"):
+            if not math.isfinite(getattr(self, name)):
+                raise IsoSRError(f"camera {name} must be a finite number, got {getattr(self, name)}")
         if self.sensor_fit not in SENSOR_FITS:
             raise IsoSRError(f"sensor_fit must be one of {', '.join(SENSOR_FITS)}, got {self.sensor_fit!r}")
         for name in ("lens", "sensor_width", "sensor_height"):
@@ -248,6 +252,9 @@ def load_camera_path(path: str, width: int | None = None, height: int | None = N
     h = height if height is not None else doc.get("height")
     cams = []
     for i, fr in enumerate(frames):
+        if not isinstance(fr, dict):
+            raise IsoSRError(f"camera file {path}, frame entry {i}: expected an object with 'matrix_world', "
+                             f"got {type(fr).__name__}")
         try:
             cams.append(Camera.from_dict(fr, fr.get("width", w) if width is None else w,
                                          fr.get("height", h) if height is None else h))

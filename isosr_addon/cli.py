@@ -356,7 +356,9 @@ def cmd_info(args) -> int:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv   # anywhere on the line: show the traceback of an unexpected error
+    args = build_parser().parse_args([a for a in argv if a != "--debug"])
     try:
         return {"gbuffer": cmd_gbuffer, "render": cmd_render, "bench": cmd_bench, "info": cmd_info}[args.command](args)
     except IsoSRError as exc:
@@ -365,3 +367,9 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("\nisosr: cancelled; the frames already written are complete and kept", file=sys.stderr)
         return 130
+    except Exception as exc:   # a bug or an unforeseen input: one line, the traceback on request
+        if debug:
+            raise
+        print(f"isosr: error: unexpected {type(exc).__name__}: {exc} (run with --debug for the traceback)",
+              file=sys.stderr)
+        return 1

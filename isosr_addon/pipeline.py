@@ -116,6 +116,11 @@ class SRRenderer:
             raise IsoSRError(f"unknown G-buffer source {settings.source!r}; use raycast or cycles")
         if settings.warmup < 0:
             raise IsoSRError(f"warm-up must be 0 or more frames, got {settings.warmup}")
+        if int(settings.factor) != settings.factor or not 1 <= settings.factor <= 16:
+            raise IsoSRError(f"the upscaling factor must be an integer from 1 to 16, got {settings.factor}")
+        if int(settings.tile) != settings.tile or settings.tile < 16 or settings.tile_overlap < 0:
+            raise IsoSRError(f"the tile size must be an integer of at least 16 LR pixels (and the overlap >= 0), "
+                             f"got {settings.tile} (overlap {settings.tile_overlap})")
         if settings.sr not in SR_MODES:
             raise IsoSRError(f"unknown super-resolution mode {settings.sr!r}; use one of {', '.join(SR_MODES)}")
         self.volume, self.iso, self.cameras, self.settings = volume, float(iso), cameras, settings
@@ -210,6 +215,12 @@ class SRRenderer:
                     t["warp"] = time.perf_counter() - t2
             t3 = time.perf_counter()
             hr = self.infer(lr, prev)
+            if not np.isfinite(hr).all():   # never let a non-finite value into the recurrence
+                t["nonfinite_rerun"] = 1.0
+                hr = self.infer(lr, np.zeros_like(prev))
+                if not np.isfinite(hr).all():
+                    raise IsoSRError(f"the network {self.model.path} gives non-finite values on frame {i} even "
+                                     f"from an empty history; use --upscale bilinear or another model")
             t["inference"] = time.perf_counter() - t3
             self._state = (i, hr, lr_g.coverage)
         return hr, lr_g, t, cut
@@ -373,10 +384,13 @@ class AOStrategy:
         t3 = time.perf_counter()
         g.ao = aosr.bilateral(g, cam, value, count, f, s.ao_filter)
         t["ao_upscale"] = time.perf_counter() - t3
-        if self.net is not None:   # a residual over the bilateral result, read from the HR geometry
+        box = aosr.covered_box(g.coverage, 4 * f, aosr.NET_MARGIN * f) if self.net is not None else None
+        if box is not None:   # a residual over the bilateral result, read from the HR geometry around the surface
             t4 = time.perf_counter()
-            residual = self.net.run(aosr.net_features(g, cam, g.ao, count, f))
-            g.ao = aosr.apply_residual(g.ao, residual, g.coverage, f)
+            sub = GBuffer(coverage=g.coverage[box], position=g.position[box], normal=g.normal[box],
+                          view_normal=g.view_normal[box], depth=g.depth[box])
+            residual = self.net.run(aosr.net_features(sub, cam, g.ao[box], count[box], f))
+            g.ao[box] = aosr.apply_residual(g.ao[box], residual, sub.coverage, f)
             t["inference"] = time.perf_counter() - t4
         self.last, self._prev = i, (g, value, count)
         return g, t, cut

@@ -6,6 +6,7 @@ the view direction is +z for every pixel (screen-space shading, as the paper's).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,6 +28,32 @@ class Shading:
     ao_strength: float = 1.0
     light_dir: tuple = (0.0, 0.0, 1.0)
     background: tuple | None = None
+
+    def __post_init__(self):
+        from .errors import IsoSRError
+
+        for name in ("ambient", "diffuse", "specular", "ao_strength", "shininess"):
+            v = getattr(self, name)
+            try:
+                ok = math.isfinite(float(v)) and float(v) >= 0
+            except (TypeError, ValueError):
+                ok = False
+            if not ok:
+                raise IsoSRError(f"shading {name} must be a finite number >= 0, got {v}")
+        if self.ao_strength > 1:
+            raise IsoSRError(f"shading ao_strength must be from 0 to 1, got {self.ao_strength}")
+        vectors = [("color", self.color), ("light_dir", self.light_dir)]
+        if self.background is not None:
+            vectors.append(("background", self.background))
+        for name, v in vectors:
+            try:
+                ok = len(v) >= 3 and all(math.isfinite(float(x)) for x in v)
+            except (TypeError, ValueError):
+                ok = False
+            if not ok:
+                raise IsoSRError(f"shading {name} must be three finite numbers, got {tuple(v)}")
+        if not any(float(x) for x in self.light_dir[:3]):
+            raise IsoSRError("shading light_dir must not be zero (it is a direction)")
 
     def __call__(self, view_normal, coverage, ao) -> np.ndarray:
         return shade(view_normal, coverage, ao, color=self.color, ambient=self.ambient, diffuse=self.diffuse,

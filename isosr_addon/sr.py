@@ -12,6 +12,7 @@ import numpy as np
 
 from .errors import IsoSRError
 from .flow import warp
+from .passes import HR_CHANNELS, LR_CHANNELS
 
 MODELS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "models")
 UPSCALE_METHODS = ("nearest", "bilinear", "bicubic")
@@ -128,8 +129,13 @@ class SRModel:
 
         self.path = model_path(name_or_path)
         card = os.path.splitext(self.path)[0] + ".json"
-        self.card = json.load(open(card)) if os.path.exists(card) else {}
-        self.factor = int(self.card.get("factor", 4))
+        try:
+            self.card = json.load(open(card)) if os.path.exists(card) else {}
+            self.factor = int(self.card.get("factor", 4)) if isinstance(self.card, dict) else None
+        except (ValueError, TypeError, UnicodeDecodeError) as exc:
+            raise IsoSRError(f"model card {card} is not valid JSON ({exc}); fix or delete it") from None
+        if self.factor is None:
+            raise IsoSRError(f"model card {card} must be a JSON object; fix or delete it")
         opts = ort.SessionOptions()
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         opts.intra_op_num_threads = threads or os.cpu_count() or 1
@@ -137,6 +143,14 @@ class SRModel:
             self.session = ort.InferenceSession(self.path, opts, providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own exception types
             raise IsoSRError(f"cannot load model {self.path}: {exc}") from None
+        ins = {i.name: i.shape for i in self.session.get_inputs()}
+        outs = [o.name for o in self.session.get_outputs()]
+        if set(ins) != {"lr", "previous"} or "hr" not in outs or ins["lr"][1] != len(LR_CHANNELS) or \
+                ins["previous"][1] != len(HR_CHANNELS):
+            raise IsoSRError(f"model {self.path} is not an IsoSR super-resolution network (it takes "
+                             f"{', '.join(f'{k} {v}' for k, v in ins.items())} and gives {', '.join(outs)}; "
+                             f"expected lr (n, {len(LR_CHANNELS)}, h, w) and previous (n, {len(HR_CHANNELS)}, "
+                             f"{self.factor}h, {self.factor}w) -> hr)")
 
     def run(self, lr: np.ndarray, previous: np.ndarray) -> np.ndarray:
         """lr (5, h, w) or (N, 5, h, w); previous (6, fh, fw) or batched; returns the same rank, float32."""

@@ -7,7 +7,7 @@ median over the frames rendered. Scores: frame_metrics (metrics.py) averaged ove
 frames before the 16-phase jitter cycle completes and frames 17+.
 
     python scripts/bench_ao.py [--size 1920x1080] [--frames 32] [--volumes engine,tooth,...] --out bench/ao_sr_1080.json
-    python scripts/bench_ao.py --table bench/ao_sr_1080.json     # the README table from the JSON
+    python scripts/bench_ao.py --table bench/ao_sr_1080.json --readme README.md   # README tables from the JSON
 """
 import argparse
 import json
@@ -29,7 +29,7 @@ from isosr_addon.passes import depth_range, network_channels  # noqa: E402
 from isosr_addon.pipeline import SRRenderer, SRSettings  # noqa: E402
 from isosr_addon.raycast import render_gbuffer  # noqa: E402
 from isosr_addon.training.dataset import VALIDATION_VOLUMES  # noqa: E402
-from isosr_addon.volume import load_volume  # noqa: E402
+from isosr_addon.volume import PAD, load_volume, volume_from_array  # noqa: E402
 
 SHARED = os.path.normpath(os.path.join(ROOT, "..", "shared", "volumes"))
 PIPELINE = {
@@ -61,9 +61,28 @@ def reference(vol, name: str, iso: float, cam, i: int, enc) -> np.ndarray:
     return frame
 
 
-def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], log) -> dict:
+def upsample(vol, k: int):
+    """The volume resampled k times finer per axis by trilinear interpolation (same world extent and surface)."""
+    v = vol.values[PAD:-PAD, PAD:-PAD, PAD:-PAD]
+    for axis in range(3):
+        n = v.shape[axis]
+        x = np.clip((np.arange(n * k) + 0.5) / k - 0.5, 0, n - 1)
+        i0 = np.minimum(np.floor(x).astype(np.int64), n - 2)
+        w = (x - i0).astype(np.float32).reshape([-1 if a == axis else 1 for a in range(3)])
+        v = np.take(v, i0, axis) * (1 - w) + np.take(v, i0 + 1, axis) * w
+    m = vol.index_to_world.copy()
+    m[:3, :3] /= k
+    m[:3, 3] += m[:3, :3] @ np.full(3, 0.5 * (1 - k)) + m[:3, :3] @ (k * (vol.index_origin + PAD))
+    return volume_from_array(v, m, background=vol.background, grid_class=vol.grid_class, inside=vol.inside,
+                             path=vol.path)
+
+
+def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], log, resample: int = 1) -> dict:
     entry = {m["name"]: m for m in json.load(open(os.path.join(SHARED, "manifest.json")))}[name]
     vol = load_volume(os.path.join(SHARED, entry["file"]))
+    if resample > 1:
+        vol = upsample(vol, resample)
+        name = f"{name} x{resample}"
     iso = float(entry["otsu_isovalue"])
     c, r = vol.bounding_sphere()
     cams = orbit_path(c, r, frames, *size, azimuth_start=30.0, azimuth_end=30.0 + degrees * (frames - 1),
@@ -100,7 +119,7 @@ def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], lo
                 outs[i] = enc(g)
         add(method, "ao-sr" if settings.sr == "ao" else "geometry-sr", float(np.median(ts)), outs)
     front = pareto(rows)
-    return dict(volume=name, iso=iso, rows=rows, pareto_colour_psnr=front,
+    return dict(volume=name, iso=iso, rows=rows, pareto_colour_psnr=front, voxels=list(vol.values.shape),
                 covered_fraction=round(float(np.mean([(ref[i][0] > -1).mean() for i in scored])), 4))
 
 
@@ -123,6 +142,31 @@ def table(doc: dict) -> str:
     return "\n".join(lines)
 
 
+def choice(doc: dict) -> str:
+    """Markdown: per volume, the time-vs-colour front in order of time (what to pick for a time budget)."""
+    lines = ["| volume | covered | fastest first: the methods no other beats on both time and colour PSNR |",
+             "|---|---|---|"]
+    for v in doc["volumes"]:
+        rows = sorted((r for r in v["rows"] if r["method"] in v["pareto_colour_psnr"]),
+                      key=lambda r: r["seconds_per_frame"])
+        front = "; ".join(f"{r['method']} ({r['seconds_per_frame']:.2f} s, {r['metrics']['colour_psnr']:.1f} dB)"
+                          for r in rows)
+        lines.append(f"| {v['volume']} | {100 * v['covered_fraction']:.0f}% | {front} |")
+    return "\n".join(lines)
+
+
+def write_readme(doc: dict, path: str, tag: str) -> None:
+    """Replace the text between `<!-- TAG:begin -->` and `<!-- TAG:end -->` in path with the tables."""
+    text = open(path).read()
+    begin, end = f"<!-- {tag}:begin -->", f"<!-- {tag}:end -->"
+    if begin not in text or end not in text:
+        raise SystemExit(f"{path} has no {begin} ... {end} block")
+    head, rest = text.split(begin, 1)
+    body = f"\n{table(doc)}\n\n{choice(doc)}\n"
+    with atomic_write(path) as tmp, open(tmp, "w") as f:
+        f.write(head + begin + body + end + rest.split(end, 1)[1])
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--size", default="1920x1080")
@@ -130,19 +174,31 @@ def main():
     ap.add_argument("--degrees", type=float, default=1.0, help="orbit degrees per frame (default 1)")
     ap.add_argument("--volumes", default=",".join(VALIDATION_VOLUMES))
     ap.add_argument("--scored", default="1,9,17,21,25,29,32", help="frame numbers scored (1-based)")
+    ap.add_argument("--resample", default="1", help="comma-separated factors: each volume also resampled k times "
+                                                    "finer per axis (default 1: as stored)")
+    ap.add_argument("--methods", help="comma-separated subset of the pipeline methods (default all)")
     ap.add_argument("--out")
-    ap.add_argument("--table", help="print the markdown table of a JSON this script wrote")
+    ap.add_argument("--table", help="print the markdown tables of a JSON this script wrote")
+    ap.add_argument("--readme", help="with --table: write them into this file's <!-- TAG:begin/end --> block")
+    ap.add_argument("--tag", default="bench_ao")
     args = ap.parse_args()
     if args.table:
-        print(table(json.load(open(args.table))))
+        doc = json.load(open(args.table))
+        if args.readme:
+            write_readme(doc, args.readme, args.tag)
+        print(table(doc) + "\n\n" + choice(doc))
         return 0
     size = tuple(int(x) for x in args.size.split("x"))
     scored = [int(x) - 1 for x in args.scored.split(",") if 0 < int(x) <= args.frames]
     log = lambda m: print(m, file=sys.stderr, flush=True)
     doc = dict(size=list(size), frames=args.frames, degrees_per_frame=args.degrees, scored_frames=scored,
                machine=f"{platform.machine()}, {os.cpu_count()} cores", command=" ".join(sys.argv), volumes=[])
+    if args.methods:
+        for m in set(PIPELINE) - set(args.methods.split(",")):
+            del PIPELINE[m]
     for name in args.volumes.split(","):
-        doc["volumes"].append(evaluate(name, size, args.frames, args.degrees, scored, log))
+        for k in (int(x) for x in args.resample.split(",")):
+            doc["volumes"].append(evaluate(name, size, args.frames, args.degrees, scored, log, k))
         if args.out:   # after each volume: a stopped run keeps what it finished
             write_json_atomic(args.out, doc)
     print(table(doc))

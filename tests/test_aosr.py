@@ -191,3 +191,16 @@ def test_net_features_pad_and_encode_the_passes():
     np.testing.assert_array_equal(planes[5, :50, :70], np.where(g.coverage > 0, g.ao, 1.0))
     assert np.abs(planes[4]).max() <= 1.0 and 0 < planes[6].max() <= 1.0
     assert np.abs(planes[4][planes[0] > 0]).max() > 0.01   # the block relief is there to be read
+
+
+def test_covered_box_is_aligned_and_holds_the_surface():
+    cov = np.zeros((100, 130), np.float32)
+    assert aosr.covered_box(cov, 16, 8) is None
+    cov[40:45, 70:90] = 1
+    rs, cs = aosr.covered_box(cov, 16, 8)
+    assert rs.start % 16 == 0 and cs.start % 16 == 0 and (rs.stop - rs.start) % 16 == 0
+    assert rs.start <= 32 and rs.stop >= 53 and cs.start <= 62 and cs.stop >= 98
+    assert cov[rs, cs].sum() == cov.sum()
+    cov[95:, 125:] = 1   # reaching the frame's corner: clipped to the frame
+    rs, cs = aosr.covered_box(cov, 16, 8)
+    assert rs.stop == 100 and cs.stop == 130

@@ -121,3 +121,65 @@ def test_cli_end_to_end_and_no_overwrite(tmp_path):
 def test_help_teaches():
     r = run_cli("gbuffer", "--help")
     assert r.returncode == 0 and "examples:" in r.stdout and "--ao-samples" in r.stdout
+
+
+def _camera_file(tmp_path, **entry):
+    import json
+
+    doc = {"width": 32, "height": 24, "frames": [dict({"matrix_world": np.eye(4).tolist()}, **entry)]}
+    p = tmp_path / "cam.json"
+    p.write_text(json.dumps(doc))
+    return str(p)
+
+
+@pytest.mark.parametrize("extra,msg", [
+    (["--tile", "-1"], "tile size must be an integer of at least 16"),
+    (["--tile", "0"], "tile size must be an integer of at least 16"),
+    (["--factor", "0"], "upscaling factor must be an integer from 1 to 16"),
+    (["--ambient", "nan"], "shading ambient must be a finite number"),
+    (["--specular", "-1"], "shading specular must be a finite number >= 0"),
+    (["--ao-strength", "2"], "ao_strength must be from 0 to 1"),
+    (["--light", "0,0,0"], "light_dir must not be zero"),
+    (["--sr", "ao", "--ao-rays", "0"], "AO rays per sample must be an integer from 1 to 256"),
+    (["--sr", "ao", "--accumulate", "1000"], "sub-frames to accumulate must be an integer from 1 to 256"),
+])
+def test_render_numeric_options_are_checked(tmp_path, capsys, extra, msg):
+    code = main(["render", NUT, "--iso", "135", "--size", "32x24", "--upscale", "bilinear", *extra,
+                 "--out", str(tmp_path / "o")] if "--sr" not in extra else
+                ["render", NUT, "--iso", "135", "--size", "32x24", *extra, "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == 2 and msg in err and err.count("\n") == 1, err
+    assert not (tmp_path / "o").exists() or not [f for f in os.listdir(tmp_path / "o") if f.endswith(".exr")]
+
+
+@pytest.mark.parametrize("entry,msg", [
+    ({"shift_x": float("nan")}, "shift_x must be a finite number"),
+    ({"width": 10 ** 6, "height": 10 ** 6}, "image size must be from 1x1 to 16384x16384"),
+])
+def test_camera_file_values_are_checked(tmp_path, capsys, entry, msg):
+    code = main(["render", NUT, "--iso", "135", "--camera", _camera_file(tmp_path, **entry), "--upscale",
+                 "bilinear", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == 2 and msg in err and err.count("\n") == 1, err
+
+
+def test_camera_file_entries_must_be_objects(tmp_path):
+    from isosr_addon.camera import load_camera_path
+
+    p = tmp_path / "c.json"
+    p.write_text('{"width": 8, "height": 8, "frames": [1, 2]}')
+    with pytest.raises(IsoSRError, match="frame entry 0: expected an object"):
+        load_camera_path(str(p))
+
+
+def test_an_unexpected_error_is_one_line_unless_debug(tmp_path, monkeypatch, capsys):
+    import isosr_addon.cli as cli
+
+    def boom(args):
+        raise ZeroDivisionError("simulated bug")
+    monkeypatch.setattr(cli, "cmd_info", boom)
+    assert cli.main(["info", NUT]) == 1
+    err = capsys.readouterr().err
+    assert err == "isosr: error: unexpected ZeroDivisionError: simulated bug (run with --debug for the traceback)\n"
+    with pytest.raises(ZeroDivisionError):
+        cli.main(["info", NUT, "--debug"])

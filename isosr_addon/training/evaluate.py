@@ -207,7 +207,7 @@ def main(argv=None) -> int:
     for n in a.networks:
         p = os.path.join(a.runs, n, "final.pt")
         if os.path.exists(p):
-            runs[n] = torch.load(p, map_location="cpu", weights_only=False)["history"]
+            runs[n] = torch.load(p, map_location="cpu", weights_only=True)["history"]
     if runs:
         plot_training(runs, os.path.join(a.models, "training_curves.png"))
     res.pop("_rec")

@@ -28,7 +28,7 @@ PARITY_TOLERANCE = 1e-4
 
 
 def load_checkpoint(path: str) -> tuple[nets.SRNet, dict]:
-    ck = torch.load(path, map_location="cpu", weights_only=False)
+    ck = torch.load(path, map_location="cpu", weights_only=True)
     net = nets.build(ck["net_config"])
     net.load_state_dict(ck["model"])
     return net.eval(), ck

@@ -148,7 +148,7 @@ def train(cfg: TrainConfig, cache: str, run_dir: str, threads: int | None = None
     ckpt_path = os.path.join(run_dir, "checkpoint.pt")
     step, history, seconds = 0, [], 0.0
     if os.path.exists(ckpt_path):
-        ck = torch.load(ckpt_path, map_location=device, weights_only=False)
+        ck = torch.load(ckpt_path, map_location=device, weights_only=True)
         if ck["train_config"] == asdict(cfg):
             net.load_state_dict(ck["model"])
             opt.load_state_dict(ck["optimizer"])
