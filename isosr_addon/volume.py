@@ -143,18 +143,22 @@ def suggest_isovalue(volume: Volume) -> float:
 
 
 def _brick_minmax(values: np.ndarray, b: int) -> tuple[np.ndarray, np.ndarray]:
-    """Cell min/max (the 2x2x2 voxels of each trilinear cell), then reduced over bricks of b^3 cells."""
-    v = values
-    corners = [v[i:i + v.shape[0] - 1, j:j + v.shape[1] - 1, k:k + v.shape[2] - 1]
-               for i in (0, 1) for j in (0, 1) for k in (0, 1)]
-    cmin = np.minimum.reduce(corners)
-    cmax = np.maximum.reduce(corners)
-    nb = [-(-n // b) for n in cmin.shape]
-    pad = [(0, nb[a] * b - cmin.shape[a]) for a in range(3)]
-    cmin = np.pad(cmin, pad, constant_values=np.inf).reshape(nb[0], b, nb[1], b, nb[2], b)
-    cmax = np.pad(cmax, pad, constant_values=-np.inf).reshape(nb[0], b, nb[1], b, nb[2], b)
-    return (np.ascontiguousarray(cmin.min(axis=(1, 3, 5)), np.float32),
-            np.ascontiguousarray(cmax.max(axis=(1, 3, 5)), np.float32))
+    """Per brick of b^3 trilinear cells, the min and max of the voxels those cells touch: brick k of an axis
+    covers cells [k b, (k + 1) b), so voxels [k b, k b + b] (one shared with the next brick). The first axis is
+    reduced in slabs of b + 1 voxel planes, so no full-size temporary is made (peak ~1/8 of the volume on top)."""
+    nb = [max(1, -(-(n - 1) // b)) for n in values.shape]
+
+    def reduce(red, fill):
+        out = np.stack([red(values[k * b:k * b + b + 1], axis=0) for k in range(nb[0])])
+        for axis in (1, 2):
+            pad = [(0, 0)] * 3
+            pad[axis] = (0, nb[axis] * b + 1 - out.shape[axis])
+            o = np.moveaxis(np.pad(out, pad, constant_values=fill), axis, 0)
+            inner = red(o[:nb[axis] * b].reshape(nb[axis], b, *o.shape[1:]), axis=1)
+            out = np.moveaxis(red(np.stack([inner, o[b::b][:nb[axis]]]), axis=0), 0, axis)
+        return np.ascontiguousarray(out, np.float32)
+
+    return reduce(np.min, np.inf), reduce(np.max, -np.inf)
 
 
 def volume_from_array(values, index_to_world=None, background: float = 0.0, grid_class: str = "fog volume",
