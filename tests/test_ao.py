@@ -44,7 +44,8 @@ def wall_ao(a, h, half_len):
     c2 = np.cos(phi) ** 2
     reach = np.abs(a * np.tan(phi)) < half_len
     occl = np.where(reach, 0.5 * h * h * c2 / (a * a + h * h * c2), 0.0)
-    return 1.0 - np.trapz(occl, phi) / np.pi
+    integral = np.sum(0.5 * (occl[1:] + occl[:-1]) * np.diff(phi))   # trapezoid rule (np.trapz is gone in numpy 2)
+    return 1.0 - integral / np.pi
 
 
 def test_ao_rises_with_distance_from_the_wall_as_analytic():
