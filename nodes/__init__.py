@@ -27,13 +27,36 @@ class ISOSR_OT_add_shading_node(bpy.types.Operator):
         return {"FINISHED"}
 
 
+# Blender 5.3 keeps a scene's compositor in a stack of Scene Effects (Scene.compositor_effects, each with a
+# node_group) and deprecates Scene.compositing_node_group for 6.0; 5.0 has only the latter. The one place that
+# branches on the version: everything else gets and sets the compositor through these two functions.
+SCENE_EFFECTS = bpy.app.version >= (5, 3, 0)
+
+
+def scene_compositor(scene):
+    """The scene's compositor node tree (5.3+: the active Scene Effect's), or None."""
+    if SCENE_EFFECTS:
+        effect = scene.compositor_effects.active
+        return effect.node_group if effect is not None else None
+    return scene.compositing_node_group
+
+
+def set_scene_compositor(scene, tree):
+    """Make `tree` the scene's compositor (5.3+: the active Scene Effect's node group, a new effect if none)."""
+    if SCENE_EFFECTS:
+        effect = scene.compositor_effects.active or scene.compositor_effects.new(tree.name)
+        effect.node_group = tree
+    else:
+        scene.compositing_node_group = tree
+
+
 def setup_compositor(scene, exr_path: str | None = None, passes_dir: str | None = None):
     """Wire Render Layers (or an Image node on an EXR sequence written by the CLI) -> IsoSR Shading -> output,
     plus a File Output node with the passes when passes_dir is given. Returns the compositor tree."""
-    tree = scene.compositing_node_group
+    tree = scene_compositor(scene)
     if tree is None:
         tree = bpy.data.node_groups.new("IsoSR Compositing", "CompositorNodeTree")
-        scene.compositing_node_group = tree
+        set_scene_compositor(scene, tree)
     if not any(s.in_out == "OUTPUT" for s in tree.interface.items_tree):
         tree.interface.new_socket(name="Image", in_out="OUTPUT", socket_type="NodeSocketColor")
     if exr_path:
@@ -112,4 +135,5 @@ def unregister():
         bpy.utils.unregister_class(cls)
 
 
-__all__ = ["GROUP_NAME", "build_shading_group", "setup_compositor", "register", "unregister"]
+__all__ = ["GROUP_NAME", "build_shading_group", "scene_compositor", "set_scene_compositor", "setup_compositor",
+           "register", "unregister"]

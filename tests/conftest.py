@@ -54,10 +54,14 @@ def block_volume(shape, boxes, voxel=1.0):
 
 
 def compositor_tree(bpy, scene):
-    """A new compositor tree with one Image output, set as the scene's compositor."""
+    """A new compositor tree with one Image output, set as the scene's compositor (through the add-on's one
+    version switch: Scene.compositing_node_group is deprecated in 5.3)."""
+    import importlib
+
+    import_addon()
     tree = bpy.data.node_groups.new("comp", "CompositorNodeTree")
     tree.interface.new_socket(name="Image", in_out="OUTPUT", socket_type="NodeSocketColor")
-    scene.compositing_node_group = tree
+    importlib.import_module("isosr.nodes").set_scene_compositor(scene, tree)
     return tree
 
 
