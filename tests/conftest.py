@@ -15,6 +15,19 @@ SPHERE_C = (0.2, -0.1, 0.3)
 SPHERE_VOXEL = 0.05
 
 
+TRAIN_MODULE = "pytestmark = pytest.mark.train"
+
+
+def pytest_ignore_collect(collection_path, config):
+    """A module that declares `pytestmark = pytest.mark.train` (all its tests need torch, and it may import torch
+    at import time) is not imported by a run that deselects them: make test's Python 3.13 run, -m "not train",
+    which has no torch. Every other run imports it, and a missing torch fails there."""
+    if (config.getoption("markexpr").strip() == "not train" and collection_path.suffix == ".py"
+            and collection_path.name.startswith("test_") and TRAIN_MODULE in collection_path.read_text()):
+        return True
+    return None
+
+
 def write_level_set_sphere(path, radius=SPHERE_R, centre=SPHERE_C, voxel=SPHERE_VOXEL):
     vdb = import_openvdb()
     g = vdb.createLevelSetSphere(radius=radius, center=centre, voxelSize=voxel, halfWidth=3.0)

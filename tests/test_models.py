@@ -47,7 +47,7 @@ def demo_frames():
 
 @pytest.mark.parametrize("card_path", CARDS, ids=lambda p: os.path.basename(p)[:-5])
 def test_card_matches_its_graph(card_path):
-    onnx = pytest.importorskip("onnx")
+    import onnx
     card = json.load(open(card_path))
     model = onnx.load(card_path[:-5] + ".onnx")
     assert model.opset_import[0].version >= 17 and card["opset"] == model.opset_import[0].version
@@ -67,8 +67,8 @@ def test_card_matches_its_graph(card_path):
 
 def _torch_from_onnx(card, path):
     """The card's architecture in PyTorch with the ONNX file's weights (an independent path to the outputs)."""
-    torch = pytest.importorskip("torch")
-    onnx = pytest.importorskip("onnx")
+    import onnx
+    import torch
     from onnx import numpy_helper
     from isosr_addon.training import nets
     arch = {k: card["architecture"][k] for k in ("arch", "ch", "blocks")}
@@ -79,6 +79,7 @@ def _torch_from_onnx(card, path):
     return net, torch
 
 
+@pytest.mark.train   # torch: Python 3.11 only
 @pytest.mark.parametrize("card_path", CARDS, ids=lambda p: os.path.basename(p)[:-5])
 def test_onnxruntime_agrees_with_pytorch_on_real_passes(card_path, demo_frames):
     card = json.load(open(card_path))

@@ -6,7 +6,11 @@ import pytest
 
 from isosr_addon.training.dataset import DatasetConfig, _covered_window, render_sequence
 
-torch = pytest.importorskip("torch")
+# The training side runs on Python 3.11 only (the local torch build): every test here is `train`, and make test's
+# Python 3.13 run (-m "not train") does not import this module (conftest.pytest_ignore_collect looks for the line
+# below). Elsewhere a missing torch is an error, not a skip.
+pytestmark = pytest.mark.train
+import torch  # noqa: E402
 from isosr_addon import shading, sr  # noqa: E402
 from isosr_addon.training import nets  # noqa: E402
 from isosr_addon.training.train import TrainConfig, sequence_loss  # noqa: E402
