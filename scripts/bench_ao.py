@@ -77,7 +77,8 @@ def upsample(vol, k: int):
                              path=vol.path)
 
 
-def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], log, resample: int = 1) -> dict:
+def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], log, resample: int = 1,
+             references_only: bool = False) -> dict:
     entry = {m["name"]: m for m in json.load(open(os.path.join(SHARED, "manifest.json")))}[name]
     vol = load_volume(os.path.join(SHARED, entry["file"]))
     if resample > 1:
@@ -90,6 +91,8 @@ def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], lo
     near, far = depth_range(c, r, cams)
     enc = lambda g: network_channels(g, near, far, with_ao=True)
     ref = {i: reference(vol, name, iso, cams[i], i, enc) for i in scored}
+    if references_only:
+        return {}
     rows = []
 
     def add(method, kind, secs, outs):
@@ -118,7 +121,17 @@ def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], lo
             if i in ref:
                 outs[i] = enc(g)
         add(method, "ao-sr" if settings.sr == "ao" else "geometry-sr", float(np.median(ts)), outs)
-    front = pareto(rows)
+    if 0 in ref:   # a still: `--accumulate 16` jittered AO sub-frames of frame 1's camera
+        for acc in (1, 16):
+            t0 = time.perf_counter()
+            g = SRRenderer(vol, iso, [cams[0]], SRSettings(sr="ao", accumulate=acc)).render(0, vector=False).gbuffer
+            secs = time.perf_counter() - t0
+            m = frame_metrics(enc(g), ref[0])
+            m = {k: round(float(m[k]), 3) for k in KEYS}
+            rows.append(dict(method=f"still: HR + AO bilateral, accumulate {acc}", kind="still",
+                             seconds_per_frame=round(secs, 4), metrics=m, metrics_before_17={}, metrics_17_on=m))
+            log(f"{name} still accumulate {acc}: {secs:.3f} s, colour {m['colour_psnr']:.2f} dB")
+    front = pareto([r for r in rows if r["kind"] != "still"])
     return dict(volume=name, iso=iso, rows=rows, pareto_colour_psnr=front, voxels=list(vol.values.shape),
                 covered_fraction=round(float(np.mean([(ref[i][0] > -1).mean() for i in scored])), 4))
 
@@ -128,7 +141,7 @@ def table(doc: dict) -> str:
     lines = [f"{doc['size'][0]}x{doc['size'][1]}, {doc['frames']}-frame orbit {doc['degrees_per_frame']} degrees "
              f"apart, scored frames {', '.join(str(i + 1) for i in doc['scored_frames'])} (17+: "
              f"{', '.join(str(i + 1) for i in doc['scored_frames'] if i >= 16)}); {doc['machine']}. "
-             "`*`: on the time-vs-colour front of its volume.", "",
+             "`*`: on the time-vs-colour front of its volume. `still:` rows render frame 1 alone (scored on it).", "",
              "| volume | method | s/frame | normal PSNR | AO PSNR (17+) | colour PSNR (17+) | colour SSIM (17+) | "
              "AO PSNR (1-16) |", "|---" * 8 + "|"]
     for v in doc["volumes"]:
@@ -177,6 +190,8 @@ def main():
     ap.add_argument("--resample", default="1", help="comma-separated factors: each volume also resampled k times "
                                                     "finer per axis (default 1: as stored)")
     ap.add_argument("--methods", help="comma-separated subset of the pipeline methods (default all)")
+    ap.add_argument("--references-only", action="store_true",
+                    help="only render (and cache) the reference frames, e.g. ahead of a timing run on a quiet machine")
     ap.add_argument("--out")
     ap.add_argument("--table", help="print the markdown tables of a JSON this script wrote")
     ap.add_argument("--readme", help="with --table: write them into this file's <!-- TAG:begin/end --> block")
@@ -198,10 +213,14 @@ def main():
             del PIPELINE[m]
     for name in args.volumes.split(","):
         for k in (int(x) for x in args.resample.split(",")):
-            doc["volumes"].append(evaluate(name, size, args.frames, args.degrees, scored, log, k))
+            v = evaluate(name, size, args.frames, args.degrees, scored, log, k, args.references_only)
+            if args.references_only:
+                continue
+            doc["volumes"].append(v)
         if args.out:   # after each volume: a stopped run keeps what it finished
             write_json_atomic(args.out, doc)
-    print(table(doc))
+    if not args.references_only:
+        print(table(doc))
     return 0
 
 

@@ -175,8 +175,8 @@ class AOTrainConfig:
     lr_final: float = 2e-5
     w_colour: float = 1.0
     seed: int = 0
-    checkpoint_every: int = 100
-    held_out: float = 0.1
+    checkpoint_every: int = 200
+    held_out: float = 0.1     # of the samples, for the validation loss in the history (at most 32 used)
 
 
 def loss_terms(net, feats, gt, cov, nz, shading: Shading = Shading()):
@@ -206,7 +206,7 @@ def train(cfg: AOTrainConfig, data_paths: list[str], run_dir: str, threads: int 
     rng = np.random.default_rng(cfg.seed)
     order = rng.permutation(n)
     n_val = max(1, int(cfg.held_out * n))
-    val_idx, train_idx = order[:n_val], order[n_val:]
+    val_idx, train_idx = order[:n_val][:32], order[n_val:]
     torch.manual_seed(cfg.seed)
     net = build_net()
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
@@ -282,11 +282,11 @@ def export(ckpt: str, out_dir: str, data_paths: list[str], log=print) -> str:
     net.load_state_dict(ck["model"])
     net.eval()
     path = os.path.join(out_dir, f"isosr_ao_x{FACTOR}.onnx")
-    h, w = torch.export.Dim("h", min=1), torch.export.Dim("w", min=1)
+    n, h, w = torch.export.Dim("n", min=1, max=64), torch.export.Dim("h", min=1), torch.export.Dim("w", min=1)
     with atomic_write(path, ".onnx") as tmp:
-        prog = torch.onnx.export(net, (torch.zeros(1, CHANNELS, 16, 24),), dynamo=True, opset_version=OPSET,
+        prog = torch.onnx.export(net, (torch.zeros(2, CHANNELS, 16, 24),), dynamo=True, opset_version=OPSET,
                                  input_names=["features"], output_names=["residual"],
-                                 dynamic_shapes={"x": {2: 4 * h, 3: 4 * w}})
+                                 dynamic_shapes={"x": {0: n, 2: 4 * h, 3: 4 * w}})
         prog.save(tmp, external_data=False)
     data = load_data(data_paths[:2])
     x = data["features"][:4].astype(np.float32)
