@@ -1,8 +1,17 @@
-# `make demo` and `make test` create or refresh .venv/ and then run; nothing else is installed by hand.
+# `make demo` and `make test` create or refresh .venv/ (and make test .venv313/) and then run; nothing else is
+# installed by hand.
+SHELL := /bin/bash
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+
+# The second test matrix: Blender 5.3 (bpy 5.3.1 wheel, Python 3.13, numpy 2) in .venv313/. PYTHON313 is found on
+# PATH, under pyenv or the usual prefixes when not given (make test PYTHON313=/path/to/python3.13).
+PYTHON313 ?= $(shell sh scripts/find_python.sh 3.13)
+VENV313 := .venv313
+PY313 := $(VENV313)/bin/python
+STAMP313 := $(VENV313)/.installed
 
 TRAIN_STAMP := $(VENV)/.installed-train
 TRAIN := $(PY) -m isosr_addon.training
@@ -16,15 +25,39 @@ $(STAMP): requirements.txt pyproject.toml
 	$(PY) -m pip install --quiet --no-deps -e .
 	touch $(STAMP)
 
+$(STAMP313): requirements-py313.txt pyproject.toml
+	@py="$(PYTHON313)"; if [ -z "$$py" ] || ! "$$py" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 13))' 2>/dev/null; then \
+	  echo "make: the Blender 5.3 tests need Python 3.13: none found on PATH, under pyenv or in /usr (got PYTHON313='$$py'); install it or run make test PYTHON313=/path/to/python3.13" >&2; exit 1; fi; \
+	  test -x $(PY313) || "$$py" -m venv $(VENV313)
+	$(PY313) -m pip install --quiet --upgrade pip
+	$(PY313) -m pip install --quiet -r requirements-py313.txt
+	$(PY313) -m pip install --quiet --no-deps -e .
+	touch $(STAMP313)
+
 setup: $(STAMP)
 
 # The main job on the shipped sample volume: fast network vs bilinear vs reference, animation (scripts/demo.py).
 demo: $(TRAIN_STAMP)
 	$(PY) scripts/demo.py
 
-# Tests need the training extra too: ONNX-vs-PyTorch parity and the torch twins of the pipeline's functions.
-test: $(TRAIN_STAMP)
-	$(PY) -m pytest -q tests
+# Two matrices, both always run, then one summary line each (pytest's own):
+# - Blender 5.0 (.venv: bpy 5.0.1, Python 3.11, numpy 1.26), every test; it needs the training extra too
+#   (ONNX-vs-PyTorch parity, the torch twins of the pipeline's functions);
+# - Blender 5.3 (.venv313: bpy 5.3.1, Python 3.13, numpy 2), every test but the training ones (-m "not train": torch
+#   is Python 3.11 only). Both install the same extension zip, built once into out/test-dist by the first run.
+MATRIX = $(1) -c "import importlib.metadata as m, sys; print('Blender %s (bpy wheel), Python %d.%d, numpy %s' % (m.version('bpy'), *sys.version_info[:2], m.version('numpy')))"
+test: $(TRAIN_STAMP) $(STAMP313)
+	@rm -rf out/test-dist out/test-logs; mkdir -p out/test-logs; \
+	export ISOSR_TEST_DIST="$(CURDIR)/out/test-dist"; \
+	m1=$$($(call MATRIX,$(PY))); m2=$$($(call MATRIX,$(PY313))); \
+	echo "== $$m1: all tests"; \
+	$(PY) -m pytest -q tests 2>&1 | tee out/test-logs/py311.log; rc1=$${PIPESTATUS[0]}; \
+	echo "== $$m2: all tests but the training ones (-m 'not train')"; \
+	$(PY313) -m pytest -q -m "not train" tests 2>&1 | tee out/test-logs/py313.log; rc2=$${PIPESTATUS[0]}; \
+	summary() { line=$$(grep -E '^=* ?[0-9]+ (passed|failed|errors?|skipped|deselected)|^=* ?no tests ran' $$1 | tail -n 1); \
+	  echo "$$2: $${line:-no pytest summary line}$$([ $$3 -eq 0 ] || echo " (pytest exit $$3)")"; }; \
+	echo "== test matrices"; summary out/test-logs/py311.log "$$m1" $$rc1; summary out/test-logs/py313.log "$$m2" $$rc2; \
+	test $$rc1 -eq 0 -a $$rc2 -eq 0
 
 bench: $(STAMP)
 	$(PY) scripts/bench_raycast.py

@@ -40,7 +40,8 @@ def import_openvdb():
         pass
     spec = importlib.util.find_spec("bpy")
     if spec is None or not spec.origin:
-        raise IsoSRError("cannot find OpenVDB: install the bpy wheel (pip install bpy==5.0.1) or run inside Blender")
+        raise IsoSRError("cannot find OpenVDB: install the bpy wheel (pip install bpy==5.0.1 on Python 3.11, "
+                         "bpy==5.3.1 on 3.13) or run inside Blender")
     bpy_dir = os.path.dirname(spec.origin)
     found = sorted(glob.glob(os.path.join(bpy_dir, "*", "python", "lib", "python3.*", "site-packages")))
     for site in found:
@@ -49,7 +50,8 @@ def import_openvdb():
                 sys.path.append(site)
             import openvdb
             return openvdb
-    raise IsoSRError(f"the bpy wheel at {bpy_dir} carries no openvdb module; reinstall bpy==5.0.1")
+    raise IsoSRError(f"the bpy wheel at {bpy_dir} carries no openvdb module; reinstall it (bpy==5.0.1 on Python "
+                     "3.11, bpy==5.3.1 on 3.13)")
 
 
 @dataclass
