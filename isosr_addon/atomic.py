@@ -29,3 +29,8 @@ def write_json_atomic(path: str, doc, indent: int = 1) -> None:
     with atomic_write(path) as tmp, open(tmp, "w") as f:
         json.dump(doc, f, indent=indent)
         f.write("\n")
+
+
+def write_text_atomic(path: str, text: str) -> None:
+    with atomic_write(path) as tmp, open(tmp, "w") as f:
+        f.write(text)

@@ -23,7 +23,7 @@ import time
 import numpy as np
 
 from .ao import default_radius
-from .atomic import write_json_atomic
+from .atomic import atomic_write, write_json_atomic, write_text_atomic
 from .metrics import frame_metrics
 from .passes import depth_range, network_channels
 from .pipeline import SRRenderer, SRSettings
@@ -234,8 +234,7 @@ def write_report(result: dict, out: str) -> None:
             "no Cycles sample count in the run matches its AO error"
         lines.append(f"- {name}: {t['speedup_vs_reference']:.1f}x faster than the reference; {cyc}.")
     lines += ["", "`*`: on the Pareto front of time vs colour PSNR."]
-    with open(os.path.join(out, "bench.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
+    write_text_atomic(os.path.join(out, "bench.md"), "\n".join(lines) + "\n")
     _plot(result, os.path.join(out, "bench.png"))
 
 
@@ -264,5 +263,6 @@ def _plot(result: dict, path: str) -> None:
     ax.grid(alpha=0.3, which="both")
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic_write(path, ".png") as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)

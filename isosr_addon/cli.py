@@ -367,6 +367,10 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("\nisosr: cancelled; the frames already written are complete and kept", file=sys.stderr)
         return 130
+    except OSError as exc:   # disk full, no permission, a folder where a file should be: nothing partial is left
+        where = f" ({exc.filename})" if exc.filename else ""
+        print(f"isosr: error: cannot write or read{where}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     except Exception as exc:   # a bug or an unforeseen input: one line, the traceback on request
         if debug:
             raise

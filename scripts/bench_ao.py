@@ -168,6 +168,37 @@ def choice(doc: dict) -> str:
     return "\n".join(lines)
 
 
+def plot(doc: dict, path: str) -> None:
+    """Time vs colour PSNR (frames 17+), one panel per volume; the front drawn dashed."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    vols = doc["volumes"]
+    fig, axes = plt.subplots(1, len(vols), figsize=(4.2 * len(vols), 4.2), squeeze=False)
+    marks = {"raycast": "o", "ao-sr": "P", "geometry-sr": "D", "still": "x"}
+    for ax, v in zip(axes[0], vols):
+        for r in v["rows"]:
+            if r["kind"] == "still":
+                continue
+            ax.scatter(r["seconds_per_frame"], r["metrics_17_on"]["colour_psnr"], marker=marks[r["kind"]], s=40,
+                       edgecolors="black" if r["method"] in v["pareto_colour_psnr"] else "none")
+            ax.annotate(r["method"].replace("HR + AO ", "AO ").replace(" (8 rays)", ""),
+                        (r["seconds_per_frame"], r["metrics_17_on"]["colour_psnr"]), fontsize=6,
+                        xytext=(3, 2), textcoords="offset points")
+        front = sorted((r for r in v["rows"] if r["method"] in v["pareto_colour_psnr"]),
+                       key=lambda r: r["seconds_per_frame"])
+        ax.plot([r["seconds_per_frame"] for r in front], [r["metrics_17_on"]["colour_psnr"] for r in front], "k--",
+                lw=0.7)
+        ax.set(xscale="log", title=v["volume"], xlabel="s/frame (log)", ylabel="colour PSNR, frames 17+ (dB)")
+        ax.grid(alpha=0.3, which="both")
+    fig.suptitle(f"{doc['size'][0]}x{doc['size'][1]}: time vs colour error, held-out volumes")
+    fig.tight_layout()
+    with atomic_write(path, ".png") as tmp:
+        fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+
+
 def write_readme(doc: dict, path: str, tag: str) -> None:
     """Replace the text between `<!-- TAG:begin -->` and `<!-- TAG:end -->` in path with the tables."""
     text = open(path).read()
@@ -189,18 +220,21 @@ def main():
     ap.add_argument("--scored", default="1,9,17,21,25,29,32", help="frame numbers scored (1-based)")
     ap.add_argument("--resample", default="1", help="comma-separated factors: each volume also resampled k times "
                                                     "finer per axis (default 1: as stored)")
-    ap.add_argument("--methods", help="comma-separated subset of the pipeline methods (default all)")
+    ap.add_argument("--methods", help="semicolon-separated subset of the pipeline methods (default all)")
     ap.add_argument("--references-only", action="store_true",
                     help="only render (and cache) the reference frames, e.g. ahead of a timing run on a quiet machine")
     ap.add_argument("--out")
     ap.add_argument("--table", help="print the markdown tables of a JSON this script wrote")
     ap.add_argument("--readme", help="with --table: write them into this file's <!-- TAG:begin/end --> block")
     ap.add_argument("--tag", default="bench_ao")
+    ap.add_argument("--plot", help="with --table: the time-vs-colour figure (PNG)")
     args = ap.parse_args()
     if args.table:
         doc = json.load(open(args.table))
         if args.readme:
             write_readme(doc, args.readme, args.tag)
+        if args.plot:
+            plot(doc, args.plot)
         print(table(doc) + "\n\n" + choice(doc))
         return 0
     size = tuple(int(x) for x in args.size.split("x"))
@@ -209,7 +243,7 @@ def main():
     doc = dict(size=list(size), frames=args.frames, degrees_per_frame=args.degrees, scored_frames=scored,
                machine=f"{platform.machine()}, {os.cpu_count()} cores", command=" ".join(sys.argv), volumes=[])
     if args.methods:
-        for m in set(PIPELINE) - set(args.methods.split(",")):
+        for m in set(PIPELINE) - {m.strip() for m in args.methods.split(";")}:
             del PIPELINE[m]
     for name in args.volumes.split(","):
         for k in (int(x) for x in args.resample.split(",")):

@@ -17,6 +17,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from isosr_addon import raycast  # noqa: E402
+from isosr_addon.atomic import write_json_atomic  # noqa: E402
 from isosr_addon.camera import orbit_path  # noqa: E402
 from isosr_addon.volume import load_volume  # noqa: E402
 
@@ -67,8 +68,7 @@ def main():
     for r in rows:
         print(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()}))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+        write_json_atomic(args.json, rows)
 
 
 if __name__ == "__main__":

@@ -183,3 +183,28 @@ def test_an_unexpected_error_is_one_line_unless_debug(tmp_path, monkeypatch, cap
     assert err == "isosr: error: unexpected ZeroDivisionError: simulated bug (run with --debug for the traceback)\n"
     with pytest.raises(ZeroDivisionError):
         cli.main(["info", NUT, "--debug"])
+
+
+def test_a_full_disk_leaves_no_partial_frame(tmp_path, monkeypatch, capsys):
+    import errno
+
+    import isosr_addon.gbuffer as gb
+    from isosr_addon.atomic import atomic_write
+
+    original, calls = gb.write_exr, []
+
+    def full(path, *a, **k):   # the second frame's write fills the disk half-way through its temporary file
+        calls.append(path)
+        if len(calls) == 2:
+            with atomic_write(path, ".exr") as tmp:
+                open(tmp, "wb").write(b"half a frame")
+                raise OSError(errno.ENOSPC, "No space left on device", tmp)
+        return original(path, *a, **k)
+    monkeypatch.setattr(gb, "write_exr", full)
+    out = tmp_path / "o"
+    code = main(["render", NUT, "--iso", "135", "--size", "32x24", "--frames", "3", "--upscale", "bilinear",
+                 "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and err[-1].startswith("isosr: error: cannot write or read") and "No space left" in err[-1]
+    # frame 1 whole, frame 2 absent (no temporary left either), frame 3 never started
+    assert sorted(f for f in os.listdir(out) if not f.endswith(".json")) == ["0001.exr", "0001.png"]

@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from ..atomic import write_json_atomic
+from ..atomic import atomic_write, write_json_atomic, write_text_atomic
 from ..errors import IsoSRError
 from ..flow import warp
 from ..metrics import colour, frame_metrics
@@ -129,7 +129,8 @@ def plot_rec(result: dict, path: str) -> None:
         ax.grid(alpha=0.3)
         ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic_write(path, ".png") as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
 
 
@@ -147,7 +148,8 @@ def plot_temporal(result: dict, path: str) -> None:
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic_write(path, ".png") as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
 
 
@@ -168,7 +170,8 @@ def plot_training(runs: dict[str, list[dict]], path: str) -> None:
         ax.grid(alpha=0.3)
         ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic_write(path, ".png") as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
 
 
@@ -212,11 +215,11 @@ def main(argv=None) -> int:
         plot_training(runs, os.path.join(a.models, "training_curves.png"))
     res.pop("_rec")
     write_json_atomic(os.path.join(a.models, "evaluation.json"), res)
-    with open(os.path.join(a.models, "evaluation.md"), "w") as f:
-        f.write(f"Validation ({', '.join(res['validation_volumes'])}; {res['frames']} frames of "
-                f"{res['hr_size'][0]}x{res['hr_size'][1]}, border {res['border_px']} px left out; ground truth "
-                f"{res['ground_truth']}). Command: `python -m isosr_addon.training evaluate`.\n\n")
-        f.write(markdown_table(res))
+    write_text_atomic(os.path.join(a.models, "evaluation.md"),
+                      f"Validation ({', '.join(res['validation_volumes'])}; {res['frames']} frames of "
+                      f"{res['hr_size'][0]}x{res['hr_size'][1]}, border {res['border_px']} px left out; ground "
+                      f"truth {res['ground_truth']}). Command: `python -m isosr_addon.training evaluate`.\n\n"
+                      + markdown_table(res))
     for n in a.networks:
         card_path = os.path.join(a.models, f"isosr_{n}_x4.json")
         card = json.load(open(card_path))
