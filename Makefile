@@ -16,7 +16,7 @@ STAMP313 := $(VENV313)/.installed
 TRAIN_STAMP := $(VENV)/.installed-train
 TRAIN := $(PY) -m isosr_addon.training
 
-.PHONY: setup demo test bench train train-fast extension clean
+.PHONY: setup demo test bench train train-fast train-ao extension clean
 
 $(STAMP): requirements.txt pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -68,10 +68,16 @@ $(TRAIN_STAMP): $(STAMP) requirements-train.txt
 
 # Reproduces the shipped models from scratch: dataset (cached under ~/.cache/isosr, resumable), both networks
 # (checkpointed, resumable), ONNX export with the parity check, evaluation, figures and model cards in models/.
-train: train-fast
+train: train-fast train-ao
 	$(TRAIN) train --arch quality
 	$(TRAIN) export quality
 	$(TRAIN) evaluate
+
+# The AO network of `render --sr ao --ao-upscale network` (isosr_addon/training/aonet.py; resumable steps).
+train-ao: $(TRAIN_STAMP)
+	$(TRAIN) ao dataset
+	$(TRAIN) ao train --threads 2
+	$(TRAIN) ao export
 
 # The fast network alone (under 2 hours on 2 cores, dataset included).
 train-fast: $(TRAIN_STAMP)

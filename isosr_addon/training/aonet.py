@@ -48,7 +48,7 @@ def cache_dir() -> str:
 @dataclass(frozen=True)
 class AODataConfig:
     seed: int = 0
-    sequences_per_volume: int = 10
+    sequences_per_volume: int = 6
     frames: int = 20
     window: int = 192          # HR window side (LR 48)
     virtual: int = 1024        # HR side of the frame the window is taken from
@@ -169,7 +169,7 @@ def unfold(t, f: int = FACTOR):
 
 @dataclass(frozen=True)
 class AOTrainConfig:
-    steps: int = 3000
+    steps: int = 1500
     batch: int = 8
     lr: float = 2e-3
     lr_final: float = 2e-5
