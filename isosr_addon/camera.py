@@ -51,6 +51,10 @@ class Camera:
             raise IsoSRError("camera matrix_world must be a finite 4x4 matrix")
         if abs(np.linalg.det(m[:3, :3])) < 1e-300:
             raise IsoSRError("camera matrix_world is singular (zero scale)")
+        r = m[:3, :3] / np.linalg.norm(m[:3, :3], axis=0)
+        if np.abs(r.T @ r - np.eye(3)).max() > 1e-3 or np.linalg.det(r) < 0 or np.any(m[3] != (0, 0, 0, 1)):
+            raise IsoSRError("camera matrix_world must be a rotation with a position (scale allowed; no shear, "
+                             "mirroring or projection row)")
         if not (1 <= int(self.width) <= MAX_SIDE and 1 <= int(self.height) <= MAX_SIDE):
             raise IsoSRError(f"image size must be from 1x1 to {MAX_SIDE}x{MAX_SIDE}, got {self.width}x{self.height}")
         for name in ("shift_x", "shift_y"):

@@ -90,3 +90,17 @@ def test_bad_camera_files(tmp_path, text, msg):
     p.write_text(text)
     with pytest.raises(IsoSRError, match=msg):
         load_camera_path(str(p))
+
+
+@pytest.mark.parametrize("matrix,msg", [
+    ([[1, 0.5, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], "no shear"),
+    ([[-1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], "mirroring"),
+    ([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0.1, 1]], "projection row"),
+    ([[2, 0, 0, 5], [0, 3, 0, 0], [0, 0, 4, 0], [0, 0, 0, 1]], None),   # scale is allowed, as in Blender
+])
+def test_camera_matrix_must_be_a_rigid_placement(matrix, msg):
+    if msg is None:
+        assert np.allclose(Camera(matrix_world=np.array(matrix, float)).rotation, np.eye(3))
+        return
+    with pytest.raises(IsoSRError, match=msg):
+        Camera(matrix_world=np.array(matrix, float))
