@@ -36,6 +36,7 @@ PIPELINE = {
     "HR + AO bilinear (LR AO 8)": SRSettings(sr="ao", ao_upscale="bilinear", ao_rays=8),
     "HR + AO bilateral, one frame (8 rays)": SRSettings(sr="ao", ao_rays=8, temporal=False),
     "HR + AO bilateral, temporal (8 rays)": SRSettings(sr="ao", ao_rays=8),
+    "HR + AO network, temporal (8 rays)": SRSettings(sr="ao", ao_rays=8, ao_upscale="network"),
     "HR + AO bilateral, temporal (1/2 size, 8 rays)": SRSettings(sr="ao", ao_rays=8, factor=2),
     "LR + bilinear (LR AO 64)": SRSettings(upscale="bilinear"),
     "LR + fast network": SRSettings(model="fast"),
@@ -111,6 +112,9 @@ def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], lo
             outs[i] = enc(render_gbuffer(vol, cams[i], iso, ao_samples=k, seed=i))
             ts.append(time.perf_counter() - t0)
         add(f"raycast AO {k}" if k else "raycast no AO", "raycast", float(np.median(ts)), outs)
+        if not k:   # the bound of any AO upscaler on 1-spp geometry: this geometry with the reference's own AO
+            oracle = {i: np.concatenate([o[:5], ref[i][5:6]]) for i, o in outs.items()}
+            add("bound: 1-spp geometry + reference AO", "bound", float(np.median(ts)), oracle)
     for method, settings in PIPELINE.items():
         rend = SRRenderer(vol, iso, cams, settings)
         outs, ts = {}, []
@@ -131,7 +135,7 @@ def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], lo
             rows.append(dict(method=f"still: HR + AO bilateral, accumulate {acc}", kind="still",
                              seconds_per_frame=round(secs, 4), metrics=m, metrics_before_17={}, metrics_17_on=m))
             log(f"{name} still accumulate {acc}: {secs:.3f} s, colour {m['colour_psnr']:.2f} dB")
-    front = pareto([r for r in rows if r["kind"] != "still"])
+    front = pareto([r for r in rows if r["kind"] not in ("still", "bound")])
     return dict(volume=name, iso=iso, rows=rows, pareto_colour_psnr=front, voxels=list(vol.values.shape),
                 covered_fraction=round(float(np.mean([(ref[i][0] > -1).mean() for i in scored])), 4))
 
@@ -141,7 +145,9 @@ def table(doc: dict) -> str:
     lines = [f"{doc['size'][0]}x{doc['size'][1]}, {doc['frames']}-frame orbit {doc['degrees_per_frame']} degrees "
              f"apart, scored frames {', '.join(str(i + 1) for i in doc['scored_frames'])} (17+: "
              f"{', '.join(str(i + 1) for i in doc['scored_frames'] if i >= 16)}); {doc['machine']}. "
-             "`*`: on the time-vs-colour front of its volume. `still:` rows render frame 1 alone (scored on it).", "",
+             "`*`: on the time-vs-colour front of its volume. `still:` rows render frame 1 alone (scored on it). "
+             "`bound:` no method, the best any AO upscaler can do on 1-spp geometry (its time is the geometry's).",
+             "",
              "| volume | method | s/frame | normal PSNR | AO PSNR (17+) | colour PSNR (17+) | colour SSIM (17+) | "
              "AO PSNR (1-16) |", "|---" * 8 + "|"]
     for v in doc["volumes"]:
@@ -179,7 +185,7 @@ def plot(doc: dict, path: str) -> None:
     marks = {"raycast": "o", "ao-sr": "P", "geometry-sr": "D", "still": "x"}
     for ax, v in zip(axes[0], vols):
         for r in v["rows"]:
-            if r["kind"] == "still":
+            if r["kind"] in ("still", "bound"):
                 continue
             ax.scatter(r["seconds_per_frame"], r["metrics_17_on"]["colour_psnr"], marker=marks[r["kind"]], s=40,
                        edgecolors="black" if r["method"] in v["pareto_colour_psnr"] else "none")
