@@ -165,8 +165,10 @@ def _brick_minmax(values: np.ndarray, b: int) -> tuple[np.ndarray, np.ndarray]:
 
 def volume_from_array(values, index_to_world=None, background: float = 0.0, grid_class: str = "fog volume",
                       inside: str | None = None, index_origin=(0, 0, 0), grid_name: str = "density",
-                      path: str = "") -> Volume:
-    """A Volume from a dense (nx, ny, nz) array of voxel values whose [0,0,0] is VDB index `index_origin`."""
+                      path: str = "", padded: bool = False) -> Volume:
+    """A Volume from a dense (nx, ny, nz) array of voxel values whose [0,0,0] is VDB index `index_origin`.
+    padded=True: `values` already carries the PAD shell of background and is the caller's to give away (it is
+    used, and its non-finite voxels replaced, in place)."""
     values = np.asarray(values, np.float32)
     if values.ndim != 3 or min(values.shape) < 1:
         raise IsoSRError(f"volume values must be a 3D array, got shape {values.shape}")
@@ -178,15 +180,20 @@ def volume_from_array(values, index_to_world=None, background: float = 0.0, grid
     bad = ~np.isfinite(values)
     nonfinite = int(bad.sum())
     if nonfinite:
-        values = np.where(bad, np.float32(background), values)
+        if padded:   # the caller's to give away: changed in place, no second dense copy
+            values[bad] = np.float32(background)
+        else:
+            values = np.where(bad, np.float32(background), values)
+    del bad
     if inside is None:
         inside = "below" if grid_class == "level set" else "above"
     if inside not in ("above", "below"):
         raise IsoSRError(f"inside must be 'above' (value >= iso) or 'below' (value <= iso), got {inside!r}")
-    padded = np.pad(values, PAD, constant_values=np.float32(background))
+    if not padded:
+        values = np.pad(values, PAD, constant_values=np.float32(background))
     origin = np.asarray(index_origin, np.int64)
-    bbox = (tuple(int(x) for x in origin), tuple(int(x) for x in origin + np.array(values.shape) - 1))
-    return Volume(values=np.ascontiguousarray(padded), index_to_world=m, index_origin=origin - PAD,
+    bbox = (tuple(int(x) for x in origin), tuple(int(x) for x in origin + np.array(values.shape) - 2 * PAD - 1))
+    return Volume(values=np.ascontiguousarray(values), index_to_world=m, index_origin=origin - PAD,
                   background=float(background), grid_class=grid_class, inside=inside, grid_name=grid_name,
                   path=path, active_bbox=bbox, nonfinite_count=nonfinite)
 
@@ -259,14 +266,25 @@ def load_volume(path: str, grid: str | None = None, inside: str | None = None) -
     lo, hi = (np.array(c, np.int64) for c in g.evalActiveVoxelBoundingBox())
     shape = hi - lo + 1
     if int(np.prod(shape)) > MAX_DENSE_VOXELS:
-        raise IsoSRError(f"grid {grid!r} spans {shape.tolist()} voxels, more than this renderer holds densely "
-                         f"({MAX_DENSE_VOXELS} voxels); crop or resample the volume")
+        need = 2 * 4 * int(np.prod(shape)) / 2 ** 30   # preparation peaks near 2x the dense float32 copy
+        raise IsoSRError(f"grid {grid!r} spans {shape.tolist()} voxels (preparing it would take about {need:.1f} "
+                         f"GiB), more than this renderer holds densely ({MAX_DENSE_VOXELS} voxels, "
+                         f"{2 * 4 * MAX_DENSE_VOXELS / 2 ** 30:.0f} GiB); crop or resample the volume")
     matrix = _transform_matrix(g.transform)
+    background, grid_class = float(g.background), g.gridClass or "fog volume"
     dtype = np.float64 if match[0][1] == "DoubleGrid" else np.float32
-    dense = np.full(tuple(int(s) for s in shape), g.background, dtype)
-    g.copyToArray(dense, ijk=tuple(int(x) for x in lo))
-    return volume_from_array(dense, matrix, float(g.background), g.gridClass or "fog volume", inside, lo,
-                             grid, os.path.abspath(path))
+    # copied straight into the padded array (one dense allocation), the pad shell then set to the background
+    padded = np.full(tuple(int(s) + 2 * PAD for s in shape), background, dtype)
+    g.copyToArray(padded, ijk=tuple(int(x) - PAD for x in lo))
+    del g   # the tree is not needed any more: the peak is the dense copy, not both
+    for a in range(3):
+        idx = [slice(None)] * 3
+        idx[a] = slice(0, PAD)
+        padded[tuple(idx)] = background
+        idx[a] = slice(-PAD, None)
+        padded[tuple(idx)] = background
+    return volume_from_array(padded, matrix, background, grid_class, inside, lo, grid, os.path.abspath(path),
+                             padded=True)
 
 
 def save_vdb(path: str, values, index_to_world=None, background: float = 0.0, grid_class: str = "fog volume",

@@ -1,0 +1,93 @@
+"""Peak memory of preparing a volume (load + brick table + one small render), per volume size, each in a fresh
+process: peak RSS above the process's RSS after the imports, in multiples of the dense float32 volume.
+
+    python scripts/memory_table.py [--sizes 64,128,256,512] --out bench/memory.json
+"""
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+CHILD = r"""
+import json, resource, sys, time
+sys.path.insert(0, {root!r})
+import numpy as np
+from isosr_addon.camera import orbit_path
+from isosr_addon.errors import IsoSRError
+from isosr_addon.raycast import render_gbuffer
+from isosr_addon.volume import load_volume
+def rss():
+    with open("/proc/self/status") as f:
+        return next(int(l.split()[1]) for l in f if l.startswith("VmRSS")) * 1024
+base = rss()
+t0 = time.perf_counter()
+try:
+    vol = load_volume({path!r})
+except IsoSRError as exc:
+    print(json.dumps(dict(refused=str(exc)))); sys.exit(0)
+t_load = time.perf_counter() - t0
+cam = orbit_path(*vol.bounding_sphere(), 1, 64, 36)[0]
+render_gbuffer(vol, cam, 0.5)
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+print(json.dumps(dict(base=base, peak=peak, load_seconds=t_load, seconds=time.perf_counter() - t0)))
+"""
+
+
+def write_volume(path: str, n: int) -> None:
+    """An n^3 fog volume (a soft ball) as a VDB, every voxel active: the dense case."""
+    from isosr_addon.volume import save_vdb
+    import numpy as np
+
+    x = (np.arange(n, dtype=np.float32) + 0.5) / n - 0.5
+    r2 = x[:, None, None] ** 2 + x[None, :, None] ** 2 + x[None, None, :] ** 2
+    save_vdb(path, np.clip(1.0 - 4.0 * r2, 0.0, 1.0) + 1e-3, np.diag([1.0 / n] * 3 + [1.0]))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sizes", default="64,128,256,512,1024")
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in (int(s) for s in args.sizes.split(",")):
+            path = os.path.join(tmp, f"ball{n}.vdb")
+            if n ** 3 <= 600 * 1024 ** 2:
+                write_volume(path, n)
+            else:   # too large to write densely here: a file whose bounding box alone is n^3 is enough to be refused
+                from isosr_addon.volume import import_openvdb
+                vdb = import_openvdb()
+                g = vdb.FloatGrid()
+                g.name = "density"
+                g.setValueOn((0, 0, 0), 1.0)
+                g.setValueOn((n - 1, n - 1, n - 1), 1.0)
+                vdb.write(path, grids=[g])
+            out = subprocess.run([sys.executable, "-c", CHILD.format(root=ROOT, path=path)], capture_output=True,
+                                 text=True, check=True).stdout
+            r = json.loads(out.strip().splitlines()[-1])
+            dense = 4 * n ** 3
+            row = dict(size=n, dense_mib=round(dense / 2 ** 20, 1))
+            if "refused" in r:
+                row["refused"] = r["refused"]
+            else:
+                row.update(peak_above_imports_mib=round((r["peak"] - r["base"]) / 2 ** 20, 1),
+                           peak_over_dense=round((r["peak"] - r["base"]) / dense, 2),
+                           load_seconds=round(r["load_seconds"], 2))
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+            os.remove(path)
+    from isosr_addon.atomic import write_json_atomic
+    write_json_atomic(args.out, dict(command=" ".join(sys.argv), rows=rows,
+                                     note="peak RSS of load_volume + brick table + a 64x36 render, in a fresh "
+                                          "process, above its RSS after the imports"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
