@@ -205,18 +205,6 @@ def plot(doc: dict, path: str) -> None:
     plt.close(fig)
 
 
-def write_readme(doc: dict, path: str, tag: str) -> None:
-    """Replace the text between `<!-- TAG:begin -->` and `<!-- TAG:end -->` in path with the tables."""
-    text = open(path).read()
-    begin, end = f"<!-- {tag}:begin -->", f"<!-- {tag}:end -->"
-    if begin not in text or end not in text:
-        raise SystemExit(f"{path} has no {begin} ... {end} block")
-    head, rest = text.split(begin, 1)
-    body = f"\n{table(doc)}\n\n{choice(doc)}\n"
-    with atomic_write(path) as tmp, open(tmp, "w") as f:
-        f.write(head + begin + body + end + rest.split(end, 1)[1])
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--size", default="1920x1080")
@@ -238,7 +226,8 @@ def main():
     if args.table:
         doc = json.load(open(args.table))
         if args.readme:
-            write_readme(doc, args.readme, args.tag)
+            from readme_block import replace_block
+            replace_block(args.readme, args.tag, f"{table(doc)}\n\n{choice(doc)}")
         if args.plot:
             plot(doc, args.plot)
         print(table(doc) + "\n\n" + choice(doc))

@@ -53,6 +53,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", default="64,128,256,512,1024")
     ap.add_argument("--out", required=True)
+    ap.add_argument("--readme", help="write the table into this file's <!-- memory:begin/end --> block")
     args = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -83,10 +84,25 @@ def main():
             print(json.dumps(row), flush=True)
             os.remove(path)
     from isosr_addon.atomic import write_json_atomic
-    write_json_atomic(args.out, dict(command=" ".join(sys.argv), rows=rows,
-                                     note="peak RSS of load_volume + brick table + a 64x36 render, in a fresh "
-                                          "process, above its RSS after the imports"))
+    doc = dict(command=" ".join(sys.argv), rows=rows,
+               note="peak RSS of load_volume + brick table + a 64x36 render, in a fresh process, above its RSS "
+                    "after the imports")
+    write_json_atomic(args.out, doc)
+    if args.readme:
+        from readme_block import replace_block
+        replace_block(args.readme, "memory", table(doc))
     return 0
+
+
+def table(doc: dict) -> str:
+    lines = ["| volume | dense float32 | peak above imports | / dense | load s |", "|---|---|---|---|---|"]
+    for r in doc["rows"]:
+        if "refused" in r:
+            lines.append(f"| {r['size']}^3 | {r['dense_mib']:.0f} MiB | refused: `{r['refused'][-120:]}` | | |")
+        else:
+            lines.append(f"| {r['size']}^3 | {r['dense_mib']:.0f} MiB | {r['peak_above_imports_mib']:.0f} MiB | "
+                         f"{r['peak_over_dense']:.2f}x | {r['load_seconds']:.2f} |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

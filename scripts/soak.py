@@ -59,6 +59,7 @@ def main():
     ap.add_argument("--model", default="fast")
     ap.add_argument("--sr", default="geometry", choices=("geometry", "ao"))
     ap.add_argument("--out", required=True)
+    ap.add_argument("--readme", help="write the table into this file's <!-- soak:begin/end --> block")
     args = ap.parse_args()
     w, h = (int(x) for x in args.size.split("x"))
     vol = load_volume(args.volume)
@@ -73,7 +74,21 @@ def main():
         doc["paths"][name] = soak(vol, args.iso, cams, settings, checks=[min(50, n), n])
         print(name, doc["paths"][name], flush=True)
         write_json_atomic(args.out, doc)
+    if args.readme:
+        from readme_block import replace_block
+        replace_block(args.readme, "soak", table(doc))
     return 0
+
+
+def table(doc: dict) -> str:
+    lines = [f"{doc['volume']}, {doc['size'][0]}x{doc['size'][1]}, {doc['method']}:", "",
+             "| camera path | frames | s | RSS at 50 / last (MiB) | RSS growth | colour PSNR at 50 / last (dB) | "
+             "non-finite frames |", "|---|---|---|---|---|---|---|"]
+    for name, p in doc["paths"].items():
+        r, c = list(p["rss_mb_at"].values()), list(p["colour_psnr_at"].values())
+        lines.append(f"| {name} | {p['frames']} | {p['seconds']:.0f} | {r[0]:.0f} / {r[1]:.0f} | "
+                     f"{100 * p['rss_growth']:.1f}% | {c[0]:.2f} / {c[1]:.2f} | {p['nonfinite_frames']} |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

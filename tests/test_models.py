@@ -17,7 +17,9 @@ from isosr_addon.volume import load_volume
 
 from conftest import ROOT
 
-CARDS = sorted(glob.glob(os.path.join(ROOT, "models", "isosr_*_x4.json")))
+# the geometry networks (the AO network of --sr ao has its own tests in test_aosr.py)
+CARDS = sorted(c for c in glob.glob(os.path.join(ROOT, "models", "isosr_*_x4.json"))
+               if not c.endswith("isosr_ao_x4.json"))
 DEMO = os.path.join(ROOT, "demo_data", "vtk_nut.vdb")
 DEMO_ISO = 135.44
 
