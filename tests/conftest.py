@@ -1,6 +1,7 @@
 """Shared fixtures: analytic shapes as real .vdb files (written and read back through the loader)."""
 import math
 import os
+import warnings
 
 import numpy as np
 import pytest
@@ -15,7 +16,26 @@ SPHERE_C = (0.2, -0.1, 0.3)
 SPHERE_VOXEL = 0.05
 
 
+BLENDER_DEPRECATION = "expected to be removed in Blender"
 TRAIN_MODULE = "pytestmark = pytest.mark.train"
+
+
+@pytest.fixture(autouse=True)
+def no_blender_deprecations():
+    """An API that Blender warns is going away (5.3 deprecates Scene.compositing_node_group and Scene.use_nodes for
+    6.0) fails the test that reached it, naming the call; nodes/__init__.py's version switch is where to handle
+    it. Recorded, not turned into errors: raised inside bpy such a warning surfaces as an unrelated MemoryError."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.filterwarnings("always", message=f".*{BLENDER_DEPRECATION}", category=DeprecationWarning)
+        yield
+    reached = []
+    for w in caught:
+        if issubclass(w.category, DeprecationWarning) and BLENDER_DEPRECATION in str(w.message):
+            reached.append(f"{w.filename}:{w.lineno}: {w.message}")
+        else:   # every other warning goes on to pytest's own report
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno, source=w.source)
+    if reached:
+        pytest.fail("reached an API Blender deprecates: " + "; ".join(dict.fromkeys(reached)), pytrace=False)
 
 
 def pytest_ignore_collect(collection_path, config):

@@ -7,8 +7,18 @@ import os
 import sys
 import warnings
 
-# An API Blender warns is going away in 6.0 is an error here too (as in the tests: pyproject's filterwarnings).
-warnings.filterwarnings("error", message=".*expected to be removed in Blender", category=DeprecationWarning)
+# An API Blender warns is going away in 6.0 fails the check (as in the tests: conftest.no_blender_deprecations).
+warnings.filterwarnings("always", message=".*expected to be removed in Blender", category=DeprecationWarning)
+_deprecated, _show = [], warnings.showwarning
+
+
+def _record(message, category, filename, lineno, file=None, line=None):
+    if issubclass(category, DeprecationWarning) and "expected to be removed in Blender" in str(message):
+        _deprecated.append(f"{filename}:{lineno}: {message}")
+    _show(message, category, filename, lineno, file, line)
+
+
+warnings.showwarning = _record
 zip_path, vdb, out_dir, cameras = sys.argv[1:5]
 cameras = json.loads(cameras)
 import bpy  # noqa: E402
@@ -75,6 +85,8 @@ for frame in range(1, len(cameras) + 1):
     frames.append({"passes": passes, "coverage_mean": None if cov is None else float(cov.mean())})
     coverage.append(cov)
 moved = all(c is not None for c in coverage) and bool(numpy.abs(coverage[0] - coverage[1]).max() > 0.1)
+if _deprecated:
+    raise SystemExit("reached an API Blender deprecates: " + "; ".join(dict.fromkeys(_deprecated)))
 print(json.dumps({"enabled": enabled, "modules": mods, "frames": frames, "frames_differ": moved,
                   "blender": bpy.app.version_string, "python": "%d.%d" % sys.version_info[:2],
                   "numpy": numpy.__version__}))
