@@ -27,7 +27,7 @@ $(STAMP): requirements.txt pyproject.toml
 
 $(STAMP313): requirements-py313.txt pyproject.toml
 	@py="$(PYTHON313)"; if [ -z "$$py" ] || ! "$$py" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 13))' 2>/dev/null; then \
-	  echo "make: the Blender 5.3 tests need Python 3.13: none found on PATH, under pyenv or in /usr (got PYTHON313='$$py'); install it or run make test PYTHON313=/path/to/python3.13" >&2; exit 1; fi; \
+	  echo "make: the Blender 5.3 tests need Python 3.13 and PYTHON313='$$py' is none (when not given it is searched on PATH, under pyenv and in /usr): install it or run make test PYTHON313=/path/to/python3.13" >&2; exit 1; fi; \
 	  test -x $(PY313) || "$$py" -m venv $(VENV313)
 	$(PY313) -m pip install --quiet --upgrade pip
 	$(PY313) -m pip install --quiet -r requirements-py313.txt
