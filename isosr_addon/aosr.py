@@ -138,7 +138,7 @@ def bilinear_ao(lr_ao: np.ndarray, lr_coverage: np.ndarray, coverage: np.ndarray
 NET_COUNT_CAP = 4.0        # history counts above this look the same to the network
 NET_RELIEF = 8.0           # depth relief within a block, in pixel footprints, mapped to [-1, 1]
 NET_PLANES = ("coverage", "view_normal.x", "view_normal.y", "view_normal.z", "relief", "ao_bilateral",
-              "history")
+              "history", "ao_samples")
 
 
 def space_to_depth(x: np.ndarray, f: int) -> np.ndarray:
@@ -154,10 +154,11 @@ def depth_to_space(x: np.ndarray, f: int) -> np.ndarray:
 
 
 def net_features(g: GBuffer, camera: Camera, ao: np.ndarray, count: np.ndarray, factor: int,
-                 multiple: int = 4) -> np.ndarray:
+                 value: np.ndarray | None = None, multiple: int = 4) -> np.ndarray:
     """(len(NET_PLANES) f^2, h, w) float32 network input: the HR planes of NET_PLANES folded to LR by
     space_to_depth, the HR frame padded (uncovered) to a multiple of factor x `multiple` (the network halves LR
-    twice). relief: depth minus the block's mean covered depth, in pixel footprints / NET_RELIEF, clipped."""
+    twice). relief: depth minus the block's mean covered depth, in pixel footprints / NET_RELIEF, clipped;
+    ao_samples: the accumulated samples `value` where a pixel has any (count > 0), the bilateral AO elsewhere."""
     H, W = g.shape
     f, m = factor, factor * multiple
     Hp, Wp = -(-H // m) * m, -(-W // m) * m
@@ -176,6 +177,7 @@ def net_features(g: GBuffer, camera: Camera, ao: np.ndarray, count: np.ndarray, 
     planes[4, :H, :W] = np.where(hit, np.clip((depth - mean_hr) / foot / NET_RELIEF, -1, 1), 0.0)
     planes[5, :H, :W] = np.where(hit, ao, 1.0)
     planes[6, :H, :W] = np.minimum(count, NET_COUNT_CAP) / NET_COUNT_CAP
+    planes[7, :H, :W] = np.where(hit & (count > 0), ao if value is None else value, planes[5, :H, :W])
     return space_to_depth(planes, f)
 
 

@@ -136,9 +136,10 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--sr", choices=("geometry", "ao"), default="geometry",
                    help="what is super-resolved: geometry (default: every pass from the LR ray-cast) or ao (mask, "
                         "normals, depth ray-cast at full size; only AO sampled at 1/factor and upscaled)")
-    m.add_argument("--ao-upscale", choices=("bilateral", "bilinear"), default="bilateral",
-                   help="--sr ao: joint bilateral of jittered samples accumulated over frames (default), or "
-                        "LR-ray-cast AO upsampled bilinearly")
+    m.add_argument("--ao-upscale", choices=("bilateral", "network", "bilinear"), default="bilateral",
+                   help="--sr ao: joint bilateral of jittered samples accumulated over frames (default), the "
+                        "same plus an AO network's residual (--ao-model), or LR-ray-cast AO upsampled bilinearly")
+    m.add_argument("--ao-model", default="ao", help="--ao-upscale network: the AO network's .onnx (none is shipped)")
     m.add_argument("--ao-rays", type=int, default=8, help="--sr ao: AO rays per sample (default 8)")
     m.add_argument("--ssaa", type=int, default=1, help="--sr ao: k x k sub-samples per pixel of the geometry "
                                                        "(default 1)")
@@ -287,6 +288,7 @@ def cmd_render(args) -> int:
                           temporal=not args.no_temporal, warmup=args.warmup, tile=args.tile, step=args.step,
                           threads=args.threads, source=args.source, sr=args.sr, ao_upscale=args.ao_upscale,
                           ao_rays=args.ao_rays, ssaa=args.ssaa, accumulate=args.accumulate,
+                          ao_model=args.ao_model,
                           shading=Shading(color=args.color, ambient=args.ambient, diffuse=args.diffuse,
                                           specular=args.specular, shininess=args.shininess,
                                           ao_strength=args.ao_strength, light_dir=args.light,

@@ -336,7 +336,13 @@ class AOStrategy:
         if s.ao_upscale == "network":
             from .sr import model_path
 
-            self.net = aosr.AONet.shared(model_path(s.ao_model), threads=s.threads)
+            try:
+                path = model_path(s.ao_model)
+            except IsoSRError as exc:
+                raise IsoSRError(f"{exc}; no AO network is shipped (trained here it did not beat the bilateral "
+                                 f"filter): give --ao-model PATH of one from `make train-ao`, or use "
+                                 f"--ao-upscale bilateral") from None
+            self.net = aosr.AONet.shared(path, threads=s.threads)
             if self.net.factor != s.factor:
                 raise IsoSRError(f"AO model {s.ao_model} is for factor {self.net.factor}, not {s.factor}")
         self.r = renderer
@@ -389,7 +395,7 @@ class AOStrategy:
             t4 = time.perf_counter()
             sub = GBuffer(coverage=g.coverage[box], position=g.position[box], normal=g.normal[box],
                           view_normal=g.view_normal[box], depth=g.depth[box])
-            residual = self.net.run(aosr.net_features(sub, cam, g.ao[box], count[box], f))
+            residual = self.net.run(aosr.net_features(sub, cam, g.ao[box], count[box], f, value[box]))
             g.ao[box] = aosr.apply_residual(g.ao[box], residual, sub.coverage, f)
             t["inference"] = time.perf_counter() - t4
         self.last, self._prev = i, (g, value, count)

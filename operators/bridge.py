@@ -101,8 +101,7 @@ def sr_settings(settings, transparent: bool, frame_step: int = 1):
     from ..isosr_addon.pipeline import SRSettings
 
     mode = {"FAST": dict(model="fast"), "QUALITY": dict(model="quality"), "BILINEAR": dict(upscale="bilinear"),
-            "AO_BILATERAL": dict(sr="ao", ao_upscale="bilateral"),
-            "AO_NETWORK": dict(sr="ao", ao_upscale="network")}[settings.model]
+            "AO_BILATERAL": dict(sr="ao", ao_upscale="bilateral")}[settings.model]
     if mode.get("sr") == "ao" and settings.source != "RAYCAST":
         raise IsoSRError("the full-res geometry modes ray-cast the volume: set G-buffer to IsoSR ray-caster")
     return SRSettings(factor=int(settings.factor), ao=settings.ao, temporal=settings.temporal,

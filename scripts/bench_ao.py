@@ -217,6 +217,7 @@ def main():
     ap.add_argument("--methods", help="semicolon-separated subset of the pipeline methods (default all)")
     ap.add_argument("--references-only", action="store_true",
                     help="only render (and cache) the reference frames, e.g. ahead of a timing run on a quiet machine")
+    ap.add_argument("--ao-model", help="the AO network's .onnx for its row (default: the shipped one, if any)")
     ap.add_argument("--out")
     ap.add_argument("--table", help="print the markdown tables of a JSON this script wrote")
     ap.add_argument("--readme", help="with --table: write them into this file's <!-- TAG:begin/end --> block")
@@ -237,6 +238,12 @@ def main():
     log = lambda m: print(m, file=sys.stderr, flush=True)
     doc = dict(size=list(size), frames=args.frames, degrees_per_frame=args.degrees, scored_frames=scored,
                machine=f"{platform.machine()}, {os.cpu_count()} cores", command=" ".join(sys.argv), volumes=[])
+    if args.ao_model:   # an AO network that is not (yet) shipped, e.g. a fresh `training ao export --out DIR`
+        PIPELINE["HR + AO network, temporal (8 rays)"] = SRSettings(sr="ao", ao_rays=8, ao_upscale="network",
+                                                                    ao_model=os.path.abspath(args.ao_model))
+    elif not os.path.exists(os.path.join(ROOT, "models", "isosr_ao_x4.onnx")):
+        del PIPELINE["HR + AO network, temporal (8 rays)"]
+        log("no AO network shipped (models/isosr_ao_x4.onnx): its row is left out")
     if args.methods:
         for m in set(PIPELINE) - {m.strip() for m in args.methods.split(";")}:
             del PIPELINE[m]

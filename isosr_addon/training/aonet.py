@@ -56,7 +56,7 @@ class AODataConfig:
     gt_rays: int = 64
     ao_rays: int = 8
     still_fraction: float = 0.25
-    version: int = 1
+    version: int = 2          # 2: the accumulated samples as an input plane
 
 
 def render_ao_sequence(volume, cfg: AODataConfig, rng: np.random.Generator, tries: int = 20) -> dict | None:
@@ -82,7 +82,7 @@ def render_ao_sequence(volume, cfg: AODataConfig, rng: np.random.Generator, trie
             if i in SAMPLE_FRAMES:
                 g = frame.gbuffer
                 value, count = rend._ao._prev[1], rend._ao._prev[2]
-                feats.append(aosr.net_features(g, crops[i], g.ao, count, FACTOR).astype(np.float16))
+                feats.append(aosr.net_features(g, crops[i], g.ao, count, FACTOR, value).astype(np.float16))
                 gt = render_gbuffer(volume, crops[i], iso, ao_samples=cfg.gt_rays, seed=1000 + i)
                 gts.append(gt.ao.astype(np.float16))
                 covs.append(g.coverage.astype(np.float16))
@@ -169,7 +169,7 @@ def unfold(t, f: int = FACTOR):
 
 @dataclass(frozen=True)
 class AOTrainConfig:
-    steps: int = 1500
+    steps: int = 4000
     batch: int = 8
     lr: float = 2e-3
     lr_final: float = 2e-5
@@ -215,7 +215,7 @@ def train(cfg: AOTrainConfig, data_paths: list[str], run_dir: str, threads: int 
     step, history = 0, []
     if os.path.exists(ckpt):
         ck = torch.load(ckpt, map_location="cpu", weights_only=True)
-        if ck["config"] == json.dumps(asdict(cfg)):
+        if ck["config"] == json.dumps(asdict(cfg)) and ck.get("planes") == list(aosr.NET_PLANES):
             net.load_state_dict(ck["model"])
             opt.load_state_dict(ck["optimizer"])
             step, history = int(ck["step"]), json.loads(ck["history"])
@@ -226,7 +226,8 @@ def train(cfg: AOTrainConfig, data_paths: list[str], run_dir: str, threads: int 
     def save():
         with atomic_write(ckpt, ".pt") as tmp:
             torch.save(dict(model=net.state_dict(), optimizer=opt.state_dict(), step=step,
-                            config=json.dumps(asdict(cfg)), history=json.dumps(history)), tmp)
+                            config=json.dumps(asdict(cfg)), history=json.dumps(history),
+                            planes=list(aosr.NET_PLANES)), tmp)
 
     def validate():
         net.eval()
