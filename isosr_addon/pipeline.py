@@ -233,8 +233,9 @@ class SRRenderer:
     @property
     def recurrent(self) -> bool:
         """Whether frames depend on the previous one (a network's recurrence, or AO accumulation)."""
-        return self.settings.temporal and (self.model is not None or
-                                           (self._ao is not None and self.settings.ao_upscale != "bilinear"))
+        s = self.settings
+        return s.temporal and (self.model is not None or
+                               (self._ao is not None and s.ao and s.ao_upscale != "bilinear"))
 
     def _frame(self, i: int, with_position: bool) -> tuple[GBuffer, dict, bool]:
         """Frame i's HR passes (the recurrence advanced to i), timings and whether it was a camera cut."""
@@ -281,10 +282,7 @@ class SRRenderer:
             for j in range(i - step * (self.settings.warmup // step), i, step):
                 if j < 0:
                     continue
-                if self._ao is not None:
-                    self._ao.step(j)
-                else:
-                    self._step(j)
+                (self._ao.step if self._ao is not None else self._step)(j)
                 warm += 1
         t_warm = time.perf_counter() - t_start
         want_vector = vector if vector is not None else len(self.cameras) > 1
