@@ -177,14 +177,19 @@ def volume_from_array(values, index_to_world=None, background: float = 0.0, grid
         raise IsoSRError("the index-to-world transform must be a finite, invertible 4x4 matrix")
     if not np.isfinite(background):
         raise IsoSRError("the grid's background value is not finite")
-    bad = ~np.isfinite(values)
-    nonfinite = int(bad.sum())
-    if nonfinite:
-        if padded:   # the caller's to give away: changed in place, no second dense copy
-            values[bad] = np.float32(background)
-        else:
+    if padded:   # the caller's to give away: non-finite voxels replaced in place, slab by slab (no full mask)
+        nonfinite = 0
+        for a in range(values.shape[0]):
+            bad = ~np.isfinite(values[a])
+            if bad.any():
+                nonfinite += int(bad.sum())
+                values[a][bad] = np.float32(background)
+    else:
+        bad = ~np.isfinite(values)
+        nonfinite = int(bad.sum())
+        if nonfinite:
             values = np.where(bad, np.float32(background), values)
-    del bad
+        del bad
     if inside is None:
         inside = "below" if grid_class == "level set" else "above"
     if inside not in ("above", "below"):
@@ -238,6 +243,16 @@ def _check_vdb_file(path: str) -> None:
         raise IsoSRError(f"{path} is not an OpenVDB file (wrong magic number); export the volume as .vdb")
 
 
+def _return_freed_memory() -> None:
+    """Hand the freed VDB tree back to the OS (glibc keeps freed heap memory otherwise, and the dense arrays
+    allocated next would come on top of it); a no-op where malloc_trim does not exist."""
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
 def load_volume(path: str, grid: str | None = None, inside: str | None = None) -> Volume:
     """Load one scalar grid of a .vdb file (default: the first float grid) as a dense padded Volume."""
     vdb = import_openvdb()
@@ -277,6 +292,7 @@ def load_volume(path: str, grid: str | None = None, inside: str | None = None) -
     padded = np.full(tuple(int(s) + 2 * PAD for s in shape), background, dtype)
     g.copyToArray(padded, ijk=tuple(int(x) - PAD for x in lo))
     del g   # the tree is not needed any more: the peak is the dense copy, not both
+    _return_freed_memory()
     for a in range(3):
         idx = [slice(None)] * 3
         idx[a] = slice(0, PAD)

@@ -66,8 +66,9 @@ def main():
                 vdb = import_openvdb()
                 g = vdb.FloatGrid()
                 g.name = "density"
-                g.setValueOn((0, 0, 0), 1.0)
-                g.setValueOn((n - 1, n - 1, n - 1), 1.0)
+                acc = g.getAccessor()
+                acc.setValueOn((0, 0, 0), 1.0)
+                acc.setValueOn((n - 1, n - 1, n - 1), 1.0)
                 vdb.write(path, grids=[g])
             out = subprocess.run([sys.executable, "-c", CHILD.format(root=ROOT, path=path)], capture_output=True,
                                  text=True, check=True).stdout
@@ -98,7 +99,7 @@ def table(doc: dict) -> str:
     lines = ["| volume | dense float32 | peak above imports | / dense | load s |", "|---|---|---|---|---|"]
     for r in doc["rows"]:
         if "refused" in r:
-            lines.append(f"| {r['size']}^3 | {r['dense_mib']:.0f} MiB | refused: `{r['refused'][-120:]}` | | |")
+            lines.append(f"| {r['size']}^3 | {r['dense_mib']:.0f} MiB | refused: `{r['refused']}` | | |")
         else:
             lines.append(f"| {r['size']}^3 | {r['dense_mib']:.0f} MiB | {r['peak_above_imports_mib']:.0f} MiB | "
                          f"{r['peak_over_dense']:.2f}x | {r['load_seconds']:.2f} |")
