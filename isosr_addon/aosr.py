@@ -30,8 +30,10 @@ import numpy as np
 
 from .ao import ao_at_points
 from .camera import Camera
+from .errors import IsoSRError
 from .kernels import bilateral_kernel, reproject_history_kernel
 from .passes import AO_BACKGROUND, GBuffer
+from .sr import OnnxNetwork
 
 AO_UPSCALERS = ("bilateral", "network", "bilinear")
 
@@ -207,46 +209,18 @@ def apply_residual(ao: np.ndarray, residual: np.ndarray, coverage: np.ndarray, f
     return np.where(coverage > 0, np.clip(ao + r, 0.0, 1.0), AO_BACKGROUND).astype(np.float32)
 
 
-class AONet:
-    """One onnxruntime session of the AO network (input `features` (n, C, h, w), output `residual`
-    (n, factor^2, h, w)); one per model file and thread count for the process."""
+class AONet(OnnxNetwork):
+    """The AO network: input `features` (n, C, h, w), output `residual` (n, factor^2, h, w); its card is
+    required (it names the factor)."""
 
-    _shared: dict = {}
+    card_required = True
 
-    @classmethod
-    def shared(cls, path: str, threads: int | None = None) -> "AONet":
-        import os
-
-        key = (os.path.abspath(path), os.path.getmtime(path), threads)
-        if key not in cls._shared:
-            cls._shared[key] = cls(path, threads)
-        return cls._shared[key]
-
-    def __init__(self, path: str, threads: int | None = None):
-        import json
-        import os
-
-        import onnxruntime as ort
-
-        from .errors import IsoSRError
-
-        card_path = os.path.splitext(path)[0] + ".json"
-        try:
-            self.card = json.load(open(card_path))
-        except (OSError, ValueError) as exc:
-            raise IsoSRError(f"AO model card {card_path} is missing or not JSON ({exc}); reinstall the add-on") \
-                from None
-        self.factor = int(self.card["factor"])
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads or os.cpu_count() or 1
-        try:
-            self.session = ort.InferenceSession(path, opts, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own exception types
-            raise IsoSRError(f"cannot load AO model {path}: {exc}") from None
-        shape = self.session.get_inputs()[0].shape
-        if shape[1] != len(NET_PLANES) * self.factor ** 2:
-            raise IsoSRError(f"AO model {path} takes {shape[1]} input channels, not the "
-                             f"{len(NET_PLANES) * self.factor ** 2} this version feeds it; reinstall the add-on")
+    def check_graph(self, ins: dict, outs: list) -> None:
+        want = len(NET_PLANES) * self.factor ** 2
+        if list(ins) != ["features"] or "residual" not in outs or ins["features"][1] != want:
+            raise IsoSRError(f"model {self.path} is not an IsoSR AO network for this version (it takes "
+                             f"{', '.join(f'{k} {v}' for k, v in ins.items())}; expected features (n, {want}, h, "
+                             f"w) -> residual)")
 
     def run(self, features: np.ndarray) -> np.ndarray:
         return self.session.run(["residual"], {"features": np.ascontiguousarray(features[None], np.float32)})[0][0]

@@ -325,8 +325,8 @@ class AOStrategy:
         s = renderer.settings
         if s.ao_upscale not in aosr.AO_UPSCALERS:
             raise IsoSRError(f"unknown AO upscaling {s.ao_upscale!r}; use one of {', '.join(aosr.AO_UPSCALERS)}")
-        for name, what in (("factor", "the AO upscaling factor"), ("ao_rays", "AO rays per sample"),
-                           ("accumulate", "sub-frames to accumulate"), ("ssaa", "supersampling")):
+        for name, what in (("ao_rays", "AO rays per sample"), ("accumulate", "sub-frames to accumulate"),
+                           ("ssaa", "supersampling")):   # the factor is checked by SRRenderer
             v = getattr(s, name)
             if int(v) != v or not 1 <= v <= 256:
                 raise IsoSRError(f"{what} must be an integer from 1 to 256, got {v}")

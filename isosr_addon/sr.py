@@ -110,25 +110,28 @@ def model_path(name: str) -> str:
     return path
 
 
-class SRModel:
-    """One onnxruntime session of a shipped network, reused across frames: run(lr, previous) -> finalized hr.
-    `SRModel.shared(...)` returns one instance per (file, threads) for the whole process."""
+class OnnxNetwork:
+    """One onnxruntime session of a network file and its JSON card, reused across frames; `shared(...)` returns
+    one instance per (class, file, threads) for the whole process. Subclasses check the graph (`check_graph`)."""
 
     _shared: dict = {}
+    card_required = False   # without a card a geometry network is taken as 4x
 
     @classmethod
-    def shared(cls, name_or_path: str, threads: int | None = None) -> "SRModel":
+    def shared(cls, name_or_path: str, threads: int | None = None):
         path = model_path(name_or_path)
-        key = (os.path.abspath(path), os.path.getmtime(path), threads)
-        if key not in cls._shared:
-            cls._shared[key] = cls(path, threads)
-        return cls._shared[key]
+        key = (cls, os.path.abspath(path), os.path.getmtime(path), threads)
+        if key not in OnnxNetwork._shared:
+            OnnxNetwork._shared[key] = cls(path, threads)
+        return OnnxNetwork._shared[key]
 
     def __init__(self, name_or_path: str, threads: int | None = None):
         import onnxruntime as ort  # heavy: loaded only when a network is used
 
         self.path = model_path(name_or_path)
         card = os.path.splitext(self.path)[0] + ".json"
+        if self.card_required and not os.path.exists(card):
+            raise IsoSRError(f"model card {card} is missing; it belongs beside {self.path}")
         try:
             self.card = json.load(open(card)) if os.path.exists(card) else {}
             self.factor = int(self.card.get("factor", 4)) if isinstance(self.card, dict) else None
@@ -143,8 +146,17 @@ class SRModel:
             self.session = ort.InferenceSession(self.path, opts, providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own exception types
             raise IsoSRError(f"cannot load model {self.path}: {exc}") from None
-        ins = {i.name: i.shape for i in self.session.get_inputs()}
-        outs = [o.name for o in self.session.get_outputs()]
+        self.check_graph({i.name: i.shape for i in self.session.get_inputs()},
+                         [o.name for o in self.session.get_outputs()])
+
+    def check_graph(self, inputs: dict, outputs: list) -> None:
+        """Raise IsoSRError when the graph's inputs {name: shape} and output names are not what run() feeds."""
+
+
+class SRModel(OnnxNetwork):
+    """A geometry super-resolution network: run(lr, previous) -> finalized hr."""
+
+    def check_graph(self, ins: dict, outs: list) -> None:
         if set(ins) != {"lr", "previous"} or "hr" not in outs or ins["lr"][1] != len(LR_CHANNELS) or \
                 ins["previous"][1] != len(HR_CHANNELS):
             raise IsoSRError(f"model {self.path} is not an IsoSR super-resolution network (it takes "
