@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import sys
@@ -151,6 +152,11 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--end", type=int, help="last frame number to render (default: the path's last)")
     m.add_argument("--warmup", type=int, default=4,
                    help="frames re-rendered before --start so the recurrence matches a full render (default 4)")
+    m.add_argument("--restart-every", type=int, default=0, metavar="R",
+                   help="restart the recurrence every R frames of the path (default 0: never); chunks that start "
+                        "on a restart then equal a sequential render exactly, at the cost of a cold frame every R")
+    m.add_argument("--resume", action="store_true",
+                   help="keep the frames already whole in --out and render only the missing ones")
     m.add_argument("--tile", type=int, default=384, help="largest LR tile side before tiling (default 384)")
     m.add_argument("--step", type=float, default=0.25, help="LR march step in voxels (default 0.25)")
     m.add_argument("--threads", type=int, help="onnxruntime threads (default: all cores)")
@@ -170,6 +176,12 @@ def build_parser() -> argparse.ArgumentParser:
     sh.add_argument("--background", type=_rgb, help="opaque background R,G,B (default: transparent Combined)")
     r.add_argument("--passes", type=lambda t: tuple(x.strip() for x in t.split(",")),
                    help="EXR passes to write, comma separated (default all: " + ",".join(EXR_PASSES) + ")")
+    cl = r.add_argument_group("distributed (Dask, the optional cluster extra)")
+    cl.add_argument("--cluster", metavar="local[:N]|tcp://HOST:PORT",
+                    help="render chunks of frames as Dask tasks: N local worker processes (default one per core) "
+                         "or a running scheduler whose workers see --out and the volume under the same paths")
+    cl.add_argument("--chunk", type=int, metavar="K",
+                    help="frames per chunk (default: a whole number of chunks per worker, each >= 4 x --warmup)")
     b = sub.add_parser("bench", help="the speed/accuracy trade: every method timed and scored on the same frames",
                        description="Time reference ray-casts (several AO ray counts), classical upscaling, the "
                                    "networks and Cycles on the same frames; score them against the reference. "
@@ -257,8 +269,9 @@ def _check_out(out: str, names: list[str], overwrite: bool) -> None:
 
 
 def cmd_render(args) -> int:
+    from .batch import FRAME_FILES, RenderJobSpec, is_done, render_frames
     from .camera import save_camera_path
-    from .gbuffer import frame_name, write_frame
+    from .gbuffer import frame_name
     from .pipeline import SRRenderer, SRSettings
     from .volume import load_volume
 
@@ -275,7 +288,19 @@ def cmd_render(args) -> int:
         raise IsoSRError(f"--start/--end must lie within the path's frames {numbers[0]}..{numbers[-1]}, "
                          f"got {start}..{end}")
     todo = [n for n in numbers if start <= n <= end]
-    _check_out(args.out, [frame_name(n, e) for n in todo for e in ("exr", "png")], args.overwrite)
+    if args.chunk is not None and not args.cluster:
+        raise IsoSRError("--chunk splits a --cluster render: give --cluster local[:N] or tcp://HOST:PORT too")
+    if args.resume and args.overwrite:
+        raise IsoSRError("--resume keeps the frames already written and --overwrite replaces them: pick one")
+    if args.resume:
+        _check_out(args.out, [], False)   # the folder exists and is one
+        _check_same_path(args.out, cameras, args.start_frame)
+        kept = [n for n in todo if is_done(args.out, n)]
+        todo = [n for n in todo if n not in kept]
+        print(f"isosr: --resume: {len(kept)} frame(s) already in {args.out} kept, {len(todo)} to render",
+              file=sys.stderr)
+    else:
+        _check_out(args.out, [frame_name(n, e) for n in todo for e in FRAME_FILES], args.overwrite)
     if args.sr == "geometry":
         given = [f"--{o}" for o, v, d in (("ssaa", args.ssaa, 1), ("accumulate", args.accumulate, 1)) if v != d]
         if given:
@@ -284,32 +309,56 @@ def cmd_render(args) -> int:
     elif args.source != "raycast" or args.upscale:
         raise IsoSRError("--sr ao ray-casts the geometry at full size: leave out --source and --upscale "
                          "(--ao-upscale picks the AO upscaler)")
+    if args.cluster and args.source != "raycast":
+        raise IsoSRError("--cluster renders with the ray-caster: leave out --source cycles")
     settings = SRSettings(factor=args.factor, model=args.model, upscale=args.upscale, ao=not args.no_ao,
-                          temporal=not args.no_temporal, warmup=args.warmup, tile=args.tile, step=args.step,
-                          threads=args.threads, source=args.source, sr=args.sr, ao_upscale=args.ao_upscale,
-                          ao_rays=args.ao_rays, ssaa=args.ssaa, accumulate=args.accumulate,
-                          ao_model=args.ao_model,
+                          temporal=not args.no_temporal, warmup=args.warmup, restart_every=args.restart_every,
+                          tile=args.tile, step=args.step, threads=args.threads, source=args.source, sr=args.sr,
+                          ao_upscale=args.ao_upscale, ao_rays=args.ao_rays, ssaa=args.ssaa,
+                          accumulate=args.accumulate, ao_model=args.ao_model,
                           shading=Shading(color=args.color, ambient=args.ambient, diffuse=args.diffuse,
                                           specular=args.specular, shininess=args.shininess,
                                           ao_strength=args.ao_strength, light_dir=args.light,
                                           background=args.background))
-    renderer = SRRenderer(volume, args.iso, cameras, settings)
+    renderer = SRRenderer(volume, args.iso, cameras, settings)   # checks settings and model here, not in a worker
     save_camera_path(os.path.join(args.out, "camera.json"), cameras, args.start_frame)
+    spec = RenderJobSpec(volume=args.volume, grid=args.grid, inside=args.inside, iso=args.iso,
+                         cameras=tuple(c.to_dict() for c in cameras), start_frame=args.start_frame,
+                         settings=settings, out=args.out, passes=args.passes, skip_done=not args.overwrite)
     progress = Progress(len(todo), "render")
     timings = []
+    on_frame = lambda t: (timings.append(t), progress.step(len(timings)))  # noqa: E731
     try:
-        for k, n in enumerate(todo):
-            frame = renderer.render(n - args.start_frame)
-            t0 = time.perf_counter()
-            write_frame(frame.gbuffer, args.out, n, preview=True, combined=frame.combined, passes=args.passes)
-            frame.timings["write"] = time.perf_counter() - t0
-            timings.append(dict(frame=n, camera_cut=frame.cut, **{s: round(v, 6) for s, v in frame.timings.items()}))
-            progress.step(k + 1)
+        if args.cluster and todo:
+            from .cluster import run_cluster
+
+            renderer.close()
+            run_cluster(spec, todo, args.cluster, chunk=args.chunk, recurrent=renderer.recurrent, on_frame=on_frame)
+        else:
+            render_frames(renderer, spec, todo, on_frame=on_frame)
     finally:   # also when cancelled: the finished frames' timings are kept with them
         renderer.close()
         if timings:
-            _write_timings(args, renderer, cameras, timings)
+            _write_timings(args, renderer, cameras, sorted(timings, key=lambda t: t["frame"]))
     return 0
+
+
+def _check_same_path(out: str, cameras, start_frame: int) -> None:
+    """--resume continues a render only along the camera path its frames were rendered with."""
+    import numpy as np
+
+    from .camera import load_camera_path
+
+    path = os.path.join(out, "camera.json")
+    if not os.path.exists(path):
+        return
+    old = load_camera_path(path)
+    same = len(old) == len(cameras) and all(
+        (a.width, a.height) == (b.width, b.height) and np.allclose(a.matrix_world, b.matrix_world, atol=1e-9)
+        and math.isclose(a.focal_px, b.focal_px, rel_tol=1e-9) for a, b in zip(old, cameras))
+    if not same:
+        raise IsoSRError(f"--resume: the frames in {out} were rendered along another camera path "
+                         f"({path}); render into a new folder or pass --overwrite")
 
 
 def _write_timings(args, renderer, cameras, timings) -> None:
@@ -317,9 +366,18 @@ def _write_timings(args, renderer, cameras, timings) -> None:
 
     from .atomic import write_json_atomic
 
+    path = os.path.join(args.out, "timings.json")
+    if args.resume and os.path.exists(path):   # the kept frames keep their timings
+        try:
+            with open(path) as f:
+                rendered = {t["frame"] for t in timings}
+                timings = sorted([t for t in json.load(f)["frames"] if t.get("frame") not in rendered] + timings,
+                                 key=lambda t: t["frame"])
+        except (OSError, ValueError, KeyError, TypeError):
+            pass   # an unreadable old timings.json is replaced by this run's
     stages = sorted({s for t in timings for s in t if s not in ("frame", "camera_cut")})
     summary = {s: round(float(np.median([t[s] for t in timings if s in t])), 6) for s in stages}
-    write_json_atomic(os.path.join(args.out, "timings.json"),
+    write_json_atomic(path,
                       dict(method=renderer.method, factor=args.factor, source=args.source,
                            size=[cameras[0].width, cameras[0].height], median_seconds=summary, frames=timings))
 

@@ -50,6 +50,8 @@ class SRSettings:
     temporal: bool = True
     warmup: int = 4
     max_gap: int = 1           # continue the recurrence from a frame up to this many frames back (frame steps)
+    restart_every: int = 0     # >0: the recurrence restarts from zeros at path indices 0, R, 2R, ... in every
+                               # render, so chunks that start there equal a sequential render exactly
     tile: int = 384            # largest LR tile side before the network runs in tiles
     tile_overlap: int = 32     # LR pixels of context on each side of a tile
     step: float = DEFAULT_STEP
@@ -116,6 +118,9 @@ class SRRenderer:
             raise IsoSRError(f"unknown G-buffer source {settings.source!r}; use raycast or cycles")
         if settings.warmup < 0:
             raise IsoSRError(f"warm-up must be 0 or more frames, got {settings.warmup}")
+        if int(settings.restart_every) != settings.restart_every or settings.restart_every < 0:
+            raise IsoSRError(f"the restart interval must be 0 (never) or a whole number of frames, got "
+                             f"{settings.restart_every}")
         if int(settings.factor) != settings.factor or not 1 <= settings.factor <= 16:
             raise IsoSRError(f"the upscaling factor must be an integer from 1 to 16, got {settings.factor}")
         if int(settings.tile) != settings.tile or settings.tile < 16 or settings.tile_overlap < 0:
@@ -226,9 +231,16 @@ class SRRenderer:
         return hr, lr_g, t, cut
 
     def _continues(self, i: int) -> bool:
-        """Whether frame i follows the recurrent state (the last frame rendered is 1..max_gap frames before)."""
+        """Whether frame i follows the recurrent state (the last frame rendered is 1..max_gap frames before, and
+        no restart lies between them)."""
         last = self._ao.last if self._ao is not None else (self._state[0] if self._state is not None else None)
-        return last is not None and 0 < i - last <= max(1, self.settings.max_gap)
+        return last is not None and 0 < i - last <= max(1, self.settings.max_gap) and \
+            self.restart_of(i) <= last
+
+    def restart_of(self, i: int) -> int:
+        """Path index of the last restart of the recurrence at or before frame i (0 without restarts)."""
+        r = self.settings.restart_every
+        return (i // r) * r if r > 0 else 0
 
     @property
     def recurrent(self) -> bool:
@@ -280,7 +292,7 @@ class SRRenderer:
                 self._ao.reset()
             step = max(1, self.settings.max_gap)
             for j in range(i - step * (self.settings.warmup // step), i, step):
-                if j < 0:
+                if j < self.restart_of(i):   # the path's start, or the restart a sequential render makes
                     continue
                 (self._ao.step if self._ao is not None else self._step)(j)
                 warm += 1

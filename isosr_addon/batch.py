@@ -1,0 +1,107 @@
+"""Frame-range renders: which frames are still to do, how they split into chunks, and one loop that renders and
+writes a run of frames. The sequential CLI and the Dask workers (cluster.py) run the same `render_frames`.
+
+A frame is done when all its files exist (NNNN.exr, then NNNN.png; each written atomically), so a frame that was
+interrupted between the two is rendered again.
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass
+
+from .atomic import temp_path
+from .errors import IsoSRError
+from .gbuffer import frame_name, write_frame
+
+FRAME_FILES = ("exr", "png")
+
+
+@dataclass(frozen=True)
+class RenderJobSpec:
+    """Everything a render of frames needs, picklable for a Dask worker: the volume file (grid, inside), the
+    isovalue, the whole camera path (Camera.to_dict entries; frame numbers from start_frame), the settings, the
+    output folder and the EXR passes (None: all)."""
+
+    volume: str
+    grid: str | None
+    inside: str | None
+    iso: float
+    cameras: tuple
+    start_frame: int
+    settings: object            # pipeline.SRSettings
+    out: str
+    passes: tuple | None = None
+    skip_done: bool = True      # frames whose files all exist are kept (a retried or resumed chunk)
+
+    def index(self, frame: int) -> int:
+        return frame - self.start_frame
+
+
+def frame_files(out: str, frame: int) -> list[str]:
+    return [os.path.join(out, frame_name(frame, e)) for e in FRAME_FILES]
+
+
+def is_done(out: str, frame: int) -> bool:
+    return all(os.path.exists(p) for p in frame_files(out, frame))
+
+
+def plan_chunks(frames: list[int], chunk: int, origin: int | None = None) -> list[list[int]]:
+    """Frames (ascending) in chunks of at most `chunk` consecutive frames, cut at origin + k * chunk (default
+    origin: the first frame; give the path's first frame so chunks line up with its restarts); a gap (frames
+    already done) also starts a new chunk."""
+    if chunk < 1:
+        raise IsoSRError(f"--chunk must be at least 1 frame, got {chunk}")
+    origin = frames[0] if origin is None and frames else origin
+    runs: list[list[int]] = []
+    for f in frames:
+        if runs and f == runs[-1][-1] + 1 and (f - origin) % chunk:
+            runs[-1].append(f)
+        else:
+            runs.append([f])
+    return runs
+
+
+def default_chunk(frames: int, workers: int, warmup: int) -> int:
+    """Chunk length for `frames` frames on `workers` workers: a whole number of chunks per worker (the last round
+    keeps every worker busy), each at least 4 x warmup frames long (the warm-up re-renders at most 25% extra)."""
+    shortest = max(4 * warmup, 4)
+    per_worker = max(1, frames // (workers * shortest))
+    return max(1, math.ceil(frames / (workers * per_worker)))
+
+
+def remove_stale_temps(out: str, frames) -> int:
+    """Remove temporary files that a killed writer left for these frames (atomic.temp_path names); only call
+    when no writer of these frames is running. Returns how many were removed."""
+    if not os.path.isdir(out):
+        return 0
+    prefixes = tuple(os.path.basename(temp_path(p)).split(".tmp")[0] + ".tmp"
+                     for f in frames for p in frame_files(out, f))
+    removed = 0
+    for name in os.listdir(out):
+        if name.startswith(prefixes):
+            os.remove(os.path.join(out, name))
+            removed += 1
+    return removed
+
+
+def render_frames(renderer, spec: RenderJobSpec, frames: list[int], on_frame=None, cancelled=None) -> list[dict]:
+    """Render and write `frames` (ascending) with `renderer` (an SRRenderer over spec's path); the recurrence
+    warms up by itself where a run starts mid-path. Returns each written frame's timings (a dict with its
+    `frame`); on_frame(timings) after each is written; cancelled() is asked before each frame and stops the run
+    between frames."""
+    timings = []
+    for n in frames:
+        if cancelled is not None and cancelled():
+            break
+        if spec.skip_done and is_done(spec.out, n):
+            continue
+        frame = renderer.render(spec.index(n))
+        t0 = time.perf_counter()
+        write_frame(frame.gbuffer, spec.out, n, preview=True, combined=frame.combined, passes=spec.passes)
+        frame.timings["write"] = time.perf_counter() - t0
+        timings.append(dict(frame=n, camera_cut=frame.cut, **{s: round(v, 6) for s, v in frame.timings.items()}))
+        if on_frame is not None:
+            on_frame(timings[-1])
+    return timings

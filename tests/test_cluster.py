@@ -1,0 +1,229 @@
+"""Chunked renders on Dask (`render --cluster`): equal to a sequential render, resumable, robust to a killed worker
+and to Ctrl-C. Dask is in the test requirements: a missing install fails here, it does not skip."""
+import glob
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import psutil
+import pytest
+
+from isosr_addon import batch, cluster
+from isosr_addon.cli import main
+from isosr_addon.errors import IsoSRError
+from isosr_addon.exr import read_exr
+
+from conftest import ROOT
+
+DEMO = os.path.join(ROOT, "demo_data", "vtk_nut.vdb")
+ISO = "135.44"
+
+
+def frames_of(out):
+    return sorted(int(os.path.basename(p)[:4]) for p in glob.glob(os.path.join(out, "[0-9]" * 4 + ".exr")))
+
+
+def largest_difference(a, b, frames):
+    """Largest |a - b| over every channel of every frame's EXR (the files must hold the same channels)."""
+    worst = 0.0
+    for n in frames:
+        x, _ = read_exr(os.path.join(a, f"{n:04d}.exr"))
+        y, _ = read_exr(os.path.join(b, f"{n:04d}.exr"))
+        assert x.keys() == y.keys()
+        worst = max(worst, max(float(np.abs(x[k] - y[k]).max()) for k in x))
+    return worst
+
+
+def leftovers(out):
+    return [n for n in os.listdir(out) if ".tmp" in n]
+
+
+@pytest.fixture(scope="module")
+def path48(tmp_path_factory):
+    """A 48-frame slow orbit (2 degrees a frame) at 64x48, written as a camera file by a still render."""
+    out = str(tmp_path_factory.mktemp("path") / "p")
+    assert main(["render", DEMO, "--iso", ISO, "--size", "64x48", "--frames", "48", "--azimuth-end", "126",
+                 "--upscale", "bilinear", "--end", "1", "--out", out]) == 0
+    return os.path.join(out, "camera.json")
+
+
+def render(out, camera, *extra):
+    assert main(["render", DEMO, "--iso", ISO, "--camera", camera, "--out", out, *extra]) == 0
+    return out
+
+
+def test_chunk_plan_is_aligned_and_restarts_at_gaps():
+    assert batch.plan_chunks(list(range(1, 11)), 4) == [[1, 2, 3, 4], [5, 6, 7, 8], [9, 10]]
+    # frames already done (here 3 and 6) split runs; cuts stay on the path's grid from origin 1
+    assert batch.plan_chunks([1, 2, 4, 5, 7, 8, 9, 10], 4, origin=1) == [[1, 2], [4], [5], [7, 8], [9, 10]]
+    with pytest.raises(IsoSRError, match="--chunk"):
+        batch.plan_chunks([1, 2], 0)
+    for frames, workers, warmup in ((48, 2, 4), (1000, 2, 4), (7, 4, 4), (250, 3, 8), (100, 2, 0)):
+        k = batch.default_chunk(frames, workers, warmup)
+        n = -(-frames // k)
+        assert 1 <= k <= frames and (k >= 4 * warmup or k == -(-frames // workers))
+        capacity = workers * -(-n // workers) * k   # frames the workers could render in the rounds it takes
+        assert 1 - frames / capacity <= 0.15       # e.g. 3 chunks of 16 on 2 workers would idle 25%
+    assert cluster.chunks_for(list(range(1, 49)), 2, 4, 12, 1) == [list(range(1, 25)), list(range(25, 49))]
+
+
+def test_parse_cluster_and_clear_errors(tmp_path, path48, capsys):
+    assert cluster.parse_cluster("local:3") == ("local", 3)
+    assert cluster.parse_cluster("tcp://10.0.0.2:8786") == ("tcp", "tcp://10.0.0.2:8786")
+    for bad in ("local:0", "local:x", "ssh://a", "tcp://nohost"):
+        with pytest.raises(IsoSRError, match="--cluster"):
+            cluster.parse_cluster(bad)
+    base = ["render", DEMO, "--iso", ISO, "--camera", path48, "--upscale", "bilinear"]
+    assert main([*base, "--chunk", "4", "--out", str(tmp_path / "a")]) == 2
+    assert "--chunk splits a --cluster render" in capsys.readouterr().err
+    assert main([*base, "--resume", "--overwrite", "--out", str(tmp_path / "b")]) == 2
+    assert "pick one" in capsys.readouterr().err
+    assert main([*base, "--cluster", "tcp://127.0.0.1:9", "--end", "2", "--out", str(tmp_path / "c")]) == 2
+    assert "cannot reach the Dask scheduler" in capsys.readouterr().err
+
+
+def test_cluster_render_equals_a_sequential_render_on_every_pass(tmp_path, path48):
+    cam = path48
+    # the fast network, restarting every 12 frames in both renders: chunks of 12 start on restarts -> exact
+    seq = render(str(tmp_path / "seq"), cam, "--restart-every", "12")
+    dist = render(str(tmp_path / "dist"), cam, "--restart-every", "12", "--cluster", "local:2", "--chunk", "12")
+    assert frames_of(dist) == list(range(1, 49)) and not leftovers(dist)
+    assert largest_difference(seq, dist, range(1, 49)) <= 1e-3
+    t = json.load(open(os.path.join(dist, "timings.json")))["frames"]
+    assert [f["frame"] for f in t] == list(range(1, 49)) and not any("warmup" in f for f in t)
+    # a restart is a real cold start: frames before the first restart equal a render without restarts, later
+    # ones differ (the recurrence is not trivially memoryless)
+    plain = render(str(tmp_path / "plain"), cam)
+    assert largest_difference(seq, plain, range(1, 13)) == 0.0
+    assert largest_difference(seq, plain, [13]) > 1e-3
+    # without restarts each chunk warms up 4 frames: the cluster equals the same chunks rendered one by one in
+    # this process exactly, and the sequential render as closely as the warm-up allows (scripts/bench_cluster.py)
+    warm = render(str(tmp_path / "warm"), cam, "--cluster", "local:2", "--chunk", "12")
+    t = json.load(open(os.path.join(warm, "timings.json")))["frames"]
+    assert [f["frame"] for f in t if "warmup" in f] == [13, 25, 37]
+    by_chunk = str(tmp_path / "by_chunk")
+    for s in (1, 13, 25, 37):
+        render(by_chunk, cam, "--start", str(s), "--end", str(s + 11), "--resume")
+    assert largest_difference(warm, by_chunk, range(1, 49)) == 0.0
+    assert largest_difference(warm, plain, range(1, 13)) == 0.0
+    # frames that do not depend on each other (bilinear) need no restarts to be exact
+    a = render(str(tmp_path / "bil_seq"), cam, "--upscale", "bilinear")
+    b = render(str(tmp_path / "bil_dist"), cam, "--upscale", "bilinear", "--cluster", "local:2", "--chunk", "12")
+    assert largest_difference(a, b, range(1, 49)) == 0.0
+
+
+def test_volume_is_loaded_once_per_worker(tmp_path, path48):
+    from isosr_addon.camera import load_camera_path
+    from isosr_addon.pipeline import SRSettings
+
+    cams = load_camera_path(path48)
+    spec = batch.RenderJobSpec(volume=DEMO, grid=None, inside=None, iso=float(ISO),
+                               cameras=tuple(c.to_dict() for c in cams), start_frame=1,
+                               settings=SRSettings(upscale="bilinear"), out=str(tmp_path), passes=("Combined",))
+    seen = []
+    results = cluster.run_cluster(spec, list(range(1, 25)), "local:2", chunk=3, recurrent=False,
+                                  on_frame=seen.append)
+    assert len(results) == 8 and sorted(t["frame"] for t in seen) == list(range(1, 25))
+    loads = {}
+    for r in results:
+        loads[r["pid"]] = max(loads.get(r["pid"], 0), r["volume_loads"])
+    assert set(loads.values()) == {1}
+    assert frames_of(str(tmp_path)) == list(range(1, 25))
+
+
+def _workers_of(proc):
+    """The Dask worker processes a CLI run started (multiprocessing children, not its resource tracker)."""
+    kids = psutil.Process(proc.pid).children(recursive=True)
+    return [k for k in kids if "spawn_main" in " ".join(k.cmdline()) and "resource_tracker" not in
+            " ".join(k.cmdline())]
+
+
+def _start_cli(out, camera, *extra):
+    return subprocess.Popen([sys.executable, "-m", "isosr_addon", "render", DEMO, "--iso", ISO, "--camera", camera,
+                             "--size", "320x240", "--upscale", "bilinear", "--out", out, *extra],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)   # its own process group, as a terminal job is
+
+
+def _wait_for_frames(proc, out, n, timeout=300):
+    t0 = time.time()
+    while len(frames_of(out)) < n:
+        assert proc.poll() is None, proc.communicate()
+        assert time.time() - t0 < timeout
+        time.sleep(0.05)
+
+
+def test_a_killed_worker_still_yields_every_frame_whole(tmp_path, path48):
+    out = str(tmp_path / "kill")
+    proc = _start_cli(out, path48, "--cluster", "local:2", "--chunk", "12")
+    _wait_for_frames(proc, out, 2)
+    victims = _workers_of(proc)
+    assert len(victims) == 2
+    victims[0].kill()   # SIGKILL: mid-frame, its temporary files stay behind
+    _, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err
+    assert frames_of(out) == list(range(1, 49)) and not leftovers(out)
+    ref = str(tmp_path / "ref")
+    render(ref, path48, "--size", "320x240", "--upscale", "bilinear")
+    assert largest_difference(ref, out, range(1, 49)) == 0.0   # every frame whole and right
+
+
+def test_ctrl_c_keeps_only_whole_frames_and_stops_the_workers(tmp_path, path48):
+    out = str(tmp_path / "cancel")
+    proc = _start_cli(out, path48, "--cluster", "local:2", "--chunk", "24")
+    _wait_for_frames(proc, out, 2)
+    workers = _workers_of(proc)
+    os.killpg(proc.pid, signal.SIGINT)   # Ctrl-C in a terminal: the whole group, workers included
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130 and "cancelled" in err and "Traceback" not in err, err
+    done = frames_of(out)
+    assert 2 <= len(done) < 48 and not leftovers(out)
+    for n in done:   # each whole: both files, every pass readable
+        ch, meta = read_exr(os.path.join(out, f"{n:04d}.exr"))
+        assert meta["frame"] == n and "ViewLayer.Combined.A" in ch and os.path.exists(os.path.join(out, f"{n:04d}.png"))
+    psutil.wait_procs(workers, timeout=30)
+    assert not [w for w in workers if w.is_running() and w.status() != psutil.STATUS_ZOMBIE]
+    # the rerun renders only what is missing and ends equal to an uninterrupted render
+    before = {n: os.path.getmtime(os.path.join(out, f"{n:04d}.exr")) for n in done}
+    r = subprocess.run([sys.executable, "-m", "isosr_addon", "render", DEMO, "--iso", ISO, "--camera", path48,
+                        "--size", "320x240", "--upscale", "bilinear", "--out", out, "--resume", "--cluster",
+                        "local:2"], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0 and f"{len(done)} frame(s) already in" in r.stderr, r.stderr
+    assert frames_of(out) == list(range(1, 49))
+    assert all(os.path.getmtime(os.path.join(out, f"{n:04d}.exr")) == t for n, t in before.items())
+    t = json.load(open(os.path.join(out, "timings.json")))["frames"]
+    assert [f["frame"] for f in t] == list(range(1, 49))
+
+
+def test_resume_renders_only_missing_frames_and_refuses_another_path(tmp_path, path48):
+    out = render(str(tmp_path / "r"), path48, "--upscale", "bilinear", "--end", "8")
+    os.remove(os.path.join(out, "0003.exr"))
+    os.remove(os.path.join(out, "0006.png"))   # a frame cut between its EXR and PNG is not whole
+    kept = {n: os.path.getmtime(os.path.join(out, f"{n:04d}.exr")) for n in (1, 2, 4, 5, 7, 8)}
+    render(out, path48, "--upscale", "bilinear", "--end", "8", "--resume")
+    t = json.load(open(os.path.join(out, "timings.json")))["frames"]
+    assert [f["frame"] for f in t] == list(range(1, 9))
+    assert all(os.path.getmtime(os.path.join(out, f"{n:04d}.exr")) == m for n, m in kept.items())
+    assert frames_of(out) == list(range(1, 9))
+    # another camera path into the same folder is refused, not mixed in
+    assert main(["render", DEMO, "--iso", ISO, "--size", "64x48", "--frames", "8", "--upscale", "bilinear",
+                 "--resume", "--out", out]) == 2
+
+
+def test_missing_dask_is_a_clear_error(monkeypatch):
+    import builtins
+
+    real = builtins.__import__
+
+    def no_distributed(name, *a, **kw):
+        if name == "distributed" or name.startswith("distributed."):
+            raise ImportError(name)
+        return real(name, *a, **kw)
+
+    monkeypatch.setattr(builtins, "__import__", no_distributed)
+    with pytest.raises(IsoSRError, match=r"pip install 'dask\[distributed\]'"):
+        cluster.import_distributed()
