@@ -40,6 +40,16 @@ def camera_from_object(obj, scene, matrix=None) -> Camera:
                   clip_start=d.clip_start, clip_end=d.clip_end)
 
 
+def path_range(scene) -> tuple[int, int]:
+    """Frames of the animation's camera path: the scene's range, widened to the range the file was saved with
+    (a farm's -s/-e narrows the scene's range to a chunk; warm-up and depth normalization need the whole)."""
+    s = scene.isosr
+    start, end = scene.frame_start, scene.frame_end
+    if s.path_end >= s.path_start:
+        start, end = min(start, s.path_start), max(end, s.path_end)
+    return start, end
+
+
 def volume_settings(settings):
     """The chosen Volume object's own settings (grid, iso, inside), with a clear error when none is chosen."""
     obj = settings.volume_object
@@ -105,7 +115,8 @@ def sr_settings(settings, transparent: bool, frame_step: int = 1):
     if mode.get("sr") == "ao" and settings.source != "RAYCAST":
         raise IsoSRError("the full-res geometry modes ray-cast the volume: set G-buffer to IsoSR ray-caster")
     return SRSettings(factor=int(settings.factor), ao=settings.ao, temporal=settings.temporal,
-                      warmup=settings.warmup, source=settings.source.lower(), max_gap=max(1, frame_step),
+                      warmup=settings.warmup, restart_every=settings.restart_every, source=settings.source.lower(),
+                      max_gap=max(1, frame_step),
                       ao_rays=settings.ao_rays, accumulate=settings.accumulate,
                       shading=shading_for(settings, transparent), **mode)
 
@@ -134,8 +145,10 @@ def new_job(scene, cameras: list[Camera], frame_start: int, depsgraph=None, key=
                      sr_settings(s, bool(scene.render.film_transparent), scene.frame_step))
 
 
-def job_for(scene, cameras: list[Camera], depsgraph=None) -> RenderJob:
-    """The cached job for this scene state (volume file, settings, cameras of the frame range)."""
+def job_for(scene, cameras: list[Camera], depsgraph=None, frame_start: int | None = None) -> RenderJob:
+    """The cached job for this scene state (volume file, settings, cameras of the path whose first frame is
+    frame_start, default the scene's)."""
+    frame_start = scene.frame_start if frame_start is None else frame_start
     s = scene.isosr
     vs = volume_settings(s)
     path, grid = volume_file(s, depsgraph)
@@ -144,7 +157,7 @@ def job_for(scene, cameras: list[Camera], depsgraph=None) -> RenderJob:
     source = (s.volume_object.name_full, "sequence") if sequence else (path, os.path.getmtime(path))
     key = (source, grid, vs.inside, vs.iso, sr_settings(s, bool(scene.render.film_transparent), scene.frame_step),
            np.array(s.volume_object.matrix_world).tobytes(),
-           json.dumps([c.to_dict() for c in cameras], sort_keys=True), scene.frame_start)
+           json.dumps([c.to_dict() for c in cameras], sort_keys=True), frame_start)
     job = _JOB.get("job")
     if job is not None and job.key == key:
         if sequence:
@@ -152,7 +165,7 @@ def job_for(scene, cameras: list[Camera], depsgraph=None) -> RenderJob:
         return job
     if job is not None:
         job.renderer.close()
-    _JOB["job"] = new_job(scene, cameras, scene.frame_start, depsgraph, key, file=(path, grid))
+    _JOB["job"] = new_job(scene, cameras, frame_start, depsgraph, key, file=(path, grid))
     return _JOB["job"]
 
 

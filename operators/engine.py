@@ -3,7 +3,9 @@
 Combined is the shaded frame (premultiplied over a transparent film, or over IsoSR's background); Depth, Normal
 (world), AO, ViewNormal, Coverage and Mask are registered passes, so Render Layers, File Output and multilayer
 EXR output see them like Cycles' (Depth, Normal and AO follow the view layer's pass toggles). The recurrent state
-lives in the cached job (bridge.py): frames rendered in order continue it, others warm up first.
+lives in the cached job (bridge.py): frames rendered in order continue it, others warm up first. The camera path
+is the whole animation as the file was saved (bridge.path_range), so a farm chunk (`blender -b -s S -e E -a`)
+warms up from S - warm-up and normalizes depth like a render of every frame.
 """
 import traceback
 
@@ -41,20 +43,22 @@ class IsoSREngine(bpy.types.RenderEngine):
             self.register_pass(scene, renderlayer, *p)
 
     def _path_cameras(self, scene, depsgraph):
-        """Cameras of every frame in the scene's range (evaluated with frame_set, as for motion blur)."""
-        rng = (scene.frame_start, scene.frame_end, scene.frame_step)
+        """Cameras of every frame of the animation (bridge.path_range; evaluated with frame_set, as for motion
+        blur) and the first one's frame number."""
+        start, end = bridge.path_range(scene)
+        rng = (start, end, scene.frame_step)
         if not _PATH["dirty"] and _PATH["range"] == rng and _PATH["cameras"] is not None:
-            return _PATH["cameras"]
+            return _PATH["cameras"], start
         current, sub = scene.frame_current, scene.frame_subframe
         cams = []
         try:
-            for f in range(scene.frame_start, scene.frame_end + 1):
+            for f in range(start, end + 1):
                 self.frame_set(f, 0.0)   # re-evaluates `depsgraph`; the original objects keep their state
                 cams.append(bridge.camera_from_object(scene.camera.evaluated_get(depsgraph), scene))
         finally:
             self.frame_set(current, sub)
         _PATH.update(dirty=False, cameras=cams, range=rng)
-        return cams
+        return cams, start
 
     def render(self, depsgraph):
         scene = depsgraph.scene
@@ -70,14 +74,15 @@ class IsoSREngine(bpy.types.RenderEngine):
         if scene.camera is None:
             raise IsoSRError("the scene has no camera: add one and make it the scene camera")
         frame = scene.frame_current
-        if scene.frame_start <= frame <= scene.frame_end:
-            cameras = self._path_cameras(scene, depsgraph)
-            job = bridge.job_for(scene, cameras, depsgraph)
+        start, end = bridge.path_range(scene)
+        if start <= frame <= end:
+            cameras, first = self._path_cameras(scene, depsgraph)
+            job = bridge.job_for(scene, cameras, depsgraph, first)
             index_frame = frame
         else:   # a still outside the range: a path of one camera
             cameras = [bridge.camera_from_object(scene.camera, scene)]
-            job = bridge.job_for(scene, cameras, depsgraph)
-            index_frame = job.frame_start
+            job = bridge.job_for(scene, cameras, depsgraph, frame)
+            index_frame = frame
         if self.test_break():
             return
         if not bridge.kernels_compiled():

@@ -1,4 +1,5 @@
-"""Persistent handlers: a new render job re-reads the camera path; loading a file drops cached volumes."""
+"""Persistent handlers: a new render job re-reads the camera path; loading a file drops cached volumes; saving
+records the animation's frame range."""
 import bpy
 from bpy.app.handlers import persistent
 
@@ -31,8 +32,17 @@ def on_load_post(*_):
     engine.mark_path_dirty()
 
 
+@persistent
+def on_save_pre(*_):
+    """Remember each scene's frame range in the file, so chunked farm renders (-s/-e) see the whole animation."""
+    for scene in bpy.data.scenes:
+        if hasattr(scene, "isosr") and not _ours(scene):
+            scene.isosr.path_start, scene.isosr.path_end = scene.frame_start, scene.frame_end
+
+
 HANDLERS = ((bpy.app.handlers.render_init, on_render_init), (bpy.app.handlers.render_complete, on_render_end),
-            (bpy.app.handlers.render_cancel, on_render_end), (bpy.app.handlers.load_post, on_load_post))
+            (bpy.app.handlers.render_cancel, on_render_end), (bpy.app.handlers.load_post, on_load_post),
+            (bpy.app.handlers.save_pre, on_save_pre))
 
 
 def register():

@@ -66,13 +66,19 @@ class _RenderToFolder:
         raise NotImplementedError
 
     def _prepare(self, context):
+        from ..isosr_addon.batch import is_done
+
         scene = context.scene
-        self.todo = list(self.frames(scene))
-        path_frames = list(range(scene.frame_start, scene.frame_end + 1))
-        if not all(f in path_frames for f in self.todo):
-            path_frames = self.todo
-        self.job = bridge.new_job(scene, _scene_cameras(scene, path_frames), path_frames[0])
         self.out = bpy.path.abspath(scene.isosr.output_dir)
+        asked = list(self.frames(scene))
+        # Output > Overwrite off (Blender's own rule for animations): frames already whole in the folder are kept
+        self.todo = asked if scene.render.use_overwrite else [f for f in asked if not is_done(self.out, f)]
+        self.kept = len(asked) - len(self.todo)
+        start, end = bridge.path_range(scene)
+        path_frames = list(range(start, end + 1))
+        if not all(f in path_frames for f in self.todo):
+            path_frames = self.todo or asked
+        self.job = bridge.new_job(scene, _scene_cameras(scene, path_frames), path_frames[0])
         os.makedirs(self.out, exist_ok=True)
         self.done = 0
 
@@ -96,7 +102,8 @@ class _RenderToFolder:
             finally:
                 wm.progress_end()
                 self.job.renderer.close()
-            self.report({"INFO"}, f"IsoSR: {self.done} frame(s) written to {self.out}")
+            kept = f"; {self.kept} already there kept (Output > Overwrite is off)" if self.kept else ""
+            self.report({"INFO"}, f"IsoSR: {self.done} frame(s) written to {self.out}{kept}")
             return {"FINISHED"}
         return _report_errors(self, run)
 
@@ -130,6 +137,8 @@ class _RenderToFolder:
             return self._finish(context, True)
         if event.type != "TIMER":
             return {"PASS_THROUGH"}
+        if self.done >= len(self.todo):   # every frame was already there
+            return self._finish(context, False)
         try:
             self._render_one()
         except Exception as exc:  # noqa: BLE001

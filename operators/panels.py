@@ -33,6 +33,7 @@ def draw_settings(layout, s, render_buttons=True):
     sub = col.column()
     sub.active = s.temporal
     sub.prop(s, "warmup")
+    sub.prop(s, "restart_every")
     col.separator()
     col.prop(s, "output_dir")
     if render_buttons:

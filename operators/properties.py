@@ -48,7 +48,16 @@ class IsoSRSettings(bpy.types.PropertyGroup):
     temporal: BoolProperty(name="Temporal", default=True,
                            description="Feed the previous frame back (warped) for stable, detailed animation")
     warmup: IntProperty(name="Warm-up Frames", default=4, min=0, max=64,
-                        description="Frames re-rendered before a render that starts mid-sequence")
+                        description="Frames re-rendered before a render that starts mid-sequence (a farm chunk "
+                                    "rendered with -s/-e, a frame rendered alone)")
+    restart_every: IntProperty(name="Restart Every", default=0, min=0, max=100000,
+                               description="Restart the temporal recurrence every N frames of the animation (0: "
+                                           "never). Farm chunks that start on a restart then equal a render of "
+                                           "the whole animation exactly, at the cost of a cold frame every N")
+    # The animation's frame range as the file was last saved (handlers.on_save_pre): `blender -b -s S -e E -a`
+    # changes the scene's range, and the recurrence's warm-up and depth range must still see the whole path.
+    path_start: IntProperty(name="Path Start", default=1, options={"HIDDEN"})
+    path_end: IntProperty(name="Path End", default=0, options={"HIDDEN"})
     color: FloatVectorProperty(name="Color", subtype="COLOR", size=3, min=0, max=1, default=_S.color)
     light: FloatVectorProperty(name="Light", subtype="DIRECTION", size=3, default=_S.light_dir,
                                description="Light direction in camera space (0, 0, 1: a headlight)")

@@ -119,6 +119,15 @@ def test_render_animation_operator_writes_frames_and_reports_errors(addon, tmp_p
     bpy.ops.wm.open_mainfile(filepath=blend)
     assert bpy.ops.isosr.render_animation() == {"FINISHED"}
     assert sorted(os.listdir(tmp_path / "ops")) == ["0001.exr", "0001.png", "0002.exr", "0002.png"]
+    # Output > Overwrite off keeps whole frames (a frame without its PNG is not whole); on, replaces them
+    first = os.path.getmtime(tmp_path / "ops" / "0001.exr")
+    os.remove(tmp_path / "ops" / "0002.png")
+    bpy.context.scene.render.use_overwrite = False
+    assert bpy.ops.isosr.render_animation() == {"FINISHED"}
+    assert os.path.getmtime(tmp_path / "ops" / "0001.exr") == first and (tmp_path / "ops" / "0002.png").exists()
+    bpy.context.scene.render.use_overwrite = True
+    assert bpy.ops.isosr.render_animation() == {"FINISHED"}
+    assert os.path.getmtime(tmp_path / "ops" / "0001.exr") > first
     bpy.ops.isosr.suggest_iso()
     assert bpy.data.objects["nut"].data.isosr.iso == pytest.approx(ISO, rel=0.05)
     bpy.context.scene.camera = None
@@ -132,6 +141,58 @@ def test_render_animation_operator_writes_frames_and_reports_errors(addon, tmp_p
     bpy.context.scene.isosr.volume_object.data.filepath = str(tmp_path / "missing.vdb")
     with pytest.raises(RuntimeError, match="missing"):
         bpy.ops.isosr.render_frame()
+
+
+def _render_chunks(blend, folder, chunks, **settings):
+    """`blender -b blend -s S -e E -a` for each (S, E): the file opened afresh, its range narrowed like -s/-e."""
+    for start, end in chunks:
+        bpy.ops.wm.open_mainfile(filepath=blend)
+        scene = bpy.context.scene
+        for k, v in settings.items():
+            setattr(scene.isosr, k, v)
+        scene.frame_start, scene.frame_end = start, end
+        scene.render.filepath = os.path.join(folder, "f_")
+        bpy.ops.render.render(animation=True)
+    return folder
+
+
+def _exr_difference(a, b, frames, channel=None):
+    """Largest |a - b| over every channel (or one channel's mean) of frames f_NNNN.exr in folders a and b."""
+    from isosr_addon.exr import read_exr
+
+    worst = 0.0
+    for n in frames:
+        x, _ = read_exr(os.path.join(a, f"f_{n:04d}.exr"))
+        y, _ = read_exr(os.path.join(b, f"f_{n:04d}.exr"))
+        assert x.keys() == y.keys()
+        if channel:
+            worst = max(worst, float(np.abs(x[channel] - y[channel]).mean()))
+        else:
+            worst = max(worst, max(float(np.abs(x[k] - y[k]).max()) for k in x))
+    return worst
+
+
+@pytest.mark.parametrize("model,restart", [("FAST", 6), ("AO_BILATERAL", 6), ("BILINEAR", 0)])
+def test_farm_chunks_with_s_and_e_equal_one_run(addon, tmp_path, model, restart):
+    """Two `blender -b -s/-e` chunks (1-6, 7-12) equal one run of 1-12 within 1e-3 on every pass: the saved frame
+    range keeps the whole path (warm-up, depth range); the recurrent modes restart every 6 frames in both."""
+    blend, _ = build_scene(tmp_path, model, frames=12)
+    bpy.ops.wm.open_mainfile(filepath=blend)
+    bpy.context.scene.isosr.restart_every = restart
+    bpy.ops.wm.save_mainfile()
+    assert (bpy.context.scene.isosr.path_start, bpy.context.scene.isosr.path_end) == (1, 12)   # on_save_pre
+    whole = _render_chunks(blend, str(tmp_path / "whole"), [(1, 12)])
+    chunks = _render_chunks(blend, str(tmp_path / "chunks"), [(1, 6), (7, 12)])
+    assert sorted(os.listdir(chunks)) == [f"f_{n:04d}.exr" for n in range(1, 13)]
+    assert _exr_difference(whole, chunks, range(1, 13)) <= 1e-3
+    if model == "FAST":
+        # without restarts the second chunk warms up from frame 3 (4 frames): closer to the whole run than a
+        # chunk that starts cold (warm-up 0), though not exact
+        warm = _render_chunks(blend, str(tmp_path / "warm"), [(7, 12)], restart_every=0)
+        cold = _render_chunks(blend, str(tmp_path / "cold"), [(7, 12)], restart_every=0, warmup=0)
+        plain = _render_chunks(blend, str(tmp_path / "plain"), [(1, 12)], restart_every=0)
+        c = "ViewLayer.Combined.R"
+        assert _exr_difference(plain, warm, [7], c) < _exr_difference(plain, cold, [7], c)
 
 
 def test_vdb_sequences_render_each_frames_file_and_keep_the_job(addon, tmp_path):
