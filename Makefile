@@ -89,7 +89,7 @@ train-fast: $(TRAIN_STAMP)
 # Per-platform extension zips in dist/ (wheels for cp311 + cp313 on linux-x64, windows-x64, macos-arm64), built and
 # validated with Blender's own blender_ext.py, each checked to hold its platform's wheels.
 extension: $(STAMP)
-	$(PY) scripts/extension.py dist
+	$(PY) scripts/extension.py dist --update-manifest
 
 clean:
 	rm -rf out .pytest_cache

@@ -3,7 +3,8 @@ validate them and check that each zip holds exactly its platform's wheels (the t
 
 Wheels: onnxruntime, OpenEXR, numba, llvmlite at requirements.txt's pins, for cp311 (Blender 5.0) and cp313
 (Blender 5.1+) on linux-x64, windows-x64, macos-arm64; numpy comes with Blender. Downloads are cached in
-~/.cache/isosr/wheels; zips go to dist/.
+~/.cache/isosr/wheels; zips go to dist/. The zips are built from a staging copy of the source (wheels and the
+synced manifest added there): the checkout is only read, unless --update-manifest asks to rewrite its manifest.
 """
 import importlib.util
 import os
@@ -11,6 +12,7 @@ import re
 import shutil
 import subprocess
 import sys
+import tempfile
 import zipfile
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -59,15 +61,21 @@ def wheel_platform(fname: str) -> str:
     return next(p for p, tag in WHEEL_TAG.items() if fname.endswith(f"{tag}.whl"))
 
 
-def sync_manifest(files: list[str]) -> None:
-    """The manifest's `wheels` list = the downloaded files (rewritten when the pins change)."""
-    path = os.path.join(ROOT, "blender_manifest.toml")
+def sync_manifest(files: list[str], root: str = ROOT) -> bool:
+    """The manifest's `wheels` list = the downloaded files (rewritten when the pins change); whether it changed."""
+    path = os.path.join(root, "blender_manifest.toml")
     text = open(path).read()
     block = "wheels = [\n" + "".join(f'  "./wheels/{f}",\n' for f in files) + "]\n"
     new = re.sub(r"wheels = \[\n(?:  \"[^\"]+\",\n)*\]\n", block, text)
     if new != text:
         open(path, "w").write(new)
-        print("extension: blender_manifest.toml's wheel list updated to the pinned versions")
+    return new != text
+
+
+# what the zip never holds (the manifest's paths_exclude_pattern says the same to Blender's tool): not copied to
+# the staging folder either
+STAGE_IGNORE = shutil.ignore_patterns(".git", ".venv*", "out", "dist", "wheels", "__pycache__", "*.egg-info",
+                                      ".pytest_cache", "tests", ".ci")
 
 
 def blender_ext() -> str:
@@ -81,14 +89,23 @@ def blender_ext() -> str:
 
 
 def build(files: list[str], out_dir: str) -> list[str]:
-    wheels = os.path.join(ROOT, "wheels")
-    os.makedirs(wheels, exist_ok=True)
-    for f in files:
-        if not os.path.exists(os.path.join(wheels, f)):
+    """Zips built from a staging copy of the source (with the wheels and the synced manifest), so a build never
+    writes into the checkout."""
+    with tempfile.TemporaryDirectory(prefix="isosr-ext-") as tmp:
+        stage = os.path.join(tmp, "src")
+        shutil.copytree(ROOT, stage, ignore=STAGE_IGNORE)
+        sync_manifest(files, stage)
+        wheels = os.path.join(stage, "wheels")
+        os.makedirs(wheels)
+        for f in files:
             shutil.copy2(os.path.join(CACHE, f), wheels)
+        return _build_from(stage, out_dir)
+
+
+def _build_from(stage: str, out_dir: str) -> list[str]:
     os.makedirs(out_dir, exist_ok=True)
     tool = blender_ext()
-    subprocess.run([sys.executable, tool, "build", "--split-platforms", "--source-dir", ROOT,
+    subprocess.run([sys.executable, tool, "build", "--split-platforms", "--source-dir", stage,
                     "--output-dir", out_dir], check=True)
     zips = sorted(os.path.join(out_dir, z) for z in os.listdir(out_dir) if z.endswith(".zip"))
     for z in zips:
@@ -118,9 +135,13 @@ def check(zips: list[str], files: list[str]) -> None:
 
 
 def main():
-    out_dir = sys.argv[1] if len(sys.argv) > 1 else os.path.join(ROOT, "dist")
+    """extension.py [OUT_DIR] [--update-manifest]: without the flag the checkout is only read (make test's use); with
+    it (make extension) the checkout's manifest is rewritten when the pins changed."""
+    args = [a for a in sys.argv[1:] if a != "--update-manifest"]
+    out_dir = args[0] if args else os.path.join(ROOT, "dist")
     files = download()
-    sync_manifest(files)
+    if "--update-manifest" in sys.argv and sync_manifest(files):
+        print("extension: blender_manifest.toml's wheel list updated to the pinned versions")
     zips = build(files, out_dir)
     check(zips, files)
     return 0

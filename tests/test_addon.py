@@ -185,6 +185,16 @@ def test_farm_chunks_with_s_and_e_equal_one_run(addon, tmp_path, model, restart)
     chunks = _render_chunks(blend, str(tmp_path / "chunks"), [(1, 6), (7, 12)])
     assert sorted(os.listdir(chunks)) == [f"f_{n:04d}.exr" for n in range(1, 13)]
     assert _exr_difference(whole, chunks, range(1, 13)) <= 1e-3
+    if model == "BILINEAR":
+        # a requeued chunk with Output > Overwrite off renders only the frame that is missing (Blender's rule)
+        kept = {n: os.path.getmtime(os.path.join(chunks, f"f_{n:04d}.exr")) for n in range(7, 13) if n != 9}
+        os.remove(os.path.join(chunks, "f_0009.exr"))
+        bpy.ops.wm.open_mainfile(filepath=blend)
+        bpy.context.scene.render.use_overwrite = False
+        bpy.ops.wm.save_mainfile()
+        _render_chunks(blend, chunks, [(7, 12)])
+        assert all(os.path.getmtime(os.path.join(chunks, f"f_{n:04d}.exr")) == m for n, m in kept.items())
+        assert _exr_difference(whole, chunks, [9]) <= 1e-3
     if model == "FAST":
         # without restarts the second chunk warms up from frame 3 (4 frames): closer to the whole run than a
         # chunk that starts cold (warm-up 0), though not exact

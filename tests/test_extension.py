@@ -35,6 +35,18 @@ def linux_zip():
     return zips[0]
 
 
+def test_the_checkouts_manifest_lists_the_pinned_wheels(linux_zip):
+    """The zip's manifest (synced to requirements.txt's pins in the staging copy) is the committed one: a pin changed
+    without `make extension` (which rewrites the checkout's manifest) fails here, not in a user's Blender."""
+    import zipfile
+
+    with zipfile.ZipFile(linux_zip) as z:
+        built = z.read("blender_manifest.toml").decode()
+    wheels = lambda text: [ln.strip() for ln in text.splitlines() if ln.strip().startswith('"./wheels/')]  # noqa: E731
+    committed = open(os.path.join(ROOT, "blender_manifest.toml")).read()
+    assert wheels(built) == wheels(committed), "run `make extension` to update blender_manifest.toml"
+
+
 def isolated_site(tmp_path):
     """A folder of links to bpy and numpy (and bpy's own runtime needs) only."""
     import bpy
