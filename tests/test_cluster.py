@@ -116,6 +116,18 @@ def test_cluster_render_equals_a_sequential_render_on_every_pass(tmp_path, path4
     assert largest_difference(a, b, range(1, 49)) == 0.0
 
 
+def test_a_running_scheduler_renders_the_same_frames(tmp_path, path48):
+    """`--cluster tcp://HOST:PORT`: a scheduler started elsewhere (here: in this process, one worker process)."""
+    import distributed
+
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as lc:
+        dist = render(str(tmp_path / "tcp"), path48, "--upscale", "bilinear", "--end", "12",
+                      "--cluster", lc.scheduler_address, "--chunk", "5")
+        assert len(lc.workers) == 1   # the run used the cluster it was given and left it running
+    seq = render(str(tmp_path / "seq"), path48, "--upscale", "bilinear", "--end", "12")
+    assert frames_of(dist) == list(range(1, 13)) and largest_difference(seq, dist, range(1, 13)) == 0.0
+
+
 def test_volume_is_loaded_once_per_worker(tmp_path, path48):
     from isosr_addon.camera import load_camera_path
     from isosr_addon.pipeline import SRSettings
