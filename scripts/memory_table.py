@@ -1,12 +1,12 @@
 """Peak memory of preparing a volume (load + brick table + one small render), per volume size, each in a fresh
-process: peak RSS above the process's RSS after the imports, in multiples of the dense float32 volume.
+process: peak RSS (VmHWM) above the process's RSS after the imports, in multiples of the dense float32 volume, and
+beyond the fixed cost that the smallest volume measures.
 
     python scripts/memory_table.py [--sizes 64,128,256,512] --out bench/memory.json
 """
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -15,16 +15,18 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 CHILD = r"""
-import json, resource, sys, time
+import json, sys, time
 sys.path.insert(0, {root!r})
 import numpy as np
 from isosr_addon.camera import orbit_path
 from isosr_addon.errors import IsoSRError
 from isosr_addon.raycast import render_gbuffer
 from isosr_addon.volume import load_volume
-def rss():
+def status(key):
     with open("/proc/self/status") as f:
-        return next(int(l.split()[1]) for l in f if l.startswith("VmRSS")) * 1024
+        return next(int(l.split()[1]) for l in f if l.startswith(key)) * 1024
+def rss():
+    return status("VmRSS")
 base = rss()
 t0 = time.perf_counter()
 try:
@@ -34,7 +36,9 @@ except IsoSRError as exc:
 t_load = time.perf_counter() - t0
 cam = orbit_path(*vol.bounding_sphere(), 1, 64, 36)[0]
 render_gbuffer(vol, cam, 0.5)
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+# VmHWM, the high-water mark of this process image; not ru_maxrss, which Linux carries over exec from the
+# forked parent (a parent that has just written a 512^3 volume would be counted)
+peak = status("VmHWM")
 print(json.dumps(dict(base=base, peak=peak, load_seconds=t_load, seconds=time.perf_counter() - t0)))
 """
 
@@ -51,7 +55,8 @@ def write_volume(path: str, n: int) -> None:
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--sizes", default="64,128,256,512,1024")
+    ap.add_argument("--sizes", default="8,64,128,256,512,1024",
+                    help="the first (smallest) measures the fixed cost: kernels and buffers of any render")
     ap.add_argument("--out", required=True)
     ap.add_argument("--readme", help="write the table into this file's <!-- memory:begin/end --> block")
     args = ap.parse_args()
@@ -84,6 +89,10 @@ def main():
             rows.append(row)
             print(json.dumps(row), flush=True)
             os.remove(path)
+    fixed = rows[0]["peak_above_imports_mib"]
+    for r in rows[1:]:
+        if "refused" not in r:
+            r["beyond_fixed_over_dense"] = round((r["peak_above_imports_mib"] - fixed) / r["dense_mib"], 2)
     from isosr_addon.atomic import write_json_atomic
     doc = dict(command=" ".join(sys.argv), rows=rows,
                note="peak RSS of load_volume + brick table + a 64x36 render, in a fresh process, above its RSS "
@@ -96,13 +105,19 @@ def main():
 
 
 def table(doc: dict) -> str:
-    lines = ["| volume | dense float32 | peak above imports | / dense | load s |", "|---|---|---|---|---|"]
-    for r in doc["rows"]:
+    first = doc["rows"][0]
+    lines = [f"Peak RSS (VmHWM) above the process's RSS after the imports. The fixed cost of any render (ray-caster "
+             f"kernels loaded from numba's cache, frame buffers) is the {first['size']}^3 row's "
+             f"{first['peak_above_imports_mib']:.0f} MiB; the last column is what is left, per dense copy.", "",
+             "| volume | dense float32 | peak above imports | / dense | beyond the fixed cost / dense | load s |",
+             "|---|---|---|---|---|---|"]
+    for r in doc["rows"][1:]:
         if "refused" in r:
-            lines.append(f"| {r['size']}^3 | {r['dense_mib']:.0f} MiB | refused: `{r['refused']}` | | |")
+            lines.append(f"| {r['size']}^3 | {r['dense_mib']:.0f} MiB | refused: `{r['refused']}` | | | |")
         else:
             lines.append(f"| {r['size']}^3 | {r['dense_mib']:.0f} MiB | {r['peak_above_imports_mib']:.0f} MiB | "
-                         f"{r['peak_over_dense']:.2f}x | {r['load_seconds']:.2f} |")
+                         f"{r['peak_over_dense']:.2f}x | {r['beyond_fixed_over_dense']:.2f}x | "
+                         f"{r['load_seconds']:.2f} |")
     return "\n".join(lines)
 
 
