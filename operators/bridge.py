@@ -14,6 +14,7 @@ from ..isosr_addon.errors import IsoSRError
 
 _VOLUMES: dict = {}      # (path, mtime, grid, inside) -> Volume
 _JOB: dict = {}          # "job" -> RenderJob of the last render
+_TEMP_FILES: set = set()  # VDBs written for volumes without a file, removed when a render ends
 
 
 def kernels_compiled() -> bool:
@@ -78,7 +79,16 @@ def volume_file(settings, depsgraph=None) -> tuple[str, str | None]:
         raise IsoSRError(f"volume {obj.name!r} has no grids to render")
     tmp = os.path.join(tempfile.gettempdir(), f"isosr_{obj.name_full.replace(os.sep, '_')}_{os.getpid()}.vdb")
     ev.grids.save(tmp)
+    _TEMP_FILES.add(tmp)
     return tmp, grid
+
+
+def remove_temporary_files() -> None:
+    """Remove the VDBs written for file-less volumes (a render writes them again when it needs them)."""
+    for p in list(_TEMP_FILES):
+        if os.path.exists(p):
+            os.remove(p)
+        _TEMP_FILES.discard(p)
 
 
 def load_volume_cached(path: str, grid: str | None, inside: str, obj=None):
@@ -152,8 +162,9 @@ def job_for(scene, cameras: list[Camera], depsgraph=None, frame_start: int | Non
     s = scene.isosr
     vs = volume_settings(s)
     path, grid = volume_file(s, depsgraph)
-    sequence = bool(s.volume_object.data.is_sequence)
-    # a VDB sequence keeps its job (and recurrent state) while the file changes from frame to frame
+    # a VDB sequence, or a volume without a file (saved again every frame, it may be animated), keeps its job and
+    # recurrent state while the file changes from frame to frame
+    sequence = bool(s.volume_object.data.is_sequence) or path in _TEMP_FILES
     source = (s.volume_object.name_full, "sequence") if sequence else (path, os.path.getmtime(path))
     key = (source, grid, vs.inside, vs.iso, sr_settings(s, bool(scene.render.film_transparent), scene.frame_step),
            np.array(s.volume_object.matrix_world).tobytes(),
@@ -170,10 +181,11 @@ def job_for(scene, cameras: list[Camera], depsgraph=None, frame_start: int | Non
 
 
 def close_temporary():
-    """Remove temporary scenes of the cached job (the recurrent state stays for the next render)."""
+    """Remove temporary scenes and files of the cached job (the recurrent state stays for the next render)."""
     job = _JOB.get("job")
     if job is not None:
         job.renderer.close()
+    remove_temporary_files()
 
 
 def clear_caches():
@@ -181,3 +193,4 @@ def clear_caches():
     if job is not None:
         job.renderer.close()
     _VOLUMES.clear()
+    remove_temporary_files()

@@ -102,6 +102,7 @@ class _RenderToFolder:
             finally:
                 wm.progress_end()
                 self.job.renderer.close()
+                bridge.remove_temporary_files()
             kept = f"; {self.kept} already there kept (Output > Overwrite is off)" if self.kept else ""
             self.report({"INFO"}, f"IsoSR: {self.done} frame(s) written to {self.out}{kept}")
             return {"FINISHED"}
@@ -126,6 +127,7 @@ class _RenderToFolder:
         wm = context.window_manager
         wm.event_timer_remove(self._timer)
         self.job.renderer.close()
+        bridge.remove_temporary_files()
         wm.progress_end()
         context.workspace.status_text_set(None)
         verb = "cancelled after" if cancelled else "wrote"

@@ -332,3 +332,26 @@ def test_a_volume_without_a_file_is_rendered_from_its_evaluated_grids(addon, tmp
     ch, _ = read_exr(str(tmp_path / f"{scene.frame_current:04d}.exr"))
     depth = ch["ViewLayer.Depth.Z"]
     assert abs(float(depth[14:18, 22:26].mean()) - 5.0) < 0.05   # one voxel
+    import tempfile
+
+    def temporary_vdbs():
+        return [f for f in os.listdir(tempfile.gettempdir()) if f.startswith("isosr_gen") and f.endswith(".vdb")]
+
+    assert not temporary_vdbs()   # the VDB written for the render is gone
+    # an animation keeps one job (and the recurrent state) although the VDB is written again every frame
+    from isosr_addon.pipeline import SRRenderer
+
+    jobs = []
+
+    def seen(*_):
+        jobs.append(id(addon.operators.bridge._JOB.get("job")))
+
+    scene.frame_start, scene.frame_end = 1, 3
+    r.engine, r.filepath = "ISOSR", str(tmp_path / "anim" / "f_")
+    bpy.app.handlers.render_post.append(seen)
+    try:
+        bpy.ops.render.render(animation=True)
+    finally:
+        bpy.app.handlers.render_post.remove(seen)
+    assert len(jobs) == 3 and len(set(jobs)) == 1 and not temporary_vdbs()
+    assert isinstance(addon.operators.bridge._JOB["job"].renderer, SRRenderer)
