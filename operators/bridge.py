@@ -41,6 +41,20 @@ def camera_from_object(obj, scene, matrix=None) -> Camera:
                   clip_start=d.clip_start, clip_end=d.clip_end)
 
 
+def path_cameras(scene, frames, frame_set, camera=None) -> list[Camera]:
+    """Cameras of `frames`, each after frame_set(frame, subframe) (RenderEngine.frame_set inside a render,
+    Scene.frame_set outside), then back to the current frame; camera(): the object to read (default the scene's)."""
+    current, sub = scene.frame_current, scene.frame_subframe
+    cams = []
+    try:
+        for f in frames:
+            frame_set(f, subframe=0.0)
+            cams.append(camera_from_object(camera() if camera else scene.camera, scene))
+    finally:
+        frame_set(current, subframe=sub)
+    return cams
+
+
 def path_range(scene) -> tuple[int, int]:
     """Frames of the animation's camera path: the scene's range, widened to the range the file was saved with
     (a farm's -s/-e narrows the scene's range to a chunk; warm-up and depth normalization need the whole)."""

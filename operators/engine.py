@@ -49,14 +49,9 @@ class IsoSREngine(bpy.types.RenderEngine):
         rng = (start, end, scene.frame_step)
         if not _PATH["dirty"] and _PATH["range"] == rng and _PATH["cameras"] is not None:
             return _PATH["cameras"], start
-        current, sub = scene.frame_current, scene.frame_subframe
-        cams = []
-        try:
-            for f in range(start, end + 1):
-                self.frame_set(f, 0.0)   # re-evaluates `depsgraph`; the original objects keep their state
-                cams.append(bridge.camera_from_object(scene.camera.evaluated_get(depsgraph), scene))
-        finally:
-            self.frame_set(current, sub)
+        # RenderEngine.frame_set re-evaluates `depsgraph`; the original objects keep their state
+        cams = bridge.path_cameras(scene, range(start, end + 1), self.frame_set,
+                                   lambda: scene.camera.evaluated_get(depsgraph))
         _PATH.update(dirty=False, cameras=cams, range=rng)
         return cams, start
 

@@ -43,19 +43,6 @@ class ISOSR_OT_suggest_iso(bpy.types.Operator):
         return _report_errors(self, run)
 
 
-def _scene_cameras(scene, frames):
-    """Cameras of `frames` (frame_set per frame, then back to the current frame)."""
-    current = scene.frame_current
-    cams = []
-    try:
-        for f in frames:
-            scene.frame_set(f)
-            cams.append(bridge.camera_from_object(scene.camera, scene))
-    finally:
-        scene.frame_set(current)
-    return cams
-
-
 class _RenderToFolder:
     """Shared by Render Frame and Render Animation: frames through the pipeline into the output folder."""
 
@@ -78,7 +65,7 @@ class _RenderToFolder:
         path_frames = list(range(start, end + 1))
         if not all(f in path_frames for f in self.todo):
             path_frames = self.todo or asked
-        self.job = bridge.new_job(scene, _scene_cameras(scene, path_frames), path_frames[0])
+        self.job = bridge.new_job(scene, bridge.path_cameras(scene, path_frames, scene.frame_set), path_frames[0])
         os.makedirs(self.out, exist_ok=True)
         self.done = 0
 
