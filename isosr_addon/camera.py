@@ -122,6 +122,12 @@ class Camera:
         d = np.stack(np.broadcast_arrays(x[None, :], y[:, None], -np.ones((1, 1))), -1)
         return d @ self.rotation.T
 
+    def points_at_depth(self, depth: np.ndarray, hit: np.ndarray) -> np.ndarray:
+        """(H, W, 3) float32 world points at view-axis `depth` (H, W) along each pixel's ray where `hit` (H, W)
+        bool, 0 elsewhere (the Position pass of passes.GBuffer)."""
+        z = np.where(hit, depth, 0.0)[..., None]
+        return np.where(hit[..., None], self.position + z * self.pixel_directions(), 0.0).astype(np.float32)
+
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World points (..., 3) -> raster positions (..., 2) (x right, y up) and depth (...,) along the view
         axis; points at depth <= 0 get raster positions of NaN-free zeros and depth <= 0 (callers check)."""

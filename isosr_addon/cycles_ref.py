@@ -121,8 +121,7 @@ def _gbuffer(ch: dict, camera: Camera) -> GBuffer:
     normal = np.where(hit[..., None] & (n > 1e-6), normal / np.maximum(n, 1e-6), 0.0).astype(np.float32)
     view_normal = (normal @ camera.rotation).astype(np.float32)
     depth = np.where(hit, depth, DEPTH_BACKGROUND).astype(np.float32)
-    pos = np.where(hit[..., None], camera.position + np.where(hit, depth, 0)[..., None] * camera.pixel_directions(),
-                   0.0).astype(np.float32)
+    pos = camera.points_at_depth(depth, hit)
     ao = np.where(hit, ao, 1.0).astype(np.float32) if ao is not None else None
     return GBuffer(coverage=cov, position=pos, normal=normal, view_normal=view_normal, depth=depth, ao=ao,
                    meta={"source": "cycles"})

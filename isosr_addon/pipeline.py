@@ -269,11 +269,7 @@ class SRRenderer:
         hit = cov > 0
         vn = np.where(hit[..., None], np.moveaxis(hr[1:4], 0, -1), 0.0).astype(np.float32)
         depth = denormalize_depth(hr[4], self.near, self.far, cov)
-        pos = None
-        if with_position:
-            rays = cam.pixel_directions()
-            pos = np.where(hit[..., None], cam.position + np.where(hit, depth, 0.0)[..., None] * rays,
-                           0.0).astype(np.float32)
+        pos = cam.points_at_depth(depth, hit) if with_position else None
         normal = (vn @ cam.rotation.T.astype(np.float32)).astype(np.float32)
         ao = np.where(hit, hr[5], 1.0).astype(np.float32) if self.settings.ao else None
         return GBuffer(coverage=cov, position=pos, normal=normal, view_normal=vn,
