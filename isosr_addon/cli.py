@@ -105,6 +105,9 @@ def _add_camera_args(g) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .pipeline import SRSettings
+
+    S = SRSettings()   # the render options' defaults are the settings' own
     ap = argparse.ArgumentParser(prog="python -m isosr_addon",
                                  description="IsoSR: isosurface passes of OpenVDB volumes.")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -114,7 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_volume_args(g)
     _add_camera_args(g)
     q = g.add_argument_group("quality")
-    q.add_argument("--step", type=float, default=0.25, help="march step in voxels (default 0.25)")
+    q.add_argument("--step", type=float, default=S.step, help=f"march step in voxels (default {S.step})")
     q.add_argument("--ssaa", type=int, default=1, help="k: k x k sub-samples per pixel (default 1)")
     q.add_argument("--ao-samples", type=int, default=DEFAULT_AO_SAMPLES,
                    help=f"AO rays per pixel (default {DEFAULT_AO_SAMPLES}; 0 leaves the AO pass out)")
@@ -130,35 +133,41 @@ def build_parser() -> argparse.ArgumentParser:
     _add_volume_args(r)
     _add_camera_args(r)
     m = r.add_argument_group("super-resolution")
-    m.add_argument("--factor", type=int, default=4, help="upscaling factor (default 4; models exist for 4)")
-    m.add_argument("--model", default="fast", help="fast (default), quality, or the path of an .onnx model")
+    m.add_argument("--factor", type=int, default=S.factor,
+                   help=f"upscaling factor (default {S.factor}; models exist for 4)")
+    m.add_argument("--model", default=S.model,
+                   help=f"fast, quality, or the path of an .onnx model (default {S.model})")
     m.add_argument("--upscale", choices=("nearest", "bilinear", "bicubic"),
                    help="classical upscaling instead of a network (AO rendered at LR and upscaled)")
-    m.add_argument("--sr", choices=("geometry", "ao"), default="geometry",
+    m.add_argument("--sr", choices=("geometry", "ao"), default=S.sr,
                    help="what is super-resolved: geometry (default: every pass from the LR ray-cast) or ao (mask, "
                         "normals, depth ray-cast at full size; only AO sampled at 1/factor and upscaled)")
-    m.add_argument("--ao-upscale", choices=("bilateral", "network", "bilinear"), default="bilateral",
+    m.add_argument("--ao-upscale", choices=("bilateral", "network", "bilinear"), default=S.ao_upscale,
                    help="--sr ao: joint bilateral of jittered samples accumulated over frames (default), the "
                         "same plus an AO network's residual (--ao-model), or LR-ray-cast AO upsampled bilinearly")
-    m.add_argument("--ao-model", default="ao", help="--ao-upscale network: the AO network's .onnx (none is shipped)")
-    m.add_argument("--ao-rays", type=int, default=8, help="--sr ao: AO rays per sample (default 8)")
-    m.add_argument("--ssaa", type=int, default=1, help="--sr ao: k x k sub-samples per pixel of the geometry "
-                                                       "(default 1)")
-    m.add_argument("--accumulate", type=int, default=1,
-                   help="--sr ao: jittered AO sub-frames per frame (default 1; 16 samples every pixel of a still)")
+    m.add_argument("--ao-model", default=S.ao_model,
+                   help="--ao-upscale network: the AO network's .onnx (none is shipped)")
+    m.add_argument("--ao-rays", type=int, default=S.ao_rays,
+                   help=f"--sr ao: AO rays per sample (default {S.ao_rays})")
+    m.add_argument("--ssaa", type=int, default=S.ssaa, help="--sr ao: k x k sub-samples per pixel of the geometry "
+                                                       f"(default {S.ssaa})")
+    m.add_argument("--accumulate", type=int, default=S.accumulate,
+                   help=f"--sr ao: jittered AO sub-frames per frame (default {S.accumulate}; 16 samples every pixel "
+                        f"of a still)")
     m.add_argument("--no-ao", action="store_true", help="leave AO out (passes and shading)")
     m.add_argument("--no-temporal", action="store_true", help="every frame from zeros (no warping)")
     m.add_argument("--start", type=int, help="first frame number to render (default: the path's first)")
     m.add_argument("--end", type=int, help="last frame number to render (default: the path's last)")
-    m.add_argument("--warmup", type=int, default=4,
-                   help="frames re-rendered before --start so the recurrence matches a full render (default 4)")
-    m.add_argument("--restart-every", type=int, default=0, metavar="R",
+    m.add_argument("--warmup", type=int, default=S.warmup,
+                   help=f"frames re-rendered before --start so the recurrence matches a full render "
+                        f"(default {S.warmup})")
+    m.add_argument("--restart-every", type=int, default=S.restart_every, metavar="R",
                    help="restart the recurrence every R frames of the path (default 0: never); chunks that start "
                         "on a restart then equal a sequential render exactly, at the cost of a cold frame every R")
     m.add_argument("--resume", action="store_true",
                    help="keep the frames already whole in --out and render only the missing ones")
-    m.add_argument("--tile", type=int, default=384, help="largest LR tile side before tiling (default 384)")
-    m.add_argument("--step", type=float, default=0.25, help="LR march step in voxels (default 0.25)")
+    m.add_argument("--tile", type=int, default=S.tile, help=f"largest LR tile side before tiling (default {S.tile})")
+    m.add_argument("--step", type=float, default=S.step, help=f"LR march step in voxels (default {S.step})")
     m.add_argument("--threads", type=int, help="onnxruntime threads (default: all cores)")
     m.add_argument("--source", choices=("raycast", "cycles"), default="raycast",
                    help="LR passes from the ray-caster (default) or from Cycles on a Volume to Mesh isosurface")
@@ -170,7 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
     sh.add_argument("--diffuse", type=float, default=d.diffuse)
     sh.add_argument("--specular", type=float, default=d.specular)
     sh.add_argument("--shininess", type=float, default=d.shininess)
-    sh.add_argument("--ao-strength", type=float, default=d.ao_strength, help="0 ignores AO, 1 full AO (default 1)")
+    sh.add_argument("--ao-strength", type=float, default=d.ao_strength,
+                    help=f"0 ignores AO, 1 full AO (default {d.ao_strength})")
     sh.add_argument("--light", type=_rgb, default=d.light_dir,
                     help="light direction x,y,z in camera space (default 0,0,1: a headlight)")
     sh.add_argument("--background", type=_rgb, help="opaque background R,G,B (default: transparent Combined)")
