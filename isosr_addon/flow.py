@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from .camera import Camera
+from .kernels import inside_frame, warp_kernel
 
 
 def flow_points(position: np.ndarray, coverage: np.ndarray, camera: Camera, fill_depth: float) -> np.ndarray:
@@ -59,10 +60,9 @@ def flow_targets(flow: np.ndarray, height: int, width: int) -> tuple[np.ndarray,
     (col, row) of pixel centres, each (H, W), and whether that is inside the frame."""
     H, W = flow.shape[:2]
     # raster (x, y up) -> continuous array coordinates (col, row) of pixel centres
-    col = np.arange(W)[None, :] + flow[..., 0]
-    row = np.arange(H)[:, None] - flow[..., 1]
-    inside = (col >= -0.5) & (col <= width - 0.5) & (row >= -0.5) & (row <= height - 0.5)
-    return col, row, inside
+    col = np.arange(W)[None, :] + np.asarray(flow[..., 0], np.float64)
+    row = np.arange(H)[:, None] - np.asarray(flow[..., 1], np.float64)
+    return col, row, inside_frame(col, row, height, width)
 
 
 def warp(image: np.ndarray, flow: np.ndarray, fill=0.0) -> np.ndarray:
@@ -74,18 +74,7 @@ def warp(image: np.ndarray, flow: np.ndarray, fill=0.0) -> np.ndarray:
     squeeze = img.ndim == 2
     if squeeze:
         img = img[..., None]
-    Hs, Ws = img.shape[:2]
-    col, row, inside = flow_targets(flow, Hs, Ws)
-    c = np.clip(col, 0, Ws - 1)
-    r = np.clip(row, 0, Hs - 1)
-    c0 = np.minimum(np.floor(c).astype(np.int64), max(Ws - 2, 0))
-    r0 = np.minimum(np.floor(r).astype(np.int64), max(Hs - 2, 0))
-    c1 = np.minimum(c0 + 1, Ws - 1)
-    r1 = np.minimum(r0 + 1, Hs - 1)
-    fc = (c - c0)[..., None]
-    fr = (r - r0)[..., None]
-    top = img[r0, c0] * (1 - fc) + img[r0, c1] * fc
-    bot = img[r1, c0] * (1 - fc) + img[r1, c1] * fc
-    out = top * (1 - fr) + bot * fr
-    out = np.where(inside[..., None], out, np.float32(fill)).astype(np.float32)
+    col, row, _ = flow_targets(flow, *img.shape[:2])
+    out = np.empty(col.shape + img.shape[2:], np.float32)
+    warp_kernel(np.ascontiguousarray(img), np.ascontiguousarray(col), np.ascontiguousarray(row), np.float32(fill), out)
     return out[..., 0] if squeeze else out

@@ -375,6 +375,43 @@ def cast_kernel(vol, bstate, bsize, sign, iso, o_idx, cam_pos, m_inv, rot, f, cx
         count[r] = samples
 
 
+@nb.njit(cache=True)
+def inside_frame(col, row, height, width):
+    """Whether continuous array coordinates (col, row) of pixel centres land on a height x width frame (up to
+    half a pixel past the border centres): the one rule of every warp. Scalars in kernels, arrays from numpy."""
+    return (col >= -0.5) & (col <= width - 0.5) & (row >= -0.5) & (row <= height - 0.5)
+
+
+@nb.njit(cache=True, inline="always")
+def bilinear_taps(col, row, height, width):
+    """(r0, r1, c0, c1, fr, fc): the bilinear taps of a height x width frame at (col, row), clamped to it."""
+    cc = min(max(col, 0.0), width - 1.0)
+    rr = min(max(row, 0.0), height - 1.0)
+    c0 = min(int(cc), max(width - 2, 0))
+    r0 = min(int(rr), max(height - 2, 0))
+    return r0, min(r0 + 1, height - 1), c0, min(c0 + 1, width - 1), rr - r0, cc - c0
+
+
+@nb.njit(parallel=True, cache=True, error_model="numpy")
+def warp_kernel(img, col, row, fill, out):
+    """Backward warp (flow.warp): out (H, W, C) = img (H', W', C) sampled bilinearly at continuous array
+    coordinates col, row (H, W) of pixel centres; `fill` where they leave the frame (inside_frame)."""
+    H, W, C = out.shape
+    Hs, Ws = img.shape[0], img.shape[1]
+    for r in nb.prange(H):
+        for c in range(W):
+            x, y = col[r, c], row[r, c]
+            if not inside_frame(x, y, Hs, Ws):
+                for ch in range(C):
+                    out[r, c, ch] = fill
+                continue
+            r0, r1, c0, c1, fr, fc = bilinear_taps(x, y, Hs, Ws)
+            for ch in range(C):
+                a = img[r0, c0, ch] * (1 - fc) + img[r0, c1, ch] * fc
+                b = img[r1, c0, ch] * (1 - fc) + img[r1, c1, ch] * fc
+                out[r, c, ch] = a * (1 - fr) + b * fr
+
+
 @nb.njit(parallel=True, cache=True, fastmath=FASTMATH, error_model="numpy")
 def warp_previous_kernel(prev, flow_lr, factor, out):
     """The recurrent warp (sr.warp_previous of sr.upsample_flow, fused): out (C, H, W) = prev (C, H', W')
@@ -401,19 +438,12 @@ def warp_previous_kernel(prev, flow_lr, factor, out):
                   + (flow_lr[1, y1, x0] * (1 - wx) + flow_lr[1, y1, x1] * wx) * wy) * factor
             col = c + fx
             row = r - fy
-            if not (col >= -0.5 and col <= Ws - 0.5 and row >= -0.5 and row <= Hs - 0.5):
+            if not inside_frame(col, row, Hs, Ws):
                 out[0, r, c] = -1.0
                 for ch in range(1, C):
                     out[ch, r, c] = 0.0
                 continue
-            cc = min(max(col, 0.0), Ws - 1.0)
-            rr = min(max(row, 0.0), Hs - 1.0)
-            c0 = min(int(cc), max(Ws - 2, 0))
-            r0 = min(int(rr), max(Hs - 2, 0))
-            c1 = min(c0 + 1, Ws - 1)
-            r1 = min(r0 + 1, Hs - 1)
-            fc = cc - c0
-            fr = rr - r0
+            r0, r1, c0, c1, fr, fc = bilinear_taps(col, row, Hs, Ws)
             for ch in range(C):
                 a = prev[ch, r0, c0] * (1 - fc) + prev[ch, r0, c1] * fc
                 b = prev[ch, r1, c0] * (1 - fc) + prev[ch, r1, c1] * fc
