@@ -122,6 +122,10 @@ class Camera:
         d = np.stack(np.broadcast_arrays(x[None, :], y[:, None], -np.ones((1, 1))), -1)
         return d @ self.rotation.T
 
+    def view_depth(self, point) -> float:
+        """Depth of a world point (3,) along the view axis (the Depth pass's convention; negative behind)."""
+        return float(-(np.asarray(point, np.float64) - self.position) @ self.rotation[:, 2])
+
     def points_at_depth(self, depth: np.ndarray, hit: np.ndarray) -> np.ndarray:
         """(H, W, 3) float32 world points at view-axis `depth` (H, W) along each pixel's ray where `hit` (H, W)
         bool, 0 elsewhere (the Position pass of passes.GBuffer)."""

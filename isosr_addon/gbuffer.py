@@ -27,7 +27,7 @@ def frame_name(frame: int, ext: str) -> str:
 def centre_depth(volume: Volume, camera: Camera) -> float:
     """Depth of the volume's centre along the camera's view axis (the flow's background fill)."""
     centre, radius = volume.bounding_sphere()
-    d = float(-(centre - camera.position) @ camera.rotation[:, 2])
+    d = camera.view_depth(centre)
     return d if d > 0 else radius
 
 

@@ -103,7 +103,7 @@ HR_CHANNELS = LR_CHANNELS + ("ao",)
 def depth_range(centre, radius: float, cameras) -> tuple[float, float]:
     """(near, far) world depths spanned by the bounding sphere (centre (3,), radius) over all `cameras`."""
     centre = np.asarray(centre, np.float64)
-    d = np.array([float(-(centre - c.position) @ c.rotation[:, 2]) for c in cameras])
+    d = np.array([c.view_depth(centre) for c in cameras])
     near = max(float(d.min()) - radius, min(c.clip_start for c in cameras))
     far = max(float(d.max()) + radius, near + 1e-6 * max(radius, 1e-30))
     return near, far
