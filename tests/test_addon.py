@@ -10,7 +10,6 @@ from conftest import ROOT, import_addon
 bpy = pytest.importorskip("bpy")
 DEMO = os.path.join(ROOT, "demo_data", "vtk_nut.vdb")
 ISO = 135.44
-HAVE_FAST = os.path.exists(os.path.join(ROOT, "models", "isosr_fast_x4.onnx"))
 
 
 @pytest.fixture
@@ -82,8 +81,8 @@ def test_register_unregister_register_leaves_nothing_behind():
         assert not any(getattr(f, "__module__", "").startswith("isosr") for f in draw_funcs)
 
 
-@pytest.mark.parametrize("model,source", [("BILINEAR", "RAYCAST"), ("BILINEAR", "CYCLES"), ("AO_BILATERAL", "RAYCAST")]
-                         + ([("FAST", "RAYCAST")] if HAVE_FAST else []))
+@pytest.mark.parametrize("model,source", [("BILINEAR", "RAYCAST"), ("BILINEAR", "CYCLES"), ("AO_BILATERAL", "RAYCAST"),
+                                          ("FAST", "RAYCAST")])
 def test_engine_renders_a_saved_blend_as_an_animation_with_passes(addon, tmp_path, model, source):
     from isosr_addon.exr import read_exr
     from isosr_addon.pipeline import Shading, SRRenderer, SRSettings

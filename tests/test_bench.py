@@ -37,8 +37,14 @@ def test_tiny_bench_end_to_end(tmp_path):
     # --sr ao ray-casts the geometry at full size: its normals are the full-size ray-cast's, exactly
     for name in ("HR + AO bilinear (LR AO 8)", "HR + AO bilateral (8 rays, temporal)"):
         assert m[name]["normal_psnr"] == m["raycast no AO"]["normal_psnr"]
-    # Cycles sees the same isosurface from the same camera: silhouettes and normals agree closely
-    assert m["Cycles 2 spp"]["mask_psnr"] > 15 and m["Cycles 2 spp"]["normal_psnr"] > 15
+    # AO rays never move the surface: every ray-cast row has the no-AO row's geometry, exactly
+    for k in (4, 16):
+        for p in ("normal_psnr", "depth_psnr", "mask_psnr"):
+            assert m[f"raycast AO {k}"][p] == m["raycast no AO"][p]
+    # Cycles (a mesh of the isosurface, another renderer) scores like our 1-spp ray-cast against the 2x2-spp
+    # reference, within what sampling changes (measured: 1-3 dB apart at this 48x32 size)
+    for p in ("mask_psnr", "normal_psnr"):
+        assert abs(m["Cycles 2 spp"][p] - m["raycast no AO"][p]) < 4.0, (p, m["Cycles 2 spp"][p])
     assert all(r["seconds_per_frame"] > 0 and np.isfinite(r["speedup_vs_reference"]) for r in res["rows"])
     write_report(res, str(tmp_path))
     assert json.load(open(tmp_path / "bench.json"))["pareto_colour_psnr"]

@@ -20,8 +20,6 @@ from conftest import ROOT, block_volume
 
 DEMO = os.path.join(ROOT, "demo_data", "vtk_nut.vdb")
 ISO = 135.44
-HAVE_FAST = os.path.exists(os.path.join(ROOT, "models", "isosr_fast_x4.onnx"))
-needs_model = pytest.mark.skipif(not HAVE_FAST, reason="models/isosr_fast_x4.onnx not shipped yet")
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +97,6 @@ def test_warp_of_the_previous_ground_truth_matches_the_current_on_a_pan():
     assert np.mean(unwarped > 0.05) > 5 * max(np.mean(normal_err > 0.05), 0.001)
 
 
-@needs_model
 def test_odd_sizes_give_exact_output_sizes(nut):
     cams = orbit(nut, 2, 203, 117)
     f = SRRenderer(nut, ISO, cams).render(1)
@@ -107,12 +104,8 @@ def test_odd_sizes_give_exact_output_sizes(nut):
     assert np.isfinite(f.combined).all() and np.isfinite(f.gbuffer.depth).all()
 
 
-@needs_model
 @pytest.mark.parametrize("model", ["fast", "quality"])
-def test_tiled_equals_untiled(nut, model):
-    if not os.path.exists(sr.model_path(model) if model == "fast" else
-                          os.path.join(ROOT, "models", f"isosr_{model}_x4.onnx")):
-        pytest.skip(f"{model} model not shipped")
+def test_tiled_equals_untiled(nut, model):   # both models are shipped: a missing one fails here
     cams = orbit(nut, 3, 300, 220)
     whole = SRRenderer(nut, ISO, cams, SRSettings(model=model))
     tiled = SRRenderer(nut, ISO, cams, SRSettings(model=model, tile=24, tile_overlap=32))
@@ -121,7 +114,6 @@ def test_tiled_equals_untiled(nut, model):
         assert np.abs(a.combined - b.combined).max() < 1e-4
 
 
-@needs_model
 def test_warmup_restart_matches_a_render_from_the_start(nut):
     cams = orbit(nut, 36, 160, 120, azimuth_end=120.0)
     full = SRRenderer(nut, ISO, cams, SRSettings(warmup=4))
@@ -132,10 +124,9 @@ def test_warmup_restart_matches_a_render_from_the_start(nut):
     assert diff.max() < 0.05 and diff.mean() < 2e-3
     # without warm-up the restart is further away than with it
     cold = SRRenderer(nut, ISO, cams, SRSettings(warmup=0)).render(19)
-    assert np.abs(cold.combined - frames[19].combined).mean() >= diff.mean()
+    assert np.abs(cold.combined - frames[19].combined).mean() > diff.mean()
 
 
-@needs_model
 def test_a_300_frame_sequence_stays_finite_and_does_not_drift(nut):
     cams = orbit(nut, 300, 64, 48, azimuth_end=90.0)
     rec = SRRenderer(nut, ISO, cams, SRSettings(ao=True))
@@ -151,13 +142,17 @@ def test_a_300_frame_sequence_stays_finite_and_does_not_drift(nut):
     assert max(gaps) < 0.05 and gaps[-1] < 2 * gaps[0] + 0.01
 
 
-@needs_model
 def test_a_camera_cut_restarts_from_zeros(nut):
     c, r = nut.bounding_sphere()
     a = orbit_path(c, r, 2, 96, 64, azimuth_start=0, azimuth_end=2)
     b = orbit_path(c, r, 1, 96, 64, azimuth_start=180, elevation=-40)
     rend = SRRenderer(nut, ISO, a + b)
-    assert [rend.render(i).cut for i in range(3)] == [False, False, True]
+    frames = [rend.render(i) for i in range(3)]
+    assert [f.cut for f in frames] == [False, False, True]
+    # the cut frame is the network's output from an empty history, exactly; the frame before it was not
+    cold = SRRenderer(nut, ISO, a + b, SRSettings(temporal=False))
+    assert np.array_equal(frames[2].combined, cold.render(2).combined)
+    assert not np.array_equal(frames[1].combined, cold.render(1).combined)
 
 
 def test_render_cli_bilinear_end_to_end_and_only_what_is_asked(tmp_path, nut):
@@ -185,7 +180,6 @@ def test_render_cli_bilinear_end_to_end_and_only_what_is_asked(tmp_path, nut):
     assert "flow" not in t and "warp" not in t
 
 
-@needs_model
 def test_render_cli_network_chunk_with_warmup(tmp_path):
     out = str(tmp_path / "chunk")
     assert main(["render", DEMO, "--iso", str(ISO), "--size", "80x60", "--frames", "10", "--start", "7",
@@ -207,7 +201,6 @@ def test_render_cli_errors_are_clear(tmp_path, capsys):
     assert "Bogus" in capsys.readouterr().err
 
 
-@needs_model
 def test_frame_steps_continue_the_recurrence_without_re_rendering(nut):
     """Blender's frame_step 2 renders 1, 3, 5...: with max_gap 2 each frame follows the last one directly."""
     cams = orbit(nut, 7, 64, 48, azimuth_end=30.0)
