@@ -50,6 +50,17 @@ def set_scene_compositor(scene, tree):
         scene.compositing_node_group = tree
 
 
+def _numbered_frames(exr_path: str) -> list[int]:
+    """Frame numbers of the NNNN.exr files beside exr_path (the CLI's naming), or [] when it is not one of them."""
+    import os
+    import re
+
+    folder, name = os.path.split(exr_path)
+    if not re.fullmatch(r"\d{4}\.exr", name):
+        return []
+    return sorted(int(f[:4]) for f in os.listdir(folder or ".") if re.fullmatch(r"\d{4}\.exr", f))
+
+
 def setup_compositor(scene, exr_path: str | None = None, passes_dir: str | None = None):
     """Wire Render Layers (or an Image node on an EXR sequence written by the CLI) -> IsoSR Shading -> output,
     plus a File Output node with the passes when passes_dir is given. Returns the compositor tree."""
@@ -63,6 +74,10 @@ def setup_compositor(scene, exr_path: str | None = None, passes_dir: str | None 
         src = tree.nodes.new("CompositorNodeImage")
         img = bpy.data.images.load(exr_path, check_existing=True)
         src.image = img
+        frames = _numbered_frames(exr_path)
+        if len(frames) > 1:   # the CLI's NNNN.exr files as an image sequence: scene frame N shows NNNN.exr
+            img.source = "SEQUENCE"
+            src.frame_start, src.frame_offset, src.frame_duration = 1, 0, frames[-1]
         normal, ao = src.outputs["ViewNormal"], src.outputs["Ambient Occlusion"]
     else:
         src = tree.nodes.new("CompositorNodeRLayers")

@@ -30,18 +30,36 @@ def test_node_group_matches_python_shading(tmp_path, sphere):
     tree = nodes.setup_compositor(scene, exr_path=path)
     group = next(n for n in tree.nodes if n.bl_idname == "CompositorNodeGroup")
     assert bpy.data.node_groups[GROUP_NAME] is group.node_tree
-    group.inputs["Color"].default_value = (*params["color"], 1.0)
-    for name, key in (("Ambient", "ambient"), ("Diffuse", "diffuse"), ("Specular", "specular"),
-                      ("Shininess", "shininess"), ("AO Strength", "ao_strength")):
-        group.inputs[name].default_value = params[key]
-    group.inputs["Light Direction"].default_value = params["light_dir"]
-    group.inputs["Background"].default_value = (*params["background"], 1.0)
+
+    def set_params(group):
+        group.inputs["Color"].default_value = (*params["color"], 1.0)
+        for name, key in (("Ambient", "ambient"), ("Diffuse", "diffuse"), ("Specular", "specular"),
+                          ("Shininess", "shininess"), ("AO Strength", "ao_strength")):
+            group.inputs[name].default_value = params[key]
+        group.inputs["Light Direction"].default_value = params["light_dir"]
+        group.inputs["Background"].default_value = (*params["background"], 1.0)
+
+    set_params(group)
     out = render_composite(bpy, scene, str(tmp_path / "shaded.exr"), 40, 30)
     got = np.stack([out[c] for c in "RGB"], -1)
     # every term shows in this frame: highlights, AO and the background
     no_spec = shade(g.view_normal, g.coverage, g.ao, **dict(params, specular=0.0))
     assert np.abs(expect - no_spec).max() > 0.1 and 0.1 < g.hit.mean() < 0.9
     assert np.abs(got - expect[..., :3]).max() <= 1e-3
+    # the CLI's frames are an image sequence: at frame 2 the node shows 0002.exr (here its AO ramp reversed)
+    g2 = render_frame(sphere, cams, 1, 0.0, ao_samples=16, ssaa=2)
+    g2.ao = (g2.ao * np.linspace(1.0, 0.3, g2.ao.shape[1])[None, :]).astype(np.float32)
+    write_frame(g2, str(tmp_path), 2)
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    tree = nodes.setup_compositor(scene, exr_path=path)
+    image = next(n for n in tree.nodes if n.bl_idname == "CompositorNodeImage").image
+    assert image.source == "SEQUENCE"
+    set_params(next(n for n in tree.nodes if n.bl_idname == "CompositorNodeGroup"))
+    scene.frame_set(2)
+    got = np.stack([render_composite(bpy, scene, str(tmp_path / "shaded2.exr"), 40, 30)[c] for c in "RGB"], -1)
+    expect2 = shade(g2.view_normal, g2.coverage, g2.ao, **params)
+    assert np.abs(expect2 - expect).max() > 0.05 and np.abs(got - expect2[..., :3]).max() <= 1e-3
     # rebuilding keeps one group of that name
     build_shading_group(bpy)
     assert sum(t.name.startswith(GROUP_NAME) for t in bpy.data.node_groups) == 1
