@@ -113,3 +113,20 @@ def test_network_beats_bilinear_at_silhouettes_on_the_held_out_demo_volume(card_
     assert np.isfinite(out).all() and np.abs(out[0]).max() <= 1 and 0 <= out[4:].min() and out[4:].max() <= 1
     assert np.abs(out[0] - gt[0]).mean() < 0.9 * np.abs(bil[0] - gt[0]).mean()         # coverage edges
     assert np.abs(out[4] - gt[4])[covered].mean() < 0.5 * np.abs(bil[4] - gt[4])[covered].mean()   # depth
+
+
+@pytest.mark.parametrize("name,reach", [("fast", 8), ("quality", 11)])
+def test_receptive_field_in_lr_pixels(name, reach):
+    """One LR pixel changed: the HR outputs that move reach at most +-reach LR pixels from it, in rows or columns
+    (models/README.md)."""
+    from isosr_addon.sr import SRModel
+
+    m = SRModel.shared(name)
+    lr = np.zeros((5, 48, 48), np.float32)
+    lr[0] = -1.0
+    prev = np.zeros((6, 192, 192), np.float32)
+    bumped = lr.copy()
+    bumped[:, 24, 24] = 1.0
+    moved = np.abs(m.run(bumped, prev) - m.run(lr, prev)).max(0) > 1e-6
+    rows, cols = np.where(moved.any(1))[0] // 4 - 24, np.where(moved.any(0))[0] // 4 - 24
+    assert max(-rows.min(), rows.max(), -cols.min(), cols.max()) == reach
