@@ -211,6 +211,20 @@ def test_ctrl_c_keeps_only_whole_frames_and_stops_the_workers(tmp_path, path48):
     assert [f["frame"] for f in t] == list(range(1, 49))
 
 
+def test_ctrl_c_of_a_sequential_render_keeps_whole_frames_and_their_timings(tmp_path, path48):
+    out = str(tmp_path / "seq_cancel")
+    proc = _start_cli(out, path48)
+    _wait_for_frames(proc, out, 2)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130 and "cancelled" in err and "Traceback" not in err, err
+    done = frames_of(out)
+    assert 2 <= len(done) < 48 and not leftovers(out)
+    assert all(os.path.exists(os.path.join(out, f"{n:04d}.png")) for n in done)
+    t = json.load(open(os.path.join(out, "timings.json")))["frames"]
+    assert [f["frame"] for f in t] == done
+
+
 def test_resume_renders_only_missing_frames_and_refuses_another_path(tmp_path, path48):
     out = render(str(tmp_path / "r"), path48, "--upscale", "bilinear", "--end", "8")
     os.remove(os.path.join(out, "0003.exr"))

@@ -95,3 +95,21 @@ def test_nan_voxels_are_background():
     g = render_gbuffer(vol, cam_for(vol), 0.5, ao_samples=8)
     finite(g)
     assert g.coverage.sum() > 10
+
+
+def test_a_volume_past_the_dense_limit_is_refused_with_the_memory_it_would_take(tmp_path):
+    """Two voxels 1024 apart span 1024^3 voxels: refused before any dense allocation, with the size it needs."""
+    from isosr_addon.errors import IsoSRError
+    from isosr_addon.volume import MAX_DENSE_VOXELS, import_openvdb, load_volume
+
+    vdb = import_openvdb()
+    g = vdb.FloatGrid()
+    g.name = "density"
+    acc = g.getAccessor()
+    acc.setValueOn((0, 0, 0), 1.0)
+    acc.setValueOn((1023, 1023, 1023), 1.0)
+    path = str(tmp_path / "huge.vdb")
+    vdb.write(path, grids=[g])
+    assert 1024 ** 3 > MAX_DENSE_VOXELS
+    with pytest.raises(IsoSRError, match=r"spans \[1024, 1024, 1024\] voxels \(preparing it would take about 8\.0 GiB\)"):
+        load_volume(path)

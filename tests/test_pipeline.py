@@ -210,3 +210,14 @@ def test_frame_steps_continue_the_recurrence_without_re_rendering(nut):
     b = [plain.render(i) for i in (0, 2, 4, 6)]
     assert all("warmup" not in f.timings and "warp" in f.timings for f in a[1:])
     assert all(f.gbuffer.meta["warmup_frames"] > 0 for f in b[1:])
+
+
+def test_temporal_off_renders_every_frame_from_an_empty_history(nut):
+    cams = orbit(nut, 4, 96, 64, azimuth_end=36.0)
+    on, off = SRRenderer(nut, ISO, cams), SRRenderer(nut, ISO, cams, SRSettings(temporal=False))
+    a, b = [on.render(i) for i in range(4)], [off.render(i) for i in range(4)]
+    assert "warp" in a[3].timings and not {"warp", "flow", "warmup"} & set(b[3].timings)
+    assert np.array_equal(a[0].combined, b[0].combined)   # the first frame has no history either way
+    assert np.abs(a[3].combined - b[3].combined).mean() > 1e-4
+    alone = SRRenderer(nut, ISO, cams, SRSettings(temporal=False)).render(3)
+    assert np.array_equal(b[3].combined, alone.combined)   # off: a frame does not depend on the ones before
