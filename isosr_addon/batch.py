@@ -22,7 +22,7 @@ FRAME_FILES = ("exr", "png")
 class RenderJobSpec:
     """Everything a render of frames needs, picklable for a Dask worker: the volume file (grid, inside), the
     isovalue, the whole camera path (Camera.to_dict entries; frame numbers from start_frame), the settings, the
-    output folder and the EXR passes (None: all)."""
+    output folder, the EXR passes (None: all) and their precision."""
 
     volume: str
     grid: str | None
@@ -34,6 +34,7 @@ class RenderJobSpec:
     out: str
     passes: tuple | None = None
     skip_done: bool = True      # frames whose files all exist are kept (a retried or resumed chunk)
+    precision: str = "half"     # EXR channels (passes.exr_dtype)
 
     def index(self, frame: int) -> int:
         return frame - self.start_frame
@@ -99,7 +100,8 @@ def render_frames(renderer, spec: RenderJobSpec, frames: list[int], on_frame=Non
             continue
         frame = renderer.render(spec.index(n))
         t0 = time.perf_counter()
-        write_frame(frame.gbuffer, spec.out, n, preview=True, combined=frame.combined, passes=spec.passes)
+        write_frame(frame.gbuffer, spec.out, n, preview=True, combined=frame.combined, passes=spec.passes,
+                    precision=spec.precision)
         frame.timings["write"] = time.perf_counter() - t0
         timings.append(dict(frame=n, camera_cut=frame.cut, **{s: round(v, 6) for s, v in frame.timings.items()}))
         if on_frame is not None:

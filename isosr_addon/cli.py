@@ -10,7 +10,7 @@ import time
 
 from .ao import DEFAULT_AO_SAMPLES
 from .errors import IsoSRError
-from .passes import EXR_PASSES
+from .passes import EXR_PASSES, EXR_PRECISIONS
 from .shading import Shading
 
 EXAMPLES = """
@@ -89,6 +89,9 @@ def _add_volume_args(p) -> None:
     p.add_argument("--size", type=_size, help="output size WxH (default with --camera: the file's)")
     p.add_argument("--out", required=True, help="output folder (created if missing)")
     p.add_argument("--overwrite", action="store_true", help="replace frames that already exist")
+    p.add_argument("--exr-depth", choices=EXR_PRECISIONS, default="half",
+                   help="EXR channel precision: half (default: 16-bit colour, normals, AO, mask; Depth and Vector "
+                        "stay 32-bit) or full (every pass 32-bit), as Blender's Float (Half) / Float (Full)")
 
 
 def _add_camera_args(g) -> None:
@@ -262,7 +265,7 @@ def cmd_gbuffer(args) -> int:
         g = render_frame(volume, cameras, i, args.iso, step=args.step, ssaa=args.ssaa,
                          ao_samples=args.ao_samples, ao_radius=args.ao_radius,
                          ao_falloff=not args.no_ao_falloff, seed=args.seed)
-        write_frame(g, args.out, frame, preview=args.preview)
+        write_frame(g, args.out, frame, preview=args.preview, precision=args.exr_depth)
         progress.step(i + 1)
     return 0
 
@@ -334,7 +337,8 @@ def cmd_render(args) -> int:
     save_camera_path(os.path.join(args.out, "camera.json"), cameras, args.start_frame)
     spec = RenderJobSpec(volume=args.volume, grid=args.grid, inside=args.inside, iso=args.iso,
                          cameras=tuple(c.to_dict() for c in cameras), start_frame=args.start_frame,
-                         settings=settings, out=args.out, passes=args.passes, skip_done=not args.overwrite)
+                         settings=settings, out=args.out, passes=args.passes, skip_done=not args.overwrite,
+                         precision=args.exr_depth)
     progress = Progress(len(todo), "render")
     timings = []
     on_frame = lambda t: (timings.append(t), progress.step(len(timings)))  # noqa: E731

@@ -15,15 +15,16 @@ META_KEY = "isosr"
 
 
 def write_exr(path: str, channels: dict[str, np.ndarray], meta: dict | None = None) -> None:
-    """Write (H, W) float32 channels named `Layer.Pass.Channel` as one scanline EXR (ZIP), metadata as JSON
-    in the `isosr` header attribute. Written to a temporary file in the same folder, then renamed."""
+    """Write (H, W) float32 or float16 (HALF) channels named `Layer.Pass.Channel` as one scanline EXR (ZIP),
+    metadata as JSON in the `isosr` header attribute. Written to a temporary file in the same folder, renamed."""
     import OpenEXR
 
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
               BLENDER_MULTILAYER_ATTR[0]: BLENDER_MULTILAYER_ATTR[1]}
     if meta:
         header[META_KEY] = json.dumps(meta, sort_keys=True, default=_jsonable)
-    chans = {name: np.ascontiguousarray(arr, np.float32) for name, arr in channels.items()}
+    chans = {name: np.ascontiguousarray(arr, np.float16 if np.asarray(arr).dtype == np.float16 else np.float32)
+             for name, arr in channels.items()}
     with atomic_write(path, ".exr") as tmp, OpenEXR.File(header, chans) as f:
         f.write(tmp)
 

@@ -23,6 +23,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import IsoSRError
+
 DEPTH_BACKGROUND = 1e10   # Cycles' Depth for rays that hit nothing
 AO_BACKGROUND = 1.0
 LAYER = "ViewLayer"
@@ -37,6 +39,19 @@ EXR_PASSES = {
     "Mask": "V",
     "Vector": "XYZW",
 }
+
+
+# EXR channel precision (as Blender's "Float (Half)" / "Float (Full)"): at "half" the colour-like passes are
+# 16-bit floats, while Depth (background 1e10, beyond half's range) and Vector (pixel offsets) stay 32-bit.
+EXR_PRECISIONS = ("half", "full")
+FULL_PRECISION_PASSES = ("Depth", "Vector")
+
+
+def exr_dtype(pass_name: str, precision: str):
+    """numpy dtype of an EXR pass's channels at `precision` ("half" or "full")."""
+    if precision not in EXR_PRECISIONS:
+        raise IsoSRError(f"EXR precision must be one of {', '.join(EXR_PRECISIONS)}, got {precision!r}")
+    return np.float32 if precision == "full" or pass_name in FULL_PRECISION_PASSES else np.float16
 
 
 def mask_from_coverage(coverage: np.ndarray) -> np.ndarray:
@@ -71,12 +86,13 @@ class GBuffer:
         """(H, W) bool: pixels with any coverage."""
         return self.coverage > 0
 
-    def exr_channels(self, combined: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        """Channel name -> (H, W) float32 for a multilayer EXR (only the passes that exist)."""
+    def exr_channels(self, combined: np.ndarray | None = None, precision: str = "full") -> dict[str, np.ndarray]:
+        """Channel name -> (H, W) float32 (float16 for the colour-like passes at precision "half", exr_dtype) for
+        a multilayer EXR (only the passes that exist)."""
         ch: dict[str, np.ndarray] = {}
 
         def put(name, arr):
-            arr = np.asarray(arr, np.float32)
+            arr = np.asarray(arr, np.float32).astype(exr_dtype(name, precision), copy=False)
             suffixes = EXR_PASSES[name]
             if arr.ndim == 2:
                 arr = arr[..., None]

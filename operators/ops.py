@@ -61,6 +61,8 @@ class _RenderToFolder:
         # Output > Overwrite off (Blender's own rule for animations): frames already whole in the folder are kept
         self.todo = asked if scene.render.use_overwrite else [f for f in asked if not is_done(self.out, f)]
         self.kept = len(asked) - len(self.todo)
+        # Output > Color Depth: Float (Full) writes every pass 32-bit, else the colour-like ones are half
+        self.precision = "full" if scene.render.image_settings.color_depth == "32" else "half"
         start, end = bridge.path_range(scene)
         path_frames = list(range(start, end + 1))
         if not all(f in path_frames for f in self.todo):
@@ -74,7 +76,7 @@ class _RenderToFolder:
 
         f = self.todo[self.done]
         frame = self.job.render(f)
-        write_frame(frame.gbuffer, self.out, f, preview=True, combined=frame.combined)
+        write_frame(frame.gbuffer, self.out, f, preview=True, combined=frame.combined, precision=self.precision)
         self.done += 1
 
     def execute(self, context):

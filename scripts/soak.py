@@ -34,6 +34,11 @@ def soak(vol, iso, cams, settings, checks) -> dict:
     near, far = depth_range(*vol.bounding_sphere(), cams)
     rend = SRRenderer(vol, iso, cams, settings)
     rss, bad, psnr, t0 = [], 0, {}, time.perf_counter()
+
+    def colour_psnr(f, ref):
+        return round(frame_metrics(network_channels(f.gbuffer, near, far, with_ao=True), ref,
+                                   ssim=False)["colour_psnr"], 3)
+
     for i in range(len(cams)):
         f = rend.render(i, vector=False)
         bad += int(not (np.isfinite(f.combined).all() and np.isfinite(f.gbuffer.depth).all()))
@@ -41,13 +46,16 @@ def soak(vol, iso, cams, settings, checks) -> dict:
         if i + 1 in checks:
             ref = network_channels(render_gbuffer(vol, cams[i], iso, ssaa=2, ao_samples=256, seed=i), near, far,
                                    with_ao=True)
-            psnr[i + 1] = round(frame_metrics(network_channels(f.gbuffer, near, far, with_ao=True), ref,
-                                              ssim=False)["colour_psnr"], 3)
+            psnr[i + 1] = colour_psnr(f, ref)
+    # drift at the same view: the last frame after the whole run against the same frame rendered fresh (a new
+    # renderer warming up its 4 frames), both against the reference
+    fresh = colour_psnr(SRRenderer(vol, iso, cams, settings).render(len(cams) - 1, vector=False), ref)
     first = checks[0]
     return dict(frames=len(cams), seconds=round(time.perf_counter() - t0, 1), nonfinite_frames=bad,
                 rss_mb_at={str(k): round(rss[k - 1], 1) for k in (first, len(cams))},
                 rss_growth=round(rss[-1] / rss[first - 1] - 1, 4), colour_psnr_at=psnr,
-                colour_psnr_change_db=round(psnr[len(cams)] - psnr[first], 3))
+                colour_psnr_change_db=round(psnr[len(cams)] - psnr[first], 3), colour_psnr_last_fresh=fresh,
+                drift_db=round(psnr[len(cams)] - fresh, 3))
 
 
 def main():
@@ -83,11 +91,12 @@ def main():
 def table(doc: dict) -> str:
     lines = [f"{doc['volume']}, {doc['size'][0]}x{doc['size'][1]}, {doc['method']}:", "",
              "| camera path | frames | s | RSS at 50 / last (MiB) | RSS growth | colour PSNR at 50 / last (dB) | "
-             "non-finite frames |", "|---|---|---|---|---|---|---|"]
+             "last frame, rendered fresh (dB) | drift (dB) | non-finite frames |", "|---|---|---|---|---|---|---|---|---|"]
     for name, p in doc["paths"].items():
         r, c = list(p["rss_mb_at"].values()), list(p["colour_psnr_at"].values())
         lines.append(f"| {name} | {p['frames']} | {p['seconds']:.0f} | {r[0]:.0f} / {r[1]:.0f} | "
-                     f"{100 * p['rss_growth']:.1f}% | {c[0]:.2f} / {c[1]:.2f} | {p['nonfinite_frames']} |")
+                     f"{100 * p['rss_growth']:.1f}% | {c[0]:.2f} / {c[1]:.2f} | {p['colour_psnr_last_fresh']:.2f} | "
+                     f"{p['drift_db']:+.2f} | {p['nonfinite_frames']} |")
     return "\n".join(lines)
 
 
