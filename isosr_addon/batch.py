@@ -100,8 +100,14 @@ def render_frames(renderer, spec: RenderJobSpec, frames: list[int], on_frame=Non
             continue
         frame = renderer.render(spec.index(n))
         t0 = time.perf_counter()
-        write_frame(frame.gbuffer, spec.out, n, preview=True, combined=frame.combined, passes=spec.passes,
-                    precision=spec.precision)
+        try:
+            write_frame(frame.gbuffer, spec.out, n, preview=True, combined=frame.combined, passes=spec.passes,
+                        precision=spec.precision)
+        except BaseException:   # Ctrl-C or a full disk between the EXR and the PNG: no half frame stays
+            for p in frame_files(spec.out, n):
+                if os.path.exists(p):
+                    os.remove(p)
+            raise
         frame.timings["write"] = time.perf_counter() - t0
         timings.append(dict(frame=n, camera_cut=frame.cut, **{s: round(v, 6) for s, v in frame.timings.items()}))
         if on_frame is not None:

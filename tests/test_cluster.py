@@ -162,8 +162,9 @@ def _start_cli(out, camera, *extra):
 
 
 def _wait_for_frames(proc, out, n, timeout=300):
+    """Until n frames are whole (EXR and PNG)."""
     t0 = time.time()
-    while len(frames_of(out)) < n:
+    while sum(batch.is_done(out, f) for f in frames_of(out)) < n:
         assert proc.poll() is None, proc.communicate()
         assert time.time() - t0 < timeout
         time.sleep(0.05)

@@ -20,7 +20,7 @@ def test_node_group_matches_python_shading(tmp_path, sphere):
     cams = [camera_towards(SPHERE_C, (1, 0.4, 0.3), 12.0, width=40, height=30)] * 2
     g = render_frame(sphere, cams, 1, 0.0, ao_samples=16, ssaa=2)
     g.ao = (g.ao * np.linspace(0.3, 1.0, g.ao.shape[1])[None, :]).astype(np.float32)   # varied AO
-    path = write_frame(g, str(tmp_path), 1)[0]
+    path = write_frame(g, str(tmp_path), 1, precision="full")[0]   # the group's math, not half rounding
     params = dict(color=(0.9, 0.6, 0.3), ambient=0.15, diffuse=0.7, specular=0.4, shininess=8.0, ao_strength=0.7,
                   light_dir=(0.3, 0.4, 0.85), background=(0.05, 0.1, 0.2))
     expect = shade(g.view_normal, g.coverage, g.ao, **params)
@@ -49,7 +49,7 @@ def test_node_group_matches_python_shading(tmp_path, sphere):
     # the CLI's frames are an image sequence: at frame 2 the node shows 0002.exr (here its AO ramp reversed)
     g2 = render_frame(sphere, cams, 1, 0.0, ao_samples=16, ssaa=2)
     g2.ao = (g2.ao * np.linspace(1.0, 0.3, g2.ao.shape[1])[None, :]).astype(np.float32)
-    write_frame(g2, str(tmp_path), 2)
+    write_frame(g2, str(tmp_path), 2, precision="full")
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
     tree = nodes.setup_compositor(scene, exr_path=path)

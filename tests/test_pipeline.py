@@ -221,3 +221,21 @@ def test_temporal_off_renders_every_frame_from_an_empty_history(nut):
     assert np.abs(a[3].combined - b[3].combined).mean() > 1e-4
     alone = SRRenderer(nut, ISO, cams, SRSettings(temporal=False)).render(3)
     assert np.array_equal(b[3].combined, alone.combined)   # off: a frame does not depend on the ones before
+
+
+def test_exr_half_precision_is_full_precision_rounded_and_keeps_depth_and_vector_exact(tmp_path):
+    args = ["render", DEMO, "--iso", str(ISO), "--size", "64x48", "--frames", "2", "--upscale", "bilinear"]
+    assert main([*args, "--exr-depth", "full", "--out", str(tmp_path / "full")]) == 0
+    assert main([*args, "--out", str(tmp_path / "half")]) == 0   # the default
+    full, meta_full = read_exr(str(tmp_path / "full" / "0002.exr"))
+    half, meta_half = read_exr(str(tmp_path / "half" / "0002.exr"))
+    assert (meta_full["exr_precision"], meta_half["exr_precision"]) == ("full", "half") and full.keys() == half.keys()
+    rounded = 0
+    for k, v in full.items():
+        if k.split(".")[1] in ("Depth", "Vector"):
+            assert np.array_equal(half[k], v), k   # world depth (background 1e10) and pixel offsets: 32-bit
+        else:
+            assert np.array_equal(half[k], v.astype(np.float16).astype(np.float32)), k
+            rounded += int(not np.array_equal(half[k], v))
+    assert rounded > 0   # half really is half
+    assert os.path.getsize(tmp_path / "half" / "0002.exr") < os.path.getsize(tmp_path / "full" / "0002.exr")
