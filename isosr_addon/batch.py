@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 import time
 from dataclasses import dataclass
 
@@ -87,29 +88,84 @@ def remove_stale_temps(out: str, frames) -> int:
     return removed
 
 
+def write_whole_frame(frame, spec: RenderJobSpec, n: int) -> float:
+    """Write frame n's EXR and PNG (each atomically); on any error or Ctrl-C in between, neither stays, so a
+    frame on disk is always whole. Returns the seconds it took."""
+    t0 = time.perf_counter()
+    try:
+        write_frame(frame.gbuffer, spec.out, n, preview=True, combined=frame.combined, passes=spec.passes,
+                    precision=spec.precision)
+    except BaseException:
+        for p in frame_files(spec.out, n):
+            if os.path.exists(p):
+                os.remove(p)
+        raise
+    return time.perf_counter() - t0
+
+
+class FrameWriter:
+    """Writes each frame in a background thread while the next one renders, one frame in flight at most (the
+    EXR and PNG encoders release the GIL for much of their work). The written frame's timings, or its error, come
+    back in the caller's thread at the next submit() or at finish(); a Ctrl-C in the caller never reaches the
+    writer, so the frame in flight is finished whole."""
+
+    def __init__(self, spec: RenderJobSpec, on_written):
+        self.spec, self.on_written = spec, on_written
+        self._thread, self._outcome = None, None
+
+    def _run(self, n, frame, waited):
+        try:
+            frame.timings["write"] = write_whole_frame(frame, self.spec, n)
+            frame.timings["write_wait"] = waited
+            self._outcome = (n, frame, None)
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller's thread
+            self._outcome = (n, frame, exc)
+
+    def submit(self, n: int, frame) -> None:
+        t0 = time.perf_counter()
+        self.finish()
+        self._thread = threading.Thread(target=self._run, args=(n, frame, time.perf_counter() - t0),
+                                        name=f"isosr-writer-{n}")
+        self._thread.start()
+
+    def finish(self) -> None:
+        """Wait for the frame in flight (also when interrupted: it is finished first), then report it."""
+        if self._thread is None:
+            return
+        try:
+            self._thread.join()
+        except BaseException:
+            self._thread.join()   # a Ctrl-C while waiting: the frame still ends whole before the cancel goes on
+            raise
+        finally:
+            self._thread = None
+        n, frame, exc = self._outcome
+        self._outcome = None
+        if exc is not None:
+            raise exc
+        self.on_written(n, frame)
+
+
 def render_frames(renderer, spec: RenderJobSpec, frames: list[int], on_frame=None, cancelled=None) -> list[dict]:
     """Render and write `frames` (ascending) with `renderer` (an SRRenderer over spec's path); the recurrence
-    warms up by itself where a run starts mid-path. Returns each written frame's timings (a dict with its
-    `frame`); on_frame(timings) after each is written; cancelled() is asked before each frame and stops the run
-    between frames."""
+    warms up by itself where a run starts mid-path, and frame N is written (FrameWriter) while N+1 renders.
+    Returns each written frame's timings (a dict with its `frame`); on_frame(timings) after each is written, in
+    order; cancelled() is asked before each frame and stops the run between frames."""
     timings = []
-    for n in frames:
-        if cancelled is not None and cancelled():
-            break
-        if spec.skip_done and is_done(spec.out, n):
-            continue
-        frame = renderer.render(spec.index(n))
-        t0 = time.perf_counter()
-        try:
-            write_frame(frame.gbuffer, spec.out, n, preview=True, combined=frame.combined, passes=spec.passes,
-                        precision=spec.precision)
-        except BaseException:   # Ctrl-C or a full disk between the EXR and the PNG: no half frame stays
-            for p in frame_files(spec.out, n):
-                if os.path.exists(p):
-                    os.remove(p)
-            raise
-        frame.timings["write"] = time.perf_counter() - t0
+
+    def written(n, frame):
         timings.append(dict(frame=n, camera_cut=frame.cut, **{s: round(v, 6) for s, v in frame.timings.items()}))
         if on_frame is not None:
             on_frame(timings[-1])
+
+    writer = FrameWriter(spec, written)
+    try:
+        for n in frames:
+            if cancelled is not None and cancelled():
+                break
+            if spec.skip_done and is_done(spec.out, n):
+                continue
+            writer.submit(n, renderer.render(spec.index(n)))
+    finally:   # the frame in flight is written whole, also on Ctrl-C or an error
+        writer.finish()
     return timings

@@ -254,3 +254,39 @@ def test_missing_dask_is_a_clear_error(monkeypatch):
     monkeypatch.setattr(builtins, "__import__", no_distributed)
     with pytest.raises(IsoSRError, match=r"pip install 'dask\[distributed\]'"):
         cluster.import_distributed()
+
+
+def test_frames_are_written_while_the_next_one_renders_and_write_errors_surface(tmp_path, monkeypatch):
+    """batch.render_frames with a stub renderer: the write of frame n is still running when frame n+1 starts
+    rendering (events, not timings), the frames come back in order, and a failed write raises with no half frame."""
+    import threading
+    from types import SimpleNamespace
+
+    from isosr_addon.pipeline import SRSettings
+
+    started = {n: threading.Event() for n in range(1, 6)}
+    overlapped = []
+
+    class Stub:
+        def render(self, i):
+            started[i + 1].set()
+            return SimpleNamespace(gbuffer=None, combined=None, cut=False, timings={"total": 0.0})
+
+    def slow_write(g, out, n, **kw):
+        nxt = started[n + 1] if n < 3 else None   # the first run renders 1..3
+        overlapped.append(nxt.wait(10) if nxt is not None else None)
+        for ext in ("exr", "png"):
+            if n == 4 and ext == "png":
+                raise OSError(28, "No space left on device")
+            open(os.path.join(out, f"{n:04d}.{ext}"), "w").close()
+
+    monkeypatch.setattr(batch, "write_frame", slow_write)
+    spec = batch.RenderJobSpec(volume="", grid=None, inside=None, iso=0.0, cameras=(), start_frame=1,
+                               settings=SRSettings(), out=str(tmp_path))
+    seen = []
+    assert [t["frame"] for t in batch.render_frames(Stub(), spec, [1, 2, 3], on_frame=seen.append)] == [1, 2, 3]
+    assert overlapped == [True, True, None] and [t["frame"] for t in seen] == [1, 2, 3]
+    assert all("write_wait" in t for t in seen)
+    with pytest.raises(OSError, match="No space"):
+        batch.render_frames(Stub(), spec, [4, 5])
+    assert not os.path.exists(tmp_path / "0004.exr") and batch.is_done(str(tmp_path), 3)
