@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 from .atomic import temp_path
 from .errors import IsoSRError
+from .exr import DEFAULT_CODEC
 from .gbuffer import frame_name, write_frame
 
 FRAME_FILES = ("exr", "png")
@@ -36,6 +37,7 @@ class RenderJobSpec:
     passes: tuple | None = None
     skip_done: bool = True      # frames whose files all exist are kept (a retried or resumed chunk)
     precision: str = "half"     # EXR channels (passes.exr_dtype)
+    codec: str = DEFAULT_CODEC  # EXR compression (exr.EXR_CODECS)
 
     def index(self, frame: int) -> int:
         return frame - self.start_frame
@@ -94,7 +96,7 @@ def write_whole_frame(frame, spec: RenderJobSpec, n: int) -> float:
     t0 = time.perf_counter()
     try:
         write_frame(frame.gbuffer, spec.out, n, preview=True, combined=frame.combined, passes=spec.passes,
-                    precision=spec.precision)
+                    precision=spec.precision, codec=spec.codec)
     except BaseException:
         for p in frame_files(spec.out, n):
             if os.path.exists(p):

@@ -10,6 +10,7 @@ import time
 
 from .ao import DEFAULT_AO_SAMPLES
 from .errors import IsoSRError
+from .exr import DEFAULT_CODEC, EXR_CODECS, LOSSY_CODECS
 from .passes import EXR_PASSES, EXR_PRECISIONS
 from .shading import Shading
 
@@ -92,6 +93,8 @@ def _add_volume_args(p) -> None:
     p.add_argument("--exr-depth", choices=EXR_PRECISIONS, default="half",
                    help="EXR channel precision: half (default: 16-bit colour, normals, AO, mask; Depth and Vector "
                         "stay 32-bit) or full (every pass 32-bit), as Blender's Float (Half) / Float (Full)")
+    p.add_argument("--exr-codec", choices=tuple(EXR_CODECS), default=DEFAULT_CODEC,
+                   help=f"EXR compression (default {DEFAULT_CODEC}; {', '.join(LOSSY_CODECS)} are lossy)")
 
 
 def _add_camera_args(g) -> None:
@@ -265,7 +268,7 @@ def cmd_gbuffer(args) -> int:
         g = render_frame(volume, cameras, i, args.iso, step=args.step, ssaa=args.ssaa,
                          ao_samples=args.ao_samples, ao_radius=args.ao_radius,
                          ao_falloff=not args.no_ao_falloff, seed=args.seed)
-        write_frame(g, args.out, frame, preview=args.preview, precision=args.exr_depth)
+        write_frame(g, args.out, frame, preview=args.preview, precision=args.exr_depth, codec=args.exr_codec)
         progress.step(i + 1)
     return 0
 
@@ -338,7 +341,7 @@ def cmd_render(args) -> int:
     spec = RenderJobSpec(volume=args.volume, grid=args.grid, inside=args.inside, iso=args.iso,
                          cameras=tuple(c.to_dict() for c in cameras), start_frame=args.start_frame,
                          settings=settings, out=args.out, passes=args.passes, skip_done=not args.overwrite,
-                         precision=args.exr_depth)
+                         precision=args.exr_depth, codec=args.exr_codec)
     progress = Progress(len(todo), "render")
     timings = []
     on_frame = lambda t: (timings.append(t), progress.step(len(timings)))  # noqa: E731

@@ -12,14 +12,24 @@ from .errors import IsoSRError
 # Blender's own multilayer writer sets this attribute; its reader accepts files with it as multilayer.
 BLENDER_MULTILAYER_ATTR = ("BlenderMultiChannel", "Blender V2.55.1 and newer")
 META_KEY = "isosr"
+# --exr-codec names -> OpenEXR's compression constants (scripts/bench_exr.py measures them; lossy ones marked).
+# Not ZSTD: this OpenEXR writes it, Blender 5.0 and 5.3 fail to decode it ("corrupt chunk").
+EXR_CODECS = {"none": "NO_COMPRESSION", "rle": "RLE_COMPRESSION", "zips": "ZIPS_COMPRESSION", "zip": "ZIP_COMPRESSION",
+              "piz": "PIZ_COMPRESSION", "pxr24": "PXR24_COMPRESSION", "b44": "B44_COMPRESSION",
+              "dwaa": "DWAA_COMPRESSION", "dwab": "DWAB_COMPRESSION"}
+LOSSY_CODECS = ("pxr24", "b44", "dwaa", "dwab")
+DEFAULT_CODEC = "zip"
 
 
-def write_exr(path: str, channels: dict[str, np.ndarray], meta: dict | None = None) -> None:
-    """Write (H, W) float32 or float16 (HALF) channels named `Layer.Pass.Channel` as one scanline EXR (ZIP),
-    metadata as JSON in the `isosr` header attribute. Written to a temporary file in the same folder, renamed."""
+def write_exr(path: str, channels: dict[str, np.ndarray], meta: dict | None = None, codec: str = DEFAULT_CODEC) -> None:
+    """Write (H, W) float32 or float16 (HALF) channels named `Layer.Pass.Channel` as one scanline EXR (codec: an
+    EXR_CODECS name), metadata as JSON in the `isosr` header attribute. Written to a temporary file in the same
+    folder, renamed."""
     import OpenEXR
 
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
+    if codec not in EXR_CODECS:
+        raise IsoSRError(f"unknown EXR codec {codec!r}; use one of {', '.join(EXR_CODECS)}")
+    header = {"compression": getattr(OpenEXR, EXR_CODECS[codec]), "type": OpenEXR.scanlineimage,
               BLENDER_MULTILAYER_ATTR[0]: BLENDER_MULTILAYER_ATTR[1]}
     if meta:
         header[META_KEY] = json.dumps(meta, sort_keys=True, default=_jsonable)

@@ -8,7 +8,7 @@ import numpy as np
 from . import __version__
 from .ao import AO_STEP
 from .camera import Camera
-from .exr import write_exr
+from .exr import DEFAULT_CODEC, write_exr
 from .flow import vector_pass
 from .passes import GBuffer
 from .pngio import linear_to_srgb, write_png
@@ -58,17 +58,18 @@ def preview_rgba(combined: np.ndarray) -> np.ndarray:
 
 
 def write_frame(g: GBuffer, out_dir: str, frame: int, preview: bool = False, combined: np.ndarray | None = None,
-                passes: tuple[str, ...] | None = None, precision: str = "half") -> list[str]:
+                passes: tuple[str, ...] | None = None, precision: str = "half", codec: str = DEFAULT_CODEC
+                ) -> list[str]:
     """Write DIR/NNNN.exr (and NNNN.png with preview); returns the paths written. combined: the shaded frame
     (default: shading.shade of the passes); passes: EXR pass names to keep (default all); precision: "half"
-    (colour-like passes 16-bit, passes.exr_dtype) or "full"."""
+    (colour-like passes 16-bit, passes.exr_dtype) or "full"; codec: exr.EXR_CODECS."""
     if combined is None:
         combined = shade(g.view_normal, g.coverage, g.ao)
     channels = g.exr_channels(combined, precision)
     if passes is not None:
         channels = {k: v for k, v in channels.items() if k.split(".")[1] in passes}
     paths = [os.path.join(out_dir, frame_name(frame, "exr"))]
-    write_exr(paths[0], channels, dict(g.meta, frame=frame, exr_precision=precision))
+    write_exr(paths[0], channels, dict(g.meta, frame=frame, exr_precision=precision), codec=codec)
     if preview:
         paths.append(os.path.join(out_dir, frame_name(frame, "png")))
         write_png(paths[1], preview_rgba(combined))
