@@ -167,7 +167,9 @@ def render_frames(renderer, spec: RenderJobSpec, frames: list[int], on_frame=Non
                 break
             if spec.skip_done and is_done(spec.out, n):
                 continue
-            writer.submit(n, renderer.render(spec.index(n)))
+            # the Vector pass (and the world positions it needs) only when it is written
+            vector = None if spec.passes is None else "Vector" in spec.passes
+            writer.submit(n, renderer.render(spec.index(n), vector=vector))
     finally:   # the frame in flight is written whole, also on Ctrl-C or an error
         writer.finish()
     return timings

@@ -129,8 +129,14 @@ class Camera:
     def points_at_depth(self, depth: np.ndarray, hit: np.ndarray) -> np.ndarray:
         """(H, W, 3) float32 world points at view-axis `depth` (H, W) along each pixel's ray where `hit` (H, W)
         bool, 0 elsewhere (the Position pass of passes.GBuffer)."""
-        z = np.where(hit, depth, 0.0)[..., None]
-        return np.where(hit[..., None], self.position + z * self.pixel_directions(), 0.0).astype(np.float32)
+        from .kernels import points_at_depth_kernel
+
+        out = np.empty(np.shape(depth) + (3,), np.float32)
+        cx, cy = self.principal_point
+        points_at_depth_kernel(np.ascontiguousarray(depth, np.float32), np.ascontiguousarray(hit, np.bool_),
+                               np.ascontiguousarray(self.rotation, np.float64), np.asarray(self.position, np.float64),
+                               float(self.focal_px), float(cx), float(cy), out)
+        return out
 
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World points (..., 3) -> raster positions (..., 2) (x right, y up) and depth (...,) along the view

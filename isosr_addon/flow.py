@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from .camera import Camera
-from .kernels import inside_frame, warp_kernel
+from .kernels import inside_frame, vector_kernel, warp_kernel
 
 
 def flow_points(position: np.ndarray, coverage: np.ndarray, camera: Camera, fill_depth: float) -> np.ndarray:
@@ -42,11 +42,24 @@ def screen_flow(position: np.ndarray, coverage: np.ndarray, camera: Camera, othe
 
 def vector_pass(position, coverage, camera: Camera, previous: Camera | None, following: Camera | None,
                 fill_depth: float) -> np.ndarray:
-    """(H, W, 4) float32 Cycles Vector pass: XY towards the previous frame, ZW = -(flow towards the next)."""
+    """(H, W, 4) float32 Cycles Vector pass: XY towards the previous frame, ZW = -(flow towards the next); the
+    points and flows of flow_points / flow_towards, in one parallel pass (kernels.vector_kernel)."""
     H, W = coverage.shape
     out = np.zeros((H, W, 4), np.float32)
     if previous is None and following is None:
         return out
+    others = np.zeros((2, 16), np.float64)
+    for k, cam in enumerate((previous, following)):
+        if cam is not None:
+            others[k, :9] = cam.rotation.reshape(-1)
+            others[k, 9:12] = cam.position
+            others[k, 12:15] = (cam.focal_px, *cam.principal_point)
+            others[k, 15] = 1.0
+    cx, cy = camera.principal_point
+    vector_kernel(np.ascontiguousarray(position, np.float32), np.ascontiguousarray(coverage, np.float32),
+                  np.ascontiguousarray(camera.rotation, np.float64), np.asarray(camera.position, np.float64),
+                  float(camera.focal_px), float(cx), float(cy), float(fill_depth), others, out)
+    return out
     pts = flow_points(position, coverage, camera, fill_depth)
     if previous is not None:
         out[..., :2] = flow_towards(pts, previous)

@@ -558,3 +558,60 @@ def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, 
                     num += ws * (wg + 1e-6) * value[rr, cc]
                     den += ws * (wg + 1e-6)
             out[r, c] = num / den if den > 0.0 else background
+
+
+@nb.njit(cache=True, inline="always")
+def _pixel_ray(r, c, height, rot, focal, cx, cy):
+    """World direction through pixel (r, c)'s centre, view-axis component 1 (Camera.pixel_directions)."""
+    x = (c + 0.5 - cx) / focal
+    y = (height - r - 0.5 - cy) / focal
+    return (rot[0, 0] * x + rot[0, 1] * y - rot[0, 2],
+            rot[1, 0] * x + rot[1, 1] * y - rot[1, 2],
+            rot[2, 0] * x + rot[2, 1] * y - rot[2, 2])
+
+
+@nb.njit(parallel=True, cache=True, error_model="numpy")
+def points_at_depth_kernel(depth, hit, rot, origin, focal, cx, cy, out):
+    """Camera.points_at_depth: out (H, W, 3) float32 = origin + depth * ray where hit, else 0 (float64 math)."""
+    H, W = depth.shape
+    for r in nb.prange(H):
+        for c in range(W):
+            if not hit[r, c]:
+                out[r, c, 0] = out[r, c, 1] = out[r, c, 2] = 0.0
+                continue
+            dx, dy, dz = _pixel_ray(r, c, H, rot, focal, cx, cy)
+            z = np.float64(depth[r, c])
+            out[r, c, 0] = origin[0] + z * dx
+            out[r, c, 1] = origin[1] + z * dy
+            out[r, c, 2] = origin[2] + z * dz
+
+
+@nb.njit(parallel=True, cache=True, error_model="numpy")
+def vector_kernel(position, coverage, rot, origin, focal, cx, cy, fill_depth, others, out):
+    """The Vector pass (flow.vector_pass) in one pass: each pixel's world point (its hit, or the point at
+    fill_depth on its ray) projected into others[k] = (rotation (3, 3) | position (3) | focal, cx, cy, used) as
+    a (k, 16) row; out[..., 2k:2k+2] = sign_k * (projection - this pixel's raster position), sign +1 towards the
+    previous camera (k = 0) and -1 towards the next (k = 1); 0 where a camera is unused or the point is behind it."""
+    H, W = coverage.shape
+    for r in nb.prange(H):
+        for c in range(W):
+            if coverage[r, c] > 0:
+                px, py, pz = np.float64(position[r, c, 0]), np.float64(position[r, c, 1]), np.float64(position[r, c, 2])
+            else:
+                dx, dy, dz = _pixel_ray(r, c, H, rot, focal, cx, cy)
+                px, py, pz = origin[0] + fill_depth * dx, origin[1] + fill_depth * dy, origin[2] + fill_depth * dz
+            for k in range(2):
+                o = others[k]
+                out[r, c, 2 * k] = 0.0
+                out[r, c, 2 * k + 1] = 0.0
+                if o[15] == 0.0:
+                    continue
+                qx, qy, qz = px - o[9], py - o[10], pz - o[11]
+                vx = qx * o[0] + qy * o[3] + qz * o[6]   # (point - position) @ rotation
+                vy = qx * o[1] + qy * o[4] + qz * o[7]
+                d = -(qx * o[2] + qy * o[5] + qz * o[8])
+                if d <= 0:
+                    continue
+                sign = 1.0 if k == 0 else -1.0
+                out[r, c, 2 * k] = sign * (o[13] + o[12] * vx / d - (c + 0.5))
+                out[r, c, 2 * k + 1] = sign * (o[14] + o[12] * vy / d - (H - r - 0.5))

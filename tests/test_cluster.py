@@ -268,7 +268,7 @@ def test_frames_are_written_while_the_next_one_renders_and_write_errors_surface(
     overlapped = []
 
     class Stub:
-        def render(self, i):
+        def render(self, i, vector=None):
             started[i + 1].set()
             return SimpleNamespace(gbuffer=None, combined=None, cut=False, timings={"total": 0.0})
 
