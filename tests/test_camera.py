@@ -104,3 +104,21 @@ def test_camera_matrix_must_be_a_rigid_placement(matrix, msg):
         return
     with pytest.raises(IsoSRError, match=msg):
         Camera(matrix_world=np.array(matrix, float))
+
+
+def test_points_at_depth_are_on_each_pixels_ray_at_that_depth():
+    """The fused kernel against its definition: position + depth * pixel_directions() where hit, 0 elsewhere;
+    and each point projects back to its pixel centre at that depth."""
+    from isosr_addon.camera import look_at
+
+    cam = Camera(matrix_world=look_at((3.0, -2.0, 1.5), (0.0, 0.0, 0.0)), width=40, height=30, shift_x=0.1)
+    rng = np.random.default_rng(1)
+    depth = rng.uniform(0.5, 9.0, (30, 40)).astype(np.float32)
+    hit = rng.random((30, 40)) > 0.3
+    p = cam.points_at_depth(depth, hit)
+    want = np.where(hit[..., None], cam.position + depth[..., None].astype(np.float64) * cam.pixel_directions(), 0.0)
+    assert np.array_equal(p, want.astype(np.float32)) and not p[~hit].any()
+    xy, z = cam.project(p[hit])
+    rows, cols = np.nonzero(hit)
+    assert np.allclose(z, depth[hit], rtol=1e-5)
+    assert np.allclose(xy[:, 0], cols + 0.5, atol=1e-3) and np.allclose(xy[:, 1], 30 - rows - 0.5, atol=1e-3)

@@ -6,7 +6,7 @@ from dataclasses import replace
 
 from conftest import SPHERE_C, camera_towards
 from isosr_addon.flow import vector_pass, warp
-from isosr_addon.gbuffer import centre_depth
+from isosr_addon.gbuffer import centre_depth, render_frame
 from isosr_addon.raycast import render_gbuffer
 
 
@@ -88,3 +88,18 @@ def test_first_frame_has_zero_flow_and_outside_is_filled(sphere):
     img = np.ones((16, 16), np.float32)
     out = warp(img, np.full((16, 16, 2), 100.0, np.float32), fill=-1.0)
     assert np.all(out == -1.0)
+
+
+def test_the_fused_vector_pass_equals_the_flow_of_its_points(sphere):
+    """vector_pass (one numba pass) = flow_towards(flow_points(...)) towards the previous and the next camera,
+    the definition in numpy, bit for bit; and a missing neighbour leaves its half 0."""
+    from isosr_addon.flow import flow_points, flow_towards
+
+    cams = [camera_towards(SPHERE_C, (1, 0.2 * k, 0.3), 12.0, width=64, height=48) for k in range(3)]
+    g = render_frame(sphere, cams, 1, 0.0, flow=False)
+    pts = flow_points(g.position, g.coverage, cams[1], 9.0)
+    v = vector_pass(g.position, g.coverage, cams[1], cams[0], cams[2], 9.0)
+    assert np.array_equal(v[..., :2], flow_towards(pts, cams[0]))
+    assert np.array_equal(v[..., 2:], -flow_towards(pts, cams[2]))
+    assert np.abs(v).max() > 1.0 and 0.05 < g.coverage.mean() < 0.95   # motion, and both hit and background
+    assert np.array_equal(vector_pass(g.position, g.coverage, cams[1], None, cams[2], 9.0)[..., :2], 0 * v[..., :2])
