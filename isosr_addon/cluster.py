@@ -95,7 +95,7 @@ def render_chunk(spec: RenderJobSpec, frames: list[int], run_id: str) -> dict:
     return dict(pid=os.getpid(), volume_loads=_WORKER["loads"], timings=timings)
 
 
-def _start(cluster: str, settings, threads: int | None):
+def _start(cluster: str, settings):
     """(client, local cluster or None, settings with the workers' onnxruntime threads)."""
     distributed = import_distributed()
     kind, arg = parse_cluster(cluster)
@@ -105,11 +105,11 @@ def _start(cluster: str, settings, threads: int | None):
         except (OSError, TimeoutError) as exc:
             raise IsoSRError(f"cannot reach the Dask scheduler at {arg} ({exc}); start one with "
                              f"`dask scheduler` and workers with `dask worker {arg}`") from None
-    per = threads or max(1, (os.cpu_count() or 1) // arg)
+    per = settings.threads or max(1, (os.cpu_count() or 1) // arg)
     local = distributed.LocalCluster(n_workers=arg, threads_per_worker=1, processes=True, dashboard_address=None,
                                      memory_limit=0, silence_logs=logging.ERROR, preload=[__name__],
                                      env={"NUMBA_NUM_THREADS": str(per), "OMP_NUM_THREADS": str(per)})
-    return distributed.Client(local), local, replace(settings, threads=settings.threads or per)
+    return distributed.Client(local), local, replace(settings, threads=per)
 
 
 def chunks_for(frames: list[int], workers: int, warmup: int, restart_every: int, start_frame: int,
@@ -130,7 +130,7 @@ def run_cluster(spec: RenderJobSpec, frames: list[int], cluster: str, chunk: int
     it is written (from a client thread), every frame by the time this returns. Returns one dict per chunk
     (render_chunk's). Ctrl-C stops the chunks between frames and re-raises (on_frame has seen what was written)."""
     distributed = import_distributed()
-    client, local, settings = _start(cluster, spec.settings, spec.settings.threads)
+    client, local, settings = _start(cluster, spec.settings)
     spec = replace(spec, settings=settings)
     workers = max(1, len(client.scheduler_info().get("workers", {})))
     chunks = chunks_for(frames, workers, settings.warmup if recurrent else 0,
@@ -172,13 +172,9 @@ def run_cluster(spec: RenderJobSpec, frames: list[int], cluster: str, chunk: int
             raise
         except distributed.client.FutureCancelledError as exc:
             raise IsoSRError(f"the cluster cancelled a chunk ({exc})") from None
-        except Exception as exc:
-            if isinstance(exc, IsoSRError):
-                raise
-            if type(exc).__name__ == "KilledWorker":
-                raise IsoSRError(f"a chunk killed its worker process three times ({exc}); render it alone "
-                                 f"(without --cluster) to see why") from None
-            raise
+        except distributed.KilledWorker as exc:
+            raise IsoSRError(f"a chunk killed its worker process three times ({exc}); render it alone "
+                             f"(without --cluster) to see why") from None
         return results
     finally:
         client.close()

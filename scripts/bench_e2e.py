@@ -25,6 +25,7 @@ METHODS = {   # name -> command after `python -m isosr_addon` (volume, iso, came
     "reference (2x2 spp, 256 AO rays)": ["gbuffer", "--ssaa", "2", "--ao-samples", "256", "--preview"],
     "full-res ray-cast, no AO": ["gbuffer", "--ao-samples", "0", "--preview"],
     "fast network": ["render", "--model", "fast"],
+    "fast network, EXR rle": ["render", "--model", "fast", "--exr-codec", "rle"],
     "LR + bilinear (LR AO 64)": ["render", "--upscale", "bilinear"],
     "full-res geometry, AO bilateral (8 rays)": ["render", "--sr", "ao"],
 }
