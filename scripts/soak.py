@@ -53,7 +53,8 @@ def soak(vol, iso, cams, settings, checks) -> dict:
     first = checks[0]
     return dict(frames=len(cams), seconds=round(time.perf_counter() - t0, 1), nonfinite_frames=bad,
                 rss_mb_at={str(k): round(rss[k - 1], 1) for k in (first, len(cams))},
-                rss_growth=round(rss[-1] / rss[first - 1] - 1, 4), colour_psnr_at=psnr,
+                rss_growth=round(rss[-1] / rss[first - 1] - 1, 4),
+                rss_mb_every_10=[round(x, 1) for x in rss[9::10]], colour_psnr_at=psnr,
                 colour_psnr_change_db=round(psnr[len(cams)] - psnr[first], 3), colour_psnr_last_fresh=fresh,
                 drift_db=round(psnr[len(cams)] - fresh, 3))
 
