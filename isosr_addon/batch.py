@@ -68,8 +68,8 @@ def plan_chunks(frames: list[int], chunk: int, origin: int | None = None) -> lis
 
 
 def default_chunk(frames: int, workers: int, warmup: int) -> int:
-    """Chunk length for `frames` frames on `workers` workers: a whole number of chunks per worker (the last round
-    keeps every worker busy), each at least 4 x warmup frames long (the warm-up re-renders at most 25% extra)."""
+    """Chunk length for `frames` frames on `workers` workers: about a whole number of chunks per worker (the last
+    round keeps the workers busy), each at least 4 x warmup frames long (the warm-up re-renders <= 25% extra)."""
     shortest = max(4 * warmup, 4)
     per_worker = max(1, frames // (workers * shortest))
     return max(1, math.ceil(frames / (workers * per_worker)))
@@ -90,15 +90,17 @@ def remove_stale_temps(out: str, frames) -> int:
     return removed
 
 
-def write_whole_frame(frame, spec: RenderJobSpec, n: int) -> float:
-    """Write frame n's EXR and PNG (each atomically); on any error or Ctrl-C in between, neither stays, so a
-    frame on disk is always whole. Returns the seconds it took."""
+def write_whole_frame(frame, out: str, n: int, passes=None, precision: str = "half", codec: str = DEFAULT_CODEC
+                      ) -> float:
+    """Write a rendered frame (pipeline.Frame) as out/NNNN.exr and NNNN.png (each atomically; passes, precision,
+    codec as gbuffer.write_frame takes them); on any error or Ctrl-C in between, neither stays, so a frame on disk
+    is always whole. Returns the seconds it took."""
     t0 = time.perf_counter()
     try:
-        write_frame(frame.gbuffer, spec.out, n, preview=True, combined=frame.combined, passes=spec.passes,
-                    precision=spec.precision, codec=spec.codec)
+        write_frame(frame.gbuffer, out, n, preview=True, combined=frame.combined, passes=passes,
+                    precision=precision, codec=codec)
     except BaseException:
-        for p in frame_files(spec.out, n):
+        for p in frame_files(out, n):
             if os.path.exists(p):
                 os.remove(p)
         raise
@@ -117,7 +119,8 @@ class FrameWriter:
 
     def _run(self, n, frame, waited):
         try:
-            frame.timings["write"] = write_whole_frame(frame, self.spec, n)
+            s = self.spec
+            frame.timings["write"] = write_whole_frame(frame, s.out, n, s.passes, s.precision, s.codec)
             frame.timings["write_wait"] = waited
             self._outcome = (n, frame, None)
         except BaseException as exc:  # noqa: BLE001 - handed to the caller's thread

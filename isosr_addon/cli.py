@@ -310,7 +310,7 @@ def cmd_render(args) -> int:
         raise IsoSRError("--resume keeps the frames already written and --overwrite replaces them: pick one")
     if args.resume:
         _check_out(args.out, [], False)   # the folder exists and is one
-        _check_same_path(args.out, cameras, args.start_frame)
+        _check_same_path(args.out, cameras)
         kept = [n for n in todo if is_done(args.out, n)]
         todo = [n for n in todo if n not in kept]
         print(f"isosr: --resume: {len(kept)} frame(s) already in {args.out} kept, {len(todo)} to render",
@@ -349,7 +349,6 @@ def cmd_render(args) -> int:
         if args.cluster and todo:
             from .cluster import run_cluster
 
-            renderer.close()
             run_cluster(spec, todo, args.cluster, chunk=args.chunk, recurrent=renderer.recurrent, on_frame=on_frame)
         else:
             render_frames(renderer, spec, todo, on_frame=on_frame)
@@ -360,7 +359,7 @@ def cmd_render(args) -> int:
     return 0
 
 
-def _check_same_path(out: str, cameras, start_frame: int) -> None:
+def _check_same_path(out: str, cameras) -> None:
     """--resume continues a render only along the camera path its frames were rendered with."""
     import numpy as np
 

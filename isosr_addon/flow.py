@@ -60,12 +60,6 @@ def vector_pass(position, coverage, camera: Camera, previous: Camera | None, fol
                   np.ascontiguousarray(camera.rotation, np.float64), np.asarray(camera.position, np.float64),
                   float(camera.focal_px), float(cx), float(cy), float(fill_depth), others, out)
     return out
-    pts = flow_points(position, coverage, camera, fill_depth)
-    if previous is not None:
-        out[..., :2] = flow_towards(pts, previous)
-    if following is not None:
-        out[..., 2:] = -flow_towards(pts, following)
-    return out
 
 
 def flow_targets(flow: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

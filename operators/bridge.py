@@ -169,10 +169,9 @@ def new_job(scene, cameras: list[Camera], frame_start: int, depsgraph=None, key=
                      sr_settings(s, bool(scene.render.film_transparent), scene.frame_step))
 
 
-def job_for(scene, cameras: list[Camera], depsgraph=None, frame_start: int | None = None) -> RenderJob:
+def job_for(scene, cameras: list[Camera], depsgraph, frame_start: int) -> RenderJob:
     """The cached job for this scene state (volume file, settings, cameras of the path whose first frame is
-    frame_start, default the scene's)."""
-    frame_start = scene.frame_start if frame_start is None else frame_start
+    frame_start)."""
     s = scene.isosr
     vs = volume_settings(s)
     path, grid = volume_file(s, depsgraph)

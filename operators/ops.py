@@ -72,11 +72,10 @@ class _RenderToFolder:
         self.done = 0
 
     def _render_one(self):
-        from ..isosr_addon.gbuffer import write_frame
+        from ..isosr_addon.batch import write_whole_frame
 
         f = self.todo[self.done]
-        frame = self.job.render(f)
-        write_frame(frame.gbuffer, self.out, f, preview=True, combined=frame.combined, precision=self.precision)
+        write_whole_frame(self.job.render(f), self.out, f, precision=self.precision)
         self.done += 1
 
     def execute(self, context):
