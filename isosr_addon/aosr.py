@@ -70,7 +70,7 @@ def sample_pixels(coverage: np.ndarray, factor: int, phase: int) -> tuple[np.nda
     return br * factor + cell // factor, bc * factor + cell % factor
 
 
-def sample_ao(volume, iso: float, g: GBuffer, rows: np.ndarray, cols: np.ndarray, rays: int, seed: int,
+def sample_ao(scene, iso: float | None, g: GBuffer, rows: np.ndarray, cols: np.ndarray, rays: int, seed: int,
               radius: float | None = None) -> np.ndarray:
     """AO (N,) float32 at the HR pixels (rows, cols) of the passes g, `rays` rays each (ao.py's definition);
     pixels whose supersampled normals cancel out (no direction) count as open."""
@@ -78,8 +78,9 @@ def sample_ao(volume, iso: float, g: GBuffer, rows: np.ndarray, cols: np.ndarray
     ok = np.linalg.norm(n, axis=1) > 0.5
     out = np.full(len(rows), AO_BACKGROUND, np.float32)
     if ok.any():
-        out[ok] = ao_at_points(volume, iso, g.position[rows, cols][ok], n[ok], samples=rays, radius=radius,
-                               seed=seed)
+        surface = None if g.surface is None else g.surface[rows, cols][ok]
+        out[ok] = ao_at_points(scene, iso, g.position[rows, cols][ok], n[ok], samples=rays, radius=radius,
+                               seed=seed, surface=surface)
     return out
 
 

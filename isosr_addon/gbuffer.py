@@ -64,7 +64,8 @@ def write_frame(g: GBuffer, out_dir: str, frame: int, preview: bool = False, com
     (default: shading.shade of the passes); passes: EXR pass names to keep (default all); precision: "half"
     (colour-like passes 16-bit, passes.exr_dtype) or "full"; codec: exr.EXR_CODECS."""
     if combined is None:
-        combined = shade(g.view_normal, g.coverage, g.ao)
+        combined = shade(g.view_normal, g.coverage, g.ao,
+                         **({} if g.diffuse_color is None else dict(color=g.diffuse_color)))
     channels = g.exr_channels(combined, precision)
     if passes is not None:
         channels = {k: v for k, v in channels.items() if k.split(".")[1] in passes}

@@ -14,6 +14,8 @@ import numpy as np
 # No 'nnan'/'ninf': axis-parallel rays divide by zero on purpose and must see inf.
 FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
 jit = nb.njit(cache=True, fastmath=FASTMATH, inline="always", error_model="numpy")
+# the big per-ray functions are called, not inlined: inlining them at every use multiplies compile time
+called = nb.njit(cache=True, fastmath=FASTMATH, error_model="numpy")
 
 HIT_NONE = 0
 HIT_SURFACE = 1   # a crossing of the isovalue inside the box, refined by bisection
@@ -181,26 +183,218 @@ def hash01(a, b):
     return (h & 0xFFFFFF) / 16777216.0, (h2 & 0xFFFFFF) / 16777216.0
 
 
+# A scene's surfaces as rows of `sp` (scene.pack writes them; the one definition of the layout). A surface is one
+# isovalue of one volume: vols[SP_VOL] its array, bstates[j] its brick table at that isovalue.
+SP_VOL, SP_SIGN, SP_ISO = 0, 1, 2
+SP_MINV = 3       # 9: world -> array index, linear part, row-major
+SP_M = 12         # 9: array index -> world, linear part, row-major
+SP_T = 21         # 3: world position of array index (0, 0, 0)
+SP_H = 24         # 3: the marched box [0, h] in array index (shape - 1)
+SP_COLVOL = 27    # volume index of the colour field (-1: the surface's plain colour, lut[j, 0])
+SP_CLO, SP_CHI = 28, 29   # the colour field's value range mapped onto the colour map
+SP_CMINV = 30     # 9: world -> the colour field's array index
+SP_CT = 39        # 3
+SP_SIZE = 42
+# Cut-aways as rows of `clips`: kind, then world -> local as A (9, row-major) and b (3). A plane removes local
+# z > 0 (the side its normal, local +Z, points to); a box removes the cube |x|, |y|, |z| <= 1 of local space.
+CLIP_PLANE, CLIP_BOX = 0, 1
+CLIP_SIZE = 13
+LUT_SIZE = 256
+
+
 @jit
-def ao_point(vol, bstate, bsize, sign, iso, m_inv, px, py, pz, gx, gy, gz, nx, ny, nz,
-             n_rays, first, total, radius, ao_step, falloff, seed, pix):
+def lin(a, j, base, x, y, z):
+    """The 3x3 row-major matrix a[j, base:base+9] times (x, y, z)."""
+    return (a[j, base] * x + a[j, base + 1] * y + a[j, base + 2] * z,
+            a[j, base + 3] * x + a[j, base + 4] * y + a[j, base + 5] * z,
+            a[j, base + 6] * x + a[j, base + 7] * y + a[j, base + 8] * z)
+
+
+@jit
+def lin_t(a, j, base, x, y, z):
+    """The transpose of a[j, base:base+9] (row-major 3x3) times (x, y, z)."""
+    return (a[j, base] * x + a[j, base + 3] * y + a[j, base + 6] * z,
+            a[j, base + 1] * x + a[j, base + 4] * y + a[j, base + 7] * z,
+            a[j, base + 2] * x + a[j, base + 5] * y + a[j, base + 8] * z)
+
+
+@jit
+def unit(x, y, z):
+    n = math.sqrt(x * x + y * y + z * z)
+    if not n > 1e-30:
+        return 0.0, 0.0, 0.0
+    return x / n, y / n, z / n
+
+
+@jit
+def clip_interval(clips, k, ox, oy, oz, dx, dy, dz):
+    """The part [a, b] of the world ray o + s d that cut-away k removes (a > b: none), and the outward normal
+    (world, unit) of the solid's cut face where the ray leaves the removed part at b (it faces the ray)."""
+    lx, ly, lz = lin(clips, k, 1, ox, oy, oz)
+    lx += clips[k, 10]
+    ly += clips[k, 11]
+    lz += clips[k, 12]
+    ldx, ldy, ldz = lin(clips, k, 1, dx, dy, dz)
+    if clips[k, 0] == CLIP_PLANE:
+        nx, ny, nz = unit(clips[k, 7], clips[k, 8], clips[k, 9])   # row 2 of A: the plane's normal in world
+        if ldz == 0.0:
+            if lz > 0.0:
+                return -np.inf, np.inf, nx, ny, nz
+            return 1.0, 0.0, nx, ny, nz
+        s = -lz / ldz
+        if ldz > 0.0:
+            return s, np.inf, nx, ny, nz
+        return -np.inf, s, nx, ny, nz
+    a = -np.inf
+    b = np.inf
+    ea = 0
+    es = 1.0
+    for ax in range(3):
+        o = component(ax, lx, ly, lz)
+        d = component(ax, ldx, ldy, ldz)
+        if d == 0.0:
+            if o < -1.0 or o > 1.0:
+                return 1.0, 0.0, 0.0, 0.0, 1.0
+            continue
+        t0 = (-1.0 - o) / d
+        t1 = (1.0 - o) / d
+        sg = 1.0
+        if t0 > t1:
+            t0, t1 = t1, t0
+            sg = -1.0
+        if t0 > a:
+            a = t0
+        if t1 < b:
+            b = t1
+            ea = ax
+            es = sg
+    # the removed cube's outward normal at the exit face is es * e_ea (local), A^T of it in world; the solid's
+    # cut face faces the other way
+    nx, ny, nz = unit(-es * clips[k, 1 + 3 * ea], -es * clips[k, 2 + 3 * ea], -es * clips[k, 3 + 3 * ea])
+    return a, b, nx, ny, nz
+
+
+@jit
+def trace(vols, bstates, sp, clips, ox, oy, oz, dx, dy, dz, s_lo, s_hi, step, nbisect):
+    """Nearest hit of the world ray o + s d for s in [s_lo, s_hi] over every surface, outside the cut-aways.
+
+    step: march step in voxels of each surface's volume. Returns (s, j, kind, nx, ny, nz): j the surface (-1:
+    none), kind HIT_SURFACE / HIT_BOX (the solid cut by its box or by a cut-away: the face is the surface),
+    n the outward world normal (unit) there. A ray that starts inside a solid finds where it leaves it (a
+    camera inside the volume sees the inner wall)."""
+    best = s_hi
+    bj = -1
+    bkind = HIT_NONE
+    bnx = bny = bnz = 0.0
+    nclip = clips.shape[0]
+    nsurf = sp.shape[0]
+    cur = s_lo
+    from_cut = False
+    cnx = cny = cnz = 0.0
+    while cur < s_hi:
+        moved = True
+        while moved:   # step over every removed part that holds cur
+            moved = False
+            for k in range(nclip):
+                a, b, nx, ny, nz = clip_interval(clips, k, ox, oy, oz, dx, dy, dz)
+                if a <= cur and cur < b:
+                    cur = b
+                    from_cut = True
+                    cnx, cny, cnz = nx, ny, nz
+                    moved = True
+        if not cur < s_hi:
+            break
+        end = s_hi
+        for k in range(nclip):
+            a, b, _, _, _ = clip_interval(clips, k, ox, oy, oz, dx, dy, dz)
+            if a <= b and a > cur and a < end:
+                end = a
+        for j in range(nsurf):
+            vol = vols[int(sp[j, SP_VOL])]
+            px, py, pz = lin(sp, j, SP_MINV, ox - sp[j, SP_T], oy - sp[j, SP_T + 1], oz - sp[j, SP_T + 2])
+            qx, qy, qz = lin(sp, j, SP_MINV, dx, dy, dz)
+            s_in, s_out, axis, face = clip_box(px, py, pz, qx, qy, qz, sp[j, SP_H], sp[j, SP_H + 1],
+                                               sp[j, SP_H + 2])
+            v0 = max(cur, s_in)
+            v1 = min(end, s_out, best)
+            if not v0 < v1:
+                continue
+            at_box = s_in >= cur
+            sign = sp[j, SP_SIGN]
+            qlen = math.sqrt(qx * qx + qy * qy + qz * qz)
+            s_hit, kind = march(vol, bstates[j], 8, sign, sp[j, SP_ISO], px, py, pz, qx, qy, qz, v0, v1,
+                                step / qlen, at_box or from_cut, nbisect)
+            if kind == HIT_NONE or not s_hit < best:
+                continue
+            best = s_hit
+            bj = j
+            bkind = kind
+            if kind == HIT_BOX and not at_box:
+                bnx, bny, bnz = cnx, cny, cnz
+                continue
+            if kind == HIT_BOX:
+                gx = gy = gz = 0.0
+                if axis == 0:
+                    gx = face
+                elif axis == 1:
+                    gy = face
+                else:
+                    gz = face
+            else:
+                gx, gy, gz = gradient(vol, px + s_hit * qx, py + s_hit * qy, pz + s_hit * qz, GRADIENT_H)
+                gx *= sign
+                gy *= sign
+                gz *= sign
+            if not math.sqrt(gx * gx + gy * gy + gz * gz) > 1e-30:   # flat field: face the viewer
+                bnx, bny, bnz = unit(-dx, -dy, -dz)
+                continue
+            # world normal = M^-T g
+            wx, wy, wz = lin_t(sp, j, SP_MINV, gx, gy, gz)
+            bnx, bny, bnz = unit(wx, wy, wz)
+        if bj >= 0:
+            break
+        cur = end
+        from_cut = False
+    return best, bj, bkind, bnx, bny, bnz
+
+
+@called
+def surface_color(vols, sp, lut, j, wx, wy, wz):
+    """Linear RGB of surface j at world point w: its plain colour, or its colour field through its colour map."""
+    cv = int(sp[j, SP_COLVOL])
+    if cv < 0:
+        return lut[j, 0, 0], lut[j, 0, 1], lut[j, 0, 2]
+    cvol = vols[cv]
+    x, y, z = lin(sp, j, SP_CMINV, wx - sp[j, SP_CT], wy - sp[j, SP_CT + 1], wz - sp[j, SP_CT + 2])
+    v = trilinear(cvol, x, y, z)
+    span = sp[j, SP_CHI] - sp[j, SP_CLO]
+    u = (v - sp[j, SP_CLO]) / span if span > 0.0 else 0.5
+    if not u > 0.0:   # NaN too
+        u = 0.0
+    i = min(int(u * (LUT_SIZE - 1) + 0.5), LUT_SIZE - 1)
+    return lut[j, i, 0], lut[j, i, 1], lut[j, i, 2]
+
+
+@called
+def ao_point(vols, bstates, sp, clips, j, px, py, pz, nx, ny, nz, n_rays, first, total, radius, ao_step,
+             falloff, seed, pix):
     """Sum of occluded_i * w(d_i) over rays `first .. first+n_rays-1` of a `total`-point lattice.
 
-    p: array-index position; g: outward direction in array-index space (unit); n: outward world normal (unit);
-    m_inv: (3, 3) world -> array-index linear map.
+    p: world point on surface j; n: its outward world normal (unit). The rays start AO_OFFSET voxels of surface
+    j's volume outward along the field's gradient (the array-index direction M^T n) and see every surface.
     """
+    gx, gy, gz = lin_t(sp, j, SP_M, nx, ny, nz)
+    gx, gy, gz = unit(gx, gy, gz)
+    ex, ey, ez = lin(sp, j, SP_M, AO_OFFSET * gx, AO_OFFSET * gy, AO_OFFSET * gz)
+    ox = px + ex
+    oy = py + ey
+    oz = pz + ez
     # Orthonormal basis around n (Duff et al. 2017).
     sgn = 1.0 if nz >= 0.0 else -1.0
     a = -1.0 / (sgn + nz)
     b = nx * ny * a
     tx, ty, tz = 1.0 + sgn * nx * nx * a, sgn * b, -sgn * nx
     bx, by, bz = b, sgn + ny * ny * a, -ny
-    ox = px + AO_OFFSET * gx
-    oy = py + AO_OFFSET * gy
-    oz = pz + AO_OFFSET * gz
-    hx = vol.shape[0] - 1.0
-    hy = vol.shape[1] - 1.0
-    hz = vol.shape[2] - 1.0
     r1, r2 = hash01(seed, pix)
     occl = 0.0
     for i in range(first, first + n_rays):
@@ -216,19 +410,8 @@ def ao_point(vol, bstate, bsize, sign, iso, m_inv, px, py, pz, gx, gy, gz, nx, n
         wx = lx * tx + ly * bx + lz * nx
         wy = lx * ty + ly * by + lz * ny
         wz = lx * tz + ly * bz + lz * nz
-        # Index-space direction per world unit of distance.
-        dx = m_inv[0, 0] * wx + m_inv[0, 1] * wy + m_inv[0, 2] * wz
-        dy = m_inv[1, 0] * wx + m_inv[1, 1] * wy + m_inv[1, 2] * wz
-        dz = m_inv[2, 0] * wx + m_inv[2, 1] * wy + m_inv[2, 2] * wz
-        s_in, s_out, _, _ = clip_box(ox, oy, oz, dx, dy, dz, hx, hy, hz)
-        s0 = max(s_in, 0.0)
-        s1 = min(s_out, radius)
-        if s0 >= s1:
-            continue
-        dlen = math.sqrt(dx * dx + dy * dy + dz * dz)
-        d, kind = march(vol, bstate, bsize, sign, iso, ox, oy, oz, dx, dy, dz, s0, s1, ao_step / dlen,
-                        False, 8)
-        if kind == HIT_NONE:
+        d, hit, _, _, _, _ = trace(vols, bstates, sp, clips, ox, oy, oz, wx, wy, wz, 0.0, radius, ao_step, 8)
+        if hit < 0:
             continue
         if falloff:
             q = d / radius
@@ -240,25 +423,21 @@ def ao_point(vol, bstate, bsize, sign, iso, m_inv, px, py, pz, gx, gy, gz, nx, n
 
 
 @nb.njit(parallel=True, cache=True, fastmath=FASTMATH, error_model="numpy")
-def ao_points_kernel(vol, bstate, bsize, sign, iso, m_inv, p_idx, g_idx, n_world, n_rays, radius, ao_step,
-                     falloff, seed, out):
-    for q in nb.prange(p_idx.shape[0]):
-        occ = ao_point(vol, bstate, bsize, sign, iso, m_inv, p_idx[q, 0], p_idx[q, 1], p_idx[q, 2],
-                       g_idx[q, 0], g_idx[q, 1], g_idx[q, 2], n_world[q, 0], n_world[q, 1], n_world[q, 2],
-                       n_rays, 0, n_rays, radius, ao_step, falloff, seed, q)
+def ao_points_kernel(vols, bstates, sp, clips, points, normals, surface, n_rays, radius, ao_step, falloff, seed,
+                     out):
+    for q in nb.prange(points.shape[0]):
+        occ = ao_point(vols, bstates, sp, clips, surface[q], points[q, 0], points[q, 1], points[q, 2],
+                       normals[q, 0], normals[q, 1], normals[q, 2], n_rays, 0, n_rays, radius, ao_step, falloff,
+                       seed, q)
         out[q] = 1.0 - occ / n_rays
 
 
 @nb.njit(parallel=True, cache=True, fastmath=FASTMATH, error_model="numpy")
-def cast_kernel(vol, bstate, bsize, sign, iso, o_idx, cam_pos, m_inv, rot, f, cx, cy, k, step, clip_start,
-                clip_end, ao_samples, ao_radius, ao_step, ao_falloff, seed,
-                depth_background, ao_background, cov, pos, nrm, vnrm, depth, ao, count):
+def cast_kernel(vols, bstates, sp, clips, lut, cam_pos, rot, f, cx, cy, k, step, clip_start, clip_end,
+                ao_samples, ao_radius, ao_step, ao_falloff, seed, depth_background, ao_background,
+                cov, pos, nrm, vnrm, depth, ao, color, surf, count):
     H, W = cov.shape
-    hx = vol.shape[0] - 1.0
-    hy = vol.shape[1] - 1.0
-    hz = vol.shape[2] - 1.0
     campos_x, campos_y, campos_z = cam_pos[0], cam_pos[1], cam_pos[2]
-    ox, oy, oz = o_idx[0], o_idx[1], o_idx[2]
     kk = k * k
     ao_per_sub = max(1, ao_samples // kk) if ao_samples > 0 else 0
     ao_total = ao_per_sub * kk
@@ -269,8 +448,11 @@ def cast_kernel(vol, bstate, bsize, sign, iso, o_idx, cam_pos, m_inv, rot, f, cx
             apx = apy = apz = 0.0
             anx = any_ = anz = 0.0
             avx = avy = avz = 0.0
+            acr = acg = acb = 0.0
             adep = 0.0
             aao = 0.0
+            nearest = np.inf
+            nsurf = -1
             for sub in range(kk):
                 sy = sub // k
                 sx = sub - sy * k
@@ -278,59 +460,22 @@ def cast_kernel(vol, bstate, bsize, sign, iso, o_idx, cam_pos, m_inv, rot, f, cx
                 yup = H - (r + (sy + 0.5) / k)
                 dcx = (x - cx) / f
                 dcy = (yup - cy) / f
-                # world direction per unit depth (camera looks down -Z)
+                # world direction per unit depth (camera looks down -Z): s is the view depth
                 dwx = rot[0, 0] * dcx + rot[0, 1] * dcy - rot[0, 2]
                 dwy = rot[1, 0] * dcx + rot[1, 1] * dcy - rot[1, 2]
                 dwz = rot[2, 0] * dcx + rot[2, 1] * dcy - rot[2, 2]
-                dx = m_inv[0, 0] * dwx + m_inv[0, 1] * dwy + m_inv[0, 2] * dwz
-                dy = m_inv[1, 0] * dwx + m_inv[1, 1] * dwy + m_inv[1, 2] * dwz
-                dz = m_inv[2, 0] * dwx + m_inv[2, 1] * dwy + m_inv[2, 2] * dwz
-                s_in, s_out, axis, face = clip_box(ox, oy, oz, dx, dy, dz, hx, hy, hz)
-                s0 = max(s_in, clip_start)
-                s1 = min(s_out, clip_end)
-                if s0 >= s1:
+                s_hit, j, kind, nx, ny, nz = trace(vols, bstates, sp, clips, campos_x, campos_y, campos_z,
+                                                   dwx, dwy, dwz, clip_start, clip_end, step, BISECTION_STEPS)
+                samples += 1
+                if j < 0:
                     continue
-                dlen = math.sqrt(dx * dx + dy * dy + dz * dz)
-                ds = step / dlen
-                s_hit, kind = march(vol, bstate, bsize, sign, iso, ox, oy, oz, dx, dy, dz, s0, s1, ds,
-                                    s_in >= clip_start, BISECTION_STEPS)
-                samples += int((s_hit - s0) / ds) + 1  # what a plain march would have sampled
-                if kind == HIT_NONE:
-                    continue
-                px = ox + s_hit * dx
-                py = oy + s_hit * dy
-                pz = oz + s_hit * dz
-                if kind == HIT_BOX:
-                    gx = gy = gz = 0.0
-                    if axis == 0:
-                        gx = face
-                    elif axis == 1:
-                        gy = face
-                    else:
-                        gz = face
-                else:
-                    gx, gy, gz = gradient(vol, px, py, pz, GRADIENT_H)
-                    gx *= sign
-                    gy *= sign
-                    gz *= sign
-                gl = math.sqrt(gx * gx + gy * gy + gz * gz)
-                if not gl > 1e-30:  # flat field (e.g. isovalue at the data's extreme): face the viewer
-                    gx, gy, gz, gl = -dx, -dy, -dz, dlen
-                gx /= gl
-                gy /= gl
-                gz /= gl
-                # world normal = M^-T g
-                nx = m_inv[0, 0] * gx + m_inv[1, 0] * gy + m_inv[2, 0] * gz
-                ny = m_inv[0, 1] * gx + m_inv[1, 1] * gy + m_inv[2, 1] * gz
-                nz = m_inv[0, 2] * gx + m_inv[1, 2] * gy + m_inv[2, 2] * gz
-                nl = math.sqrt(nx * nx + ny * ny + nz * nz)
-                nx /= nl
-                ny /= nl
-                nz /= nl
                 hits += 1
-                apx += campos_x + s_hit * dwx
-                apy += campos_y + s_hit * dwy
-                apz += campos_z + s_hit * dwz
+                wx = campos_x + s_hit * dwx
+                wy = campos_y + s_hit * dwy
+                wz = campos_z + s_hit * dwz
+                apx += wx
+                apy += wy
+                apz += wz
                 anx += nx
                 any_ += ny
                 anz += nz
@@ -338,11 +483,18 @@ def cast_kernel(vol, bstate, bsize, sign, iso, o_idx, cam_pos, m_inv, rot, f, cx
                 avy += rot[0, 1] * nx + rot[1, 1] * ny + rot[2, 1] * nz
                 avz += rot[0, 2] * nx + rot[1, 2] * ny + rot[2, 2] * nz
                 adep += s_hit
+                cr, cg, cb = surface_color(vols, sp, lut, j, wx, wy, wz)
+                acr += cr
+                acg += cg
+                acb += cb
+                if s_hit < nearest:
+                    nearest = s_hit
+                    nsurf = j
                 if ao_per_sub > 0:
-                    occ = ao_point(vol, bstate, bsize, sign, iso, m_inv, px, py, pz, gx, gy, gz, nx, ny, nz,
-                                   ao_per_sub, sub * ao_per_sub, ao_total, ao_radius, ao_step, ao_falloff,
-                                   seed, r * W + c)
+                    occ = ao_point(vols, bstates, sp, clips, j, wx, wy, wz, nx, ny, nz, ao_per_sub,
+                                   sub * ao_per_sub, ao_total, ao_radius, ao_step, ao_falloff, seed, r * W + c)
                     aao += 1.0 - occ / ao_per_sub
+            surf[r, c] = nsurf
             if hits == 0:
                 cov[r, c] = 0.0
                 depth[r, c] = depth_background
@@ -351,6 +503,7 @@ def cast_kernel(vol, bstate, bsize, sign, iso, o_idx, cam_pos, m_inv, rot, f, cx
                     pos[r, c, a] = 0.0
                     nrm[r, c, a] = 0.0
                     vnrm[r, c, a] = 0.0
+                    color[r, c, a] = 0.0
                 continue
             inv = 1.0 / hits
             cov[r, c] = hits / kk
@@ -359,6 +512,9 @@ def cast_kernel(vol, bstate, bsize, sign, iso, o_idx, cam_pos, m_inv, rot, f, cx
             pos[r, c, 2] = apz * inv
             depth[r, c] = adep * inv
             ao[r, c] = aao * inv
+            color[r, c, 0] = acr * inv
+            color[r, c, 1] = acg * inv
+            color[r, c, 2] = acb * inv
             ln = math.sqrt(anx * anx + any_ * any_ + anz * anz)
             lv = math.sqrt(avx * avx + avy * avy + avz * avz)
             if ln > 1e-12:  # opposite normals inside one pixel can cancel: keep a zero vector then

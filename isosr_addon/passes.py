@@ -10,6 +10,8 @@ Arrays are (H, W[, C]) float32, rows top first (see camera.py for pixel and came
 | view_normal   | (H, W, 3) | outward unit normal, camera space (x right, y up, z to eye)| 0                |
 | depth         | (H, W)    | distance along the view axis, world units (Cycles' Depth)  | DEPTH_BACKGROUND |
 | ao            | (H, W)    | ambient occlusion, 1 open .. 0 occluded (ao.py)            | 1                |
+| diffuse_color | (H, W, 3) | linear surface colour before shading (Cycles' DiffCol); only for scenes with colours | 0 |
+| object_index  | (H, W)    | pass index of the nearest sub-sample's object (Cycles' IndexOB); with diffuse_color | 0 |
 | vector        | (H, W, 4) | Cycles' Vector: XY = raster pos. in t-1 minus in t, ZW = in t minus in t+1, pixels, y up | flow.py |
 
 The network sees `mask = 2 * coverage - 1` in [-1, 1] (`mask_from_coverage`) and depth normalized to [0, 1]
@@ -37,6 +39,8 @@ EXR_PASSES = {
     "ViewNormal": "XYZ",
     "Ambient Occlusion": "RGB",
     "Mask": "V",
+    "DiffCol": "RGB",
+    "IndexOB": "X",
     "Vector": "XYZW",
 }
 
@@ -44,7 +48,7 @@ EXR_PASSES = {
 # EXR channel precision (as Blender's "Float (Half)" / "Float (Full)"): at "half" the colour-like passes are
 # 16-bit floats, while Depth (background 1e10, beyond half's range) and Vector (pixel offsets) stay 32-bit.
 EXR_PRECISIONS = ("half", "full")
-FULL_PRECISION_PASSES = ("Depth", "Vector")
+FULL_PRECISION_PASSES = ("Depth", "Vector", "IndexOB")
 
 
 def exr_dtype(pass_name: str, precision: str):
@@ -76,6 +80,9 @@ class GBuffer:
     ao: np.ndarray | None = None
     vector: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
+    diffuse_color: np.ndarray | None = None
+    object_index: np.ndarray | None = None
+    surface: np.ndarray | None = None   # (H, W) int32: the scene surface of the nearest sub-sample, -1 none
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -107,6 +114,10 @@ class GBuffer:
         if self.ao is not None:
             put("Ambient Occlusion", np.repeat(self.ao[..., None], 3, -1))
         put("Mask", mask_from_coverage(self.coverage))
+        if self.diffuse_color is not None:
+            put("DiffCol", self.diffuse_color)
+        if self.object_index is not None:
+            put("IndexOB", self.object_index)
         if self.vector is not None:
             put("Vector", self.vector)
         return ch

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -34,7 +34,8 @@ from .passes import (GBuffer, coverage_from_mask, denormalize_depth, depth_range
                      network_channels)
 from .raycast import DEFAULT_STEP, render_gbuffer
 from .shading import Shading
-from .sr import UPSCALE_METHODS, SRModel, upscale_passes, warp_previous_lr
+from .scene import Scene, as_scene
+from .sr import UPSCALE_METHODS, SRModel, upscale_passes, upscale_surface_attributes, warp_previous_lr
 from .volume import Volume
 
 
@@ -109,7 +110,8 @@ def is_cut(flow: np.ndarray, coverage: np.ndarray, prev_coverage: np.ndarray, ou
 class SRRenderer:
     """Renders frames of one camera path; keeps the recurrent state and one onnxruntime session."""
 
-    def __init__(self, volume: Volume, iso: float, cameras: list[Camera], settings: SRSettings = SRSettings()):
+    def __init__(self, volume: Volume | Scene, iso: float | None, cameras: list[Camera],
+                 settings: SRSettings = SRSettings()):
         if not cameras:
             raise IsoSRError("no cameras to render")
         if settings.upscale is not None and settings.upscale not in UPSCALE_METHODS:
@@ -128,7 +130,12 @@ class SRRenderer:
                              f"got {settings.tile} (overlap {settings.tile_overlap})")
         if settings.sr not in SR_MODES:
             raise IsoSRError(f"unknown super-resolution mode {settings.sr!r}; use one of {', '.join(SR_MODES)}")
-        self.volume, self.iso, self.cameras, self.settings = volume, float(iso), cameras, settings
+        self.scene = as_scene(volume, iso)
+        self.volume, self.iso = self.scene.surfaces[0].volume, self.scene.surfaces[0].iso
+        self.cameras, self.settings = cameras, settings
+        if settings.source == "cycles" and (len(self.scene.surfaces) > 1 or self.scene.clips):
+            raise IsoSRError("the Cycles G-buffer renders one isosurface of one volume: use the IsoSR ray-caster "
+                             "for scenes with several surfaces or cut-aways")
         self.model = None
         self._ao = AOStrategy(self) if settings.sr == "ao" else None
         if settings.upscale is None and self._ao is None:
@@ -136,7 +143,7 @@ class SRRenderer:
             if self.model.factor != settings.factor:
                 raise IsoSRError(f"model {self.model.path} is for {self.model.factor}x, not {settings.factor}x; "
                                  f"pick --factor {self.model.factor} or another model")
-        centre, radius = volume.bounding_sphere()
+        centre, radius = self.scene.bounding_sphere()
         # one range over the whole path: chunks of a distributed render normalize identically
         self.near, self.far = depth_range(centre, radius, cameras)
         self.lr_cameras = [lr_camera(c, settings.factor) for c in cameras]
@@ -155,14 +162,20 @@ class SRRenderer:
                                                       default_radius(self.volume), ao=bool(ao),
                                                       matrix=self.volume.object_matrix)
             return cycles_ref.render(self._cycles, self.lr_cameras[i], s.cycles_samples)[0]
-        return render_gbuffer(self.volume, self.lr_cameras[i], self.iso, step=s.step, ao_samples=ao, seed=i)
+        return render_gbuffer(self.scene, self.lr_cameras[i], step=s.step, ao_samples=ao, seed=i)
 
     def set_volume(self, volume: Volume) -> None:
-        """Continue with another volume (the next file of a VDB sequence): the recurrent state and the depth
+        """Continue with another volume (the next file of a VDB sequence) in a one-volume scene."""
+        if volume is not self.volume:
+            self.set_scene(Scene([replace(s, volume=volume) for s in self.scene.surfaces], self.scene.clips))
+
+    def set_scene(self, scene: Scene) -> None:
+        """Continue with another scene (the next files of VDB sequences): the recurrent state and the depth
         normalization of the path are kept, the Cycles route rebuilds its mesh."""
-        if volume is self.volume:
+        if scene is self.scene:
             return
-        self.volume = volume
+        self.scene = scene
+        self.volume, self.iso = scene.surfaces[0].volume, scene.surfaces[0].iso
         self.close()
 
     def close(self) -> None:
@@ -210,9 +223,9 @@ class SRRenderer:
                 t1 = time.perf_counter()
                 cam, pcam = self.lr_cameras[i], self.lr_cameras[self._state[0]]
                 flow = np.moveaxis(screen_flow(lr_g.position, lr_g.coverage, cam, pcam,
-                                               centre_depth(self.volume, cam)), -1, 0)
+                                               centre_depth(self.scene, cam)), -1, 0)
                 t["flow"] = time.perf_counter() - t1
-                cut = camera_jump(cam, pcam, self.volume.bounding_sphere()[0]) or \
+                cut = camera_jump(cam, pcam, self.scene.bounding_sphere()[0]) or \
                     is_cut(flow, lr_g.coverage, self._state[2], s.cut_outside, s.cut_coverage)
                 if not cut:
                     t2 = time.perf_counter()
@@ -253,9 +266,12 @@ class SRRenderer:
         """Frame i's HR passes (the recurrence advanced to i), timings and whether it was a camera cut."""
         if self._ao is not None:
             return self._ao.step(i)
-        hr, _, t, cut = self._step(i)
+        hr, lr_g, t, cut = self._step(i)
         t5 = time.perf_counter()
         g = self.hr_gbuffer(hr, i, with_position=with_position)
+        if lr_g.diffuse_color is not None:   # surface colours follow the upscaled mask, not the network
+            g.diffuse_color, g.object_index = upscale_surface_attributes(
+                lr_g.diffuse_color, lr_g.object_index, lr_g.coverage, g.coverage, self.settings.factor)
         t["passes"] = time.perf_counter() - t5
         return g, t, cut
 
@@ -300,10 +316,10 @@ class SRRenderer:
             prev = self.cameras[i - 1] if i > 0 else None
             nxt = self.cameras[i + 1] if i + 1 < len(self.cameras) else None
             g.vector = vector_pass(g.position, g.coverage, self.cameras[i], prev, nxt,
-                                   centre_depth(self.volume, self.cameras[i]))
+                                   centre_depth(self.scene, self.cameras[i]))
         t["passes"] = t.get("passes", 0.0) + time.perf_counter() - t5
         t6 = time.perf_counter()
-        combined = self.settings.shading(g.view_normal, g.coverage, g.ao)
+        combined = self.settings.shading.frame(g, self.cameras[i])
         t["shading"] = time.perf_counter() - t6
         if warm:
             t["warmup"] = t_warm
@@ -363,14 +379,14 @@ class AOStrategy:
         cam = r.cameras[i]
         t = {}
         t0 = time.perf_counter()
-        g = render_gbuffer(r.volume, cam, r.iso, step=s.step, ssaa=s.ssaa)
+        g = render_gbuffer(r.scene, cam, step=s.step, ssaa=s.ssaa)
         t["hr_passes"] = time.perf_counter() - t0
         cut = False
         if not s.ao:
             return g, t, cut
         t1 = time.perf_counter()
         if s.ao_upscale == "bilinear":
-            lr = render_gbuffer(r.volume, r.lr_cameras[i], r.iso, step=s.step, ao_samples=s.ao_rays, seed=i)
+            lr = render_gbuffer(r.scene, r.lr_cameras[i], step=s.step, ao_samples=s.ao_rays, seed=i)
             t["ao_samples"] = time.perf_counter() - t1
             t2 = time.perf_counter()
             g.ao = aosr.bilinear_ao(lr.ao, lr.coverage, g.coverage, f)
@@ -381,7 +397,7 @@ class AOStrategy:
         count = np.zeros(g.shape, np.float32)
         if s.temporal and self._prev is not None and r._continues(i):
             pcam = r.cameras[self.last]
-            cut = camera_jump(cam, pcam, r.volume.bounding_sphere()[0])
+            cut = camera_jump(cam, pcam, r.scene.bounding_sphere()[0])
             if not cut:
                 value, count = aosr.reproject(g, cam, self._prev[0], pcam, self._prev[1], self._prev[2],
                                               s.ao_filter)
@@ -390,7 +406,7 @@ class AOStrategy:
         for a in range(s.accumulate):
             sub = i * s.accumulate + a   # jitter phase and AO seed: distinct per sub-frame, fixed per frame index
             rows, cols = aosr.sample_pixels(g.coverage, f, sub)
-            aosr.add_samples(value, count, rows, cols, aosr.sample_ao(r.volume, r.iso, g, rows, cols, s.ao_rays,
+            aosr.add_samples(value, count, rows, cols, aosr.sample_ao(r.scene, None, g, rows, cols, s.ao_rays,
                                                                       seed=sub))
         t["ao_samples"] = time.perf_counter() - t2
         t3 = time.perf_counter()

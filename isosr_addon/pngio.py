@@ -14,6 +14,12 @@ def linear_to_srgb(x: np.ndarray) -> np.ndarray:
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
 
 
+def srgb_to_linear(x: np.ndarray) -> np.ndarray:
+    """Inverse of linear_to_srgb."""
+    x = np.clip(np.asarray(x, np.float64), 0.0, 1.0)
+    return np.where(x <= 0.04045, x / 12.92, np.power((x + 0.055) / 1.055, 2.4))
+
+
 def write_png(path: str, rgba: np.ndarray) -> None:
     """Write (H, W, 4) float RGBA in [0, 1] (already display-encoded, straight alpha) as an 8-bit PNG."""
     img = (np.clip(np.asarray(rgba, np.float64), 0, 1) * 255 + 0.5).astype(np.uint8)

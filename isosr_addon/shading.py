@@ -3,6 +3,11 @@
 The one shading function: ground truth, classical baselines, network output, the training loss's torch twin
 (training/nets.py) and the compositor node group all follow it. Camera space: x right, y up, z towards the eye;
 the view direction is +z for every pixel (screen-space shading, as the paper's).
+
+With scene lights (`Light`, a Blender scene's Sun, Point, Spot and Area lights) the camera-space light is
+replaced by them: each adds diffuse E c max(n.l, 0) (and specular) with n turned towards the camera, l towards
+the light, c its colour and E its irradiance: a sun's strength (W/m^2), or power / (4 pi d^2) for a point light
+(an area light counts as a point light; a spot is a point light inside its cone, Blender's blend as a smoothstep).
 """
 from __future__ import annotations
 
@@ -13,6 +18,52 @@ import numpy as np
 
 # What previews and an opaque film sit on when no background is chosen (mid-grey, reads in any viewer).
 DEFAULT_BACKGROUND = (0.18, 0.18, 0.18)
+
+
+LIGHT_KINDS = ("sun", "point", "spot", "area")
+
+
+@dataclass(frozen=True)
+class Light:
+    """A scene light in world space; strength: W/m^2 for a sun, power in W otherwise; direction: where the light
+    travels (sun, spot); spot_size: full cone angle (radians); spot_blend in [0, 1]."""
+
+    kind: str = "sun"
+    color: tuple = (1.0, 1.0, 1.0)
+    strength: float = 1.0
+    direction: tuple = (0.0, 0.0, -1.0)
+    position: tuple = (0.0, 0.0, 0.0)
+    spot_size: float = math.pi / 4
+    spot_blend: float = 0.15
+
+    def __post_init__(self):
+        from .errors import IsoSRError
+
+        if self.kind not in LIGHT_KINDS:
+            raise IsoSRError(f"unknown light kind {self.kind!r}; use one of {', '.join(LIGHT_KINDS)}")
+        vals = [*self.color, self.strength, *self.direction, *self.position, self.spot_size, self.spot_blend]
+        if len(vals) != 12 or not all(math.isfinite(float(v)) for v in vals):
+            raise IsoSRError(f"light values must be finite numbers, got {self}")
+        if self.kind in ("sun", "spot") and not any(float(x) for x in self.direction):
+            raise IsoSRError("a sun or spot light needs a non-zero direction")
+
+    def incident(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(unit direction towards the light (..., 3), irradiance (...)) at world points (..., 3)."""
+        if self.kind == "sun":
+            d = -np.asarray(self.direction, np.float64)
+            l = np.broadcast_to(d / np.linalg.norm(d), points.shape)
+            return l, np.full(points.shape[:-1], float(self.strength))
+        v = np.asarray(self.position, np.float64) - points
+        d2 = np.maximum((v * v).sum(-1), 1e-30)
+        l = v / np.sqrt(d2)[..., None]
+        e = float(self.strength) / (4.0 * math.pi * d2)
+        if self.kind == "spot":
+            axis = np.asarray(self.direction, np.float64)
+            cos_a = -(l @ (axis / np.linalg.norm(axis)))
+            cos_half = math.cos(0.5 * self.spot_size)
+            t = np.clip((cos_a - cos_half) / max(self.spot_blend * (1.0 - cos_half), 1e-12), 0.0, 1.0)
+            e = e * (t * t * (3.0 - 2.0 * t)) if self.spot_blend > 0 else e * (cos_a >= cos_half)
+        return l, e
 
 
 @dataclass(frozen=True)
@@ -28,6 +79,7 @@ class Shading:
     ao_strength: float = 1.0
     light_dir: tuple = (0.0, 0.0, 1.0)
     background: tuple | None = None
+    lights: tuple = ()      # scene lights (Light): when given, they replace light_dir
 
     def __post_init__(self):
         from .errors import IsoSRError
@@ -60,6 +112,34 @@ class Shading:
                      specular=self.specular, shininess=self.shininess, ao_strength=self.ao_strength,
                      light_dir=self.light_dir, background=self.background)
 
+    def frame(self, g, camera) -> np.ndarray:
+        """The Combined of a G-buffer (passes.GBuffer) seen by camera: its DiffCol as the colour where the scene
+        has colours, the scene lights (world space) where given, else the camera-space light."""
+        color = self.color if g.diffuse_color is None else g.diffuse_color
+        if not self.lights:
+            return shade(g.view_normal, g.coverage, g.ao, color=color, ambient=self.ambient, diffuse=self.diffuse,
+                         specular=self.specular, shininess=self.shininess, ao_strength=self.ao_strength,
+                         light_dir=self.light_dir, background=self.background)
+        hit = g.coverage > 0
+        pos = g.position if g.position is not None else camera.points_at_depth(g.depth, hit)
+        pos = np.asarray(pos, np.float64)
+        n = np.asarray(g.normal, np.float64)
+        v = np.asarray(camera.position, np.float64) - pos
+        v /= np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-30)
+        n = np.where(((n * v).sum(-1) < 0)[..., None], -n, n)   # two-sided: the side the camera sees
+        lit = np.zeros(g.shape + (3,))
+        spec = np.zeros(g.shape + (3,))
+        for light in self.lights:
+            l, e = light.incident(pos)
+            ndl = (n * l).sum(-1)
+            ec = (e * (ndl > 0))[..., None] * np.asarray(light.color, np.float64)
+            lit += ec * ndl[..., None]
+            if self.specular:
+                rdv = (2.0 * ndl[..., None] * n - l) * v
+                spec += ec * np.power(np.clip(rdv.sum(-1), 0.0, 1.0), self.shininess)[..., None]
+        intensity = (self.ambient + self.diffuse * lit) * np.asarray(color, np.float64) + self.specular * spec
+        return finish(intensity, g.coverage, g.ao, self.ao_strength, self.background)
+
 
 def shade(view_normal: np.ndarray, coverage: np.ndarray, ao: np.ndarray | None = None,
           color=Shading.color, ambient: float = Shading.ambient, diffuse: float = Shading.diffuse,
@@ -68,7 +148,7 @@ def shade(view_normal: np.ndarray, coverage: np.ndarray, ao: np.ndarray | None =
     """(H, W, 4) float32 linear RGBA: premultiplied with alpha = coverage (Blender's Combined with a transparent
     film) when background is None, else opaque over the background RGB.
 
-    view_normal (H, W, 3), coverage (H, W) in [0, 1], ao (H, W) or None; light_dir in camera space (default: a
+    view_normal (H, W, 3), coverage (H, W) in [0, 1], ao (H, W) or None; color RGB or (H, W, 3); light_dir in camera space (default: a
     headlight). rgb = [(ambient + diffuse |n.l|) color + specular max(r.v, 0)^shininess] x
     (ao_strength ao + 1 - ao_strength), with n turned towards the viewer and r = l mirrored about n."""
     l = np.asarray(light_dir, np.float32)
@@ -82,6 +162,12 @@ def shade(view_normal: np.ndarray, coverage: np.ndarray, ao: np.ndarray | None =
         r_z = 2.0 * fdl * facing[..., 2] - l[2]   # (r . v) with v = +z
         lit = (fdl > 0) * np.power(np.clip(r_z, 0.0, 1.0), shininess)   # no highlight from behind
         intensity = intensity + (specular * lit)[..., None]
+    return finish(intensity, coverage, ao, ao_strength, background)
+
+
+def finish(intensity: np.ndarray, coverage: np.ndarray, ao: np.ndarray | None, ao_strength: float,
+           background) -> np.ndarray:
+    """shade's last step: (H, W, 3) lit colour times AO, premultiplied by coverage, over the background."""
     if ao is not None:
         intensity = intensity * (ao_strength * np.asarray(ao, np.float32) + (1.0 - ao_strength))[..., None]
     a = np.clip(np.asarray(coverage, np.float32), 0.0, 1.0)[..., None]

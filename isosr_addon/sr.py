@@ -71,6 +71,37 @@ def upscale_passes(lr: np.ndarray, lr_ao: np.ndarray | None, factor: int, method
     return finalize(upscale(np.concatenate([lr, ao[None]], 0), factor, method))
 
 
+def fill_uncovered(x: np.ndarray, covered: np.ndarray, steps: int = 2) -> np.ndarray:
+    """(C, h, w) values where covered (h, w) bool, spread `steps` pixels outward (mean of covered 3x3
+    neighbours), so that interpolating them near a silhouette reads no background."""
+    x = np.where(covered, x, 0.0).astype(np.float32)
+    w = covered.astype(np.float32)
+    for _ in range(steps):
+        pad_x = np.pad(x * w, ((0, 0), (1, 1), (1, 1)))
+        pad_w = np.pad(w, 1)
+        h, wd = w.shape
+        sx = sum(pad_x[:, r:r + h, c:c + wd] for r in range(3) for c in range(3))
+        sw = sum(pad_w[r:r + h, c:c + wd] for r in range(3) for c in range(3))
+        new = (w == 0) & (sw > 0)
+        x = np.where(new, sx / np.maximum(sw, 1e-6), x)
+        w = np.where(new, 1.0, w).astype(np.float32)
+    return x
+
+
+def upscale_surface_attributes(lr_color: np.ndarray, lr_index: np.ndarray, lr_coverage: np.ndarray,
+                               coverage: np.ndarray, factor: int) -> tuple[np.ndarray, np.ndarray]:
+    """HR DiffCol (H, W, 3) and IndexOB (H, W) from LR ones (h, w, 3), (h, w): the colour bilinearly, the index
+    from the nearest LR pixel, both from values spread past the LR silhouette and kept where the HR mask
+    `coverage` (H, W) covers, so no colour bleeds across silhouettes."""
+    H, W = coverage.shape
+    covered = lr_coverage > 0
+    col = upscale(fill_uncovered(np.moveaxis(lr_color, -1, 0), covered), factor, "bilinear")[:, :H, :W]
+    idx = upscale(fill_uncovered(lr_index[None], covered), factor, "nearest")[0, :H, :W]
+    hit = coverage > 0
+    return (np.where(hit[..., None], np.moveaxis(col, 0, -1), 0.0).astype(np.float32),
+            np.where(hit, np.round(idx), 0.0).astype(np.float32))
+
+
 def upsample_flow(flow: np.ndarray, factor: int) -> np.ndarray:
     """(2, h, w) LR flow in LR pixels -> (2, H, W) in HR pixels (bilinear)."""
     return upscale(flow, factor, "bilinear") * factor

@@ -10,6 +10,7 @@ frames before the 16-phase jitter cycle completes and frames 17+.
     python scripts/bench_ao.py --table bench/ao_sr_1080.json --readme README.md   # README tables from the JSON
 """
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -79,7 +80,7 @@ def upsample(vol, k: int):
 
 
 def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], log, resample: int = 1,
-             references_only: bool = False) -> dict:
+             references_only: bool = False, ssaa: int = 1, raycast_ao=RAYCAST_AO) -> dict:
     entry = {m["name"]: m for m in json.load(open(os.path.join(SHARED, "manifest.json")))}[name]
     vol = load_volume(os.path.join(SHARED, entry["file"]))
     if resample > 1:
@@ -105,17 +106,20 @@ def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], lo
         log(f"{name} {method}: {secs:.3f} s/frame, AO {rows[-1]['metrics']['ao_psnr']:.2f} dB, "
             f"colour {rows[-1]['metrics']['colour_psnr']:.2f} dB")
 
-    for k in (0,) + RAYCAST_AO:
+    spp = f"{ssaa}x{ssaa}-spp" if ssaa > 1 else "1-spp"
+    for k in (0,) + tuple(raycast_ao):
         outs, ts = {}, []
         for i in scored:
             t0 = time.perf_counter()
-            outs[i] = enc(render_gbuffer(vol, cams[i], iso, ao_samples=k, seed=i))
+            outs[i] = enc(render_gbuffer(vol, cams[i], iso, ssaa=ssaa, ao_samples=k, seed=i))
             ts.append(time.perf_counter() - t0)
         add(f"raycast AO {k}" if k else "raycast no AO", "raycast", float(np.median(ts)), outs)
         if not k:   # the bound of any AO upscaler on 1-spp geometry: this geometry with the reference's own AO
             oracle = {i: np.concatenate([o[:5], ref[i][5:6]]) for i, o in outs.items()}
-            add("bound: 1-spp geometry + reference AO", "bound", float(np.median(ts)), oracle)
+            add(f"bound: {spp} geometry + reference AO", "bound", float(np.median(ts)), oracle)
     for method, settings in PIPELINE.items():
+        if settings.sr == "ao" and ssaa > 1:   # the AO modes on the same supersampled geometry as the bound
+            settings, method = dataclasses.replace(settings, ssaa=ssaa), f"{method}, {spp} geometry"
         rend = SRRenderer(vol, iso, cams, settings)
         outs, ts = {}, []
         for i in range(frames):
@@ -214,6 +218,10 @@ def main():
     ap.add_argument("--scored", default="1,9,17,21,25,29,32", help="frame numbers scored (1-based)")
     ap.add_argument("--resample", default="1", help="comma-separated factors: each volume also resampled k times "
                                                     "finer per axis (default 1: as stored)")
+    ap.add_argument("--ssaa", type=int, default=1, help="geometry samples per axis of the ray-cast rows, the bound "
+                                                        "and the AO modes (default 1)")
+    ap.add_argument("--raycast-ao", default=",".join(map(str, RAYCAST_AO)),
+                    help="AO rays of the full-size ray-cast rows besides 0 (default %(default)s; '' for none)")
     ap.add_argument("--methods", help="semicolon-separated subset of the pipeline methods (default all)")
     ap.add_argument("--references-only", action="store_true",
                     help="only render (and cache) the reference frames, e.g. ahead of a timing run on a quiet machine")
@@ -249,7 +257,8 @@ def main():
             del PIPELINE[m]
     for name in args.volumes.split(","):
         for k in (int(x) for x in args.resample.split(",")):
-            v = evaluate(name, size, args.frames, args.degrees, scored, log, k, args.references_only)
+            v = evaluate(name, size, args.frames, args.degrees, scored, log, k, args.references_only, args.ssaa,
+                         [int(x) for x in args.raycast_ao.split(",") if x.strip()])
             if args.references_only:
                 continue
             doc["volumes"].append(v)

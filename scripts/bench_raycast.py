@@ -48,7 +48,7 @@ def main():
     for (w, h) in [(480, 270), (1920, 1080)]:
         cam = orbit_path(centre, radius, 1, w, h, azimuth_start=30.0, elevation=25.0)[0]
         t_skip, g = median_time(lambda: raycast.render_gbuffer(vol, cam, args.iso, step=0.25), args.runs)
-        nominal = g.meta["plain_march_samples"]
+        nominal = g.meta["primary_rays"]
         # Baseline: same kernel, no brick marked skippable.
         t_plain, g2 = median_time(lambda: raycast.render_gbuffer(vol, cam, args.iso, step=0.25, skip_empty=False),
                                   args.runs)
@@ -56,8 +56,8 @@ def main():
         same = float(np.abs(g.depth[both] - g2.depth[both]).max()) if both.any() else 0.0
         differ = int((g.hit != g2.hit).sum())  # thin features met by one sampling grid and not the other
         rows.append(dict(size=f"{w}x{h}", ms_skip=1e3 * t_skip, ms_plain=1e3 * t_plain,
-                         speedup=t_plain / t_skip, eff_msamples_s=nominal / t_skip / 1e6,
-                         plain_msamples_s=nominal / t_plain / 1e6, coverage=float(g.coverage.mean()),
+                         speedup=t_plain / t_skip, eff_mrays_s=nominal / t_skip / 1e6,
+                         plain_mrays_s=nominal / t_plain / 1e6, coverage=float(g.coverage.mean()),
                          max_depth_diff_vs_plain=same, hit_pixels_differing=differ))
     cam = orbit_path(centre, radius, 1, 480, 270, azimuth_start=30.0, elevation=25.0)[0]
     for n in (16, 64, 128):
