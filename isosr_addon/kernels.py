@@ -317,14 +317,20 @@ def trace(vols, bstates, sp, clips, ox, oy, oz, dx, dy, dz, s_lo, s_hi, step, nb
                                                sp[j, SP_H + 2])
             v0 = max(cur, s_in)
             v1 = min(end, s_out, best)
-            if not v0 < v1:
-                continue
             at_box = s_in >= cur
+            # v0 == v1 == best: only a face at v0 can tie with the face found there (see below)
+            if not (v0 < v1 or (v0 == v1 and bkind == HIT_BOX and (at_box or from_cut))):
+                continue
             sign = sp[j, SP_SIGN]
             qlen = math.sqrt(qx * qx + qy * qy + qz * qz)
             s_hit, kind = march(vol, bstates[j], 8, sign, sp[j, SP_ISO], px, py, pz, qx, qy, qz, v0, v1,
                                 step / qlen, at_box or from_cut, nbisect)
-            if kind == HIT_NONE or not s_hit < best:
+            if kind == HIT_NONE or s_hit > best:
+                continue
+            # Faces on one cut tie: the nested solid shows (of one volume's isosurfaces, the one whose inside is
+            # the smaller: the higher isovalue when inside is above it), as bone inside skin on a cut.
+            if s_hit == best and not (kind == HIT_BOX and bkind == HIT_BOX and
+                                      -sign * sp[j, SP_ISO] > -sp[bj, SP_SIGN] * sp[bj, SP_ISO]):
                 continue
             best = s_hit
             bj = j
