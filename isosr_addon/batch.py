@@ -38,6 +38,16 @@ class RenderJobSpec:
     skip_done: bool = True      # frames whose files all exist are kept (a retried or resumed chunk)
     precision: str = "half"     # EXR channels (passes.exr_dtype)
     codec: str = DEFAULT_CODEC  # EXR compression (exr.EXR_CODECS)
+    scene: object = None        # scene.SceneSpec: more isosurfaces, cut-aways, a colour field (None: none)
+
+    def build_scene(self, volume):
+        """The scene this job renders, of `volume` (spec.volume loaded)."""
+        from .scene import SceneSpec
+        from .volume import load_volume
+
+        spec = self.scene or SceneSpec()
+        return spec.build(volume, self.iso, self.settings.shading.color,
+                          lambda grid: load_volume(self.volume, grid))
 
     def index(self, frame: int) -> int:
         return frame - self.start_frame

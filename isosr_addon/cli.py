@@ -12,6 +12,7 @@ from .ao import DEFAULT_AO_SAMPLES
 from .errors import IsoSRError
 from .exr import DEFAULT_CODEC, EXR_CODECS, LOSSY_CODECS
 from .passes import EXR_PASSES, EXR_PRECISIONS
+from .scene import COLOR_MAPS, parse_sun, parse_surface
 from .shading import Shading
 
 EXAMPLES = """
@@ -97,6 +98,47 @@ def _add_volume_args(p) -> None:
                    help=f"EXR compression (default {DEFAULT_CODEC}; {', '.join(LOSSY_CODECS)} are lossy)")
 
 
+def _add_scene_args(p) -> None:
+
+    sc = p.add_argument_group("scene: more isosurfaces, cut-aways, colour by another grid")
+    sc.add_argument("--surface", action="append", type=parse_surface, default=[], metavar="ISO[:R,G,B]",
+                    help="another isosurface of the grid, with its linear colour (repeatable); the nearest wins")
+    sc.add_argument("--clip", action="append", default=[], metavar="box:CX,CY,CZ,HX,HY,HZ|plane:PX,PY,PZ,NX,NY,NZ",
+                    help="cut away a box (centre, half sizes) or the half-space a plane's normal points to, world "
+                         "units (repeatable); the cut faces are drawn")
+    sc.add_argument("--color-grid", metavar="GRID", help="colour the surfaces by this grid of the same file")
+    sc.add_argument("--color-map", choices=tuple(COLOR_MAPS), default="viridis", help="(default viridis)")
+    sc.add_argument("--color-range", type=_floats2, metavar="LO,HI",
+                    help="values mapped onto the colour map's ends (default: the grid's value range)")
+
+
+def _floats2(text: str) -> tuple[float, float]:
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        v = ()
+    if len(v) != 2:
+        raise argparse.ArgumentTypeError(f"expected LO,HI, got {text!r}")
+    return v
+
+
+def _scene(args, volume):
+    """The scene of the command line: the volume's --iso surface (colour --color) and the scene options."""
+    from .volume import load_volume
+
+    spec = _scene_spec(args)
+    return spec, spec.build(volume, args.iso, getattr(args, "color", Shading.color),
+                            lambda grid: load_volume(args.volume, grid))
+
+
+def _scene_spec(args):
+    from .scene import SceneSpec
+
+    return SceneSpec(surfaces=tuple(args.surface), clips=tuple(args.clip), color_grid=args.color_grid,
+                     color_map=args.color_map, color_range=args.color_range,
+                     suns=tuple(getattr(args, "sun", None) or ()))
+
+
 def _add_camera_args(g) -> None:
     cam = g.add_argument_group("camera: an orbit around the volume's bounding sphere, or a camera file")
     cam.add_argument("--camera", help="JSON camera path (as written to DIR/camera.json by any run)")
@@ -122,6 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
                        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_volume_args(g)
     _add_camera_args(g)
+    _add_scene_args(g)
     q = g.add_argument_group("quality")
     q.add_argument("--step", type=float, default=S.step, help=f"march step in voxels (default {S.step})")
     q.add_argument("--ssaa", type=int, default=1, help="k: k x k sub-samples per pixel (default 1)")
@@ -138,6 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
                        epilog=RENDER_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_volume_args(r)
     _add_camera_args(r)
+    _add_scene_args(r)
     m = r.add_argument_group("super-resolution")
     m.add_argument("--factor", type=int, default=S.factor,
                    help=f"upscaling factor (default {S.factor}; models exist for 4)")
@@ -190,6 +234,9 @@ def build_parser() -> argparse.ArgumentParser:
     sh.add_argument("--light", type=_rgb, default=d.light_dir,
                     help="light direction x,y,z in camera space (default 0,0,1: a headlight)")
     sh.add_argument("--background", type=_rgb, help="opaque background R,G,B (default: transparent Combined)")
+    sh.add_argument("--sun", action="append", type=parse_sun, metavar="X,Y,Z[:STRENGTH]",
+                    help="a sun light in world space (the direction it travels; W/m^2, default 1), repeatable; "
+                         "suns replace --light")
     r.add_argument("--passes", type=lambda t: tuple(x.strip() for x in t.split(",")),
                    help="EXR passes to write, comma separated (default all: " + ",".join(EXR_PASSES) + ")")
     cl = r.add_argument_group("distributed (Dask, the optional cluster extra)")
@@ -258,14 +305,15 @@ def cmd_gbuffer(args) -> int:
     if volume.nonfinite_count:
         print(f"isosr: note: {volume.nonfinite_count} NaN/Inf voxels were treated as background "
               f"({volume.background})", file=sys.stderr)
-    cameras = _cameras(args, volume)
+    _, scene = _scene(args, volume)
+    cameras = _cameras(args, scene)
     frames = [args.start_frame + i for i in range(len(cameras))]
     _check_out(args.out, [frame_name(f, ext) for f in frames for ext in (("exr", "png") if args.preview else ("exr",))],
                args.overwrite)
     save_camera_path(os.path.join(args.out, "camera.json"), cameras, args.start_frame)
     progress = Progress(len(cameras), "gbuffer")
     for i, frame in enumerate(frames):
-        g = render_frame(volume, cameras, i, args.iso, step=args.step, ssaa=args.ssaa,
+        g = render_frame(scene, cameras, i, None, step=args.step, ssaa=args.ssaa,
                          ao_samples=args.ao_samples, ao_radius=args.ao_radius,
                          ao_falloff=not args.no_ao_falloff, seed=args.seed)
         write_frame(g, args.out, frame, preview=args.preview, precision=args.exr_depth, codec=args.exr_codec)
@@ -296,7 +344,8 @@ def cmd_render(args) -> int:
         if unknown:
             raise IsoSRError(f"unknown pass(es) {', '.join(unknown)}; choose from {', '.join(EXR_PASSES)}")
     volume = load_volume(args.volume, args.grid, args.inside)
-    cameras = _cameras(args, volume)
+    scene_spec, scene = _scene(args, volume)
+    cameras = _cameras(args, scene)
     numbers = [args.start_frame + i for i in range(len(cameras))]
     start = numbers[0] if args.start is None else args.start
     end = numbers[-1] if args.end is None else args.end
@@ -335,13 +384,13 @@ def cmd_render(args) -> int:
                           shading=Shading(color=args.color, ambient=args.ambient, diffuse=args.diffuse,
                                           specular=args.specular, shininess=args.shininess,
                                           ao_strength=args.ao_strength, light_dir=args.light,
-                                          background=args.background))
-    renderer = SRRenderer(volume, args.iso, cameras, settings)   # checks settings and model here, not in a worker
+                                          background=args.background, lights=scene_spec.lights()))
+    renderer = SRRenderer(scene, None, cameras, settings)   # checks settings and model here, not in a worker
     save_camera_path(os.path.join(args.out, "camera.json"), cameras, args.start_frame)
     spec = RenderJobSpec(volume=args.volume, grid=args.grid, inside=args.inside, iso=args.iso,
                          cameras=tuple(c.to_dict() for c in cameras), start_frame=args.start_frame,
                          settings=settings, out=args.out, passes=args.passes, skip_done=not args.overwrite,
-                         precision=args.exr_depth, codec=args.exr_codec)
+                         precision=args.exr_depth, codec=args.exr_codec, scene=scene_spec)
     progress = Progress(len(todo), "render")
     timings = []
     on_frame = lambda t: (timings.append(t), progress.step(len(timings)))  # noqa: E731

@@ -61,14 +61,15 @@ def dask_setup(worker) -> None:
 
 
 def _worker_inputs(spec: RenderJobSpec, run_id: str):
-    """This worker's volume (loaded once per file version) and the run's cameras (built once per run)."""
+    """This worker's scene (its volume loaded once per file version) and the run's cameras (built once per run)."""
     from .camera import Camera
     from .volume import load_volume
 
-    key = (spec.volume, os.path.getmtime(spec.volume), spec.grid, spec.inside)
+    key = (spec.volume, os.path.getmtime(spec.volume), spec.grid, spec.inside, spec.iso, spec.scene,
+           spec.settings.shading.color)
     if _WORKER.get("key") != key:
         _WORKER.pop("volume", None)   # one volume at a time: they can be large
-        _WORKER["volume"] = load_volume(spec.volume, spec.grid, spec.inside)
+        _WORKER["volume"] = spec.build_scene(load_volume(spec.volume, spec.grid, spec.inside))
         _WORKER["key"] = key
         _WORKER["loads"] += 1
     if _WORKER.get("run") != run_id:
@@ -86,7 +87,7 @@ def render_chunk(spec: RenderJobSpec, frames: list[int], run_id: str) -> dict:
     volume, cameras = _worker_inputs(spec, run_id)
     worker = get_worker()
     stop = Event(f"isosr-cancel-{run_id}")
-    renderer = SRRenderer(volume, spec.iso, cameras, spec.settings)
+    renderer = SRRenderer(volume, None, cameras, spec.settings)
     try:
         timings = render_frames(renderer, spec, frames, cancelled=stop.is_set,
                                 on_frame=lambda t: worker.log_event(f"isosr-frame-{run_id}", dict(t)))

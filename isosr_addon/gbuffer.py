@@ -13,6 +13,7 @@ from .flow import vector_pass
 from .passes import GBuffer
 from .pngio import linear_to_srgb, write_png
 from .raycast import DEFAULT_STEP, render_gbuffer
+from .scene import as_scene
 from .shading import DEFAULT_BACKGROUND, shade
 from .volume import Volume
 
@@ -44,7 +45,8 @@ def render_frame(volume: Volume, cameras: list[Camera], index: int, iso: float, 
         prev = cameras[index - 1] if index > 0 else None
         nxt = cameras[index + 1] if index + 1 < len(cameras) else None
         g.vector = vector_pass(g.position, g.coverage, cam, prev, nxt, centre_depth(volume, cam))
-    g.meta.update(camera=cam.to_dict(), volume=volume.path, isosr_version=__version__)
+    g.meta.update(camera=cam.to_dict(), volume=as_scene(volume, iso).surfaces[0].volume.path,
+                  isosr_version=__version__)
     if g.ao is not None:
         g.meta["ao_definition"] = AO_DEFINITION
     return g

@@ -161,8 +161,9 @@ class Scene:
     def has_colors(self) -> bool:
         """Whether the surface colour varies (several surfaces, a colour field, or a colour of its own): then
         the DiffCol and IndexOB passes are worth writing."""
-        return len(self.surfaces) > 1 or any(s.color_field is not None or s.color != Shading.color
-                                             for s in self.surfaces)
+        return len(self.surfaces) > 1 or any(
+            s.color_field is not None or not np.allclose(s.color, Shading.color, rtol=0, atol=1e-6)
+            for s in self.surfaces)
 
     def bounding_sphere(self) -> tuple[np.ndarray, float]:
         """World centre (3,) and radius of the sphere around every surface's volume box."""
@@ -227,3 +228,57 @@ def as_scene(volume_or_scene, iso=None) -> Scene:
     if iso is None:
         raise IsoSRError("an isovalue is needed to render a volume")
     return Scene([Surface(volume_or_scene, iso)])
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """A scene as the CLI and a Dask worker describe it (picklable): isosurfaces of one file's grid beyond the
+    first (iso, linear RGB), cut-aways (Clip.parse's text), a colour field (another grid of the same file) with
+    its map and range, and sun lights (world direction the light travels, W/m^2)."""
+
+    surfaces: tuple = ()
+    clips: tuple = ()
+    color_grid: str | None = None
+    color_map: str = "viridis"
+    color_range: tuple | None = None
+    suns: tuple = ()
+
+    def build(self, volume: Volume, iso: float, color, load_grid) -> Scene:
+        """The Scene of `volume` at `iso` (colour `color`) and this spec; load_grid(name) -> Volume of the file."""
+        field = load_grid(self.color_grid) if self.color_grid else None
+        kw = dict(color_field=field, color_map=self.color_map, color_range=self.color_range)
+        surfaces = [Surface(volume, iso, color, index=1, **kw)]
+        surfaces += [Surface(volume, s_iso, s_color, index=1, **kw) for s_iso, s_color in self.surfaces]
+        return Scene(surfaces, [Clip.parse(c) for c in self.clips])
+
+    def lights(self) -> tuple:
+        from .shading import Light
+
+        return tuple(Light("sun", direction=tuple(d), strength=float(e)) for d, e in self.suns)
+
+
+def parse_surface(text: str) -> tuple[float, tuple]:
+    """CLI --surface ISO[:R,G,B] -> (iso, linear RGB; default Shading.color)."""
+    iso, _, rgb = text.partition(":")
+    try:
+        color = tuple(float(x) for x in rgb.split(",")) if rgb else Shading.color
+        value = float(iso)
+    except ValueError:
+        color, value = (), math.nan
+    if len(color) != 3 or not math.isfinite(value) or not all(0 <= c <= 1 for c in color):
+        raise IsoSRError(f"--surface {text!r}: give ISO or ISO:R,G,B (linear colour, each 0..1)")
+    return value, color
+
+
+def parse_sun(text: str) -> tuple[tuple, float]:
+    """CLI --sun X,Y,Z[:STRENGTH] (the world direction the light travels; W/m^2, default 1)."""
+    d, _, e = text.partition(":")
+    try:
+        direction = tuple(float(x) for x in d.split(","))
+        strength = float(e) if e else 1.0
+    except ValueError:
+        direction, strength = (), math.nan
+    if len(direction) != 3 or not all(math.isfinite(x) for x in direction) or not any(direction) or \
+            not (math.isfinite(strength) and strength >= 0):
+        raise IsoSRError(f"--sun {text!r}: give X,Y,Z or X,Y,Z:STRENGTH (direction the light travels, W/m^2)")
+    return direction, strength

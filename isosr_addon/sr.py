@@ -73,7 +73,8 @@ def upscale_passes(lr: np.ndarray, lr_ao: np.ndarray | None, factor: int, method
 
 def fill_uncovered(x: np.ndarray, covered: np.ndarray, steps: int = 2) -> np.ndarray:
     """(C, h, w) values where covered (h, w) bool, spread `steps` pixels outward (mean of covered 3x3
-    neighbours), so that interpolating them near a silhouette reads no background."""
+    neighbours), so that interpolating them near a silhouette reads no background; farther pixels get the mean
+    over the covered ones (a network's mask may cover them)."""
     x = np.where(covered, x, 0.0).astype(np.float32)
     w = covered.astype(np.float32)
     for _ in range(steps):
@@ -85,7 +86,9 @@ def fill_uncovered(x: np.ndarray, covered: np.ndarray, steps: int = 2) -> np.nda
         new = (w == 0) & (sw > 0)
         x = np.where(new, sx / np.maximum(sw, 1e-6), x)
         w = np.where(new, 1.0, w).astype(np.float32)
-    return x
+    if covered.any():
+        x = np.where(w > 0, x, x[:, covered].mean(1)[:, None, None])
+    return x.astype(np.float32)
 
 
 def upscale_surface_attributes(lr_color: np.ndarray, lr_index: np.ndarray, lr_coverage: np.ndarray,

@@ -131,7 +131,10 @@ class Volume:
 
 
 def suggest_isovalue(volume: Volume) -> float:
-    """A starting isovalue: the Otsu threshold (256 bins) over the voxels that differ from the background."""
+    """A starting isovalue: 0 for a level set (its surface), else the Otsu threshold (256 bins) over the voxels
+    that differ from the background."""
+    if volume.grid_class == "level set":
+        return 0.0
     vals = volume.values[volume.values != volume.background]
     if vals.size == 0:
         return float(volume.background)

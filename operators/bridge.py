@@ -65,19 +65,34 @@ def path_range(scene) -> tuple[int, int]:
     return start, end
 
 
+def volume_objects(scene, depsgraph=None) -> list:
+    """The Volume objects rendered: IsoSR's "Only" object, else every Volume object of the view layer that is
+    visible to render (by name, so the order is stable)."""
+    s = scene.isosr
+    if s.volume_object is not None:
+        return [s.volume_object]
+    if depsgraph is None:
+        depsgraph = bpy.context.evaluated_depsgraph_get()
+    objs = {o.original.name_full: o.original for o in depsgraph.objects
+            if o.type == "VOLUME" and not o.original.hide_render}
+    if not objs:
+        raise IsoSRError("the scene has no Volume object visible to render: add one (Add > Volume > Import "
+                         "OpenVDB) or show it in renders")
+    return [objs[k] for k in sorted(objs)]
+
+
 def volume_settings(settings):
-    """The chosen Volume object's own settings (grid, iso, inside), with a clear error when none is chosen."""
+    """The "Only" Volume object's own settings (grid, isosurfaces, inside), with a clear error when none is set."""
     obj = settings.volume_object
     if obj is None:
-        raise IsoSRError("choose a Volume object in IsoSR's settings (Properties > Render > IsoSR)")
+        raise IsoSRError("choose a Volume object in IsoSR's settings (Properties > Render > IsoSR > Only)")
     return obj.data.isosr
 
 
-def volume_file(settings, depsgraph=None) -> tuple[str, str | None]:
-    """(path of the VDB for the current frame, grid name or None); volumes without a file (geometry nodes,
-    Mesh to Volume) are saved to a temporary VDB from their evaluated grids."""
-    obj = settings.volume_object
-    grid = volume_settings(settings).grid or None
+def volume_file(obj, depsgraph=None) -> tuple[str, str | None]:
+    """(path of the object's VDB for the current frame, grid name or None); volumes without a file (geometry
+    nodes, Mesh to Volume) are saved to a temporary VDB from their evaluated grids."""
+    grid = obj.data.isosr.grid or None
     # the evaluated volume knows the current frame's file of a VDB sequence
     vd = obj.evaluated_get(depsgraph).data if depsgraph is not None else obj.data
     file = vd.grids.frame_filepath or vd.filepath
@@ -97,6 +112,103 @@ def volume_file(settings, depsgraph=None) -> tuple[str, str | None]:
     return tmp, grid
 
 
+def material_color(obj) -> tuple:
+    """The object's first material's Base Color (Principled BSDF), else its viewport colour; linear RGB."""
+    mat = obj.active_material or (obj.data.materials[0] if len(obj.data.materials) else None)
+    if mat is None:
+        raise IsoSRError(f"{obj.name!r} has no material to take the isosurface colour from: add one or turn "
+                         f"Material Color off")
+    tree = getattr(mat, "node_tree", None)
+    for node in (tree.nodes if tree is not None else ()):
+        sock = node.inputs.get("Base Color") if node.type == "BSDF_PRINCIPLED" else None
+        if sock is not None:
+            return tuple(sock.default_value)[:3]
+    return tuple(mat.diffuse_color)[:3]
+
+
+def describe(scene, depsgraph=None) -> tuple:
+    """What the scene's isosurfaces are, as hashable data (the render job's key): per rendered Volume object its
+    file (or sequence), grid, inside, placement, isosurfaces (None: none set, the suggested one is used) and
+    colour field; the cut-aways' kind and placement."""
+    items = []
+    for obj in volume_objects(scene, depsgraph):
+        vs = obj.data.isosr
+        path, grid = volume_file(obj, depsgraph)
+        # a VDB sequence, or a volume without a file (saved again every frame, it may be animated), keeps its job
+        # and recurrent state while the file changes from frame to frame
+        sequence = bool(obj.data.is_sequence) or path in _TEMP_FILES
+        surfaces = None if not len(vs.surfaces) else tuple(
+            (float(x.iso), material_color(obj) if x.use_material else tuple(x.color)) for x in vs.surfaces if x.show)
+        colour = None if not vs.color_grid else \
+            (vs.color_grid, vs.color_map, None if vs.color_auto_range else (vs.color_min, vs.color_max))
+        items.append((obj.name_full, path, (obj.name_full, "sequence") if sequence else os.path.getmtime(path),
+                      grid, vs.inside, np.array(obj.matrix_world, np.float64).tobytes(), surfaces, colour,
+                      int(obj.pass_index)))
+    clips = []
+    for obj in sorted(scene.objects, key=lambda o: o.name_full):
+        if getattr(obj, "isosr_cutaway", False) and not obj.hide_render:
+            m = np.array(obj.matrix_world, np.float64)
+            box = obj.type == "EMPTY" and obj.empty_display_type == "CUBE"
+            if box:
+                m = m @ np.diag([obj.empty_display_size] * 3 + [1.0])
+            clips.append(("box" if box else "plane", m.tobytes()))
+    return tuple(items), tuple(clips)
+
+
+def build_scene(description, notes: list | None = None):
+    """The core Scene of describe()'s data; notes gets a line for each volume rendered at its suggested
+    isovalue because it has no isosurface set."""
+    from ..isosr_addon.scene import Clip, Scene, Surface
+    from ..isosr_addon.volume import suggest_isovalue
+
+    items, clips = description
+    surfaces = []
+    used = set()
+    for name, path, _, grid, inside, matrix, isos, colour, index in items:
+        m = np.frombuffer(matrix, np.float64).reshape(4, 4)
+        vol = load_volume_cached(path, grid, inside, m)
+        used.add((path, grid, inside))
+        if isos is None:
+            iso = suggest_isovalue(vol)
+            isos = ((iso, surface_default_color()),)
+            if notes is not None:
+                notes.append(f"{name!r} has no isosurface set: rendering its suggested isovalue {iso:.6g} "
+                             f"(add one in Properties > Volume > IsoSR Isosurfaces)")
+        kw = {}
+        if colour is not None:
+            kw = dict(color_field=load_volume_cached(path, colour[0], "AUTO", m), color_map=colour[1],
+                      color_range=colour[2])
+            used.add((path, colour[0], "AUTO"))
+        surfaces += [Surface(vol, iso, color, index=index, name=name, **kw) for iso, color in isos]
+    for key in [k for k in _VOLUMES if (k[0], k[2], k[3]) not in used]:
+        del _VOLUMES[key]   # only the volumes of this scene stay loaded: they can be large
+    if not surfaces:
+        raise IsoSRError("nothing to render: every isosurface is hidden (Properties > Volume > IsoSR Isosurfaces)")
+    return Scene(surfaces, [Clip(kind, np.linalg.inv(np.frombuffer(m, np.float64).reshape(4, 4)))
+                            for kind, m in clips])
+
+
+def surface_default_color() -> tuple:
+    from ..isosr_addon.shading import Shading
+
+    return Shading.color
+
+
+def scene_lights(scene) -> tuple:
+    """The scene's lights visible to render as core Lights (world space); lights point along their local -Z."""
+    from ..isosr_addon.shading import Light
+
+    out = []
+    for obj in sorted(scene.objects, key=lambda o: o.name_full):
+        if obj.type != "LIGHT" or obj.hide_render:
+            continue
+        d, m = obj.data, np.array(obj.matrix_world, np.float64)
+        spot = dict(spot_size=float(d.spot_size), spot_blend=float(d.spot_blend)) if d.type == "SPOT" else {}
+        out.append(Light(kind=d.type.lower(), color=tuple(d.color), strength=float(d.energy),
+                         direction=tuple(-m[:3, 2]), position=tuple(m[:3, 3]), **spot))
+    return tuple(out)
+
+
 def remove_temporary_files() -> None:
     """Remove the VDBs written for file-less volumes (a render writes them again when it needs them)."""
     for p in list(_TEMP_FILES):
@@ -105,33 +217,44 @@ def remove_temporary_files() -> None:
         _TEMP_FILES.discard(p)
 
 
-def load_volume_cached(path: str, grid: str | None, inside: str, obj=None):
-    """The grid (loaded once per file version) placed by the volume object's matrix_world."""
+def load_volume_cached(path: str, grid: str | None, inside: str, matrix=None):
+    """The grid (loaded once per file version) placed by a volume object's matrix_world (4, 4)."""
     from dataclasses import replace
 
     from ..isosr_addon.volume import load_volume
 
     key = (path, os.path.getmtime(path), grid, inside)
     if key not in _VOLUMES:
-        _VOLUMES.clear()   # one volume at a time: they can be large
+        for k in [k for k in _VOLUMES if k[0] == path and k[2:] == key[2:]]:
+            del _VOLUMES[k]   # an older version of the file
         _VOLUMES[key] = load_volume(path, grid, None if inside == "AUTO" else inside.lower())
     v = _VOLUMES[key]
-    m = np.eye(4) if obj is None else np.array(obj.matrix_world, np.float64)
+    m = np.eye(4) if matrix is None else np.asarray(matrix, np.float64)
     if np.allclose(m, np.eye(4)):
         return v
     # values and brick tables are shared; only the placement differs
     return replace(v, index_to_world=m @ v.index_to_world, object_matrix=m, _bricks=v.bricks())
 
 
-def shading_for(settings, transparent: bool):
+def shading_for(settings, transparent: bool, lights: tuple = (), world=None):
+    """Shading of IsoSR's settings; the scene's lights when given; the World's colour as background (else
+    IsoSR's) unless the film is transparent."""
     from ..isosr_addon.pipeline import Shading
 
+    background = None if transparent else tuple(world.color)[:3] if world is not None else tuple(settings.background)
     return Shading(color=tuple(settings.color), ambient=settings.ambient, diffuse=settings.diffuse,
                    specular=settings.specular, shininess=settings.shininess, ao_strength=settings.ao_strength,
-                   light_dir=tuple(settings.light), background=None if transparent else tuple(settings.background))
+                   light_dir=tuple(settings.light), background=background, lights=lights)
 
 
-def sr_settings(settings, transparent: bool, frame_step: int = 1):
+def scene_sr_settings(scene):
+    """sr_settings of a Blender scene: its film, lights, World and frame step."""
+    s = scene.isosr
+    lights = scene_lights(scene) if s.use_scene_lights else ()
+    return sr_settings(s, bool(scene.render.film_transparent), scene.frame_step, lights, scene.world)
+
+
+def sr_settings(settings, transparent: bool, frame_step: int = 1, lights: tuple = (), world=None):
     from ..isosr_addon.pipeline import SRSettings
 
     mode = {"FAST": dict(model="fast"), "QUALITY": dict(model="quality"), "BILINEAR": dict(upscale="bilinear"),
@@ -142,54 +265,48 @@ def sr_settings(settings, transparent: bool, frame_step: int = 1):
                       warmup=settings.warmup, restart_every=settings.restart_every, source=settings.source.lower(),
                       max_gap=max(1, frame_step),
                       ao_rays=settings.ao_rays, accumulate=settings.accumulate,
-                      shading=shading_for(settings, transparent), **mode)
+                      shading=shading_for(settings, transparent, lights, world), **mode)
 
 
 class RenderJob:
     """One SRRenderer over the scene's frame range, rebuilt when anything it depends on changes."""
 
-    def __init__(self, key, volume, iso, cameras, frame_start, settings):
+    def __init__(self, key, scene, cameras, frame_start, settings, notes=()):
         from ..isosr_addon.pipeline import SRRenderer
 
-        self.key, self.frame_start = key, frame_start
-        self.renderer = SRRenderer(volume, iso, cameras, settings)
+        self.key, self.frame_start, self.notes = key, frame_start, list(notes)
+        self.renderer = SRRenderer(scene, None, cameras, settings)
 
     def render(self, frame: int):
         return self.renderer.render(frame - self.frame_start)
 
 
-def new_job(scene, cameras: list[Camera], frame_start: int, depsgraph=None, key=None, file=None) -> RenderJob:
-    """A render job for the scene's settings over `cameras` (the path starting at frame_start); `file`: the
-    (path, grid) of volume_file when the caller has it already (file-less volumes are saved once)."""
-    s = scene.isosr
-    vs = volume_settings(s)
-    path, grid = file or volume_file(s, depsgraph)
-    volume = load_volume_cached(path, grid, vs.inside, s.volume_object)
-    return RenderJob(key, volume, vs.iso, cameras, frame_start,
-                     sr_settings(s, bool(scene.render.film_transparent), scene.frame_step))
+def new_job(scene, cameras: list[Camera], frame_start: int, depsgraph=None, key=None, description=None) -> RenderJob:
+    """A render job for the scene (every rendered volume's isosurfaces, cut-aways, lights, settings) over
+    `cameras` (the path starting at frame_start); `description`: describe()'s, when the caller has it already
+    (file-less volumes are saved once)."""
+    notes = []
+    core = build_scene(description or describe(scene, depsgraph), notes)
+    return RenderJob(key, core, cameras, frame_start, scene_sr_settings(scene), notes)
 
 
 def job_for(scene, cameras: list[Camera], depsgraph, frame_start: int) -> RenderJob:
-    """The cached job for this scene state (volume file, settings, cameras of the path whose first frame is
-    frame_start)."""
-    s = scene.isosr
-    vs = volume_settings(s)
-    path, grid = volume_file(s, depsgraph)
-    # a VDB sequence, or a volume without a file (saved again every frame, it may be animated), keeps its job and
-    # recurrent state while the file changes from frame to frame
-    sequence = bool(s.volume_object.data.is_sequence) or path in _TEMP_FILES
-    source = (s.volume_object.name_full, "sequence") if sequence else (path, os.path.getmtime(path))
-    key = (source, grid, vs.inside, vs.iso, sr_settings(s, bool(scene.render.film_transparent), scene.frame_step),
-           np.array(s.volume_object.matrix_world).tobytes(),
-           json.dumps([c.to_dict() for c in cameras], sort_keys=True), frame_start)
+    """The cached job for this scene state (volume files, isosurfaces, settings, cameras of the path whose first
+    frame is frame_start)."""
+    desc = describe(scene, depsgraph)
+    items, clips = desc
+    sequence = [isinstance(it[2], tuple) for it in items]
+    # a sequence's key leaves its current file out: the job and its recurrent state carry on across files
+    stable = (tuple(it[:1] + it[2:] if seq else it for it, seq in zip(items, sequence)), clips)
+    key = (stable, scene_sr_settings(scene), json.dumps([c.to_dict() for c in cameras], sort_keys=True), frame_start)
     job = _JOB.get("job")
     if job is not None and job.key == key:
-        if sequence:
-            job.renderer.set_volume(load_volume_cached(path, grid, vs.inside, s.volume_object))
+        if any(sequence):
+            job.renderer.set_scene(build_scene(desc))
         return job
     if job is not None:
         job.renderer.close()
-    _JOB["job"] = new_job(scene, cameras, frame_start, depsgraph, key, file=(path, grid))
+    _JOB["job"] = new_job(scene, cameras, frame_start, depsgraph, key, description=desc)
     return _JOB["job"]
 
 

@@ -1,8 +1,10 @@
 """The "IsoSR" render engine: F12, Render Animation and `blender -b scene.blend -a` render through the pipeline.
 
-Combined is the shaded frame (premultiplied over a transparent film, or over IsoSR's background); Depth, Normal
-(world), AO, ViewNormal, Coverage and Mask are registered passes, so Render Layers, File Output and multilayer
-EXR output see them like Cycles' (Depth, Normal and AO follow the view layer's pass toggles). The recurrent state
+What is rendered is the scene: every Volume object visible to render (or IsoSR's Only object), each volume's
+isosurfaces, the objects marked as cut-aways, the scene's lights and World (bridge.py). Combined is the shaded
+frame (premultiplied over a transparent film, or over the World's colour); Depth, Normal (world), AO, DiffCol,
+IndexOB, ViewNormal, Coverage and Mask are registered passes, so Render Layers, File Output and multilayer EXR
+output see them like Cycles' (Depth, Normal, AO, Diffuse Color and Object Index follow the view layer's toggles). The recurrent state
 lives in the cached job (bridge.py): frames rendered in order continue it, others warm up first. The camera path
 is the whole animation as the file was saved (bridge.path_range), so a farm chunk (`blender -b -s S -e E -a`)
 warms up from S - warm-up and normalizes depth like a render of every frame.
@@ -39,6 +41,10 @@ class IsoSREngine(bpy.types.RenderEngine):
             self.register_pass(scene, renderlayer, "Normal", 3, "XYZ", "VECTOR")
         if renderlayer.use_pass_ambient_occlusion:
             self.register_pass(scene, renderlayer, "AO", 3, "RGB", "COLOR")
+        if renderlayer.use_pass_diffuse_color:
+            self.register_pass(scene, renderlayer, "DiffCol", 3, "RGB", "COLOR")
+        if renderlayer.use_pass_object_index:
+            self.register_pass(scene, renderlayer, "IndexOB", 1, "X", "VALUE")
         for p in EXTRA_PASSES:
             self.register_pass(scene, renderlayer, *p)
 
@@ -78,6 +84,9 @@ class IsoSREngine(bpy.types.RenderEngine):
             cameras = [bridge.camera_from_object(scene.camera, scene)]
             job = bridge.job_for(scene, cameras, depsgraph, frame)
             index_frame = frame
+        for note in job.notes:   # once per job: e.g. a volume rendered at its suggested isovalue
+            self.report({"INFO"}, f"IsoSR: {note}")
+        job.notes.clear()
         if self.test_break():
             return
         if not bridge.kernels_compiled():
@@ -105,6 +114,13 @@ class IsoSREngine(bpy.types.RenderEngine):
             put("Normal", g.normal)
         if g.ao is not None and (vl is None or vl.use_pass_ambient_occlusion):
             put("AO", np.repeat(g.ao[..., None], 3, -1))
+        hit = g.coverage > 0
+        if vl is None or vl.use_pass_diffuse_color:   # a scene without colours: its one colour where covered
+            put("DiffCol", g.diffuse_color if g.diffuse_color is not None else
+                hit[..., None] * np.asarray(job.renderer.settings.shading.color, np.float32))
+        if vl is None or vl.use_pass_object_index:
+            put("IndexOB", g.object_index if g.object_index is not None else
+                hit * np.float32(job.renderer.scene.surfaces[0].index))
         put("ViewNormal", g.view_normal)
         put("Coverage", g.coverage)
         put("Mask", mask_from_coverage(g.coverage))

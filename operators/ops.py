@@ -21,8 +21,54 @@ def _report_errors(op, fn):
     return {"CANCELLED"}
 
 
+def _volume_object(context):
+    """The Volume object an isosurface operator acts on: the active object if it is one, else IsoSR's Only."""
+    obj = context.object
+    if obj is not None and obj.type == "VOLUME":
+        return obj
+    if context.scene.isosr.volume_object is not None:
+        return context.scene.isosr.volume_object
+    raise IsoSRError("select a Volume object first")
+
+
+class ISOSR_OT_surface_add(bpy.types.Operator):
+    """Add an isosurface to the volume (the first one at the suggested isovalue, others copy the active one)"""
+    bl_idname = "isosr.surface_add"
+    bl_label = "Add Isosurface"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        def run():
+            vs = _volume_object(context).data.isosr
+            first = not len(vs.surfaces)
+            new = vs.surfaces.add()
+            if not first:
+                old = vs.surfaces[min(vs.active_surface, len(vs.surfaces) - 2)]
+                new.iso, new.color, new.use_material = old.iso, old.color, old.use_material
+            vs.active_surface = len(vs.surfaces) - 1
+            return bpy.ops.isosr.suggest_iso() if first else {"FINISHED"}
+        return _report_errors(self, run)
+
+
+class ISOSR_OT_surface_remove(bpy.types.Operator):
+    """Remove the active isosurface"""
+    bl_idname = "isosr.surface_remove"
+    bl_label = "Remove Isosurface"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        def run():
+            vs = _volume_object(context).data.isosr
+            if len(vs.surfaces):
+                vs.surfaces.remove(min(vs.active_surface, len(vs.surfaces) - 1))
+                vs.active_surface = max(0, min(vs.active_surface, len(vs.surfaces) - 1))
+            return {"FINISHED"}
+        return _report_errors(self, run)
+
+
 class ISOSR_OT_suggest_iso(bpy.types.Operator):
-    """Set the isovalue from the grid's histogram (Otsu threshold of the non-background voxels)"""
+    """Set the active isosurface's isovalue from the grid's histogram (Otsu threshold of the non-background voxels;
+    0 for a level set)"""
     bl_idname = "isosr.suggest_iso"
     bl_label = "Suggest Isovalue"
     bl_options = {"REGISTER", "UNDO"}
@@ -31,14 +77,18 @@ class ISOSR_OT_suggest_iso(bpy.types.Operator):
         def run():
             from ..isosr_addon.volume import suggest_isovalue
 
-            s = context.scene.isosr
-            vs = bridge.volume_settings(s)
-            path, grid = bridge.volume_file(s)
-            vol = bridge.load_volume_cached(path, grid, vs.inside, s.volume_object)
-            vs.iso = suggest_isovalue(vol)
+            obj = _volume_object(context)
+            vs = obj.data.isosr
+            path, grid = bridge.volume_file(obj)
+            vol = bridge.load_volume_cached(path, grid, vs.inside)
+            iso = suggest_isovalue(vol)
+            if not len(vs.surfaces):
+                vs.surfaces.add()
+            vs.active_surface = min(vs.active_surface, len(vs.surfaces) - 1)
+            vs.surfaces[vs.active_surface].iso = iso
             if not vs.grid:
                 vs.grid = vol.grid_name
-            self.report({"INFO"}, f"IsoSR: isovalue {vs.iso:.6g} (grid {vol.grid_name!r})")
+            self.report({"INFO"}, f"IsoSR: isovalue {iso:.6g} (grid {vol.grid_name!r})")
             return {"FINISHED"}
         return _report_errors(self, run)
 
@@ -68,6 +118,8 @@ class _RenderToFolder:
         if not all(f in path_frames for f in self.todo):
             path_frames = self.todo or asked
         self.job = bridge.new_job(scene, bridge.path_cameras(scene, path_frames, scene.frame_set), path_frames[0])
+        for note in self.job.notes:
+            self.report({"INFO"}, f"IsoSR: {note}")
         os.makedirs(self.out, exist_ok=True)
         self.done = 0
 
@@ -158,4 +210,5 @@ class ISOSR_OT_render_animation(_RenderToFolder, bpy.types.Operator):
         return range(scene.frame_start, scene.frame_end + 1, scene.frame_step)
 
 
-CLASSES = (ISOSR_OT_suggest_iso, ISOSR_OT_render_frame, ISOSR_OT_render_animation)
+CLASSES = (ISOSR_OT_surface_add, ISOSR_OT_surface_remove, ISOSR_OT_suggest_iso, ISOSR_OT_render_frame,
+           ISOSR_OT_render_animation)

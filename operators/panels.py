@@ -2,13 +2,49 @@
 import bpy
 
 
+class ISOSR_UL_surfaces(bpy.types.UIList):
+    """One row per isosurface: shown, isovalue, colour."""
+
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index=0):
+        row = layout.row(align=True)
+        row.prop(item, "show", text="", icon="HIDE_OFF" if item.show else "HIDE_ON", emboss=False)
+        row.prop(item, "iso", text="", emboss=False)
+        if item.use_material:
+            row.label(text="", icon="MATERIAL")
+        else:
+            row.prop(item, "color", text="")
+
+
 def draw_volume(layout, vs):
+    """A volume's grid, isosurfaces (list with add / remove / suggest) and colour field."""
     col = layout.column()
     col.prop(vs, "grid")
-    row = col.row(align=True)
-    row.prop(vs, "iso")
-    row.operator("isosr.suggest_iso", text="", icon="AUTO")
     col.prop(vs, "inside")
+    row = col.row()
+    row.template_list("ISOSR_UL_surfaces", "", vs, "surfaces", vs, "active_surface", rows=3)
+    side = row.column(align=True)
+    side.operator("isosr.surface_add", text="", icon="ADD")
+    side.operator("isosr.surface_remove", text="", icon="REMOVE")
+    side.operator("isosr.suggest_iso", text="", icon="AUTO")
+    if not len(vs.surfaces):
+        col.label(text="None set: renders the suggested isovalue", icon="INFO")
+    elif vs.active_surface < len(vs.surfaces):
+        act = vs.surfaces[vs.active_surface]
+        col.prop(act, "iso")
+        col.prop(act, "use_material")
+        sub = col.column()
+        sub.active = not act.use_material and not vs.color_grid
+        sub.prop(act, "color")
+    col.separator()
+    col.prop(vs, "color_grid")
+    sub = col.column()
+    sub.active = bool(vs.color_grid)
+    sub.prop(vs, "color_map")
+    sub.prop(vs, "color_auto_range")
+    rng = sub.row(align=True)
+    rng.active = not vs.color_auto_range
+    rng.prop(vs, "color_min")
+    rng.prop(vs, "color_max")
 
 
 def draw_settings(layout, s, render_buttons=True):
@@ -16,6 +52,7 @@ def draw_settings(layout, s, render_buttons=True):
     col.prop(s, "volume_object")
     if s.volume_object is not None:
         draw_volume(col, s.volume_object.data.isosr)
+    col.prop(s, "use_scene_lights")
     col.separator()
     col.prop(s, "source")
     col.prop(s, "factor")
@@ -78,8 +115,8 @@ class ISOSR_PT_render_shading(_RenderTab, bpy.types.Panel):
 
 
 class ISOSR_PT_volume(bpy.types.Panel):
-    """On the Volume data tab: this volume's isosurface settings, and IsoSR's when it is the one rendered."""
-    bl_label = "IsoSR Isosurface"
+    """On the Volume data tab: this volume's isosurfaces; every visible volume renders unless Only is set."""
+    bl_label = "IsoSR Isosurfaces"
     bl_space_type = "PROPERTIES"
     bl_region_type = "WINDOW"
     bl_context = "data"
@@ -91,13 +128,31 @@ class ISOSR_PT_volume(bpy.types.Panel):
     def draw(self, context):
         s = context.scene.isosr
         self.layout.use_property_split = True
-        if s.volume_object != context.object:
-            # this volume's own isosurface settings, and how to make it the one IsoSR renders
-            draw_volume(self.layout, context.object.data.isosr)
-            self.layout.label(text=f"IsoSR renders {s.volume_object.name if s.volume_object else 'no volume'}: "
-                                   "pick this one in Render > IsoSR", icon="INFO")
-            return
-        draw_settings(self.layout, s)
+        draw_volume(self.layout, context.object.data.isosr)
+        if s.volume_object is not None and s.volume_object != context.object:
+            self.layout.label(text=f"IsoSR renders only {s.volume_object.name} (Render > IsoSR > Only)", icon="INFO")
 
 
-CLASSES = (ISOSR_PT_render, ISOSR_PT_render_shading, ISOSR_PT_volume)
+class ISOSR_PT_object(bpy.types.Panel):
+    """On the Object tab of Empties and meshes: whether the object cuts IsoSR's isosurfaces."""
+    bl_label = "IsoSR Cut-away"
+    bl_space_type = "PROPERTIES"
+    bl_region_type = "WINDOW"
+    bl_context = "object"
+
+    @classmethod
+    def poll(cls, context):
+        return context.object is not None and context.object.type in ("EMPTY", "MESH")
+
+    def draw_header(self, context):
+        self.layout.prop(context.object, "isosr_cutaway", text="")
+
+    def draw(self, context):
+        obj = context.object
+        box = obj.type == "EMPTY" and obj.empty_display_type == "CUBE"
+        self.layout.active = obj.isosr_cutaway
+        self.layout.label(text="Cuts away its cube" if box else "Cuts away the side its local +Z points to",
+                          icon="MOD_BOOLEAN")
+
+
+CLASSES = (ISOSR_UL_surfaces, ISOSR_PT_render, ISOSR_PT_render_shading, ISOSR_PT_volume, ISOSR_PT_object)

@@ -1,8 +1,11 @@
-"""Scene settings of IsoSR (`scene.isosr`). Output size, frame range and camera are the scene's own."""
+"""IsoSR's settings: the scene's (`scene.isosr`), each volume's (`volume.isosr`: grid, isosurfaces, colour field)
+and each object's cut-away flag (`object.isosr_cutaway`). Output size, frame range, camera, lights and world
+are the scene's own."""
 import bpy
-from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty,
-                       PointerProperty, StringProperty)
+from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, FloatVectorProperty,
+                       IntProperty, PointerProperty, StringProperty)
 
+from ..isosr_addon.scene import COLOR_MAPS
 from ..isosr_addon.shading import DEFAULT_BACKGROUND, Shading
 
 _S = Shading()   # the shading defaults, defined once in the core
@@ -12,21 +15,56 @@ def _is_volume(self, obj):
     return obj.type == "VOLUME"
 
 
-class IsoSRVolumeSettings(bpy.types.PropertyGroup):
-    """What belongs to the volume itself (`volume.isosr` on the Volume data): which grid and which isosurface."""
-    grid: StringProperty(name="Grid", default="", description="Grid name (empty: the first float grid)")
+class IsoSRSurface(bpy.types.PropertyGroup):
+    """One isosurface of a volume's grid (`volume.isosr.surfaces`)."""
     iso: FloatProperty(name="Isovalue", default=0.5, precision=4,
                        description="Isovalue in the grid's own units (Suggest picks one from the histogram)")
+    color: FloatVectorProperty(name="Color", subtype="COLOR", size=3, min=0, max=1, default=_S.color)
+    use_material: BoolProperty(name="Material Color", default=False,
+                               description="Take the colour from the object's material (Base Color) instead")
+    show: BoolProperty(name="Show", default=True, description="Render this isosurface")
+
+
+def _first_iso(self):
+    return self.surfaces[0].iso if len(self.surfaces) else 0.0
+
+
+def _set_first_iso(self, value):
+    if not len(self.surfaces):
+        self.surfaces.add()
+    self.surfaces[0].iso = value
+
+
+class IsoSRVolumeSettings(bpy.types.PropertyGroup):
+    """What belongs to the volume itself (`volume.isosr` on the Volume data): which grid, its isosurfaces and
+    what colours them."""
+    grid: StringProperty(name="Grid", default="", description="Grid name (empty: the first float grid)")
+    surfaces: CollectionProperty(type=IsoSRSurface, name="Isosurfaces")
+    active_surface: IntProperty(name="Active Isosurface", default=0, min=0)
+    iso: FloatProperty(name="Isovalue", precision=4, get=_first_iso, set=_set_first_iso,
+                       description="The first isosurface's isovalue (setting it adds one when there is none)")
     inside: EnumProperty(name="Inside", default="AUTO", items=[
         ("AUTO", "Auto", "Fog volumes: value >= iso; level sets: value <= iso"),
         ("ABOVE", "Above", "Inside is value >= iso"),
         ("BELOW", "Below", "Inside is value <= iso")])
+    color_grid: StringProperty(name="Color Grid", default="",
+                               description="Colour the surfaces by this grid of the same file (empty: their colours)")
+    color_map: EnumProperty(name="Color Map", default="viridis",
+                            items=[(m, m.title(), f"The {m} colour map") for m in COLOR_MAPS])
+    color_auto_range: BoolProperty(name="Auto Range", default=True,
+                                   description="Map the colour grid's whole value range onto the colour map")
+    color_min: FloatProperty(name="Min", default=0.0, description="Value at the colour map's start")
+    color_max: FloatProperty(name="Max", default=1.0, description="Value at the colour map's end")
 
 
 class IsoSRSettings(bpy.types.PropertyGroup):
     """How the scene renders (`scene.isosr`); grid and isovalue are the chosen volume's (`volume.isosr`)."""
-    volume_object: PointerProperty(name="Volume", type=bpy.types.Object, poll=_is_volume,
-                                   description="Volume object whose VDB grid is rendered as an isosurface")
+    volume_object: PointerProperty(name="Only", type=bpy.types.Object, poll=_is_volume,
+                                   description="Render only this Volume object (empty: every Volume object "
+                                               "visible to render)")
+    use_scene_lights: BoolProperty(name="Scene Lights", default=True,
+                                   description="Shade with the scene's lights (Sun, Point, Spot, Area as point); "
+                                               "off, or without lights: one light in camera space")
     source: EnumProperty(name="G-buffer", default="RAYCAST", items=[
         ("RAYCAST", "IsoSR ray-caster", "Ray-cast the grid directly (fast, exact isosurface)"),
         ("CYCLES", "Cycles", "Render a Volume to Mesh isosurface with Cycles at low resolution")])
@@ -67,19 +105,25 @@ class IsoSRSettings(bpy.types.PropertyGroup):
     shininess: FloatProperty(name="Shininess", default=_S.shininess, min=1.0, max=512.0)
     background: FloatVectorProperty(name="Background", subtype="COLOR", size=3, min=0, max=1,
                                     default=DEFAULT_BACKGROUND,
-                                    description="Used when Film > Transparent is off")
+                                    description="Used when Film > Transparent is off and the scene has no World "
+                                                "(else the World's colour)")
     output_dir: StringProperty(name="Output", subtype="DIR_PATH", default="//isosr/",
                                description="Folder for the Render Animation button's frames (EXR + PNG)")
 
 
-CLASSES = (IsoSRVolumeSettings, IsoSRSettings)
+CLASSES = (IsoSRSurface, IsoSRVolumeSettings, IsoSRSettings)
 
 
 def register():
     bpy.types.Volume.isosr = PointerProperty(type=IsoSRVolumeSettings)
     bpy.types.Scene.isosr = PointerProperty(type=IsoSRSettings)
+    bpy.types.Object.isosr_cutaway = BoolProperty(
+        name="IsoSR Cut-away", default=False,
+        description="Cut this object's region out of IsoSR's isosurfaces: an Empty with Cube display cuts its "
+                    "box, any other object the half-space its local +Z points to")
 
 
 def unregister():
+    del bpy.types.Object.isosr_cutaway
     del bpy.types.Scene.isosr
     del bpy.types.Volume.isosr

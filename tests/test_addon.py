@@ -291,6 +291,11 @@ class _Layout:
         assert hasattr(getattr(bpy.ops, mod), op), idname
         self.seen.append(idname)
 
+    def template_list(self, list_id, _, data, prop, active_data, active_prop, **__):
+        assert hasattr(bpy.types, list_id), list_id
+        for owner, name in ((data, prop), (active_data, active_prop)):
+            self.prop(owner, name)
+
 
 def test_panels_draw_existing_properties_and_operators(addon, tmp_path):
     build_scene(tmp_path, "BILINEAR", frames=1)
@@ -298,7 +303,13 @@ def test_panels_draw_existing_properties_and_operators(addon, tmp_path):
     seen = []
     panels.draw_settings(_Layout(seen), bpy.context.scene.isosr)
     panels.draw_shading(_Layout(seen), bpy.context.scene.isosr)
-    assert {"iso", "grid", "model", "isosr.render_animation", "isosr.suggest_iso", "background"} <= set(seen)
+    assert {"iso", "grid", "model", "isosr.render_animation", "isosr.suggest_iso", "background", "surfaces",
+            "color_grid", "use_scene_lights", "isosr.surface_add"} <= set(seen)
+    seen.clear()
+    obj = bpy.data.objects.new("cut", None)
+    bpy.context.scene.collection.objects.link(obj)
+    panels.ISOSR_PT_object.draw_header(type("P", (), {"layout": _Layout(seen)})(), type("C", (), {"object": obj})())
+    assert seen == ["isosr_cutaway"]
 
 
 def test_a_volume_without_a_file_is_rendered_from_its_evaluated_grids(addon, tmp_path):
