@@ -34,6 +34,12 @@ COLOR_MAPS = {
     "grey": [(0.0, 0.0, 0.0), (1.0, 1.0, 1.0)],
 }
 CLIP_KINDS = ("box", "plane")
+# The kernels take the arrays as tuples (free to index per ray; numba compiles once per tuple length), padded to
+# these lengths unless the scene is one surface of one volume: two compiled versions in all, not one per scene.
+MAX_VOLUMES = 8       # distinct volumes and colour fields
+MAX_SURFACES = 16
+_PAD_VOLUME = np.zeros((2, 2, 2), np.float32)
+_PAD_BRICKS = np.zeros((1, 1, 1), np.int8)
 
 
 def color_lut(color_map, size: int) -> np.ndarray:
@@ -146,6 +152,9 @@ class Scene:
     def __post_init__(self):
         if not self.surfaces:
             raise IsoSRError("nothing to render: the scene has no isosurfaces")
+        if len(self.surfaces) > MAX_SURFACES or len(self.volumes) > MAX_VOLUMES:
+            raise IsoSRError(f"a scene holds at most {MAX_SURFACES} isosurfaces of at most {MAX_VOLUMES} volumes "
+                             f"and colour grids; this one has {len(self.surfaces)} of {len(self.volumes)}: hide some")
 
     @property
     def volumes(self) -> list[Volume]:
@@ -216,8 +225,11 @@ class Scene:
                 clips[k, 1:10] = c.world_to_local[:3, :3].ravel()
                 clips[k, 10:13] = c.world_to_local[:3, 3]
             assert BRICK == 8   # trace() marches with the brick side as a constant
-            # tuples, not numba typed lists: indexing a tuple costs nothing per ray (one compile per length)
-            self._packed = (tuple(v.values for v in vols), tuple(bstates), sp, clips, lut)
+            values = [v.values for v in vols]
+            if len(values) > 1 or len(bstates) > 1:
+                values += [_PAD_VOLUME] * (MAX_VOLUMES - len(values))
+                bstates += [_PAD_BRICKS] * (MAX_SURFACES - len(bstates))
+            self._packed = (tuple(values), tuple(bstates), sp, clips, lut)
         return self._packed
 
 

@@ -135,18 +135,7 @@ def test_cut_through_nested_isosurfaces_shows_the_inner_one():
 
 
 def test_colour_by_a_second_grid_of_the_same_file(tmp_path):
-    vdb = import_openvdb()
-    density = vdb.createLevelSetSphere(radius=SPHERE_R, center=SPHERE_C, voxelSize=SPHERE_VOXEL, halfWidth=3.0)
-    density.name = "density"
-    n = 160
-    x = (np.arange(n) - n // 2) * SPHERE_VOXEL * 1.0   # temperature = world x, on the same voxel grid
-    temp = vdb.FloatGrid()
-    temp.copyFromArray(np.broadcast_to(x[:, None, None], (n, n, n)).astype(np.float32).copy(),
-                       ijk=(-n // 2, -n // 2, -n // 2))
-    temp.transform = density.transform
-    temp.name = "temperature"
-    path = str(tmp_path / "two_grids.vdb")
-    vdb.write(path, grids=[density, temp])
+    path = write_two_grids(str(tmp_path / "two_grids.vdb"))
     vol = load_volume(path, "density")
     field = load_volume(path, "temperature")
     cam = camera_towards(C, (0.2, -1, 0.3), 10.0, width=64, height=64)
@@ -222,3 +211,44 @@ def test_scene_input_errors():
         color_lut("rainbow", 8)
     np.testing.assert_allclose(Clip.parse("plane:1,2,3,0,0,2").world_to_local @ [1, 2, 4, 1], [0, 0, 1, 1],
                                atol=1e-12)
+
+
+def write_two_grids(path):
+    """A level-set sphere ("density") and temperature = world x ("temperature") on its voxel grid."""
+    vdb = import_openvdb()
+    density = vdb.createLevelSetSphere(radius=SPHERE_R, center=SPHERE_C, voxelSize=0.1, halfWidth=3.0)
+    density.name = "density"
+    n = 80
+    x = (np.arange(n) - n // 2) * 0.1
+    temp = vdb.FloatGrid()
+    temp.copyFromArray(np.broadcast_to(x[:, None, None], (n, n, n)).astype(np.float32).copy(),
+                       ijk=(-n // 2, -n // 2, -n // 2))
+    temp.transform, temp.name = density.transform, "temperature"
+    vdb.write(path, grids=[density, temp])
+    return path
+
+
+def test_cli_renders_a_scene_with_surfaces_cuts_colour_grid_and_sun(tmp_path):
+    from test_cli_errors import run_cli
+
+    from isosr_addon.exr import read_exr
+
+    path = write_two_grids(str(tmp_path / "fire.vdb"))
+    out = tmp_path / "out"
+    cx, cy, cz = SPHERE_C
+    r = run_cli("render", path, "--grid", "density", "--iso", "0", "--surface", "-0.1:1,0,0",
+                "--clip", f"plane:{cx},{cy},{cz},0,0,1", "--color-grid", "temperature", "--color-map", "grey",
+                "--color-range=-3.5,3.5", "--sun=0,0,-1:2", "--size", "48x32", "--elevation", "60",
+                "--upscale", "bilinear", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    ch, meta = read_exr(str(out / "0001.exr"))
+    assert {"ViewLayer.DiffCol.R", "ViewLayer.IndexOB.X"} <= set(ch)
+    assert len(meta["surfaces"]) == 2 and meta["clips"][0]["kind"] == "plane"
+    cov = ch["ViewLayer.Mask.V"] > 0.99
+    col = ch["ViewLayer.DiffCol.R"][cov]
+    assert cov.sum() > 50 and col.max() - col.min() > 0.2   # coloured by x, not one colour
+    for bad, says in ((("--clip", "cone:1"), "box:CX"), (("--surface", "x:1,2"), "ISO:R,G,B"),
+                      (("--sun=0,0,0",), "--sun"), (("--color-grid", "nope"), "nope")):
+        r = run_cli("render", path, "--iso", "0", "--size", "16x16", "--upscale", "bilinear",
+                    "--out", str(tmp_path / "bad"), *bad)
+        assert r.returncode != 0 and says in r.stderr and "Traceback" not in r.stderr, r.stderr
