@@ -98,11 +98,23 @@ def _add_volume_args(p) -> None:
                    help=f"EXR compression (default {DEFAULT_CODEC}; {', '.join(LOSSY_CODECS)} are lossy)")
 
 
+def _arg(parse):
+    """An argparse type from a parser that raises IsoSRError: argparse's own one-line usage error instead."""
+    def convert(text):
+        try:
+            return parse(text)
+        except IsoSRError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+    convert.__name__ = parse.__name__
+    return convert
+
+
 def _add_scene_args(p) -> None:
 
     sc = p.add_argument_group("scene: more isosurfaces, cut-aways, colour by another grid")
-    sc.add_argument("--surface", action="append", type=parse_surface, default=[], metavar="ISO[:R,G,B]",
-                    help="another isosurface of the grid, with its linear colour (repeatable); the nearest wins")
+    sc.add_argument("--surface", action="append", type=_arg(parse_surface), default=[], metavar="ISO[:R,G,B]",
+                    help="another isosurface of the grid, with its linear colour (repeatable; write --surface=-1 "
+                         "for a negative value); the nearest wins")
     sc.add_argument("--clip", action="append", default=[], metavar="box:CX,CY,CZ,HX,HY,HZ|plane:PX,PY,PZ,NX,NY,NZ",
                     help="cut away a box (centre, half sizes) or the half-space a plane's normal points to, world "
                          "units (repeatable); the cut faces are drawn")
@@ -234,9 +246,9 @@ def build_parser() -> argparse.ArgumentParser:
     sh.add_argument("--light", type=_rgb, default=d.light_dir,
                     help="light direction x,y,z in camera space (default 0,0,1: a headlight)")
     sh.add_argument("--background", type=_rgb, help="opaque background R,G,B (default: transparent Combined)")
-    sh.add_argument("--sun", action="append", type=parse_sun, metavar="X,Y,Z[:STRENGTH]",
+    sh.add_argument("--sun", action="append", type=_arg(parse_sun), metavar="X,Y,Z[:STRENGTH]",
                     help="a sun light in world space (the direction it travels; W/m^2, default 1), repeatable; "
-                         "suns replace --light")
+                         "suns replace --light; write --sun=-1,0,0 for a negative first value")
     r.add_argument("--passes", type=lambda t: tuple(x.strip() for x in t.split(",")),
                    help="EXR passes to write, comma separated (default all: " + ",".join(EXR_PASSES) + ")")
     cl = r.add_argument_group("distributed (Dask, the optional cluster extra)")

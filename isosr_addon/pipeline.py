@@ -327,7 +327,7 @@ class SRRenderer:
         s = self.settings
         g.meta.update(iso=self.iso, factor=s.factor, method=self.method, temporal=s.temporal,
                       depth_range=[self.near, self.far], camera_cut=cut, warmup_frames=warm,
-                      camera=self.cameras[i].to_dict(), volume=self.volume.path)
+                      camera=self.cameras[i].to_dict(), volume=self.volume.path, **self.scene.meta())
         return Frame(gbuffer=g, combined=combined, timings=t, cut=cut)
 
     @property

@@ -78,10 +78,7 @@ def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = No
     first = scene.surfaces[0]
     meta = {"iso": first.iso, "step_voxels": float(step), "ssaa": int(ssaa), "inside": first.volume.inside,
             "grid": first.volume.grid_name, "seconds": seconds, "primary_rays": int(count.sum())}
-    if len(scene.surfaces) > 1 or scene.clips:
-        meta["surfaces"] = [dict(name=s.name, grid=s.volume.grid_name, iso=s.iso, index=s.index)
-                            for s in scene.surfaces]
-        meta["clips"] = [dict(kind=c.kind, world_to_local=c.world_to_local.tolist()) for c in scene.clips]
+    meta.update(scene.meta())
     if ao_samples:
         meta.update(ao_samples=int(ao_samples), ao_radius=radius, ao_falloff=bool(ao_falloff), ao_seed=int(seed),
                     ao_step_voxels=float(ao_step))

@@ -184,6 +184,15 @@ class Scene:
     def diagonal(self) -> float:
         return 2.0 * self.bounding_sphere()[1]
 
+    def meta(self) -> dict:
+        """What the EXR header records of a scene beyond one isosurface: its surfaces and cut-aways."""
+        if len(self.surfaces) == 1 and not self.clips:
+            return {}
+        return dict(surfaces=[dict(name=s.name, grid=s.volume.grid_name, iso=s.iso, index=s.index,
+                                   color_grid=s.color_field.grid_name if s.color_field is not None else None)
+                              for s in self.surfaces],
+                    clips=[dict(kind=c.kind, world_to_local=c.world_to_local.tolist()) for c in self.clips])
+
     def object_index(self, surface: np.ndarray) -> np.ndarray:
         """IndexOB (H, W) float32 from the per-pixel surface numbers (-1: background, index 0)."""
         idx = np.array([0.0] + [float(s.index) for s in self.surfaces], np.float32)

@@ -236,7 +236,7 @@ def test_cli_renders_a_scene_with_surfaces_cuts_colour_grid_and_sun(tmp_path):
     path = write_two_grids(str(tmp_path / "fire.vdb"))
     out = tmp_path / "out"
     cx, cy, cz = SPHERE_C
-    r = run_cli("render", path, "--grid", "density", "--iso", "0", "--surface", "-0.1:1,0,0",
+    r = run_cli("render", path, "--grid", "density", "--iso", "0", "--surface=-0.1:1,0,0",
                 "--clip", f"plane:{cx},{cy},{cz},0,0,1", "--color-grid", "temperature", "--color-map", "grey",
                 "--color-range=-3.5,3.5", "--sun=0,0,-1:2", "--size", "48x32", "--elevation", "60",
                 "--upscale", "bilinear", "--out", str(out))
