@@ -63,7 +63,9 @@ def _numbered_frames(exr_path: str) -> list[int]:
 
 def setup_compositor(scene, exr_path: str | None = None, passes_dir: str | None = None):
     """Wire Render Layers (or an Image node on an EXR sequence written by the CLI) -> IsoSR Shading -> output,
-    plus a File Output node with the passes when passes_dir is given. Returns the compositor tree."""
+    (DiffCol, where the passes have it, -> the group's Color), plus a File Output node with the passes when
+    passes_dir is given. Returns the compositor tree. The group shades with its camera-space light: a render
+    with scene lights matches it only in that light's direction."""
     tree = scene_compositor(scene)
     if tree is None:
         tree = bpy.data.node_groups.new("IsoSR Compositing", "CompositorNodeTree")
@@ -91,6 +93,9 @@ def setup_compositor(scene, exr_path: str | None = None, passes_dir: str | None 
     tree.links.new(ao, shading.inputs["AO"])
     tree.links.new(src.outputs["Alpha"], shading.inputs["Alpha"])
     tree.links.new(src.outputs["Depth"], shading.inputs["Depth"])
+    color = src.outputs.get("DiffCol")   # a scene with surface colours: the group shades each pixel's colour
+    if color is not None and (color.enabled if hasattr(color, "enabled") else True):
+        tree.links.new(color, shading.inputs["Color"])
     out = next((n for n in tree.nodes if n.bl_idname == "NodeGroupOutput"), None) or tree.nodes.new("NodeGroupOutput")
     out.location = (600, 0)
     tree.links.new(shading.outputs["Image"], out.inputs[0])

@@ -4,7 +4,7 @@ at 90 degrees, and a volume rendered with nothing set (its suggested isovalue). 
 they are laid out (their draw code run against a recording layout).
 
     .venv/bin/python scripts/scene_figures.py --out docs/scenes.png     # needs ../shared/volumes
-    .venv/bin/python scripts/scene_figures.py --panels                  # the panel layout as text (needs bpy)
+    .venv/bin/python scripts/scene_figures.py --panels --readme README.md   # the panel layout as text (bpy)
 """
 import argparse
 import math
@@ -125,14 +125,18 @@ class Recorder:
         p = data.bl_rna.properties[name]
         self.lines.append("  " * self.depth + (text if text is not None else p.name or name))
 
-    def operator(self, idname, text=None, **_):
-        self.lines.append("  " * self.depth + f"[{text or idname}]")
+    def operator(self, idname, text=None, icon=None, **_):
+        import bpy
+
+        mod, op = idname.split(".")
+        label = getattr(getattr(bpy.ops, mod), op).get_rna_type().name
+        self.lines.append("  " * self.depth + f"[{text or label}]")
 
     def template_list(self, list_id, _, data, prop, *__, **___):
         self.lines.append("  " * self.depth + f"[list of {data.bl_rna.properties[prop].name}: show, isovalue, colour]")
 
 
-def print_panels():
+def print_panels(readme=None):
     import bpy
 
     from conftest import import_addon
@@ -141,6 +145,7 @@ def print_panels():
     bpy.ops.wm.read_homefile(use_empty=True)
     mod.register()
     panels_mod = mod.operators.panels
+    blocks = []
     vd = bpy.data.volumes.new("ct")
     vd.isosr.surfaces.add()
     obj = bpy.data.objects.new("ct", vd)
@@ -151,19 +156,26 @@ def print_panels():
                         ("Properties > Object > IsoSR Cut-away", lambda lay: lay.prop(obj, "isosr_cutaway"))):
         lines = []
         draw(Recorder(lines))
-        print(f"{title}\n" + "\n".join(l for l in lines) + "\n")
+        blocks.append(f"{title}\n" + "\n".join(lines))
     mod.unregister()
+    text = "```\n" + "\n\n".join(blocks) + "\n```"
+    print(text)
+    if readme:
+        from readme_block import replace_block
+
+        replace_block(readme, "scene_panels", text)
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", help="the figure (PNG)")
     ap.add_argument("--panels", action="store_true", help="print the Blender panels as laid out")
+    ap.add_argument("--readme", help="with --panels: write them into this file's scene_panels block")
     args = ap.parse_args()
     if args.out:
         figure(args.out)
     if args.panels:
-        print_panels()
+        print_panels(args.readme)
     return 0
 
 

@@ -63,3 +63,31 @@ def test_node_group_matches_python_shading(tmp_path, sphere):
     # rebuilding keeps one group of that name
     build_shading_group(bpy)
     assert sum(t.name.startswith(GROUP_NAME) for t in bpy.data.node_groups) == 1
+
+
+def test_node_group_takes_the_surface_colour_pass(tmp_path, sphere):
+    """A scene with surface colours: the set-up links DiffCol to the group's Color, so the composite equals
+    the Python shading with that colour per pixel."""
+    import importlib
+
+    import bpy
+
+    from isosr_addon.scene import Clip, Scene, Surface
+
+    import_addon()
+    nodes = importlib.import_module("isosr.nodes")
+    bpy.ops.wm.read_homefile(use_empty=True)
+    cams = [camera_towards(SPHERE_C, (1, 0.4, 0.3), 12.0, width=40, height=30)] * 2
+    two = Scene([Surface(sphere, 0.0, (0.9, 0.2, 0.1)), Surface(sphere, -0.1, (0.1, 0.3, 0.9))],
+                [Clip.plane(SPHERE_C, (1, 0.4, 0.3))])
+    g = render_frame(two, cams, 1, None, ao_samples=16)
+    assert len({tuple(np.round(c, 3)) for c in g.diffuse_color[g.coverage == 1]}) == 2   # both colours in view
+    path = write_frame(g, str(tmp_path), 1, precision="full")[0]
+    scene = bpy.context.scene
+    tree = nodes.setup_compositor(scene, exr_path=path)
+    group = next(n for n in tree.nodes if n.bl_idname == "CompositorNodeGroup")
+    assert group.inputs["Color"].is_linked
+    group.inputs["Background"].default_value = (0.05, 0.1, 0.2, 1.0)
+    got = np.stack([render_composite(bpy, scene, str(tmp_path / "shaded.exr"), 40, 30)[c] for c in "RGB"], -1)
+    expect = shade(g.view_normal, g.coverage, g.ao, color=g.diffuse_color, background=(0.05, 0.1, 0.2))
+    assert np.abs(got - expect[..., :3]).max() <= 1e-3
