@@ -310,6 +310,39 @@ def job_for(scene, cameras: list[Camera], depsgraph, frame_start: int) -> Render
     return _JOB["job"]
 
 
+_VIEW: dict = {"key": None, "preview": None}   # the Rendered viewport's ViewportPreview and what it was built for
+
+
+def viewport_camera(context) -> Camera:
+    """Our Camera for a 3D viewport region (perspective views only; the view's lens, clipping and size)."""
+    rv3d, region, space = context.region_data, context.region, context.space_data
+    if rv3d is None or not rv3d.is_perspective:
+        raise IsoSRError("IsoSR's Rendered viewport draws perspective views only")
+    wm = np.array(rv3d.window_matrix, np.float64)
+    w, h = max(1, region.width), max(1, region.height)
+    sensor = 36.0
+    # window matrix: x_ndc = wm00 x / -z + wm02, so the focal length in pixels is wm00 w / 2 (sensor fit by width);
+    # its off-centre terms are the frame's shift (camera view)
+    return Camera(matrix_world=np.linalg.inv(np.array(rv3d.view_matrix, np.float64)), width=w, height=h,
+                  lens=float(wm[0, 0]) * sensor / 2.0, sensor_width=sensor, sensor_height=sensor,
+                  sensor_fit="HORIZONTAL", shift_x=float(wm[0, 2]) / 2.0, shift_y=float(wm[1, 2]) * h / (2.0 * w),
+                  clip_start=space.clip_start, clip_end=space.clip_end)
+
+
+def viewport_preview(scene, depsgraph):
+    """The viewport's ViewportPreview, rebuilt when the scene's surfaces, cut-aways or settings change."""
+    from ..isosr_addon.pipeline import SRSettings
+    from ..isosr_addon.preview import ViewportPreview
+
+    desc = describe(scene, depsgraph)
+    settings = scene_sr_settings(scene)
+    key = (desc, settings)
+    if _VIEW["key"] != key:
+        moving = SRSettings(model="fast", temporal=False, shading=settings.shading)
+        _VIEW.update(key=key, preview=ViewportPreview(build_scene(desc), moving))
+    return _VIEW["preview"]
+
+
 def close_temporary():
     """Remove temporary scenes and files of the cached job (the recurrent state stays for the next render)."""
     job = _JOB.get("job")
@@ -319,6 +352,7 @@ def close_temporary():
 
 
 def clear_caches():
+    _VIEW.update(key=None, preview=None)
     job = _JOB.pop("job", None)
     if job is not None:
         job.renderer.close()

@@ -48,6 +48,28 @@ class IsoSREngine(bpy.types.RenderEngine):
         for p in EXTRA_PASSES:
             self.register_pass(scene, renderlayer, *p)
 
+    # --- Rendered viewport shading (isosr_addon/preview.py makes the image; drawing needs the UI's GPU) ----------
+    def view_update(self, context, depsgraph):
+        """The scene changed: the next draw rebuilds the preview when its surfaces or settings differ."""
+        self.tag_redraw()
+
+    def view_draw(self, context, depsgraph):
+        scene = depsgraph.scene
+        try:
+            preview = bridge.viewport_preview(scene, depsgraph)
+            image = preview.image(bridge.viewport_camera(context))
+        except IsoSRError as exc:
+            self.update_stats("IsoSR", str(exc))
+            return
+        except Exception as exc:  # noqa: BLE001 - the viewport must keep drawing, not raise every redraw
+            traceback.print_exc()
+            self.update_stats("IsoSR", f"viewport failed ({type(exc).__name__}: {exc}); details in the console")
+            return
+        draw_image(self, scene, image)
+        self.update_stats("IsoSR", "refined" if preview.refined else "refining (jittered AO accumulating)")
+        if not preview.refined:   # at rest: one more jittered AO sub-frame per redraw until converged
+            self.tag_redraw()
+
     def _path_cameras(self, scene, depsgraph):
         """Cameras of every frame of the animation (bridge.path_range; evaluated with frame_set, as for motion
         blur) and the first one's frame number."""
@@ -126,6 +148,25 @@ class IsoSREngine(bpy.types.RenderEngine):
         put("Mask", mask_from_coverage(g.coverage))
         self.end_result(res)
         self.update_progress(1.0)
+
+
+def draw_image(engine, scene, rgba: np.ndarray) -> None:
+    """Draw a premultiplied linear RGBA image over the viewport region through Blender's display transform
+    (the custom-engine template's way; needs a GPU context, so it cannot run in background mode)."""
+    import array
+
+    import gpu
+    from gpu_extras.presets import draw_texture_2d
+
+    h, w = rgba.shape[:2]
+    pixels = array.array("f")
+    pixels.frombytes(np.ascontiguousarray(np.flipud(rgba), np.float32).tobytes())   # GL rows: bottom first
+    texture = gpu.types.GPUTexture((w, h), format="RGBA16F", data=gpu.types.Buffer("FLOAT", w * h * 4, pixels))
+    gpu.state.blend_set("ALPHA_PREMULT")
+    engine.bind_display_space_shader(scene)
+    draw_texture_2d(texture, (0, 0), w, h)
+    engine.unbind_display_space_shader()
+    gpu.state.blend_set("NONE")
 
 
 def engine_panels():

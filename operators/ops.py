@@ -106,6 +106,9 @@ class _RenderToFolder:
         from ..isosr_addon.batch import is_done
 
         scene = context.scene
+        if scene.isosr.output_dir.startswith("//") and not bpy.data.filepath:
+            raise IsoSRError(f"the output folder {scene.isosr.output_dir!r} is relative to the .blend file, which is "
+                             f"not saved yet: save the file first or pick an absolute folder in Render > IsoSR")
         self.out = bpy.path.abspath(scene.isosr.output_dir)
         asked = list(self.frames(scene))
         # Output > Overwrite off (Blender's own rule for animations): frames already whole in the folder are kept

@@ -140,6 +140,11 @@ def test_render_animation_operator_writes_frames_and_reports_errors(addon, tmp_p
     bpy.context.scene.isosr.volume_object.data.filepath = str(tmp_path / "missing.vdb")
     with pytest.raises(RuntimeError, match="missing"):
         bpy.ops.isosr.render_frame()
+    # an unsaved file: a //-relative output folder has nothing to be relative to
+    bpy.ops.wm.read_homefile(use_empty=True)
+    assert bpy.context.scene.isosr.output_dir.startswith("//") and not bpy.data.filepath
+    with pytest.raises(RuntimeError, match="not saved yet"):
+        bpy.ops.isosr.render_animation()
 
 
 def _render_chunks(blend, folder, chunks, **settings):

@@ -211,3 +211,38 @@ def test_sun_at_90_degrees_darkens_the_side_facing_away_and_f12_renders_the_sugg
     bpy.context.scene.isosr.use_scene_lights = False
     ch2 = render_saved(tmp_path, bpy.context.scene)
     assert (ch2["ViewLayer.Combined.R"][away] > 0.2).mean() > 0.5
+
+
+def test_rendered_viewport_camera_and_image(addon, tmp_path):  # noqa: F811
+    """The viewport's camera from a view's matrices equals the scene camera's when the view looks through it
+    (Blender's own projection matrix, shifted), and the preview image is the core's (drawing itself needs the
+    UI's GPU, which background mode has not)."""
+    from types import SimpleNamespace
+
+    from isosr_addon.preview import ViewportPreview
+
+    bridge = addon.operators.bridge
+    path = write_level_set_sphere(str(tmp_path / "sphere.vdb"))
+    cam = camera_towards(C, (1, 0.3, 0.4), 12.0, width=W, height=H)
+    scene = new_scene(tmp_path, cam)
+    add_volume(scene, "a", path, surfaces=[(0.0, (0.7, 0.7, 0.2))])
+    co = scene.camera
+    co.data.shift_x, co.data.shift_y = 0.08, -0.05
+    dg = bpy.context.evaluated_depsgraph_get()
+    rv3d = SimpleNamespace(is_perspective=True, window_matrix=co.calc_matrix_camera(dg, x=W, y=H),
+                           view_matrix=co.matrix_world.inverted())
+    ctx = SimpleNamespace(region_data=rv3d, region=SimpleNamespace(width=W, height=H),
+                          space_data=SimpleNamespace(clip_start=co.data.clip_start, clip_end=co.data.clip_end))
+    view, through = bridge.viewport_camera(ctx), bridge.camera_from_object(co, scene)
+    pts = C + np.random.default_rng(0).uniform(-3, 3, (50, 3))
+    for a, b in zip(view.project(pts), through.project(pts)):
+        np.testing.assert_allclose(a, b, atol=1e-3)
+    preview = bridge.viewport_preview(scene, dg)
+    assert bridge.viewport_preview(scene, dg) is preview   # nothing changed: the same preview, its state kept
+    img = preview.image(view)
+    core = ViewportPreview(preview.scene, preview.moving).image(view)
+    np.testing.assert_array_equal(img, core)
+    assert img.shape == (H, W, 4) and 0.05 < img[..., 3].mean() < 0.9
+    rv3d.is_perspective = False
+    with pytest.raises(Exception, match="perspective"):
+        bridge.viewport_camera(ctx)

@@ -252,3 +252,30 @@ def test_cli_renders_a_scene_with_surfaces_cuts_colour_grid_and_sun(tmp_path):
         r = run_cli("render", path, "--iso", "0", "--size", "16x16", "--upscale", "bilinear",
                     "--out", str(tmp_path / "bad"), *bad)
         assert r.returncode != 0 and says in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_viewport_preview_is_fast_while_moving_and_refines_at_rest(sphere):
+    """The Rendered viewport's image function: a moving view gets the fast network's frame; a resting one
+    converges, over factor^2 redraws, to the full-size ray-cast with many AO rays."""
+    from isosr_addon.pipeline import SRRenderer, SRSettings
+    from isosr_addon.preview import ViewportPreview
+
+    # two spheres nearly touching: AO darkens where they face each other
+    scene = Scene([Surface(sphere, 0.0), Surface(moved(sphere, (0.0, 2 * SPHERE_R + 0.3, 0.0)), 0.0)])
+    a = camera_towards(C, (1, 0.4, 0.6), 10.0, width=64, height=48)
+    b = camera_towards(C, (1, 0.5, 0.6), 10.0, width=64, height=48)
+    p = ViewportPreview(scene)
+    first = p.image(a)
+    fast = SRRenderer(scene, None, [a], SRSettings(model="fast", temporal=False)).render(0).combined
+    np.testing.assert_array_equal(first, fast)
+    assert not p.refined
+    ref = Shading().frame(render_gbuffer(scene, a, ao_samples=256), a)   # full size, converged AO
+    errs = []
+    for _ in range(p.phases):
+        errs.append(np.abs(p.image(a) - ref).mean())
+    assert ref[..., 0][ref[..., 3] == 1].min() < 0.5   # AO shows
+    assert p.refined and errs[-1] < 0.5 * errs[0] and errs[-1] < np.abs(first - ref).mean()
+    again = p.image(a)   # refined: no more work, the same image
+    np.testing.assert_array_equal(again, p.image(a))
+    after = p.image(b)   # the view moves: fast again, refinement restarts
+    assert not p.refined and after.shape == first.shape and np.abs(after - first).max() > 0
