@@ -279,3 +279,26 @@ def test_viewport_preview_is_fast_while_moving_and_refines_at_rest(sphere):
     np.testing.assert_array_equal(again, p.image(a))
     after = p.image(b)   # the view moves: fast again, refinement restarts
     assert not p.refined and after.shape == first.shape and np.abs(after - first).max() > 0
+
+
+def test_cut_aways_at_the_extremes_stay_finite(sphere):
+    cam = camera_towards(C, (1, 0, 0), 10.0, width=32, height=32)
+    everything = Clip.box(C, (50.0, 50.0, 50.0))           # the camera and the whole volume inside the box
+    g = render_gbuffer(Scene([Surface(sphere, 0.0)], [everything]), cam, ao_samples=8)
+    assert (g.coverage == 0).all() and np.isfinite(g.depth).all() and np.isfinite(g.ao).all()
+    # a plane through the camera, parallel to the view axis: rays run along it (grazing) or cross it at the eye
+    along = Clip.plane(cam.position, (0, 0, 1))
+    g = render_gbuffer(Scene([Surface(sphere, 0.0)], [along]), cam, ao_samples=8)
+    for a in (g.depth, g.normal, g.ao, g.position):
+        assert np.isfinite(a).all()
+    hit = g.coverage > 0
+    assert hit.any() and (g.position[hit][:, 2] <= cam.position[2] + 1e-4).all()   # only the lower half left
+    # a camera inside the solid, with a cut: finite, and what it sees is where the solid ends or is cut
+    inside = camera_towards(C, (1, 0, 0), 0.5, width=32, height=32)
+    g = render_gbuffer(Scene([Surface(sphere, 0.0)], [Clip.plane(C, (1, 0, 0))]), inside, ao_samples=8)
+    assert np.isfinite(g.depth).all() and np.isfinite(g.normal).all() and g.hit.all()
+    # a constant colour field (value range zero) maps to the colour map's middle, not NaN
+    flat = replace(sphere, values=np.full_like(sphere.values, 2.0), _bricks=None)
+    g = render_gbuffer(Scene([Surface(sphere, 0.0, color_field=flat)]), cam)
+    assert np.isfinite(g.diffuse_color).all() and np.allclose(g.diffuse_color[g.coverage == 1],
+                                                               color_lut("viridis", 256)[128], atol=1e-6)
