@@ -246,3 +246,24 @@ def test_rendered_viewport_camera_and_image(addon, tmp_path):  # noqa: F811
     rv3d.is_perspective = False
     with pytest.raises(Exception, match="perspective"):
         bridge.viewport_camera(ctx)
+
+
+def test_isosurface_list_operators(addon, tmp_path):  # noqa: F811
+    from isosr_addon.volume import load_volume, suggest_isovalue
+
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "demo_data", "vtk_nut.vdb")
+    scene = new_scene(tmp_path, camera_towards(C, (1, 0, 0), 10.0, width=W, height=H))
+    obj = add_volume(scene, "nut", path)
+    bpy.context.view_layer.objects.active = obj
+    vs = obj.data.isosr
+    assert bpy.ops.isosr.surface_add() == {"FINISHED"}
+    assert len(vs.surfaces) == 1 and vs.surfaces[0].iso == pytest.approx(suggest_isovalue(load_volume(path)),
+                                                                          rel=1e-5)
+    vs.surfaces[0].color = (0.1, 0.2, 0.3)
+    bpy.ops.isosr.surface_add()   # a copy of the active one, made active
+    assert len(vs.surfaces) == 2 and vs.active_surface == 1
+    assert tuple(vs.surfaces[1].color) == pytest.approx((0.1, 0.2, 0.3))
+    vs.surfaces[1].iso = 200.0
+    vs.active_surface = 0
+    bpy.ops.isosr.surface_remove()
+    assert len(vs.surfaces) == 1 and vs.surfaces[0].iso == 200.0 and vs.iso == 200.0
