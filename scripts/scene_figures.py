@@ -60,7 +60,7 @@ def panels():
     bone = Surface(head, 225.0, (0.95, 0.95, 0.82), name="bone")
     lo, hi = np.array(head.corners_world()).min(0), np.array(head.corners_world()).max(0)
     box = Clip.box(hi, 0.5 * (hi - lo))   # the box removes the upper quadrant the camera looks into
-    yield ("CT head: skin (iso 60) and bone (iso 225), a box cut-away with capped faces",
+    yield ("CT head (niivue): iso 60 and dense bone at iso 225 (white where the box cut-away opens it), capped",
            shot(Scene([skin, bone], [box]), camera(c, (1, 1.2, 0.8), 2.4 * r)))
 
     from test_scene import write_two_grids
