@@ -302,3 +302,23 @@ def test_cut_aways_at_the_extremes_stay_finite(sphere):
     g = render_gbuffer(Scene([Surface(sphere, 0.0, color_field=flat)]), cam)
     assert np.isfinite(g.diffuse_color).all() and np.allclose(g.diffuse_color[g.coverage == 1],
                                                                color_lut("viridis", 256)[128], atol=1e-6)
+
+
+def test_super_resolved_colour_and_index_follow_the_hr_mask():
+    """sr.upscale_surface_attributes: colour and index inside the HR mask only, and no background mixed into
+    the colour at a silhouette (bilinear of the raw LR colour would darken it)."""
+    from isosr_addon.sr import upscale, upscale_surface_attributes
+
+    h, w, f = 8, 8, 4
+    lr_cov = np.zeros((h, w), np.float32)
+    lr_cov[:, :4] = 1.0                                  # object on the left half
+    lr_col = np.zeros((h, w, 3), np.float32)
+    lr_col[:, :4] = (0.9, 0.5, 0.1)
+    lr_idx = np.where(lr_cov > 0, 3.0, 0.0).astype(np.float32)
+    hr_cov = np.zeros((h * f, w * f), np.float32)
+    hr_cov[:, :17] = 1.0                                 # the HR mask reaches one pixel past the LR edge
+    col, idx = upscale_surface_attributes(lr_col, lr_idx, lr_cov, hr_cov, f)
+    np.testing.assert_allclose(col[hr_cov > 0], np.broadcast_to((0.9, 0.5, 0.1), ((hr_cov > 0).sum(), 3)), atol=1e-6)
+    assert (col[hr_cov == 0] == 0).all() and (idx[hr_cov > 0] == 3).all() and (idx[hr_cov == 0] == 0).all()
+    naive = np.moveaxis(upscale(np.moveaxis(lr_col, -1, 0), f, "bilinear"), 0, -1)
+    assert naive[:, 16, 0].max() < 0.85                  # what the fill avoids
