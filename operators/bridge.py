@@ -81,14 +81,6 @@ def volume_objects(scene, depsgraph=None) -> list:
     return [objs[k] for k in sorted(objs)]
 
 
-def volume_settings(settings):
-    """The "Only" Volume object's own settings (grid, isosurfaces, inside), with a clear error when none is set."""
-    obj = settings.volume_object
-    if obj is None:
-        raise IsoSRError("choose a Volume object in IsoSR's settings (Properties > Render > IsoSR > Only)")
-    return obj.data.isosr
-
-
 def volume_file(obj, depsgraph=None) -> tuple[str, str | None]:
     """(path of the object's VDB for the current frame, grid name or None); volumes without a file (geometry
     nodes, Mesh to Volume) are saved to a temporary VDB from their evaluated grids."""
@@ -159,6 +151,7 @@ def build_scene(description, notes: list | None = None):
     """The core Scene of describe()'s data; notes gets a line for each volume rendered at its suggested
     isovalue because it has no isosurface set."""
     from ..isosr_addon.scene import Clip, Scene, Surface
+    from ..isosr_addon.shading import Shading
     from ..isosr_addon.volume import suggest_isovalue
 
     items, clips = description
@@ -170,7 +163,7 @@ def build_scene(description, notes: list | None = None):
         used.add((path, grid, inside))
         if isos is None:
             iso = suggest_isovalue(vol)
-            isos = ((iso, surface_default_color()),)
+            isos = ((iso, Shading.color),)
             if notes is not None:
                 notes.append(f"{name!r} has no isosurface set: rendering its suggested isovalue {iso:.6g} "
                              f"(add one in Properties > Volume > IsoSR Isosurfaces)")
@@ -186,12 +179,6 @@ def build_scene(description, notes: list | None = None):
         raise IsoSRError("nothing to render: every isosurface is hidden (Properties > Volume > IsoSR Isosurfaces)")
     return Scene(surfaces, [Clip(kind, np.linalg.inv(np.frombuffer(m, np.float64).reshape(4, 4)))
                             for kind, m in clips])
-
-
-def surface_default_color() -> tuple:
-    from ..isosr_addon.shading import Shading
-
-    return Shading.color
 
 
 def scene_lights(scene) -> tuple:

@@ -267,3 +267,11 @@ def test_isosurface_list_operators(addon, tmp_path):  # noqa: F811
     vs.active_surface = 0
     bpy.ops.isosr.surface_remove()
     assert len(vs.surfaces) == 1 and vs.surfaces[0].iso == 200.0 and vs.iso == 200.0
+    # nothing to render: a clear report, not a traceback
+    vs.surfaces[0].show = False
+    scene.isosr.output_dir = str(tmp_path / "ops") + os.sep
+    with pytest.raises(RuntimeError, match="every isosurface is hidden"):
+        bpy.ops.isosr.render_frame()
+    obj.hide_render = True
+    with pytest.raises(RuntimeError, match="no Volume object visible to render"):
+        bpy.ops.isosr.render_frame()
