@@ -223,12 +223,21 @@ def load_volume_cached(path: str, grid: str | None, inside: str, matrix=None):
     return replace(v, index_to_world=m @ v.index_to_world, object_matrix=m, _bricks=v.bricks())
 
 
+def world_color(world) -> tuple:
+    """The World's background colour: its Background node's Color (unlinked), else its viewport colour."""
+    tree = getattr(world, "node_tree", None)
+    for node in (tree.nodes if tree is not None else ()):
+        if node.type == "BACKGROUND" and not node.inputs["Color"].is_linked:
+            return tuple(node.inputs["Color"].default_value)[:3]
+    return tuple(world.color)[:3]
+
+
 def shading_for(settings, transparent: bool, lights: tuple = (), world=None):
     """Shading of IsoSR's settings; the scene's lights when given; the World's colour as background (else
     IsoSR's) unless the film is transparent."""
     from ..isosr_addon.pipeline import Shading
 
-    background = None if transparent else tuple(world.color)[:3] if world is not None else tuple(settings.background)
+    background = None if transparent else world_color(world) if world is not None else tuple(settings.background)
     return Shading(color=tuple(settings.color), ambient=settings.ambient, diffuse=settings.diffuse,
                    specular=settings.specular, shininess=settings.shininess, ao_strength=settings.ao_strength,
                    light_dir=tuple(settings.light), background=background, lights=lights)

@@ -275,3 +275,23 @@ def test_isosurface_list_operators(addon, tmp_path):  # noqa: F811
     obj.hide_render = True
     with pytest.raises(RuntimeError, match="no Volume object visible to render"):
         bpy.ops.isosr.render_frame()
+
+
+def test_world_colour_is_the_background_of_an_opaque_film(addon, tmp_path):  # noqa: F811
+    path = write_level_set_sphere(str(tmp_path / "sphere.vdb"))
+    scene = new_scene(tmp_path, camera_towards(C, (1, 0, 0), 12.0, width=W, height=H), model="BILINEAR")
+    add_volume(scene, "a", path, surfaces=[(0.0, (0.5, 0.5, 0.5))])
+    scene.render.film_transparent = False
+    world = bpy.data.worlds.new("w")
+    scene.world = world
+    world.color = (0.9, 0.9, 0.9)   # the viewport colour: not what renders when the World has a Background node
+    bg = next((n for n in world.node_tree.nodes if n.type == "BACKGROUND"), None) if world.node_tree else None
+    if bg is None:
+        world.color = (0.2, 0.4, 0.6)
+    else:
+        bg.inputs["Color"].default_value = (0.2, 0.4, 0.6, 1.0)
+    ch = render_saved(tmp_path, scene)
+    empty = ch["ViewLayer.Coverage.X"] == 0
+    assert empty.sum() > 100
+    for c, v in zip("RGB", (0.2, 0.4, 0.6)):
+        np.testing.assert_allclose(ch[f"ViewLayer.Combined.{c}"][empty], v, atol=1e-6)
