@@ -158,7 +158,10 @@ def _start_cli(out, camera, *extra):
     return subprocess.Popen([sys.executable, "-m", "isosr_addon", "render", DEMO, "--iso", ISO, "--camera", camera,
                              "--size", "320x240", "--upscale", "bilinear", "--out", out, *extra],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)   # its own process group, as a terminal job is
+                            start_new_session=True,   # its own process group, as a terminal job is, and
+                            # Ctrl-C delivered as in a terminal even when pytest itself runs as a background job
+                            # (`cmd &` in a script starts it with SIGINT ignored, and children inherit that)
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 def _wait_for_frames(proc, out, n, timeout=300):
