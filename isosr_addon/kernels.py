@@ -274,8 +274,7 @@ def clip_interval(clips, k, ox, oy, oz, dx, dy, dz):
     return a, b, nx, ny, nz
 
 
-@jit
-def trace(vols, bstates, sp, clips, ox, oy, oz, dx, dy, dz, s_lo, s_hi, step, nbisect):
+def _trace(vols, bstates, sp, clips, ox, oy, oz, dx, dy, dz, s_lo, s_hi, step, nbisect):
     """Nearest hit of the world ray o + s d for s in [s_lo, s_hi] over every surface, outside the cut-aways.
 
     step: march step in voxels of each surface's volume. Returns (s, j, kind, nx, ny, nz): j the surface (-1:
@@ -362,6 +361,12 @@ def trace(vols, bstates, sp, clips, ox, oy, oz, dx, dy, dz, s_lo, s_hi, step, nb
         cur = end
         from_cut = False
     return best, bj, bkind, bnx, bny, bnz
+
+
+# AO rays call trace; camera rays get it inlined (primary rays ~15% faster inlined, AO rays no faster, and
+# inlining it at every use multiplies compile time)
+trace = called(_trace)
+trace_inlined = jit(_trace)
 
 
 @called
@@ -470,7 +475,7 @@ def cast_kernel(vols, bstates, sp, clips, lut, cam_pos, rot, f, cx, cy, k, step,
                 dwx = rot[0, 0] * dcx + rot[0, 1] * dcy - rot[0, 2]
                 dwy = rot[1, 0] * dcx + rot[1, 1] * dcy - rot[1, 2]
                 dwz = rot[2, 0] * dcx + rot[2, 1] * dcy - rot[2, 2]
-                s_hit, j, kind, nx, ny, nz = trace(vols, bstates, sp, clips, campos_x, campos_y, campos_z,
+                s_hit, j, kind, nx, ny, nz = trace_inlined(vols, bstates, sp, clips, campos_x, campos_y, campos_z,
                                                    dwx, dwy, dwz, clip_start, clip_end, step, BISECTION_STEPS)
                 samples += 1
                 if j < 0:
