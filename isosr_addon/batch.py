@@ -43,11 +43,8 @@ class RenderJobSpec:
     def build_scene(self, volume):
         """The scene this job renders, of `volume` (spec.volume loaded)."""
         from .scene import SceneSpec
-        from .volume import load_volume
 
-        spec = self.scene or SceneSpec()
-        return spec.build(volume, self.iso, self.settings.shading.color,
-                          lambda grid: load_volume(self.volume, grid))
+        return (self.scene or SceneSpec()).build(volume, self.iso, self.settings.shading.color, self.volume)
 
     def index(self, frame: int) -> int:
         return frame - self.start_frame

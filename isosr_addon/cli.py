@@ -135,20 +135,13 @@ def _floats2(text: str) -> tuple[float, float]:
 
 
 def _scene(args, volume):
-    """The scene of the command line: the volume's --iso surface (colour --color) and the scene options."""
-    from .volume import load_volume
-
-    spec = _scene_spec(args)
-    return spec, spec.build(volume, args.iso, getattr(args, "color", Shading.color),
-                            lambda grid: load_volume(args.volume, grid))
-
-
-def _scene_spec(args):
+    """(SceneSpec, Scene) of the command line: the volume's --iso surface (colour --color) and the scene options."""
     from .scene import SceneSpec
 
-    return SceneSpec(surfaces=tuple(args.surface), clips=tuple(args.clip), color_grid=args.color_grid,
+    spec = SceneSpec(surfaces=tuple(args.surface), clips=tuple(args.clip), color_grid=args.color_grid,
                      color_map=args.color_map, color_range=args.color_range,
                      suns=tuple(getattr(args, "sun", None) or ()))
+    return spec, spec.build(volume, args.iso, getattr(args, "color", Shading.color), args.volume)
 
 
 def _add_camera_args(g) -> None:

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -163,11 +163,6 @@ class SRRenderer:
                                                       matrix=self.volume.object_matrix)
             return cycles_ref.render(self._cycles, self.lr_cameras[i], s.cycles_samples)[0]
         return render_gbuffer(self.scene, self.lr_cameras[i], step=s.step, ao_samples=ao, seed=i)
-
-    def set_volume(self, volume: Volume) -> None:
-        """Continue with another volume (the next file of a VDB sequence) in a one-volume scene."""
-        if volume is not self.volume:
-            self.set_scene(Scene([replace(s, volume=volume) for s in self.scene.surfaces], self.scene.clips))
 
     def set_scene(self, scene: Scene) -> None:
         """Continue with another scene (the next files of VDB sequences): the recurrent state and the depth

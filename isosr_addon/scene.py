@@ -44,7 +44,6 @@ _PAD_BRICKS = np.zeros((1, 1, 1), np.int8)
 
 def color_lut(color_map, size: int) -> np.ndarray:
     """(size, 3) float32 linear RGB of a named colour map (COLOR_MAPS) or of (N, 3) linear RGB stops."""
-    from .kernels import LUT_SIZE  # noqa: F401  (the size the kernel indexes)
     from .pngio import srgb_to_linear
 
     if isinstance(color_map, str):
@@ -264,9 +263,11 @@ class SceneSpec:
     color_range: tuple | None = None
     suns: tuple = ()
 
-    def build(self, volume: Volume, iso: float, color, load_grid) -> Scene:
-        """The Scene of `volume` at `iso` (colour `color`) and this spec; load_grid(name) -> Volume of the file."""
-        field = load_grid(self.color_grid) if self.color_grid else None
+    def build(self, volume: Volume, iso: float, color, path: str) -> Scene:
+        """The Scene of `volume` (loaded from the VDB at `path`) at `iso`, colour `color`, and this spec."""
+        from .volume import load_volume
+
+        field = load_volume(path, self.color_grid) if self.color_grid else None
         kw = dict(color_field=field, color_map=self.color_map, color_range=self.color_range)
         surfaces = [Surface(volume, iso, color, index=1, **kw)]
         surfaces += [Surface(volume, s_iso, s_color, index=1, **kw) for s_iso, s_color in self.surfaces]
