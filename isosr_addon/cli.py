@@ -191,7 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--factor", type=int, default=S.factor,
                    help=f"upscaling factor (default {S.factor}; models exist for 4)")
     m.add_argument("--model", default=S.model,
-                   help=f"fast, quality, or the path of an .onnx model (default {S.model})")
+                   help=f"fast, fast_int8 (8-bit), quality, or the path of an .onnx model (default {S.model})")
     m.add_argument("--upscale", choices=("nearest", "bilinear", "bicubic"),
                    help="classical upscaling instead of a network (AO rendered at LR and upscaled)")
     m.add_argument("--sr", choices=("geometry", "ao"), default=S.sr,

@@ -19,6 +19,7 @@ the Vector pass and the shading of `SRRenderer.render`.
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import dataclass, field
 
@@ -417,3 +418,29 @@ class AOStrategy:
             t["inference"] = time.perf_counter() - t4
         self.last, self._prev = i, (g, value, count)
         return g, t, cut
+
+
+def warm_up(settings: SRSettings = SRSettings(), size: int = 16) -> float:
+    """Compile (or load from numba's cache) every kernel a render with `settings` runs, and open its network:
+    two frames (flow, warp, Vector pass, shading) and one AO ray-cast of a small sphere VDB written and loaded as
+    a user's file is, so the kernels see the argument types of a real render. Returns the seconds it took."""
+    import tempfile
+
+    from .camera import orbit_path
+    from .volume import load_volume, save_vdb
+
+    t0 = time.perf_counter()
+    x = np.linspace(-1.0, 1.0, 12)
+    ball = 1.0 - np.sqrt(x[:, None, None] ** 2 + x[None, :, None] ** 2 + x[None, None, :] ** 2)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "warm_up.vdb")
+        save_vdb(path, ball.astype(np.float32))
+        vol = load_volume(path)
+    centre, radius = vol.bounding_sphere()
+    cams = orbit_path(centre, radius, 2, size, size, azimuth_end=10.0)
+    ren = SRRenderer(vol, 0.5, cams, settings)
+    for i in range(len(cams)):
+        ren.render(i)
+    render_gbuffer(vol, cams[0], 0.5, ao_samples=2, ssaa=2)   # the LR-AO and reference paths
+    ren.close()
+    return time.perf_counter() - t0

@@ -1,6 +1,6 @@
 """Blender glue: settings, render engine, operators, panels, handlers. `register()`/`unregister()` of the whole
 extension go through here (the package root's __init__ calls them)."""
-from . import engine, handlers, ops, panels, properties
+from . import engine, handlers, ops, panels, properties, warmup
 
 MODULES = (properties, engine, ops, panels)
 CLASSES = properties.CLASSES + engine.CLASSES + ops.CLASSES + panels.CLASSES
@@ -14,11 +14,13 @@ def register():
     properties.register()
     engine.register()
     handlers.register()
+    warmup.register()
 
 
 def unregister():
     import bpy
 
+    warmup.unregister()
     handlers.unregister()
     engine.unregister()
     properties.unregister()

@@ -18,11 +18,17 @@ _TEMP_FILES: set = set()  # VDBs written for volumes without a file, removed whe
 
 
 def kernels_compiled() -> bool:
-    """Whether numba's on-disk cache of the ray-caster exists (else the first render compiles it, ~1 min)."""
+    """Whether numba's on-disk cache holds the ray-caster for this Python (else the first render compiles it, a
+    few minutes): its index file in the package's __pycache__, or under NUMBA_CACHE_DIR when that is set."""
+    import glob
+    import sys
+
     from .. import isosr_addon
 
-    cache = os.path.join(os.path.dirname(isosr_addon.__file__), "__pycache__")
-    return os.path.isdir(cache) and any(f.startswith("kernels.") and f.endswith(".nbi") for f in os.listdir(cache))
+    user = os.environ.get("NUMBA_CACHE_DIR")
+    root = os.path.join(user, "**") if user else os.path.join(os.path.dirname(isosr_addon.__file__), "__pycache__")
+    return bool(glob.glob(os.path.join(root, "kernels.cast_kernel-*.py%d%d.nbi" % sys.version_info[:2]),
+                          recursive=True))
 
 
 def camera_from_object(obj, scene, matrix=None) -> Camera:
@@ -253,7 +259,7 @@ def scene_sr_settings(scene):
 def sr_settings(settings, transparent: bool, frame_step: int = 1, lights: tuple = (), world=None):
     from ..isosr_addon.pipeline import SRSettings
 
-    mode = {"FAST": dict(model="fast"), "QUALITY": dict(model="quality"), "BILINEAR": dict(upscale="bilinear"),
+    mode = {"FAST": dict(model="fast"), "FAST_INT8": dict(model="fast_int8"), "QUALITY": dict(model="quality"), "BILINEAR": dict(upscale="bilinear"),
             "AO_BILATERAL": dict(sr="ao", ao_upscale="bilateral")}[settings.model]
     if mode.get("sr") == "ao" and settings.source != "RAYCAST":
         raise IsoSRError("the full-res geometry modes ray-cast the volume: set G-buffer to IsoSR ray-caster")

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..isosr_addon.errors import IsoSRError
 from ..isosr_addon.passes import mask_from_coverage
-from . import bridge
+from . import bridge, warmup
 
 # (name, channels, channel ids, type) as RenderEngine.register_pass takes them
 EXTRA_PASSES = (("ViewNormal", 3, "XYZ", "VECTOR"), ("Coverage", 1, "X", "VALUE"), ("Mask", 1, "X", "VALUE"))
@@ -111,8 +111,12 @@ class IsoSREngine(bpy.types.RenderEngine):
         job.notes.clear()
         if self.test_break():
             return
+        if warmup.running():   # the kernels are compiling in the background: this render needs them
+            self.update_stats("IsoSR", warmup.COMPILING)
+            if not warmup.wait(self.test_break):
+                return
         if not bridge.kernels_compiled():
-            self.update_stats("IsoSR", "compiling the ray-caster (once after installing, up to a minute)")
+            self.update_stats("IsoSR", "compiling the ray-caster (once after installing, a few minutes)")
         else:
             self.update_stats("IsoSR", f"frame {frame}")
         out = job.render(index_frame)

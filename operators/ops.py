@@ -6,7 +6,7 @@ import traceback
 import bpy
 
 from ..isosr_addon.errors import IsoSRError
-from . import bridge
+from . import bridge, warmup
 
 
 def _report_errors(op, fn):
@@ -161,7 +161,8 @@ class _RenderToFolder:
             wm.progress_begin(0, len(self.todo))
             self._timer = wm.event_timer_add(0.01, window=context.window)
             wm.modal_handler_add(self)
-            first = "" if bridge.kernels_compiled() else ", compiling the ray-caster first (once, up to a minute)"
+            first = f", {warmup.COMPILING} first" if warmup.running() else "" if bridge.kernels_compiled() else \
+                ", compiling the ray-caster first (once after installing, a few minutes)"
             context.workspace.status_text_set(f"IsoSR: rendering{first} (Esc cancels; finished frames are kept)")
             return {"RUNNING_MODAL"}
         return _report_errors(self, start)
@@ -184,6 +185,8 @@ class _RenderToFolder:
             return {"PASS_THROUGH"}
         if self.done >= len(self.todo):   # every frame was already there
             return self._finish(context, False)
+        if warmup.running():   # rendering now would block the UI on numba's compiler lock
+            return {"RUNNING_MODAL"}
         try:
             self._render_one()
         except Exception as exc:  # noqa: BLE001

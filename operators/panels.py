@@ -1,6 +1,8 @@
 """Panels: Properties > Render (when the engine is IsoSR) and Properties > Volume data."""
 import bpy
 
+from . import warmup
+
 
 class ISOSR_UL_surfaces(bpy.types.UIList):
     """One row per isosurface: shown, isovalue, colour."""
@@ -101,6 +103,9 @@ class ISOSR_PT_render(_RenderTab, bpy.types.Panel):
     bl_label = "IsoSR"
 
     def draw(self, context):
+        line = warmup.status_line()
+        if line:
+            self.layout.label(text=line, icon="TIME" if warmup.running() else "ERROR")
         self.layout.use_property_split = True
         draw_settings(self.layout, context.scene.isosr)
 

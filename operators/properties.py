@@ -71,6 +71,8 @@ class IsoSRSettings(bpy.types.PropertyGroup):
     factor: EnumProperty(name="Factor", default="4", items=[("4", "4x", "Render at 1/4 size and upscale 4x")])
     model: EnumProperty(name="Upscaler", default="FAST", items=[
         ("FAST", "Fast", "Fast network (CPU friendly)"),
+        ("FAST_INT8", "Fast (8-bit)", "The fast network quantized to 8-bit integers: faster inference on CPUs, "
+                                     "colour within a tenth of a dB of Fast (models/README.md)"),
         ("QUALITY", "Quality", "Quality network (the paper's, slower)"),
         ("BILINEAR", "Bilinear", "No network: bilinear upscaling, AO ray-cast at low resolution"),
         ("AO_BILATERAL", "Full-res Geometry, AO Upscaled",

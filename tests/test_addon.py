@@ -370,3 +370,47 @@ def test_a_volume_without_a_file_is_rendered_from_its_evaluated_grids(addon, tmp
         bpy.app.handlers.render_post.remove(seen)
     assert len(jobs) == 3 and len(set(jobs)) == 1 and not temporary_vdbs()
     assert isinstance(addon.operators.bridge._JOB["job"].renderer, SRRenderer)
+
+
+def test_warm_up_thread_runs_once_reports_failures_and_f12_waits_for_it(addon, tmp_path, monkeypatch):
+    """The background warm-up (started at enable in the UI when numba's cache lacks the kernels): one thread at
+    a time, its state in the panel's line, a failure reported in one line; an F12 while it runs waits for it and
+    then renders, an F12 cancelled while waiting renders nothing. The real warm-up compiles the default render's
+    kernels (warm_up runs the pipeline itself)."""
+    import threading
+
+    from isosr_addon import pipeline
+    from isosr_addon.errors import IsoSRError
+
+    warmup = addon.operators.warmup
+    gate, order = threading.Event(), []
+
+    def slow(settings):
+        gate.wait(30)
+        order.append("warm-up done")
+
+    monkeypatch.setattr(pipeline, "warm_up", slow)
+    monkeypatch.setitem(warmup._STATE, "thread", None)
+    assert warmup.start() and not warmup.start()          # one at a time
+    assert warmup.running() and "compiling" in warmup.status_line().lower()
+    assert not warmup.wait(lambda: True)                   # Esc while waiting: returns at once
+    blend, _ = build_scene(tmp_path, "BILINEAR", frames=1)
+    threading.Timer(0.5, gate.set).start()
+    real_wait = warmup.wait
+    monkeypatch.setattr(warmup, "wait", lambda *a, **k: (order.append("F12 waits"), real_wait(*a, **k))[1])
+    bpy.ops.render.render(write_still=True)
+    assert order == ["F12 waits", "warm-up done"] and warmup.state() == "ready" and warmup.status_line() is None
+    assert len(os.listdir(tmp_path / "frames")) == 1                 # and then it rendered
+
+    def broken(settings):
+        raise IsoSRError("no space left on device")
+
+    monkeypatch.setattr(pipeline, "warm_up", broken)
+    monkeypatch.setitem(warmup._STATE, "thread", None)
+    warmup.start()
+    warmup.wait()
+    assert warmup.state() == "failed" and warmup.status_line().startswith("Ray-caster warm-up failed: no space")
+    monkeypatch.setitem(warmup._STATE, "thread", None)
+    monkeypatch.setattr(pipeline, "warm_up", lambda settings: pipeline.SRSettings())
+    warmup.start()
+    assert warmup.wait() and warmup.state() == "ready"

@@ -17,9 +17,11 @@ from isosr_addon.volume import load_volume
 
 from conftest import ROOT
 
-# the geometry networks (the AO network of --sr ao has its own tests in test_aosr.py)
+# the trained geometry networks (the AO network of --sr ao has its own tests in test_aosr.py; the 8-bit
+# quantization of the fast one is checked against it below)
 CARDS = sorted(c for c in glob.glob(os.path.join(ROOT, "models", "isosr_*_x4.json"))
-               if not c.endswith("isosr_ao_x4.json"))
+               if not c.endswith(("isosr_ao_x4.json", "_int8_x4.json")))
+INT8 = os.path.join(ROOT, "models", "isosr_fast_int8_x4.onnx")
 DEMO = os.path.join(ROOT, "demo_data", "vtk_nut.vdb")
 DEMO_ISO = 135.44
 
@@ -71,11 +73,11 @@ def _torch_from_onnx(card, path):
     """The card's architecture in PyTorch with the ONNX file's weights (an independent path to the outputs)."""
     import onnx
     import torch
-    from onnx import numpy_helper
     from isosr_addon.training import nets
+    from isosr_addon.training.graph import training_weights
     arch = {k: card["architecture"][k] for k in ("arch", "ch", "blocks")}
     net = nets.build(arch).eval()
-    init = {t.name: numpy_helper.to_array(t) for t in onnx.load(path).graph.initializer}
+    init = training_weights(onnx.load(path))
     state = {k: torch.from_numpy(init[k].copy()) for k in net.state_dict()}
     net.load_state_dict(state)
     return net, torch
@@ -98,7 +100,31 @@ def test_onnxruntime_agrees_with_pytorch_on_real_passes(card_path, demo_frames):
         prev = sr.warp_previous(ort_out, sr.upsample_flow(f["flow"], 4))
 
 
-@pytest.mark.parametrize("card_path", CARDS, ids=lambda p: os.path.basename(p)[:-5])
+def test_the_int8_model_is_the_fast_one_quantized(demo_frames):
+    """fast_int8: int8 weights (QuantizeLinear/DequantizeLinear around its convs), the fast card's architecture,
+    and on the held-out demo volume through the recurrence its colour within 40 dB PSNR of the float model's
+    (its card records what it gives on the validation volumes)."""
+    import onnx
+
+    from isosr_addon.metrics import colour, masked_psnr
+
+    card = json.load(open(INT8[:-5] + ".json"))
+    fast = json.load(open(os.path.join(ROOT, "models", "isosr_fast_x4.json")))
+    assert card["architecture"] == fast["architecture"] and card["quantization"]["format"] == "QDQ"
+    graph = onnx.load(INT8).graph
+    assert {"QuantizeLinear", "DequantizeLinear"} <= {n.op_type for n in graph.node}
+    assert any(t.data_type == onnx.TensorProto.INT8 for t in graph.initializer)
+    f = demo_frames
+    outs = []
+    for path in (INT8, sr.model_path("fast")):
+        model = sr.SRModel(path, threads=1)
+        out = model.run(f["lr"][0], np.zeros((6, 160, 224), np.float32))
+        outs.append(model.run(f["lr"][1], sr.warp_previous(out, sr.upsample_flow(f["flow"], 4))))
+    assert np.isfinite(outs[0]).all()
+    assert masked_psnr(colour(outs[0]), colour(outs[1]), np.ones((160, 224), bool)) > 40.0
+
+
+@pytest.mark.parametrize("card_path", CARDS + [INT8[:-5] + ".json"], ids=lambda p: os.path.basename(p)[:-5])
 def test_network_beats_bilinear_at_silhouettes_on_the_held_out_demo_volume(card_path, demo_frames):
     """On a whole frame of the held-out demo volume the networks' coverage edges (antialiased from 1-spp input)
     and depth (no blending with the background at silhouettes) beat bilinear upscaling. Normals and AO on whole

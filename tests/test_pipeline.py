@@ -239,3 +239,14 @@ def test_exr_half_precision_is_full_precision_rounded_and_keeps_depth_and_vector
             rounded += int(not np.array_equal(half[k], v))
     assert rounded > 0   # half really is half
     assert os.path.getsize(tmp_path / "half" / "0002.exr") < os.path.getsize(tmp_path / "full" / "0002.exr")
+
+
+def test_warm_up_runs_the_render_path_of_its_settings():
+    """pipeline.warm_up (the add-on's background compile) renders through the same pipeline: it takes the
+    settings' strategy, and settings a render would refuse fail there with the same one-line error."""
+    from isosr_addon.errors import IsoSRError
+    from isosr_addon.pipeline import SRSettings, warm_up
+
+    assert warm_up() > 0 and warm_up(SRSettings(sr="ao", ao_rays=2)) > 0
+    with pytest.raises(IsoSRError, match="model not found"):
+        warm_up(SRSettings(model="no_such_model"))

@@ -185,3 +185,30 @@ def test_ao_network_mirror_and_zero_start():
     assert res.shape == (16, 12, 16)
     np.testing.assert_array_equal(aosr.apply_residual(g.ao, res, g.coverage, 4),
                                   np.where(g.coverage > 0, np.clip(g.ao, 0, 1), 1.0))
+
+
+@pytest.mark.parametrize("arch", ["fast", "quality"])
+def test_folded_space_to_depth_graph_equals_torch(tmp_path, arch):
+    """The export's graph pass (SpaceToDepth instead of pixel_unshuffle's transpose, conv inputs permuted) keeps
+    the network's function: onnxruntime on the folded graph equals torch, with random (not trained) weights so a
+    wrong permutation shows; and the transpose is gone."""
+    import onnx
+
+    from isosr_addon.training.export import export_onnx, parity
+    from isosr_addon.training.graph import fold_file
+
+    torch.manual_seed(3)
+    net = nets.build({"arch": arch}).eval()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    path = str(tmp_path / "net.onnx")
+    export_onnx(net, path)
+    assert "Transpose" in {n.op_type for n in onnx.load(path).graph.node}
+    fold_file(path, path)
+    ops = {n.op_type for n in onnx.load(path).graph.node}
+    assert "SpaceToDepth" in ops and "Transpose" not in ops
+    rng = np.random.default_rng(0)
+    lr = rng.uniform(-1, 1, (2, 5, 9, 14)).astype(np.float32)
+    prev = rng.uniform(-1, 1, (2, 6, 36, 56)).astype(np.float32)
+    assert parity(net, path, lr, prev) < 1e-4

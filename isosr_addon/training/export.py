@@ -20,6 +20,7 @@ from ..gbuffer import AO_DEFINITION
 from ..passes import HR_CHANNELS, LR_CHANNELS
 from ..sr import MODELS_DIR
 from . import nets
+from .graph import PASS_NAME, fold_file
 from .dataset import default_cache_dir, load_split
 from .train import default_run_dir
 
@@ -166,6 +167,7 @@ def model_card(ck: dict, onnx_name: str, max_diff: float, note: str | None = Non
         "code_commit": git_commit(),
         "exported": datetime.date.today().isoformat(),
         "onnx_vs_torch_max_abs_diff": max_diff,
+        "graph_passes": [PASS_NAME],
     }
 
 
@@ -181,6 +183,7 @@ def export(checkpoint: str, out_dir: str, cache: str, log=print, note: str | Non
     path = os.path.join(out_dir, name)
     os.makedirs(out_dir, exist_ok=True)
     export_onnx(net, path)
+    fold_file(path, path)
     diff = parity(net, path, *parity_inputs(cache))
     if not diff <= PARITY_TOLERANCE:
         raise IsoSRError(f"onnxruntime and torch disagree by {diff:.3g} (> {PARITY_TOLERANCE}) for {path}")
