@@ -59,6 +59,15 @@ def preview_rgba(combined: np.ndarray) -> np.ndarray:
     return np.concatenate([linear_to_srgb(rgb), np.ones_like(a)], -1)
 
 
+def preview_u8(combined: np.ndarray) -> np.ndarray:
+    """(H, W, 4) uint8: preview_rgba quantized as write_png does it, in one parallel pass (what frames write)."""
+    from .kernels import preview_kernel
+
+    out = np.empty(combined.shape[:2] + (4,), np.uint8)
+    preview_kernel(np.ascontiguousarray(combined, np.float32), np.asarray(DEFAULT_BACKGROUND, np.float32), out)
+    return out
+
+
 def write_frame(g: GBuffer, out_dir: str, frame: int, preview: bool = False, combined: np.ndarray | None = None,
                 passes: tuple[str, ...] | None = None, precision: str = "half", codec: str = DEFAULT_CODEC
                 ) -> list[str]:
@@ -75,5 +84,5 @@ def write_frame(g: GBuffer, out_dir: str, frame: int, preview: bool = False, com
     write_exr(paths[0], channels, dict(g.meta, frame=frame, exr_precision=precision), codec=codec)
     if preview:
         paths.append(os.path.join(out_dir, frame_name(frame, "png")))
-        write_png(paths[1], preview_rgba(combined))
+        write_png(paths[1], preview_u8(combined))
     return paths

@@ -782,3 +782,53 @@ def vector_kernel(position, coverage, rot, origin, focal, cx, cy, fill_depth, ot
                 sign = 1.0 if k == 0 else -1.0
                 out[r, c, 2 * k] = sign * (o[13] + o[12] * vx / d - (c + 0.5))
                 out[r, c, 2 * k + 1] = sign * (o[14] + o[12] * vy / d - (H - r - 0.5))
+
+
+@called
+def _srgb_byte(x):
+    """Linear float32 -> 8-bit sRGB as pngio does it (clip, the piecewise curve in float32, x 255 + 0.5)."""
+    x = min(max(x, np.float32(0.0)), np.float32(1.0))
+    s = np.float32(12.92) * x if x <= np.float32(0.0031308) else \
+        np.float32(1.055) * x ** np.float32(1.0 / 2.4) - np.float32(0.055)
+    return np.uint8(min(max(np.float64(s), 0.0), 1.0) * 255.0 + 0.5)
+
+
+@nb.njit(parallel=True, cache=True, error_model="numpy")
+def preview_kernel(combined, background, out):
+    """8-bit sRGB preview (H, W, 4) uint8 of a (H, W, 4) float32 Combined: premultiplied RGBA over `background`
+    (3,) float32, alpha 255; in one pass (pixels with nothing in front take the background's bytes)."""
+    H, W = combined.shape[:2]
+    bg = np.empty(3, np.uint8)
+    for k in range(3):
+        bg[k] = _srgb_byte(background[k])
+    for r in nb.prange(H):
+        for c in range(W):
+            p = combined[r, c]
+            if p[0] == 0 and p[1] == 0 and p[2] == 0 and p[3] == 0:
+                out[r, c, 0], out[r, c, 1], out[r, c, 2] = bg[0], bg[1], bg[2]
+            else:
+                a = np.float32(1.0) - p[3]
+                for k in range(3):
+                    out[r, c, k] = _srgb_byte(p[k] + background[k] * a)
+            out[r, c, 3] = 255
+
+
+@nb.njit(parallel=True, cache=True, error_model="numpy")
+def half_planes_kernel(src, out):
+    """(H, W, C) float32 -> (C, H, W) uint16 IEEE half bits, rounded to nearest even as numpy's astype(float16)
+    (NaN -> quiet NaN 0x7e00, overflow -> inf): the EXR writer's colour-like planes in one pass."""
+    H, W, C = src.shape
+    bits = src.view(np.uint32)
+    for r in nb.prange(H):
+        for c in range(W):
+            for k in range(C):
+                u = np.int64(bits[r, c, k])
+                sign = (u >> 16) & 0x8000
+                a = u & 0x7FFFFFFF
+                if a >= 0x47800000:      # |x| >= 65536: inf, or NaN
+                    h = 0x7E00 if a > 0x7F800000 else 0x7C00
+                elif a < 0x38800000:     # |x| < 2^-14: a subnormal half (or zero), exact in float64 then rounded
+                    h = np.int64(np.rint(abs(np.float64(src[r, c, k])) * 16777216.0))
+                else:                    # rebias the exponent, round the dropped 13 bits to nearest even
+                    h = (a - 0x38000000 + 0xFFF + ((a >> 13) & 1)) >> 13
+                out[k, r, c] = np.uint16(h | sign)

@@ -99,10 +99,16 @@ class GBuffer:
         ch: dict[str, np.ndarray] = {}
 
         def put(name, arr):
-            arr = np.asarray(arr, np.float32).astype(exr_dtype(name, precision), copy=False)
+            arr = np.asarray(arr, np.float32)
             suffixes = EXR_PASSES[name]
             if arr.ndim == 2:
                 arr = arr[..., None]
+            if exr_dtype(name, precision) == np.float16:   # numpy's astype(float16), bit for bit, in one pass
+                from .kernels import half_planes_kernel
+
+                planes = np.empty((arr.shape[-1],) + arr.shape[:2], np.uint16)
+                half_planes_kernel(np.ascontiguousarray(arr), planes)
+                arr = np.moveaxis(planes.view(np.float16), 0, -1)
             for i, s in enumerate(suffixes):
                 ch[f"{LAYER}.{name}.{s}"] = np.ascontiguousarray(arr[..., min(i, arr.shape[-1] - 1)])
 

@@ -21,10 +21,13 @@ def srgb_to_linear(x: np.ndarray) -> np.ndarray:
 
 
 def write_png(path: str, rgba: np.ndarray) -> None:
-    """Write (H, W, 4) float RGBA in [0, 1] (already display-encoded, straight alpha) as an 8-bit PNG."""
-    img = (np.clip(np.asarray(rgba, np.float64), 0, 1) * 255 + 0.5).astype(np.uint8)
+    """Write (H, W, 4) RGBA as an 8-bit PNG: float in [0, 1] (already display-encoded, straight alpha), or uint8
+    as is."""
+    img = rgba if rgba.dtype == np.uint8 else (np.clip(np.asarray(rgba, np.float64), 0, 1) * 255 + 0.5).astype(np.uint8)
     h, w = img.shape[:2]
-    raw = b"".join(b"\x00" + img[r].tobytes() for r in range(h))
+    rows = np.zeros((h, 1 + w * 4), np.uint8)   # each scanline: filter type 0, then the pixels
+    rows[:, 1:] = img.reshape(h, w * 4)
+    raw = rows.tobytes()
 
     def chunk(tag, data):
         return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)

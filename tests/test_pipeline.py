@@ -250,3 +250,44 @@ def test_warm_up_runs_the_render_path_of_its_settings():
     assert warm_up() > 0 and warm_up(SRSettings(sr="ao", ao_rays=2)) > 0
     with pytest.raises(IsoSRError, match="model not found"):
         warm_up(SRSettings(model="no_such_model"))
+
+
+def test_preview_bytes_equal_the_float_preview_quantized():
+    """The frames' PNG (gbuffer.preview_u8, one numba pass) is pngio's float path (preview_rgba, x 255 + 0.5)
+    to one level at most, exactly on all but float32-rounding ties; out-of-range and partly covered pixels too."""
+    from isosr_addon.gbuffer import preview_rgba, preview_u8
+
+    rng = np.random.default_rng(2)
+    img = np.zeros((97, 131, 4), np.float32)
+    img[10:90, 20:120] = rng.uniform(-0.2, 1.3, (80, 100, 4))
+    img[10:90, 20:120, 3] = rng.uniform(0, 1, (80, 100))
+    img[5, :4] = [[0.0031308, 0.0031309, 1e-30, 1.0]] * 4
+    want = (np.clip(preview_rgba(img).astype(np.float64), 0, 1) * 255 + 0.5).astype(np.uint8)
+    got = preview_u8(img)
+    diff = np.abs(got.astype(int) - want)
+    assert got.dtype == np.uint8 and diff.max() <= 1 and (diff > 0).mean() < 1e-3
+    assert (got[0, 0] == want[0, 0]).all() and got[..., 3].min() == 255     # background, opaque
+
+
+def test_half_planes_round_exactly_as_numpy():
+    """The EXR writer's float16 planes (kernels.half_planes_kernel, integer rounding) are numpy's astype(float16)
+    bit for bit: rounding ties both ways in every exponent, subnormals and their ties, overflow, inf, -0; NaN stays
+    NaN."""
+    from isosr_addon.kernels import half_planes_kernel
+
+    exps = np.arange(256, dtype=np.uint32) << 23
+    mants = np.array([0, 1, 0xFFF, 0x1000, 0x1001, 0x2000 | 0x1000, 0x3FFFFF, 0x400000, 0x7FE000 | 0x1000,
+                      0x7FFFFF], np.uint32)
+    bits = (exps[:, None] | mants[None, :]).ravel()
+    bits = np.concatenate([bits, bits | 0x80000000, np.random.default_rng(0).integers(0, 2 ** 32, 20000,
+                                                                                      dtype=np.uint32)])
+    x = bits.view(np.float32)
+    x = np.concatenate([x, np.float32([65504, 65519.996, 65520, 2 ** -24, 2 ** -25, 1.5 * 2 ** -24, -0.0])])
+    out = np.empty((1, 1, x.size), np.uint16)
+    half_planes_kernel(x.reshape(1, -1, 1), out)
+    with np.errstate(all="ignore"):
+        want = x.astype(np.float16)
+    got = out.ravel().view(np.float16)
+    nan = np.isnan(x)
+    assert np.isnan(got[nan]).all()
+    assert (got[~nan].view(np.uint16) == want[~nan].view(np.uint16)).all()
