@@ -114,21 +114,37 @@ class Shading:
 
     def frame(self, g, camera) -> np.ndarray:
         """The Combined of a G-buffer (passes.GBuffer) seen by camera: its DiffCol as the colour where the scene
-        has colours, the scene lights (world space) where given, else the camera-space light."""
-        color = self.color if g.diffuse_color is None else g.diffuse_color
+        has colours, the scene lights (world space) where given, else the camera-space light. Shaded only where
+        the surface covers (as an (N, 1) image; elsewhere the result is the film's, which shading gives there)."""
+        hit = g.coverage > 0
+        pos = None
+        if self.lights:
+            pos = g.position if g.position is not None else camera.points_at_depth(g.depth, hit)
+        if hit.all() or not hit.any():
+            return self._frame(g.view_normal, g.normal, pos, g.coverage, g.ao, g.diffuse_color, camera)
+        pick = lambda a: None if a is None else np.asarray(a)[hit][:, None]
+        sub = self._frame(pick(g.view_normal), pick(g.normal), pick(pos), pick(g.coverage), pick(g.ao),
+                          pick(g.diffuse_color), camera)
+        out = np.zeros(g.shape + (4,), np.float32)
+        if self.background is not None:
+            out[..., :3], out[..., 3] = np.asarray(self.background, np.float32)[:3], 1.0
+        out[hit] = sub[:, 0]
+        return out
+
+    def _frame(self, view_normal, normal, pos, coverage, ao, diffuse_color, camera) -> np.ndarray:
+        color = self.color if diffuse_color is None else diffuse_color
         if not self.lights:
-            return shade(g.view_normal, g.coverage, g.ao, color=color, ambient=self.ambient, diffuse=self.diffuse,
+            return shade(view_normal, coverage, ao, color=color, ambient=self.ambient, diffuse=self.diffuse,
                          specular=self.specular, shininess=self.shininess, ao_strength=self.ao_strength,
                          light_dir=self.light_dir, background=self.background)
-        hit = g.coverage > 0
-        pos = g.position if g.position is not None else camera.points_at_depth(g.depth, hit)
+        shape = coverage.shape
         pos = np.asarray(pos, np.float64)
-        n = np.asarray(g.normal, np.float64)
+        n = np.asarray(normal, np.float64)
         v = np.asarray(camera.position, np.float64) - pos
         v /= np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-30)
         n = np.where(((n * v).sum(-1) < 0)[..., None], -n, n)   # two-sided: the side the camera sees
-        lit = np.zeros(g.shape + (3,))
-        spec = np.zeros(g.shape + (3,))
+        lit = np.zeros(shape + (3,))
+        spec = np.zeros(shape + (3,))
         for light in self.lights:
             l, e = light.incident(pos)
             ndl = (n * l).sum(-1)
@@ -138,7 +154,7 @@ class Shading:
                 rdv = (2.0 * ndl[..., None] * n - l) * v
                 spec += ec * np.power(np.clip(rdv.sum(-1), 0.0, 1.0), self.shininess)[..., None]
         intensity = (self.ambient + self.diffuse * lit) * np.asarray(color, np.float64) + self.specular * spec
-        return finish(intensity, g.coverage, g.ao, self.ao_strength, self.background)
+        return finish(intensity, coverage, ao, self.ao_strength, self.background)
 
 
 def shade(view_normal: np.ndarray, coverage: np.ndarray, ao: np.ndarray | None = None,

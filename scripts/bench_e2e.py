@@ -26,6 +26,7 @@ METHODS = {   # name -> command after `python -m isosr_addon` (volume, iso, came
     "full-res ray-cast, no AO": ["gbuffer", "--ao-samples", "0", "--preview"],
     "fast network": ["render", "--model", "fast"],
     "fast network, EXR rle": ["render", "--model", "fast", "--exr-codec", "rle"],
+    "fast network 8-bit, EXR rle": ["render", "--model", "fast_int8", "--exr-codec", "rle"],
     "LR + bilinear (LR AO 64)": ["render", "--upscale", "bilinear"],
     "full-res geometry, AO bilateral (8 rays)": ["render", "--sr", "ao"],
 }
