@@ -29,14 +29,34 @@ METHODS = {   # name -> command after `python -m isosr_addon` (volume, iso, came
     "fast network 8-bit, EXR rle": ["render", "--model", "fast_int8", "--exr-codec", "rle"],
     "LR + bilinear (LR AO 64)": ["render", "--upscale", "bilinear"],
     "full-res geometry, AO bilateral (8 rays)": ["render", "--sr", "ao"],
+    # the IsoSR engine in Blender (`blender -b scene.blend -a`, Blender's own EXR writer: half, ZIP)
+    "Blender -b -a, fast network": ["blender", "FAST"],
 }
+BLENDER = os.path.join(ROOT, "scripts", "blender_anim.py")
 
 
-def run(cmd: list[str]) -> tuple[float, float]:
-    """(wall seconds, peak RSS MiB) of one whole process."""
+def run_blender(tmp: str, name: str, volume: str, iso: float, camera: str, frames: int, tag: str) -> tuple:
+    """(still seconds, animation seconds, peak RSS MiB, command) of METHODS[name] through blender_anim.py: the
+    .blend built once, a first still to warm the caches, then the timed still and animation processes."""
+    blend = os.path.join(tmp, f"{tag}.blend")
+    out = os.path.join(tmp, tag)
+
+    def py(*args):
+        return run(list(args), script=BLENDER)
+    py("build", "--volume", volume, "--iso", str(iso), "--camera", camera, "--blend", blend, "--out", out,
+       "--model", METHODS[name][1])
+    py("render", "--blend", blend, "--frames", "1")
+    still, _ = py("render", "--blend", blend, "--frames", "1")
+    anim, rss = py("render", "--blend", blend)
+    return still, anim, rss, f"python scripts/blender_anim.py render --blend scene.blend (built with --model " \
+                             f"{METHODS[name][1]})"
+
+
+def run(cmd: list[str], script: str | None = None) -> tuple[float, float]:
+    """(wall seconds, peak RSS MiB) of one whole process: `python -m isosr_addon CMD` or `python SCRIPT CMD`."""
     t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "isosr_addon", *cmd], cwd=ROOT, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
+    proc = subprocess.Popen([sys.executable, *([script] if script else ["-m", "isosr_addon"]), *cmd], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _, status, usage = os.wait4(proc.pid, 0)
     secs = time.perf_counter() - t0
     if os.waitstatus_to_exitcode(status) != 0:
@@ -72,12 +92,16 @@ def main():
         save_camera_path(anim_cam, cams)
         for name in args.methods.split(";"):
             base = METHODS[name]
-            cmd = [base[0], path, "--iso", str(iso), *base[1:]]
-            run([*cmd, "--camera", still_cam, "--size", "64x36", "--out", os.path.join(tmp, "warm")] +
-                (["--overwrite"] if rows else []))   # numba's cache warm, the file system's too
-            still, _ = run([*cmd, "--camera", still_cam, "--out", os.path.join(tmp, f"still{len(rows)}")])
-            anim, rss = run([*cmd, "--camera", anim_cam, "--out", os.path.join(tmp, f"anim{len(rows)}")])
-            rows.append(dict(method=name, command=" ".join(["python -m isosr_addon", *cmd]), still_seconds=round(still, 2),
+            if base[0] == "blender":
+                still, anim, rss, command = run_blender(tmp, name, path, iso, anim_cam, n, f"blender{len(rows)}")
+            else:
+                cmd = [base[0], path, "--iso", str(iso), *base[1:]]
+                run([*cmd, "--camera", still_cam, "--size", "64x36", "--out", os.path.join(tmp, "warm")] +
+                    (["--overwrite"] if rows else []))   # numba's cache warm, the file system's too
+                still, _ = run([*cmd, "--camera", still_cam, "--out", os.path.join(tmp, f"still{len(rows)}")])
+                anim, rss = run([*cmd, "--camera", anim_cam, "--out", os.path.join(tmp, f"anim{len(rows)}")])
+                command = " ".join(["python -m isosr_addon", *cmd])
+            rows.append(dict(method=name, command=command, still_seconds=round(still, 2),
                              animation_seconds=round(anim, 2), frame_seconds=round((anim - still) / (n - 1), 3),
                              peak_rss_mib=round(rss)))
             print(rows[-1], flush=True)
