@@ -58,6 +58,7 @@ def recorded_inputs(model: str, names, size, frames: int, distance=None) -> list
 
 def quantize(src: str, dst: str, feeds: list, exclude_tail: bool) -> None:
     """Conv nodes to int8 (QDQ); exclude_tail keeps the last conv (the residual the output adds) in float."""
+    import onnx
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
@@ -69,17 +70,19 @@ def quantize(src: str, dst: str, feeds: list, exclude_tail: bool) -> None:
             x = next(self.it, None)
             return None if x is None else {"lr": x[0][None], "previous": x[1][None]}
 
+    here = os.getcwd()
     with tempfile.TemporaryDirectory() as tmp:
-        pre = os.path.join(tmp, "pre.onnx")
-        quant_pre_process(src, pre, skip_symbolic_shape=True)
-        out = os.path.join(tmp, "q.onnx")
-        import onnx
-
-        convs = [n.name for n in onnx.load(pre).graph.node if n.op_type == "Conv"]
-        quantize_static(pre, out, Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
-                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, op_types_to_quantize=["Conv"],
-                        nodes_to_exclude=convs[-1:] if exclude_tail else [])
-        shutil.move(out, dst)
+        os.chdir(tmp)   # onnxruntime's tools leave temporary files in the working folder
+        try:
+            pre = os.path.join(tmp, "pre.onnx")
+            quant_pre_process(src, pre, skip_symbolic_shape=True)
+            convs = [n.name for n in onnx.load(pre).graph.node if n.op_type == "Conv"]
+            quantize_static(pre, os.path.join(tmp, "q.onnx"), Reader(), quant_format=QuantFormat.QDQ,
+                            per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                            op_types_to_quantize=["Conv"], nodes_to_exclude=convs[-1:] if exclude_tail else [])
+            shutil.move(os.path.join(tmp, "q.onnx"), dst)
+        finally:
+            os.chdir(here)
 
 
 def evaluate(models: dict, size, frames: int) -> dict:
@@ -122,6 +125,25 @@ def timing(models: dict, runs: int) -> dict:
     return {m: float(np.median(t)) for m, t in times.items()}
 
 
+def table(doc: dict, path: str) -> str:
+    """Markdown: inference time and the PSNR change against the float model per validation volume."""
+    t = doc["inference_1080p_s"]
+    lines = [f"`{doc['command']}` ({path}): one inference at the 1080p LR size (480x270) on "
+             f"{os.cpu_count()} cores, median of alternated runs, and the change of each pass's PSNR against the "
+             f"float model on whole {doc['size'][0]}x{doc['size'][1]} frames 2-{doc['frames']} of an orbit "
+             f"({doc['reference']}):", "",
+             "| model | inference s | " + " | ".join(f"{v} colour / depth / AO dB" for v in VALIDATION_VOLUMES) + " |",
+             "|---|---|" + "---|" * len(VALIDATION_VOLUMES)]
+    for m, secs in t.items():
+        ch = doc["change_vs_fp32_db"].get(m)
+        cells = ["0 (itself)"] * len(VALIDATION_VOLUMES) if ch is None else [
+            f"{ch['colour_psnr'][v]:+.2f} / {ch['depth_psnr'][v]:+.2f} / {ch['ao_psnr'][v]:+.2f}"
+            for v in VALIDATION_VOLUMES]
+        name = {"fp32": "fast (float)", SHIPPED: f"fast_int8 (shipped: {SHIPPED})"}.get(m, m)
+        lines.append(f"| {name} | {secs:.3f} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main() -> int:
     """Both variants quantize every Conv (weights int8 per channel, activations uint8); the shipped one keeps the
     last conv in float, since the residual it produces is what depth and AO add to the upsampled LR values."""
@@ -131,9 +153,17 @@ def main() -> int:
     ap.add_argument("--size", default="640x360")
     ap.add_argument("--frames", type=int, default=8)
     ap.add_argument("--runs", type=int, default=15)
+    ap.add_argument("--readme", help="write the table into this file's <!-- int8 --> block")
+    ap.add_argument("--table", metavar="JSON", help="only regenerate the --readme table from this run's JSON")
     ap.add_argument("--ship", action="store_true", help=f"copy the {SHIPPED!r} variant and its card (with the "
                     "figures of this run) to models/isosr_fast_int8_x4.onnx")
     a = ap.parse_args()
+    if a.table:
+        if a.readme:
+            from readme_block import replace_block
+
+            replace_block(a.readme, "int8", table(json.load(open(a.table)), a.table))
+        return 0
     size = tuple(int(v) for v in a.size.split("x"))
     os.makedirs(a.model_dir, exist_ok=True)
     src = sr.model_path("fast")
@@ -173,6 +203,10 @@ def main() -> int:
             change_vs_fp32_db=result["change_vs_fp32_db"][SHIPPED], measured_in=a.out)
         write_json_atomic(os.path.splitext(dst)[0] + ".json", card)
         print(f"wrote {dst}")
+    if a.readme:
+        from readme_block import replace_block
+
+        replace_block(a.readme, "int8", table(result, a.out))
     return 0
 
 
