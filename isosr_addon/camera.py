@@ -45,7 +45,7 @@ class Camera:
     clip_end: float = 1000.0
 
     def __post_init__(self):
-        m = np.array(self.matrix_world, np.float64)
+        m = np.array(self.matrix_world, np.float64, order="C")
         object.__setattr__(self, "matrix_world", m)
         if m.shape != (4, 4) or not np.all(np.isfinite(m)):
             raise IsoSRError("camera matrix_world must be a finite 4x4 matrix")
@@ -102,7 +102,8 @@ class Camera:
     def rotation(self) -> np.ndarray:
         """(3, 3) orthonormal camera-to-world rotation (matrix scale removed)."""
         r = self.matrix_world[:3, :3]
-        return r / np.linalg.norm(r, axis=0)
+        # C order whatever the matrix came as (Blender's matrices arrive transposed): the kernels compile per layout
+        return np.ascontiguousarray(r / np.linalg.norm(r, axis=0))
 
     @property
     def position(self) -> np.ndarray:

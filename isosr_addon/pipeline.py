@@ -420,10 +420,11 @@ class AOStrategy:
         return g, t, cut
 
 
-def warm_up(settings: SRSettings = SRSettings(), size: int = 16) -> float:
+def warm_up(settings: SRSettings = SRSettings(), size: int = 16, surfaces: int = 1) -> float:
     """Compile (or load from numba's cache) every kernel a render with `settings` runs, and open its network:
     two frames (flow, warp, Vector pass, shading) and one AO ray-cast of a small sphere VDB written and loaded as
-    a user's file is, so the kernels see the argument types of a real render. Returns the seconds it took."""
+    a user's file is, so the kernels see the argument types of a real render. surfaces=2: a scene of two
+    isosurfaces, the kernels' second compiled version (scenes of several surfaces or volumes). Returns seconds."""
     import tempfile
 
     from .camera import orbit_path
@@ -438,9 +439,12 @@ def warm_up(settings: SRSettings = SRSettings(), size: int = 16) -> float:
         vol = load_volume(path)
     centre, radius = vol.bounding_sphere()
     cams = orbit_path(centre, radius, 2, size, size, azimuth_end=10.0)
-    ren = SRRenderer(vol, 0.5, cams, settings)
+    from .scene import Scene, Surface
+
+    scene = Scene(surfaces=[Surface(vol, 0.5 - 0.25 * k) for k in range(surfaces)])
+    ren = SRRenderer(scene, None, cams, settings)
     for i in range(len(cams)):
         ren.render(i)
-    render_gbuffer(vol, cams[0], 0.5, ao_samples=2, ssaa=2)   # the LR-AO and reference paths
+    render_gbuffer(scene, cams[0], ao_samples=2, ssaa=2)   # the LR-AO and reference paths
     ren.close()
     return time.perf_counter() - t0

@@ -59,14 +59,14 @@ class IsoSREngine(bpy.types.RenderEngine):
             preview = bridge.viewport_preview(scene, depsgraph)
             image = preview.image(bridge.viewport_camera(context))
         except IsoSRError as exc:
-            self.update_stats("IsoSR", str(exc))
+            self.status(str(exc))
             return
         except Exception as exc:  # noqa: BLE001 - the viewport must keep drawing, not raise every redraw
             traceback.print_exc()
-            self.update_stats("IsoSR", f"viewport failed ({type(exc).__name__}: {exc}); details in the console")
+            self.status(f"viewport failed ({type(exc).__name__}: {exc}); details in the console")
             return
         draw_image(self, scene, image)
-        self.update_stats("IsoSR", "refined" if preview.refined else "refining (jittered AO accumulating)")
+        self.status("refined" if preview.refined else "refining (jittered AO accumulating)")
         if not preview.refined:   # at rest: one more jittered AO sub-frame per redraw until converged
             self.tag_redraw()
 
@@ -82,6 +82,10 @@ class IsoSREngine(bpy.types.RenderEngine):
                                    lambda: scene.camera.evaluated_get(depsgraph))
         _PATH.update(dirty=False, cameras=cams, range=rng)
         return cams, start
+
+    def status(self, info: str) -> None:
+        """The status bar's IsoSR line (one place, so a script can follow what a render said)."""
+        self.update_stats("IsoSR", info)
 
     def render(self, depsgraph):
         scene = depsgraph.scene
@@ -112,13 +116,13 @@ class IsoSREngine(bpy.types.RenderEngine):
         if self.test_break():
             return
         if warmup.running():   # the kernels are compiling in the background: this render needs them
-            self.update_stats("IsoSR", warmup.COMPILING)
+            self.status(warmup.COMPILING)
             if not warmup.wait(self.test_break):
                 return
         if not bridge.kernels_compiled():
-            self.update_stats("IsoSR", "compiling the ray-caster (once after installing, a few minutes)")
+            self.status("compiling the ray-caster (once after installing, a few minutes)")
         else:
-            self.update_stats("IsoSR", f"frame {frame}")
+            self.status(f"frame {frame}")
         out = job.render(index_frame)
         self.update_progress(0.9)
         g = out.gbuffer

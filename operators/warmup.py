@@ -1,13 +1,14 @@
 """The ray-caster's kernels compiled in a background thread when the extension is enabled, so that the first F12
-after installing does not sit for minutes on numba's compiler; renders wait for it (numba's compiler lock) and
-say so. The compiled kernels go to numba's on-disk cache, so later Blender sessions load them in seconds and no
-warm-up runs."""
+after installing does not sit for minutes on numba's compiler. First the default render's kernels ('ready': a
+render waits only for these, and says so), then the second compiled version that scenes of several surfaces or
+volumes run. The compiled kernels go to numba's on-disk cache, so later Blender sessions load them in seconds
+and no warm-up runs."""
 from __future__ import annotations
 
 import threading
 import time
 
-_STATE = {"state": "idle", "message": "", "thread": None, "seconds": None}
+_STATE = {"state": "idle", "message": "", "thread": None, "seconds": None, "ready": threading.Event()}
 COMPILING = "compiling the ray-caster in the background (once after installing, a few minutes)"
 
 
@@ -24,9 +25,15 @@ def start(settings=None) -> bool:
 
             warm_up(settings or SRSettings())
             _STATE.update(state="ready", seconds=time.perf_counter() - t0)
+            ready.set()
+            warm_up(settings or SRSettings(), surfaces=2)
         except Exception as exc:   # a render reports the same error with its context; never kill the thread
-            _STATE.update(state="failed", message=str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+            if not ready.is_set():
+                _STATE.update(state="failed", message=str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+        finally:
+            ready.set()
 
+    ready = _STATE["ready"] = threading.Event()
     _STATE.update(state="compiling", message="")
     _STATE["thread"] = threading.Thread(target=run, name="isosr-warm-up", daemon=True)
     _STATE["thread"].start()
@@ -39,17 +46,17 @@ def state() -> str:
 
 
 def running() -> bool:
-    t = _STATE["thread"]
-    return t is not None and t.is_alive()
+    """Whether the default render's kernels are still compiling."""
+    return _STATE["thread"] is not None and not _STATE["ready"].is_set()
 
 
 def wait(cancelled=lambda: False, poll: float = 0.2) -> bool:
-    """Block until the warm-up has finished or cancelled() is true; returns whether it finished."""
-    t = _STATE["thread"]
-    while t is not None and t.is_alive():
+    """Block until the default render's kernels are ready (or the warm-up failed) or cancelled() is true;
+    returns whether they are."""
+    while running():
         if cancelled():
             return False
-        t.join(poll)
+        _STATE["ready"].wait(poll)
     return True
 
 
@@ -63,7 +70,8 @@ def status_line() -> str | None:
 
 
 def _redraw_when_done():
-    """bpy.app.timers callback: redraw the Properties editors once the warm-up ends (the panel's line goes)."""
+    """bpy.app.timers callback: redraw the Properties editors once the default kernels are ready (the panel's
+    line goes)."""
     import bpy
 
     if running():

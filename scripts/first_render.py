@@ -32,12 +32,10 @@ def session(blend: str, start_warm_up: bool) -> dict:
     compiled = ops.bridge.kernels_compiled()
     started = start_warm_up and not compiled and ops.warmup.start()   # what register() does outside -b
     lines = []
-    base = bpy.types.RenderEngine.update_stats
-
-    def update_stats(self, stats, info):
-        lines.append([round(time.perf_counter() - t0, 2), info])
-        base(self, stats, info)
-    ops.engine.IsoSREngine.update_stats = update_stats
+    # recorded as well as shown (background mode has no status bar to show them in)
+    status = ops.engine.IsoSREngine.status
+    ops.engine.IsoSREngine.status = lambda self, info: (lines.append([round(time.perf_counter() - t0, 2), info]),
+                                                        status(self, info))
     bpy.ops.wm.open_mainfile(filepath=blend)
     t1 = time.perf_counter()
     bpy.ops.render.render(write_still=True)
@@ -64,8 +62,11 @@ def main() -> int:
         save_camera_path(cam, orbit_path(*vol.bounding_sphere(), 2, 1920, 1080, azimuth_start=30, azimuth_end=32))
         blend = os.path.join(tmp, "scene.blend")
         env = dict(os.environ, NUMBA_CACHE_DIR=os.path.join(tmp, "numba"))
-        py = lambda *args: subprocess.run([sys.executable, *args], env=env, cwd=ROOT, check=True,
-                                          capture_output=True, text=True).stdout
+        def py(*args):
+            p = subprocess.run([sys.executable, *args], env=env, cwd=ROOT, capture_output=True, text=True)
+            if p.returncode:
+                raise SystemExit(f"failed: {' '.join(args)}\n{p.stderr[-3000:]}")
+            return p.stdout
         py("scripts/blender_anim.py", "build", "--volume", os.path.join(SHARED, "engine.vdb"), "--iso", "72.93",
            "--camera", cam, "--blend", blend, "--out", os.path.join(tmp, "frames"))
         runs = [json.loads(py(__file__, "--session", blend).strip().splitlines()[-1]) for _ in range(2)]

@@ -385,9 +385,10 @@ def test_warm_up_thread_runs_once_reports_failures_and_f12_waits_for_it(addon, t
     warmup = addon.operators.warmup
     gate, order = threading.Event(), []
 
-    def slow(settings):
-        gate.wait(30)
-        order.append("warm-up done")
+    def slow(settings, surfaces=1):
+        if surfaces == 1:
+            gate.wait(30)
+        order.append(f"warm-up of {surfaces} surface(s) done")
 
     monkeypatch.setattr(pipeline, "warm_up", slow)
     monkeypatch.setitem(warmup._STATE, "thread", None)
@@ -399,10 +400,12 @@ def test_warm_up_thread_runs_once_reports_failures_and_f12_waits_for_it(addon, t
     real_wait = warmup.wait
     monkeypatch.setattr(warmup, "wait", lambda *a, **k: (order.append("F12 waits"), real_wait(*a, **k))[1])
     bpy.ops.render.render(write_still=True)
-    assert order == ["F12 waits", "warm-up done"] and warmup.state() == "ready" and warmup.status_line() is None
+    warmup._STATE["thread"].join(5)
+    assert order == ["F12 waits", "warm-up of 1 surface(s) done", "warm-up of 2 surface(s) done"]
+    assert warmup.state() == "ready" and warmup.status_line() is None
     assert len(os.listdir(tmp_path / "frames")) == 1                 # and then it rendered
 
-    def broken(settings):
+    def broken(settings, surfaces=1):
         raise IsoSRError("no space left on device")
 
     monkeypatch.setattr(pipeline, "warm_up", broken)
@@ -411,6 +414,6 @@ def test_warm_up_thread_runs_once_reports_failures_and_f12_waits_for_it(addon, t
     warmup.wait()
     assert warmup.state() == "failed" and warmup.status_line().startswith("Ray-caster warm-up failed: no space")
     monkeypatch.setitem(warmup._STATE, "thread", None)
-    monkeypatch.setattr(pipeline, "warm_up", lambda settings: pipeline.SRSettings())
+    monkeypatch.setattr(pipeline, "warm_up", lambda settings, surfaces=1: 1.0)
     warmup.start()
     assert warmup.wait() and warmup.state() == "ready"

@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from isosr_addon.camera import Camera, load_camera_path, orbit_path, save_camera_path
+from isosr_addon.camera import Camera, load_camera_path, look_at, orbit_path, save_camera_path
 from isosr_addon.errors import IsoSRError
 
 
@@ -122,3 +122,12 @@ def test_points_at_depth_are_on_each_pixels_ray_at_that_depth():
     rows, cols = np.nonzero(hit)
     assert np.allclose(z, depth[hit], rtol=1e-5)
     assert np.allclose(xy[:, 0], cols + 0.5, atol=1e-3) and np.allclose(xy[:, 1], 30 - rows - 0.5, atol=1e-3)
+
+
+def test_camera_arrays_are_c_ordered_whatever_the_matrix_came_as():
+    """Blender's matrices arrive transposed (Fortran order): the camera's arrays are C order all the same, so the
+    kernels never compile a second version for a Blender render (the warm-up compiles the C one)."""
+    m = np.asfortranarray(look_at(np.array([3.0, -2.0, 1.0]), np.zeros(3)))
+    cam = Camera(matrix_world=m)
+    assert cam.matrix_world.flags.c_contiguous and cam.rotation.flags.c_contiguous
+    np.testing.assert_array_equal(cam.rotation, Camera(matrix_world=np.ascontiguousarray(m)).rotation)

@@ -247,7 +247,7 @@ def test_warm_up_runs_the_render_path_of_its_settings():
     from isosr_addon.errors import IsoSRError
     from isosr_addon.pipeline import SRSettings, warm_up
 
-    assert warm_up() > 0 and warm_up(SRSettings(sr="ao", ao_rays=2)) > 0
+    assert warm_up() > 0 and warm_up(SRSettings(sr="ao", ao_rays=2)) > 0 and warm_up(surfaces=2) > 0
     with pytest.raises(IsoSRError, match="model not found"):
         warm_up(SRSettings(model="no_such_model"))
 
