@@ -73,7 +73,12 @@ def main():
     ap.add_argument("--methods", default=";".join(METHODS), help="semicolon-separated names of METHODS")
     ap.add_argument("--out", required=True)
     ap.add_argument("--readme")
+    ap.add_argument("--table", metavar="JSON", help="only regenerate the --readme table from this run's JSON")
     args = ap.parse_args()
+    if args.table:
+        from readme_block import replace_block
+        replace_block(args.readme, "bench_e2e", table(json.load(open(args.table))))
+        return 0
     if args.volume.endswith(".vdb"):
         path, iso = args.volume, args.iso
     else:
@@ -121,7 +126,8 @@ def main():
 def table(doc: dict) -> str:
     lines = [f"{doc['volume']} (iso {doc['iso']}) at {doc['size'][0]}x{doc['size'][1]}, {doc['cores']} cores, "
              f"whole processes with files written (EXR + PNG), warm caches; one more frame = ({doc['frames']}-frame "
-             f"run - still) / {doc['frames'] - 1}:", "",
+             f"run - still) / {doc['frames'] - 1}. The Blender row is the IsoSR engine in `blender -b -a`, "
+             f"Blender writing the EXR itself (half float, ZIP; no PNG):", "",
              "| method | still s | vs reference | one more frame s | vs reference | peak RSS MiB |",
              "|---|---|---|---|---|---|"]
     for r in doc["rows"]:
