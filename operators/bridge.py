@@ -71,6 +71,12 @@ def path_range(scene) -> tuple[int, int]:
     return start, end
 
 
+def evaluated(obj, depsgraph=None):
+    """The object as this frame has it: during a render the original objects keep their state and only the
+    render's depsgraph is evaluated at the frame (RenderEngine.frame_set)."""
+    return obj.evaluated_get(depsgraph) if depsgraph is not None else obj
+
+
 def volume_objects(scene, depsgraph=None) -> list:
     """The Volume objects rendered: IsoSR's "Only" object, else every Volume object of the view layer that is
     visible to render (by name, so the order is stable)."""
@@ -140,12 +146,13 @@ def describe(scene, depsgraph=None) -> tuple:
         colour = None if not vs.color_grid else \
             (vs.color_grid, vs.color_map, None if vs.color_auto_range else (vs.color_min, vs.color_max))
         items.append((obj.name_full, path, (obj.name_full, "sequence") if sequence else os.path.getmtime(path),
-                      grid, vs.inside, np.array(obj.matrix_world, np.float64).tobytes(), surfaces, colour,
+                      grid, vs.inside, np.array(evaluated(obj, depsgraph).matrix_world, np.float64).tobytes(),
+                      surfaces, colour,
                       int(obj.pass_index)))
     clips = []
     for obj in sorted(scene.objects, key=lambda o: o.name_full):
         if getattr(obj, "isosr_cutaway", False) and not obj.hide_render:
-            m = np.array(obj.matrix_world, np.float64)
+            m = np.array(evaluated(obj, depsgraph).matrix_world, np.float64)
             box = obj.type == "EMPTY" and obj.empty_display_type == "CUBE"
             if box:
                 m = m @ np.diag([obj.empty_display_size] * 3 + [1.0])
@@ -187,14 +194,16 @@ def build_scene(description, notes: list | None = None):
                             for kind, m in clips])
 
 
-def scene_lights(scene) -> tuple:
-    """The scene's lights visible to render as core Lights (world space); lights point along their local -Z."""
+def scene_lights(scene, depsgraph=None) -> tuple:
+    """The scene's lights visible to render as core Lights (world space, as evaluated at this frame); lights
+    point along their local -Z."""
     from ..isosr_addon.shading import Light
 
     out = []
     for obj in sorted(scene.objects, key=lambda o: o.name_full):
         if obj.type != "LIGHT" or obj.hide_render:
             continue
+        obj = evaluated(obj, depsgraph)
         d, m = obj.data, np.array(obj.matrix_world, np.float64)
         spot = dict(spot_size=float(d.spot_size), spot_blend=float(d.spot_blend)) if d.type == "SPOT" else {}
         out.append(Light(kind=d.type.lower(), color=tuple(d.color), strength=float(d.energy),
@@ -249,10 +258,10 @@ def shading_for(settings, transparent: bool, lights: tuple = (), world=None):
                    light_dir=tuple(settings.light), background=background, lights=lights)
 
 
-def scene_sr_settings(scene):
-    """sr_settings of a Blender scene: its film, lights, World and frame step."""
+def scene_sr_settings(scene, depsgraph=None):
+    """sr_settings of a Blender scene: its film, lights (as `depsgraph` has them), World and frame step."""
     s = scene.isosr
-    lights = scene_lights(scene) if s.use_scene_lights else ()
+    lights = scene_lights(scene, depsgraph) if s.use_scene_lights else ()
     return sr_settings(s, bool(scene.render.film_transparent), scene.frame_step, lights, scene.world)
 
 
@@ -277,6 +286,7 @@ class RenderJob:
         from ..isosr_addon.pipeline import SRRenderer
 
         self.key, self.frame_start, self.notes = key, frame_start, list(notes)
+        self.clips = None   # the cut-aways (describe()'s) the renderer's scene has
         self.renderer = SRRenderer(scene, None, cameras, settings)
 
     def render(self, frame: int):
@@ -288,28 +298,47 @@ def new_job(scene, cameras: list[Camera], frame_start: int, depsgraph=None, key=
     `cameras` (the path starting at frame_start); `description`: describe()'s, when the caller has it already
     (file-less volumes are saved once)."""
     notes = []
-    core = build_scene(description or describe(scene, depsgraph), notes)
-    return RenderJob(key, core, cameras, frame_start, scene_sr_settings(scene), notes)
+    description = description or describe(scene, depsgraph)
+    job = RenderJob(key, build_scene(description, notes), cameras, frame_start, scene_sr_settings(scene, depsgraph),
+                    notes)
+    job.clips = description[1]
+    return job
 
 
 def job_for(scene, cameras: list[Camera], depsgraph, frame_start: int) -> RenderJob:
     """The cached job for this scene state (volume files, isosurfaces, settings, cameras of the path whose first
-    frame is frame_start)."""
+    frame is frame_start). Animated cut-aways and lights do not rebuild it: the job carries on with this frame's
+    (its recurrent state kept, as for the files of a VDB sequence)."""
+    from dataclasses import replace
+
     desc = describe(scene, depsgraph)
-    items, clips = desc
-    sequence = [isinstance(it[2], tuple) for it in items]
+    settings = scene_sr_settings(scene, depsgraph)
     # a sequence's key leaves its current file out: the job and its recurrent state carry on across files
-    stable = (tuple(it[:1] + it[2:] if seq else it for it, seq in zip(items, sequence)), clips)
-    key = (stable, scene_sr_settings(scene), json.dumps([c.to_dict() for c in cameras], sort_keys=True), frame_start)
+    stable = tuple(it[:1] + it[2:] if isinstance(it[2], tuple) else it for it in desc[0])
+    key = (stable, replace(settings, shading=replace(settings.shading, lights=())),
+           json.dumps([c.to_dict() for c in cameras], sort_keys=True), frame_start)
     job = _JOB.get("job")
     if job is not None and job.key == key:
-        if any(sequence):
-            job.renderer.set_scene(build_scene(desc))
+        refresh_job(job, scene, depsgraph, desc, settings)
         return job
     if job is not None:
         job.renderer.close()
     _JOB["job"] = new_job(scene, cameras, frame_start, depsgraph, key, description=desc)
     return _JOB["job"]
+
+
+def refresh_job(job: RenderJob, scene, depsgraph=None, desc=None, settings=None) -> None:
+    """Bring a job to the scene's current frame: VDB sequences' files and cut-aways (a new core scene, the
+    recurrent state kept) and the lights."""
+    from dataclasses import replace
+
+    desc = desc or describe(scene, depsgraph)
+    settings = settings or scene_sr_settings(scene, depsgraph)
+    if any(isinstance(it[2], tuple) for it in desc[0]) or desc[1] != job.clips:
+        job.renderer.set_scene(build_scene(desc))
+        job.clips = desc[1]
+    if settings.shading != job.renderer.settings.shading:
+        job.renderer.settings = replace(job.renderer.settings, shading=settings.shading)
 
 
 _VIEW: dict = {"key": None, "preview": None}   # the Rendered viewport's ViewportPreview and what it was built for

@@ -106,6 +106,7 @@ class _RenderToFolder:
         from ..isosr_addon.batch import is_done
 
         scene = context.scene
+        self._frame0 = scene.frame_current
         if scene.isosr.output_dir.startswith("//") and not bpy.data.filepath:
             raise IsoSRError(f"the output folder {scene.isosr.output_dir!r} is relative to the .blend file, which is "
                              f"not saved yet: save the file first or pick an absolute folder in Render > IsoSR")
@@ -130,8 +131,19 @@ class _RenderToFolder:
         from ..isosr_addon.batch import write_whole_frame
 
         f = self.todo[self.done]
+        scene = bpy.context.scene
+        if scene.frame_current != f:   # this frame's VDB files, cut-aways and lights
+            scene.frame_set(f)
+            bridge.refresh_job(self.job, scene, bpy.context.evaluated_depsgraph_get())
         write_whole_frame(self.job.render(f), self.out, f, precision=self.precision)
         self.done += 1
+
+    def _close(self, context):
+        """After the last frame or a cancel: temporary files gone, the frame the user was on restored."""
+        self.job.renderer.close()
+        bridge.remove_temporary_files()
+        if context.scene.frame_current != self._frame0:
+            context.scene.frame_set(self._frame0)
 
     def execute(self, context):
         def run():
@@ -144,8 +156,7 @@ class _RenderToFolder:
                     wm.progress_update(self.done)
             finally:
                 wm.progress_end()
-                self.job.renderer.close()
-                bridge.remove_temporary_files()
+                self._close(context)
             kept = f"; {self.kept} already there kept (Output > Overwrite is off)" if self.kept else ""
             self.report({"INFO"}, f"IsoSR: {self.done} frame(s) written to {self.out}{kept}")
             return {"FINISHED"}
@@ -170,8 +181,7 @@ class _RenderToFolder:
     def _finish(self, context, cancelled):
         wm = context.window_manager
         wm.event_timer_remove(self._timer)
-        self.job.renderer.close()
-        bridge.remove_temporary_files()
+        self._close(context)
         wm.progress_end()
         context.workspace.status_text_set(None)
         verb = "cancelled after" if cancelled else "wrote"

@@ -295,3 +295,48 @@ def test_world_colour_is_the_background_of_an_opaque_film(addon, tmp_path):  # n
     assert empty.sum() > 100
     for c, v in zip("RGB", (0.2, 0.4, 0.6)):
         np.testing.assert_allclose(ch[f"ViewLayer.Combined.{c}"][empty], v, atol=1e-6)
+
+
+def test_an_animated_cut_away_keeps_the_job_and_cuts_each_frame_where_it_is(addon, tmp_path, monkeypatch):  # noqa: F811
+    """A cut-away moved from frame to frame: one job for the whole animation (no rebuild and warm-up each frame),
+    and each frame's cut face at that frame's depth, through F12's animation and the Render Animation operator
+    alike (both read the objects as evaluated at the frame; the originals keep their state during a render)."""
+    from isosr_addon.exr import read_exr
+    from isosr_addon.volume import save_vdb
+    from test_scene import radial_density
+
+    v = radial_density()
+    path = str(tmp_path / "ct.vdb")
+    save_vdb(path, v.values[1:-1, 1:-1, 1:-1], v.index_to_world, background=-1.0)
+    cam = camera_towards(C, (1, 0, 0), 10.0, width=W, height=H, fov_deg=50)
+    scene = new_scene(tmp_path, cam, model="BILINEAR")
+    add_volume(scene, "ct", path, surfaces=[(0.0, (0.9, 0.6, 0.5))])
+    cut = bpy.data.objects.new("cut", None)
+    scene.collection.objects.link(cut)
+    cut.empty_display_type, cut.empty_display_size = "CUBE", 1.0
+    cut.scale = (5.0, 6.0, 6.0)
+    cut.isosr_cutaway = True
+    offsets = {1: 0.5, 2: 0.25, 3: 0.0}   # the cut plane at x = c + offset
+    for f, off in offsets.items():
+        cut.location = tuple(C + [off + 5.0, 0, 0])
+        cut.keyframe_insert("location", frame=f)
+    scene.frame_start, scene.frame_end = 1, 3
+    blend = str(tmp_path / "scene.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=blend)
+    bpy.ops.wm.open_mainfile(filepath=blend)
+    bridge = addon.operators.bridge
+    built = []
+    new_job = bridge.new_job
+    monkeypatch.setattr(bridge, "new_job", lambda *a, **k: (built.append(1), new_job(*a, **k))[1])
+    bpy.ops.render.render(animation=True)
+    assert len(built) == 1
+    # and the Render Animation operator (the core's writer), which steps the frames itself
+    bpy.context.scene.isosr.output_dir = str(tmp_path / "ops") + os.sep
+    bpy.context.scene.frame_set(2)
+    bpy.ops.isosr.render_animation()
+    assert bpy.context.scene.frame_current == 2                  # the user's frame is back
+    for f, off in offsets.items():
+        for exr in (tmp_path / "frames" / f"f_{f:04d}.exr", tmp_path / "ops" / f"{f:04d}.exr"):
+            ch = read_exr(str(exr))[0]
+            centre = ch["ViewLayer.Depth.Z"][H // 2 - 2:H // 2 + 2, W // 2 - 2:W // 2 + 2]
+            np.testing.assert_allclose(centre, 10.0 - off, atol=2e-3, err_msg=str(exr))
