@@ -35,7 +35,7 @@ from .passes import (GBuffer, coverage_from_mask, denormalize_depth, depth_range
                      network_channels)
 from .raycast import DEFAULT_STEP, render_gbuffer
 from .shading import Shading
-from .scene import Scene, as_scene
+from .scene import Scene, Surface, as_scene
 from .sr import UPSCALE_METHODS, SRModel, upscale_passes, upscale_surface_attributes, warp_previous_lr
 from .volume import Volume
 
@@ -439,8 +439,6 @@ def warm_up(settings: SRSettings = SRSettings(), size: int = 16, surfaces: int =
         vol = load_volume(path)
     centre, radius = vol.bounding_sphere()
     cams = orbit_path(centre, radius, 2, size, size, azimuth_end=10.0)
-    from .scene import Scene, Surface
-
     scene = Scene(surfaces=[Surface(vol, 0.5 - 0.25 * k) for k in range(surfaces)])
     ren = SRRenderer(scene, None, cams, settings)
     for i in range(len(cams)):

@@ -291,3 +291,25 @@ def test_half_planes_round_exactly_as_numpy():
     nan = np.isnan(x)
     assert np.isnan(got[nan]).all()
     assert (got[~nan].view(np.uint16) == want[~nan].view(np.uint16)).all()
+
+
+@pytest.mark.parametrize("lights", [False, True])
+def test_shading_only_the_covered_pixels_equals_shading_the_whole_frame(lights):
+    """Shading.frame shades the covered pixels only: bit-identical to its arithmetic on the whole frame, with a
+    per-pixel colour, scene lights or the camera light, an opaque or a transparent film."""
+    import dataclasses
+
+    from isosr_addon.shading import Light, Shading
+
+    vol = load_volume(DEMO)
+    cam = orbit_path(*vol.bounding_sphere(), 1, 96, 54)[0]
+    g = render_gbuffer(vol, cam, ISO, ao_samples=4)
+    assert 0.05 < (g.coverage > 0).mean() < 0.95
+    g.diffuse_color = np.random.default_rng(0).uniform(0, 1, g.shape + (3,)).astype(np.float32)
+    ls = (Light(kind="sun", direction=(1.0, 0.0, -1.0)), Light(kind="point", position=tuple(cam.position),
+                                                                 strength=500.0)) if lights else ()
+    for sh in (Shading(lights=ls), Shading(lights=ls, background=None)):
+        for color in (None, g.diffuse_color):
+            gc = dataclasses.replace(g, diffuse_color=color)
+            whole = sh._frame(gc.view_normal, gc.normal, gc.position, gc.coverage, gc.ao, color, cam)
+            np.testing.assert_array_equal(sh.frame(gc, cam), whole)
