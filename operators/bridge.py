@@ -19,16 +19,19 @@ _TEMP_FILES: set = set()  # VDBs written for volumes without a file, removed whe
 
 def kernels_compiled() -> bool:
     """Whether numba's on-disk cache holds the ray-caster for this Python (else the first render compiles it, a
-    few minutes): its index file in the package's __pycache__, or under NUMBA_CACHE_DIR when that is set."""
+    few minutes): its index file in the package's __pycache__, or under NUMBA_CACHE_DIR when that is set, written
+    after kernels.py last changed (numba recompiles when the source is newer)."""
     import glob
     import sys
 
     from .. import isosr_addon
 
+    here = os.path.dirname(isosr_addon.__file__)
     user = os.environ.get("NUMBA_CACHE_DIR")
-    root = os.path.join(user, "**") if user else os.path.join(os.path.dirname(isosr_addon.__file__), "__pycache__")
-    return bool(glob.glob(os.path.join(root, "kernels.cast_kernel-*.py%d%d.nbi" % sys.version_info[:2]),
-                          recursive=True))
+    root = os.path.join(user, "**") if user else os.path.join(here, "__pycache__")
+    source = os.path.getmtime(os.path.join(here, "kernels.py"))
+    return any(os.path.getmtime(p) >= source for p in glob.glob(
+        os.path.join(root, "kernels.cast_kernel-*.py%d%d.nbi" % sys.version_info[:2]), recursive=True))
 
 
 def camera_from_object(obj, scene, matrix=None) -> Camera:

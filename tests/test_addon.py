@@ -417,3 +417,23 @@ def test_warm_up_thread_runs_once_reports_failures_and_f12_waits_for_it(addon, t
     monkeypatch.setattr(pipeline, "warm_up", lambda settings, surfaces=1: 1.0)
     warmup.start()
     assert warmup.wait() and warmup.state() == "ready"
+
+
+def test_kernels_compiled_reads_this_pythons_cache_index_and_its_age(addon, tmp_path, monkeypatch):
+    """What decides the warm-up and the "compiling" status: an index of the cast kernel for this Python, not
+    older than kernels.py, under NUMBA_CACHE_DIR when set (numba's own rule)."""
+    import sys
+
+    bridge = addon.operators.bridge
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    assert not bridge.kernels_compiled()
+    sub = tmp_path / "some" / "path"
+    sub.mkdir(parents=True)
+    other = sub / ("kernels.cast_kernel-446.py%d%d.nbi" % (sys.version_info[0], sys.version_info[1] + 1))
+    other.write_bytes(b"")
+    assert not bridge.kernels_compiled()                   # another Python's cache
+    mine = sub / ("kernels.cast_kernel-446.py%d%d.nbi" % sys.version_info[:2])
+    mine.write_bytes(b"")
+    assert bridge.kernels_compiled()
+    os.utime(mine, (1.0, 1.0))                              # older than kernels.py: numba would recompile
+    assert not bridge.kernels_compiled()
