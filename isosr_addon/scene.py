@@ -166,6 +166,12 @@ class Scene:
         return out
 
     @property
+    def is_multi(self) -> bool:
+        """Whether the kernels run their second compiled version (tuples padded to MAX_VOLUMES / MAX_SURFACES):
+        more than one volume or isosurface."""
+        return len(self.surfaces) > 1 or len(self.volumes) > 1
+
+    @property
     def has_colors(self) -> bool:
         """Whether the surface colour varies (several surfaces, a colour field, or a colour of its own): then
         the DiffCol and IndexOB passes are worth writing."""
@@ -234,7 +240,7 @@ class Scene:
                 clips[k, 10:13] = c.world_to_local[:3, 3]
             assert BRICK == 8   # trace() marches with the brick side as a constant
             values = [v.values for v in vols]
-            if len(values) > 1 or len(bstates) > 1:
+            if self.is_multi:
                 values += [_PAD_VOLUME] * (MAX_VOLUMES - len(values))
                 bstates += [_PAD_BRICKS] * (MAX_SURFACES - len(bstates))
             self._packed = (tuple(values), tuple(bstates), sp, clips, lut)

@@ -115,9 +115,12 @@ class IsoSREngine(bpy.types.RenderEngine):
         job.notes.clear()
         if self.test_break():
             return
-        if warmup.running():   # the kernels are compiling in the background: this render needs them
+        # the kernels are compiling in the background: this render needs them (a scene of several surfaces or
+        # volumes needs the second phase's version too)
+        several = job.renderer.scene.is_multi
+        if warmup.running() or (several and warmup.busy()):
             self.status(warmup.COMPILING)
-            if not warmup.wait(self.test_break):
+            if not warmup.wait(self.test_break, everything=several):
                 return
         if not bridge.kernels_compiled():
             self.status("compiling the ray-caster (once after installing, a few minutes)")

@@ -50,13 +50,21 @@ def running() -> bool:
     return _STATE["thread"] is not None and not _STATE["ready"].is_set()
 
 
-def wait(cancelled=lambda: False, poll: float = 0.2) -> bool:
-    """Block until the default render's kernels are ready (or the warm-up failed) or cancelled() is true;
-    returns whether they are."""
-    while running():
+def busy() -> bool:
+    """Whether the thread still runs (the second phase included: scenes of several surfaces wait for it)."""
+    return _STATE["thread"] is not None and _STATE["thread"].is_alive()
+
+
+def wait(cancelled=lambda: False, poll: float = 0.2, everything: bool = False) -> bool:
+    """Block until the default render's kernels are ready (everything: the whole warm-up has ended), or the
+    warm-up failed, or cancelled() is true; returns whether they are."""
+    while busy() if everything else running():
         if cancelled():
             return False
-        _STATE["ready"].wait(poll)
+        if everything:
+            _STATE["thread"].join(poll)
+        else:
+            _STATE["ready"].wait(poll)
     return True
 
 

@@ -405,6 +405,26 @@ def test_warm_up_thread_runs_once_reports_failures_and_f12_waits_for_it(addon, t
     assert warmup.state() == "ready" and warmup.status_line() is None
     assert len(os.listdir(tmp_path / "frames")) == 1                 # and then it rendered
 
+    # a scene of two isosurfaces renders the second compiled version: its F12 waits for the second phase too
+    gate2, order[:] = threading.Event(), []
+
+    def two_phases(settings, surfaces=1):
+        if surfaces == 2:
+            gate2.wait(30)
+        order.append(f"warm-up of {surfaces} surface(s) done")
+
+    monkeypatch.setattr(pipeline, "warm_up", two_phases)
+    monkeypatch.setitem(warmup._STATE, "thread", None)
+    warmup.start()
+    assert real_wait() and warmup.busy() and not warmup.running()    # ready, the second phase running
+    extra = bpy.data.objects["nut"].data.isosr.surfaces.add()
+    extra.iso = ISO + 20.0
+    # the second phase ends only once F12 waits for it
+    monkeypatch.setattr(warmup, "wait", lambda *a, **k: (order.append("F12 waits"), gate2.set(),
+                                                         real_wait(*a, **k))[2])
+    bpy.ops.render.render(write_still=True)
+    assert order == ["warm-up of 1 surface(s) done", "F12 waits", "warm-up of 2 surface(s) done"]
+
     def broken(settings, surfaces=1):
         raise IsoSRError("no space left on device")
 
