@@ -383,13 +383,14 @@ def test_warm_up_thread_runs_once_reports_failures_and_f12_waits_for_it(addon, t
     from isosr_addon.errors import IsoSRError
 
     warmup = addon.operators.warmup
-    gate, order = threading.Event(), []
+    gates, order = {1: threading.Event(), 2: threading.Event()}, []
 
-    def slow(settings, surfaces=1):
-        if surfaces == 1:
-            gate.wait(30)
+    def slow(settings, surfaces=1):   # each phase ends when its gate opens
+        gates[surfaces].wait(30)
         order.append(f"warm-up of {surfaces} surface(s) done")
 
+    gate = gates[1]
+    gates[2].set()
     monkeypatch.setattr(pipeline, "warm_up", slow)
     monkeypatch.setitem(warmup._STATE, "thread", None)
     assert warmup.start() and not warmup.start()          # one at a time
@@ -407,13 +408,7 @@ def test_warm_up_thread_runs_once_reports_failures_and_f12_waits_for_it(addon, t
 
     # a scene of two isosurfaces renders the second compiled version: its F12 waits for the second phase too
     gate2, order[:] = threading.Event(), []
-
-    def two_phases(settings, surfaces=1):
-        if surfaces == 2:
-            gate2.wait(30)
-        order.append(f"warm-up of {surfaces} surface(s) done")
-
-    monkeypatch.setattr(pipeline, "warm_up", two_phases)
+    gates[2] = gate2
     monkeypatch.setitem(warmup._STATE, "thread", None)
     warmup.start()
     assert real_wait() and warmup.busy() and not warmup.running()    # ready, the second phase running
