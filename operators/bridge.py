@@ -271,7 +271,8 @@ def scene_sr_settings(scene, depsgraph=None):
 def sr_settings(settings, transparent: bool, frame_step: int = 1, lights: tuple = (), world=None):
     from ..isosr_addon.pipeline import SRSettings
 
-    mode = {"FAST": dict(model="fast"), "FAST_INT8": dict(model="fast_int8"), "QUALITY": dict(model="quality"), "BILINEAR": dict(upscale="bilinear"),
+    mode = {"FAST": dict(model="fast"), "FAST_INT8": dict(model="fast_int8"), "QUALITY": dict(model="quality"),
+            "BILINEAR": dict(upscale="bilinear"),
             "AO_BILATERAL": dict(sr="ao", ao_upscale="bilateral")}[settings.model]
     if mode.get("sr") == "ao" and settings.source != "RAYCAST":
         raise IsoSRError("the full-res geometry modes ray-cast the volume: set G-buffer to IsoSR ray-caster")
@@ -285,11 +286,11 @@ def sr_settings(settings, transparent: bool, frame_step: int = 1, lights: tuple 
 class RenderJob:
     """One SRRenderer over the scene's frame range, rebuilt when anything it depends on changes."""
 
-    def __init__(self, key, scene, cameras, frame_start, settings, notes=()):
+    def __init__(self, key, scene, cameras, frame_start, settings, notes=(), clips=()):
         from ..isosr_addon.pipeline import SRRenderer
 
         self.key, self.frame_start, self.notes = key, frame_start, list(notes)
-        self.clips = None   # the cut-aways (describe()'s) the renderer's scene has
+        self.clips = clips   # the cut-aways (describe()'s) the renderer's scene has
         self.renderer = SRRenderer(scene, None, cameras, settings)
 
     def render(self, frame: int):
@@ -302,10 +303,13 @@ def new_job(scene, cameras: list[Camera], frame_start: int, depsgraph=None, key=
     (file-less volumes are saved once)."""
     notes = []
     description = description or describe(scene, depsgraph)
-    job = RenderJob(key, build_scene(description, notes), cameras, frame_start, scene_sr_settings(scene, depsgraph),
-                    notes)
-    job.clips = description[1]
-    return job
+    return RenderJob(key, build_scene(description, notes), cameras, frame_start,
+                     scene_sr_settings(scene, depsgraph), notes, clips=description[1])
+
+
+def _is_sequence(item) -> bool:
+    """Whether a describe() volume item is a VDB sequence (or a file-less volume saved every frame)."""
+    return isinstance(item[2], tuple)
 
 
 def job_for(scene, cameras: list[Camera], depsgraph, frame_start: int) -> RenderJob:
@@ -317,7 +321,7 @@ def job_for(scene, cameras: list[Camera], depsgraph, frame_start: int) -> Render
     desc = describe(scene, depsgraph)
     settings = scene_sr_settings(scene, depsgraph)
     # a sequence's key leaves its current file out: the job and its recurrent state carry on across files
-    stable = tuple(it[:1] + it[2:] if isinstance(it[2], tuple) else it for it in desc[0])
+    stable = tuple(it[:1] + it[2:] if _is_sequence(it) else it for it in desc[0])
     key = (stable, replace(settings, shading=replace(settings.shading, lights=())),
            json.dumps([c.to_dict() for c in cameras], sort_keys=True), frame_start)
     job = _JOB.get("job")
@@ -337,7 +341,7 @@ def refresh_job(job: RenderJob, scene, depsgraph=None, desc=None, settings=None)
 
     desc = desc or describe(scene, depsgraph)
     settings = settings or scene_sr_settings(scene, depsgraph)
-    if any(isinstance(it[2], tuple) for it in desc[0]) or desc[1] != job.clips:
+    if any(_is_sequence(it) for it in desc[0]) or desc[1] != job.clips:
         job.renderer.set_scene(build_scene(desc))
         job.clips = desc[1]
     if settings.shading != job.renderer.settings.shading:
