@@ -580,21 +580,23 @@ def warp_kernel(img, col, row, fill, out):
 
 
 @nb.njit(parallel=True, cache=True, fastmath=FASTMATH, error_model="numpy")
-def warp_previous_kernel(prev, flow_lr, factor, out):
-    """The recurrent warp (sr.warp_previous of sr.upsample_flow, fused): out (C, H, W) = prev (C, H', W')
-    sampled bilinearly at each HR pixel + its flow, the flow bilinearly upsampled from flow_lr (2, h, w) in LR
-    pixels (y up); channel 0 is a mask in [-1, 1] sampled as coverage, so what comes from outside is -1; the
-    other channels are 0 there."""
+def warp_previous_kernel(prev, flow_lr, factor, row0, col0, out):
+    """The recurrent warp (sr.warp_previous of sr.upsample_flow, fused): out (C, H, W) = HR pixels [row0,
+    row0 + H) x [col0, col0 + W) of prev (C, H', W') sampled bilinearly at each pixel + its flow, the flow
+    bilinearly upsampled from flow_lr (2, h, w) in LR pixels (y up); channel 0 is a mask in [-1, 1] sampled as
+    coverage, so what comes from outside is -1; the other channels are 0 there."""
     C, H, W = out.shape
     Hs, Ws = prev.shape[1], prev.shape[2]
     h, w = flow_lr.shape[1], flow_lr.shape[2]
-    for r in nb.prange(H):
+    for rb in nb.prange(H):
+        r = rb + row0
         # LR source row of this HR row (align_corners=False, negatives clamped like torch's bilinear)
         sy = max((r + 0.5) / factor - 0.5, 0.0)
         y0 = min(int(sy), h - 1)
         y1 = min(y0 + 1, h - 1)
         wy = sy - y0
-        for c in range(W):
+        for cb in range(W):
+            c = cb + col0
             sx = max((c + 0.5) / factor - 0.5, 0.0)
             x0 = min(int(sx), w - 1)
             x1 = min(x0 + 1, w - 1)
@@ -606,16 +608,16 @@ def warp_previous_kernel(prev, flow_lr, factor, out):
             col = c + fx
             row = r - fy
             if not inside_frame(col, row, Hs, Ws):
-                out[0, r, c] = -1.0
+                out[0, rb, cb] = -1.0
                 for ch in range(1, C):
-                    out[ch, r, c] = 0.0
+                    out[ch, rb, cb] = 0.0
                 continue
             r0, r1, c0, c1, fr, fc = bilinear_taps(col, row, Hs, Ws)
             for ch in range(C):
                 a = prev[ch, r0, c0] * (1 - fc) + prev[ch, r0, c1] * fc
                 b = prev[ch, r1, c0] * (1 - fc) + prev[ch, r1, c1] * fc
                 v = a * (1 - fr) + b * fr
-                out[ch, r, c] = v   # the mask interpolates linearly: 2 * lerp(0.5 m + 0.5) - 1 = lerp(m)
+                out[ch, rb, cb] = v   # the mask interpolates linearly: 2 * lerp(0.5 m + 0.5) - 1 = lerp(m)
 
 
 @nb.njit(parallel=True, cache=True, fastmath=FASTMATH, error_model="numpy")

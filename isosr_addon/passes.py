@@ -131,6 +131,9 @@ class GBuffer:
 
 LR_CHANNELS = ("mask", "view_normal.x", "view_normal.y", "view_normal.z", "depth")
 HR_CHANNELS = LR_CHANNELS + ("ao",)
+# the network encoding of a pixel no surface covers (network_channels of background, AO 1): what a frame holds
+# where the network is not run
+HR_BACKGROUND = (-1.0, 0.0, 0.0, 0.0, 1.0, AO_BACKGROUND)
 
 
 def depth_range(centre, radius: float, cameras) -> tuple[float, float]:

@@ -31,7 +31,7 @@ from .camera import Camera
 from .errors import IsoSRError
 from .flow import flow_targets, screen_flow, vector_pass
 from .gbuffer import centre_depth
-from .passes import (GBuffer, coverage_from_mask, denormalize_depth, depth_range,
+from .passes import (HR_BACKGROUND, GBuffer, coverage_from_mask, denormalize_depth, depth_range,
                      network_channels)
 from .raycast import DEFAULT_STEP, render_gbuffer
 from .shading import Shading
@@ -98,6 +98,30 @@ def camera_jump(cam: Camera, prev: Camera, centre, max_degrees: float = 30.0, ma
     angle = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(r) - 1.0) / 2.0))))
     dist = max(float(np.linalg.norm(cam.position - np.asarray(centre))), 1e-30)
     return angle > max_degrees or float(np.linalg.norm(cam.position - prev.position)) > max_move * dist
+
+
+REGION_MARGIN = 8   # LR pixels of motion per frame that the network's region allows for
+
+
+def network_region(coverage: np.ndarray, reach: int, align: int = 8) \
+        -> tuple[tuple[int, int], tuple[int, int]] | None:
+    """LR [start, stop) rows and columns a network of receptive field `reach` (radius, LR pixels) runs on: the
+    covered pixels' (h, w) box grown by 2 reach + REGION_MARGIN, at most `reach` past the frame's edges (the
+    pipeline fills those by edge replication); the outputs kept are the region shrunk by `reach`, so none sees
+    the network's zero padding, and the surface's own outputs see only history that the region's outputs made
+    (as on the whole frame, to float rounding). Its size a multiple of `align` where that fits; None for an
+    empty frame (no network runs)."""
+    margin = 2 * reach + REGION_MARGIN
+    rows, cols = np.nonzero(np.any(coverage > 0, 1))[0], np.nonzero(np.any(coverage > 0, 0))[0]
+    if not rows.size:
+        return None
+
+    def span(lo, hi, n):
+        a, b = max(lo - margin, -reach), min(hi + 1 + margin, n + reach)
+        grow = -(b - a) % align   # the size up to the grid: at the end, the rest at the start
+        end = min(b + grow, n + reach)
+        return max(a - (grow - (end - b)), -reach), end
+    return span(rows[0], rows[-1], coverage.shape[0]), span(cols[0], cols[-1], coverage.shape[1])
 
 
 def is_cut(flow: np.ndarray, coverage: np.ndarray, prev_coverage: np.ndarray, outside: float,
@@ -200,7 +224,8 @@ class SRRenderer:
         return out
 
     def _step(self, i: int) -> tuple[np.ndarray, GBuffer, dict, bool]:
-        """Advance the recurrence to frame i (state must be at i-1 or empty); HR output and LR passes."""
+        """Advance the recurrence to frame i (state must be at i-1 or empty); HR output and LR passes. The
+        network runs on `network_box` only: the rest of the frame is background (HR_BACKGROUND)."""
         s, f = self.settings, self.settings.factor
         t = {}
         t0 = time.perf_counter()
@@ -212,9 +237,18 @@ class SRRenderer:
             t1 = time.perf_counter()
             hr = upscale_passes(lr, lr_g.ao if s.ao else None, f, s.upscale)
             t["upscale"] = time.perf_counter() - t1
-        else:
-            fh, fw = lr.shape[1] * f, lr.shape[2] * f
-            prev = np.zeros((6, fh, fw), np.float32)
+            return hr, lr_g, t, cut
+        h, w = lr.shape[1:]
+        hr = np.empty((6, h * f, w * f), np.float32)
+        hr[:] = np.asarray(HR_BACKGROUND, np.float32)[:, None, None]
+        rf = self.model.receptive_field
+        region = network_region(lr_g.coverage, rf)
+        if region is not None:
+            (r0, r1), (c0, c1) = region
+            inside = (slice(max(r0, 0), min(r1, h)), slice(max(c0, 0), min(c1, w)))
+            pad = ((max(-r0, 0), max(r1 - h, 0)), (max(-c0, 0), max(c1 - w, 0)))   # past the frame's edges
+            hr_inside = tuple(slice(x.start * f, x.stop * f) for x in inside)
+            prev = np.zeros((6, (r1 - r0) * f, (c1 - c0) * f), np.float32)
             if s.temporal and self._continues(i):
                 t1 = time.perf_counter()
                 cam, pcam = self.lr_cameras[i], self.lr_cameras[self._state[0]]
@@ -225,18 +259,24 @@ class SRRenderer:
                     is_cut(flow, lr_g.coverage, self._state[2], s.cut_outside, s.cut_coverage)
                 if not cut:
                     t2 = time.perf_counter()
-                    prev = warp_previous_lr(self._state[1], flow, f)
+                    prev = np.pad(warp_previous_lr(self._state[1], flow, f, hr_inside),
+                                  ((0, 0), *((a * f, b * f) for a, b in pad)), mode="edge")
                     t["warp"] = time.perf_counter() - t2
             t3 = time.perf_counter()
-            hr = self.infer(lr, prev)
-            if not np.isfinite(hr).all():   # never let a non-finite value into the recurrence
+            lr_run = np.pad(lr[:, inside[0], inside[1]], ((0, 0), *pad), mode="edge")
+            out = self.infer(lr_run, prev)
+            if not np.isfinite(out).all():   # never let a non-finite value into the recurrence
                 t["nonfinite_rerun"] = 1.0
-                hr = self.infer(lr, np.zeros_like(prev))
-                if not np.isfinite(hr).all():
+                out = self.infer(lr_run, np.zeros_like(prev))
+                if not np.isfinite(out).all():
                     raise IsoSRError(f"the network {self.model.path} gives non-finite values on frame {i} even "
                                      f"from an empty history; use --upscale bilinear or another model")
+            # kept: the outputs whose receptive field lies inside the region (no zero padding reached them)
+            v0, v1 = max(r0 + rf, 0), min(r1 - rf, h)
+            u0, u1 = max(c0 + rf, 0), min(c1 - rf, w)
+            hr[:, v0 * f:v1 * f, u0 * f:u1 * f] = out[:, (v0 - r0) * f:(v1 - r0) * f, (u0 - c0) * f:(u1 - c0) * f]
             t["inference"] = time.perf_counter() - t3
-            self._state = (i, hr, lr_g.coverage)
+        self._state = (i, hr, lr_g.coverage)
         return hr, lr_g, t, cut
 
     def _continues(self, i: int) -> bool:

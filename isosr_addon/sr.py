@@ -120,14 +120,17 @@ def warp_previous(hr: np.ndarray, flow_hr: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.moveaxis(w, -1, 0))
 
 
-def warp_previous_lr(hr: np.ndarray, flow_lr: np.ndarray, factor: int) -> np.ndarray:
-    """warp_previous(hr, upsample_flow(flow_lr, factor)) in one parallel pass (what the pipeline runs)."""
+def warp_previous_lr(hr: np.ndarray, flow_lr: np.ndarray, factor: int,
+                     box: tuple[slice, slice] | None = None) -> np.ndarray:
+    """warp_previous(hr, upsample_flow(flow_lr, factor)) in one parallel pass (what the pipeline runs); with
+    `box` (HR row and column slices) only that part of the frame: (6, box rows, box columns)."""
     from .kernels import warp_previous_kernel
 
     H, W = flow_lr.shape[1] * factor, flow_lr.shape[2] * factor
-    out = np.empty((hr.shape[0], H, W), np.float32)
+    rows, cols = box if box is not None else (slice(0, H), slice(0, W))
+    out = np.empty((hr.shape[0], rows.stop - rows.start, cols.stop - cols.start), np.float32)
     warp_previous_kernel(np.ascontiguousarray(hr, np.float32), np.ascontiguousarray(flow_lr, np.float32),
-                         int(factor), out)
+                         int(factor), rows.start, cols.start, out)
     return out
 
 
@@ -197,6 +200,29 @@ class SRModel(OnnxNetwork):
                              f"{', '.join(f'{k} {v}' for k, v in ins.items())} and gives {', '.join(outs)}; "
                              f"expected lr (n, {len(LR_CHANNELS)}, h, w) and previous (n, {len(HR_CHANNELS)}, "
                              f"{self.factor}h, {self.factor}w) -> hr)")
+
+    @property
+    def receptive_field(self) -> int:
+        """LR pixels an output reaches on each side of its own (its receptive field's radius), measured once:
+        the outputs that change when one LR pixel (and its HR block of `previous`) of a random input changes."""
+        if getattr(self, "_rf", None) is None:
+            size = 33
+            while True:
+                rng = np.random.default_rng(0)
+                lr = rng.normal(size=(len(LR_CHANNELS), size, size)).astype(np.float32)
+                prev = rng.normal(size=(len(HR_CHANNELS), size * self.factor, size * self.factor)).astype(np.float32)
+                base = self.run(lr, prev)
+                c, f = size // 2, self.factor
+                lr[:, c, c] += 1.0
+                prev[:, c * f:(c + 1) * f, c * f:(c + 1) * f] += 1.0
+                rows = np.nonzero(np.any(self.run(lr, prev) != base, axis=(0, 2)))[0] // f
+                if not rows.size or (0 < rows[0] and rows[-1] < size - 1):
+                    self._rf = int(max(c - rows[0], rows[-1] - c)) if rows.size else 0
+                    return self._rf
+                if size > 1024:
+                    raise IsoSRError(f"model {self.path}: its receptive field is over {size // 2} LR pixels")
+                size = 2 * size + 1
+        return self._rf
 
     def run(self, lr: np.ndarray, previous: np.ndarray) -> np.ndarray:
         """lr (5, h, w) or (N, 5, h, w); previous (6, fh, fw) or batched; returns the same rank, float32."""

@@ -5,14 +5,14 @@ import os
 import numpy as np
 import pytest
 
-from isosr_addon import sr
+from isosr_addon import pipeline, sr
 from isosr_addon.camera import Camera, look_at, orbit_path
 from isosr_addon.cli import main
 from isosr_addon.exr import read_exr
 from isosr_addon.flow import screen_flow
 from isosr_addon.gbuffer import centre_depth
 from isosr_addon.passes import depth_range, network_channels
-from isosr_addon.pipeline import Shading, SRRenderer, SRSettings, lr_camera
+from isosr_addon.pipeline import Shading, SRRenderer, SRSettings, REGION_MARGIN, lr_camera, network_region
 from isosr_addon.raycast import render_gbuffer
 from isosr_addon.volume import load_volume
 
@@ -112,6 +112,67 @@ def test_tiled_equals_untiled(nut, model):   # both models are shipped: a missin
     for i in range(3):   # through the recurrence too
         a, b = whole.render(i), tiled.render(i)
         assert np.abs(a.combined - b.combined).max() < 1e-4
+
+
+def test_network_region_grows_the_covered_box_and_reaches_the_receptive_field_past_the_frame():
+    cov = np.zeros((90, 160), np.float32)
+    assert network_region(cov, 8) is None   # an empty frame runs no network
+    cov[40:50, 70:75] = 1.0
+    # margin 2 x 8 + REGION_MARGIN = 24: rows 40..49 -> [16, 74), 58 rounded up to 64 at the end; columns [46,
+    # 99), 53 -> 56
+    assert REGION_MARGIN == 8 and network_region(cov, 8) == ((16, 80), (46, 102))
+    cov[:6] = 1.0   # at the top edge: 8 rows (the reach) past the frame, not 24
+    assert network_region(cov, 8)[0] == (-8, 80)
+    cov[:] = 1.0
+    assert network_region(cov, 8) == ((-8, 98), (-8, 168))
+
+
+def test_the_network_runs_only_around_the_surface_as_if_on_the_whole_frame(nut, monkeypatch):
+    """Frame 1 equals the network run on the whole frame edge-replicated by its receptive field; through the
+    recurrence it stays equal on the surface to a render whose region is the whole frame; an empty frame runs
+    no network and is background."""
+    cams = orbit(nut, 6, 640, 480, distance=4.0)
+    ren = SRRenderer(nut, ISO, cams)
+    rf = ren.model.receptive_field
+    assert rf == 2 + 2 * ren.model.card["architecture"]["blocks"]   # the fast net's convs, one pixel each
+    lr = network_channels(ren.lr_passes(0), ren.near, ren.far)
+    region = network_region(ren.lr_passes(0).coverage, rf)
+    assert (region[0][1] - region[0][0]) * (region[1][1] - region[1][0]) < 0.8 * lr[0].size   # work saved
+    pad = np.pad(lr, ((0, 0), (rf, rf), (rf, rf)), mode="edge")
+    whole = ren.model.run(pad, np.zeros((6, pad.shape[1] * 4, pad.shape[2] * 4), np.float32))
+    whole = whole[:, rf * 4:-rf * 4, rf * 4:-rf * 4]
+    frame = ren.render(0)
+    expect = ren.hr_gbuffer(whole, 0)
+    np.testing.assert_allclose(frame.gbuffer.coverage, expect.coverage, atol=1e-5)
+    hit = expect.coverage > 0
+    np.testing.assert_allclose(frame.gbuffer.view_normal[hit], expect.view_normal[hit], atol=1e-5)
+    monkeypatch.setattr(pipeline, "REGION_MARGIN", 10 ** 4)   # its region: the whole frame (+ the reach)
+    big = SRRenderer(nut, ISO, cams)
+    whole_frames = [big.render(i) for i in range(6)]
+    monkeypatch.undo()
+    for i in range(1, 6):
+        a, b = ren.render(i), whole_frames[i]
+        hit = (a.gbuffer.coverage > 0) | (b.gbuffer.coverage > 0)
+        assert np.abs(a.combined - b.combined)[hit].max() < 1e-4
+    c, r = nut.bounding_sphere()
+    away = Camera(look_at(c + 10 * r, c + 20 * r), width=64, height=48)   # looking away from the volume
+    empty = SRRenderer(nut, ISO, [away]).render(0)
+    assert "inference" not in empty.timings and not empty.gbuffer.coverage.any()
+
+
+def test_no_surface_appears_where_the_low_resolution_frame_has_none(nut):
+    """The network's zero padding never reaches an output (it made faint surface dots in the frame's corners)."""
+    cams = orbit(nut, 4, 320, 240, distance=4.0)
+    ren = SRRenderer(nut, ISO, cams)
+    for i in range(4):
+        f = ren.render(i)
+        lr = ren.lr_passes(i).coverage > 0
+        near = np.zeros_like(lr)
+        for dr in range(-2, 3):
+            for dc in range(-2, 3):
+                near |= np.roll(np.roll(lr, dr, 0), dc, 1)
+        far = ~np.repeat(np.repeat(near, 4, 0), 4, 1)[:240, :320]
+        assert far.any() and not (f.gbuffer.coverage[far] > 0).any()
 
 
 def test_warmup_restart_matches_a_render_from_the_start(nut):

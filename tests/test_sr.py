@@ -107,3 +107,5 @@ def test_fused_warp_kernel_equals_warp_of_the_upsampled_flow():
     b = sr.warp_previous(hr, sr.upsample_flow(flow, 4))
     np.testing.assert_allclose(a, b, atol=2e-5)
     assert (a[0] == -1).any()
+    box = (slice(8, 28), slice(4, 40))   # a part of the frame: the same pixels
+    np.testing.assert_array_equal(sr.warp_previous_lr(hr, flow, 4, box), a[:, box[0], box[1]])
