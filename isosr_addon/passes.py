@@ -84,6 +84,14 @@ class GBuffer:
     object_index: np.ndarray | None = None
     surface: np.ndarray | None = None   # (H, W) int32: the scene surface of the nearest sub-sample, -1 none
 
+    @classmethod
+    def background(cls, shape: tuple[int, int], position: bool = True, ao: bool = True) -> "GBuffer":
+        """An (H, W) frame no surface covers: every pass at its background value (the table above)."""
+        return cls(coverage=np.zeros(shape, np.float32), position=np.zeros(shape + (3,), np.float32) if position
+                   else None, normal=np.zeros(shape + (3,), np.float32), view_normal=np.zeros(shape + (3,), np.float32),
+                   depth=np.full(shape, DEPTH_BACKGROUND, np.float32),
+                   ao=np.full(shape, AO_BACKGROUND, np.float32) if ao else None)
+
     @property
     def shape(self) -> tuple[int, int]:
         return self.coverage.shape
@@ -118,7 +126,7 @@ class GBuffer:
         put("Normal", self.normal)
         put("ViewNormal", self.view_normal)
         if self.ao is not None:
-            put("Ambient Occlusion", np.repeat(self.ao[..., None], 3, -1))
+            put("Ambient Occlusion", self.ao)   # one plane for R, G and B
         put("Mask", mask_from_coverage(self.coverage))
         if self.diffuse_color is not None:
             put("DiffCol", self.diffuse_color)

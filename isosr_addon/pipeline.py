@@ -313,19 +313,28 @@ class SRRenderer:
 
     def hr_gbuffer(self, hr: np.ndarray, i: int, with_position: bool = True) -> GBuffer:
         """Passes of a finalized HR output, cropped to the camera's size (world-space normal, depth, and the
-        world position when with_position, else None: only the Vector pass needs it)."""
+        world position when with_position, else None: only the Vector pass needs it); computed over the box of
+        the pixels the output covers, the rest is background."""
         cam = self.cameras[i]
         H, W = cam.height, cam.width
-        hr = hr[:, :H, :W]
-        cov = coverage_from_mask(hr[0])
+        g = GBuffer.background((H, W), position=with_position, ao=self.settings.ao)
+        box = aosr.covered_box(hr[0, :H, :W] > -1.0, 1, 0)   # mask -1: coverage 0
+        if box is None:
+            return g
+        rows, cols = box
+        sub = hr[:, rows, cols]
+        cov = coverage_from_mask(sub[0])
         hit = cov > 0
-        vn = np.where(hit[..., None], np.moveaxis(hr[1:4], 0, -1), 0.0).astype(np.float32)
-        depth = denormalize_depth(hr[4], self.near, self.far, cov)
-        pos = cam.points_at_depth(depth, hit) if with_position else None
-        normal = (vn @ cam.rotation.T.astype(np.float32)).astype(np.float32)
-        ao = np.where(hit, hr[5], 1.0).astype(np.float32) if self.settings.ao else None
-        return GBuffer(coverage=cov, position=pos, normal=normal, view_normal=vn,
-                       depth=depth, ao=ao)
+        vn = np.where(hit[..., None], np.moveaxis(sub[1:4], 0, -1), 0.0).astype(np.float32)
+        g.coverage[box], g.view_normal[box] = cov, vn
+        g.depth[box] = denormalize_depth(sub[4], self.near, self.far, cov)
+        g.normal[box] = vn @ cam.rotation.T.astype(np.float32)
+        if with_position:
+            window = cam.crop(cols.start, rows.start, cols.stop - cols.start, rows.stop - rows.start)
+            g.position[box] = window.points_at_depth(g.depth[box], hit)
+        if g.ao is not None:
+            g.ao[box] = np.where(hit, sub[5], 1.0)
+        return g
 
     # --- frames -------------------------------------------------------------------------------------------
     def render(self, i: int, vector: bool | None = None) -> Frame:

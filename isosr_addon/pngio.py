@@ -33,6 +33,6 @@ def write_png(path: str, rgba: np.ndarray) -> None:
         return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
 
     png = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 6, 0, 0, 0))
-           + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
+           + chunk(b"IDAT", zlib.compress(raw, 1)) + chunk(b"IEND", b""))   # level 1: 0.03 s at 1080p, 6: 0.07 s
     with atomic_write(path) as tmp, open(tmp, "wb") as f:
         f.write(png)

@@ -160,6 +160,25 @@ def test_the_network_runs_only_around_the_surface_as_if_on_the_whole_frame(nut, 
     assert "inference" not in empty.timings and not empty.gbuffer.coverage.any()
 
 
+def test_hr_passes_of_the_covered_box_equal_the_whole_frame_arithmetic(nut):
+    cams = orbit(nut, 1, 203, 117, distance=3.0)
+    ren = SRRenderer(nut, ISO, cams)
+    hr = ren._step(0)[0]
+    g = ren.hr_gbuffer(hr, 0)
+    hr = hr[:, :117, :203]
+    cov = np.clip(0.5 * hr[0] + 0.5, 0, 1)
+    hit = cov > 0
+    assert 0.05 < hit.mean() < 0.6
+    vn = np.where(hit[..., None], np.moveaxis(hr[1:4], 0, -1), 0.0)
+    depth = np.where(hit, ren.near + hr[4].astype(np.float64) * (ren.far - ren.near), 1e10)
+    np.testing.assert_array_equal(g.coverage, cov)
+    np.testing.assert_array_equal(g.view_normal, vn)
+    np.testing.assert_allclose(g.normal, vn @ cams[0].rotation.T, atol=1e-6)
+    np.testing.assert_allclose(g.depth, depth, rtol=1e-6)
+    np.testing.assert_allclose(g.position, cams[0].points_at_depth(g.depth, hit), atol=1e-5 * nut.bounding_sphere()[1])
+    np.testing.assert_array_equal(g.ao, np.where(hit, hr[5], 1.0))
+
+
 def test_no_surface_appears_where_the_low_resolution_frame_has_none(nut):
     """The network's zero padding never reaches an output (it made faint surface dots in the frame's corners)."""
     cams = orbit(nut, 4, 320, 240, distance=4.0)
