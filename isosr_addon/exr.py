@@ -18,7 +18,9 @@ EXR_CODECS = {"none": "NO_COMPRESSION", "rle": "RLE_COMPRESSION", "zips": "ZIPS_
               "piz": "PIZ_COMPRESSION", "pxr24": "PXR24_COMPRESSION", "b44": "B44_COMPRESSION",
               "dwaa": "DWAA_COMPRESSION", "dwab": "DWAB_COMPRESSION"}
 LOSSY_CODECS = ("pxr24", "b44", "dwaa", "dwab")
-DEFAULT_CODEC = "zip"
+# rle: lossless, 2.2x faster to write than zip for 1.5x the size (bench/exr_codecs.json); at 1080p the zip encode
+# (0.5 s a frame, mostly the 32-bit Vector pass) is more than the rest of an animation frame (bench/e2e_1080.json)
+DEFAULT_CODEC = "rle"
 
 
 def write_exr(path: str, channels: dict[str, np.ndarray], meta: dict | None = None, codec: str = DEFAULT_CODEC) -> None:

@@ -25,8 +25,8 @@ METHODS = {   # name -> command after `python -m isosr_addon` (volume, iso, came
     "reference (2x2 spp, 256 AO rays)": ["gbuffer", "--ssaa", "2", "--ao-samples", "256", "--preview"],
     "full-res ray-cast, no AO": ["gbuffer", "--ao-samples", "0", "--preview"],
     "fast network": ["render", "--model", "fast"],
-    "fast network, EXR rle": ["render", "--model", "fast", "--exr-codec", "rle"],
-    "fast network 8-bit, EXR rle": ["render", "--model", "fast_int8", "--exr-codec", "rle"],
+    "fast network, EXR zip": ["render", "--model", "fast", "--exr-codec", "zip"],
+    "fast network 8-bit": ["render", "--model", "fast_int8"],
     "LR + bilinear (LR AO 64)": ["render", "--upscale", "bilinear"],
     "full-res geometry, AO bilateral (8 rays)": ["render", "--sr", "ao"],
     # the IsoSR engine in Blender (`blender -b scene.blend -a`, Blender's own EXR writer: half, ZIP)
@@ -114,7 +114,10 @@ def main():
     for r in rows:
         r["still_speedup"] = round(ref["still_seconds"] / r["still_seconds"], 2)
         r["frame_speedup"] = round(ref["frame_seconds"] / r["frame_seconds"], 2)
+    from isosr_addon.exr import DEFAULT_CODEC
+
     doc = dict(command=" ".join(sys.argv), volume=os.path.basename(path), iso=iso, size=[w, h], frames=n,
+               default_codec=DEFAULT_CODEC,
                coverage=None, cores=os.cpu_count(), rows=rows)
     write_json_atomic(args.out, doc)
     if args.readme:
@@ -125,7 +128,8 @@ def main():
 
 def table(doc: dict) -> str:
     lines = [f"{doc['volume']} (iso {doc['iso']}) at {doc['size'][0]}x{doc['size'][1]}, {doc['cores']} cores, "
-             f"whole processes with files written (EXR + PNG), warm caches; one more frame = ({doc['frames']}-frame "
+             f"whole processes with files written (EXR, {doc.get('default_codec', 'zip')} unless the row names "
+             f"another codec, + PNG), warm caches; one more frame = ({doc['frames']}-frame "
              f"run - still) / {doc['frames'] - 1}. The Blender row is the IsoSR engine in `blender -b -a`, "
              f"Blender writing the EXR itself (half float, ZIP; no PNG):", "",
              "| method | still s | vs reference | one more frame s | vs reference | peak RSS MiB |",
