@@ -205,10 +205,17 @@ def pareto(rows, key="colour_psnr") -> list[str]:
 
 
 def write_report(result: dict, out: str) -> None:
+    """DIR/bench.json, bench.md (report_md) and bench.png of a run_bench result."""
     os.makedirs(out, exist_ok=True)
     result["pareto_colour_psnr"] = pareto(result["rows"])
     result["targets"] = targets(result["rows"])
     write_json_atomic(os.path.join(out, "bench.json"), result)
+    write_text_atomic(os.path.join(out, "bench.md"), report_md(result))
+    _plot(result, os.path.join(out, "bench.png"))
+
+
+def report_md(result: dict) -> str:
+    """The Markdown table and target lines of a bench.json (also README's generated block)."""
     cols = ["normal_psnr", "depth_psnr", "ao_psnr", "colour_psnr", "colour_ssim"]
     lines = [f"Bench: {os.path.basename(result['volume'])} iso {result['iso']}, {result['size'][0]}x"
              f"{result['size'][1]}, {result['frames']} frames, up to {result['runs']} runs, {result['machine']}.",
@@ -234,8 +241,7 @@ def write_report(result: dict, out: str) -> None:
             "no Cycles sample count in the run matches its AO error"
         lines.append(f"- {name}: {t['speedup_vs_reference']:.1f}x faster than the reference; {cyc}.")
     lines += ["", "`*`: on the Pareto front of time vs colour PSNR."]
-    write_text_atomic(os.path.join(out, "bench.md"), "\n".join(lines) + "\n")
-    _plot(result, os.path.join(out, "bench.png"))
+    return "\n".join(lines) + "\n"
 
 
 def _plot(result: dict, path: str) -> None:
