@@ -124,15 +124,17 @@ def run_bench(volume, iso: float, cameras, ao_counts=(16, 64, 256), networks=("f
 
         def frame(i, rend=rend, stage_log=stage_log):
             f = rend.render(i, vector=False)
-            stage_log.append(f.timings)
+            stage_log.append(dict(f.timings, network_pixels=rend.network_pixels))
             return f.gbuffer
         # a fresh recurrence per run: render(0) resets the state, frames follow in order
         secs, outs, n = _median_time(frame, N, runs, slow_seconds)
+        pixels = float(np.median([t.pop("network_pixels") for t in stage_log]))
         stages = {k: float(np.median([t[k] for t in stage_log if k in t])) for k in stage_log[-1]}
         extra = {"stages": stages}
-        if rend.model is not None and flops[label]:
+        if rend.model is not None and flops[label]:   # the network runs on its region only (pipeline.py)
             lr = rend.lr_cameras[0]
-            extra["gflops_per_frame"] = flops[label] * lr.width * lr.height / 1e9
+            extra["network_region_fraction"] = pixels / (lr.width * lr.height)
+            extra["gflops_per_frame"] = flops[label] * pixels / 1e9
             extra["achieved_gflops_per_s"] = extra["gflops_per_frame"] / stages["inference"]
         add(label, kind, secs, [enc(g) for g in outs], n, extra)
 

@@ -173,6 +173,7 @@ class SRRenderer:
         self.near, self.far = depth_range(centre, radius, cameras)
         self.lr_cameras = [lr_camera(c, settings.factor) for c in cameras]
         self._state = None   # (index, finalized HR output (6, fH, fW), LR coverage)
+        self.network_pixels = 0   # LR pixels the network ran on in the last frame (its region)
         self._cycles = None  # the Cycles route's scene, built on first use
 
     # --- stages -------------------------------------------------------------------------------------------
@@ -224,60 +225,64 @@ class SRRenderer:
         return out
 
     def _step(self, i: int) -> tuple[np.ndarray, GBuffer, dict, bool]:
-        """Advance the recurrence to frame i (state must be at i-1 or empty); HR output and LR passes. The
-        network runs on `network_box` only: the rest of the frame is background (HR_BACKGROUND)."""
+        """Advance the recurrence to frame i (state must be at i-1 or empty); HR output and LR passes."""
         s, f = self.settings, self.settings.factor
         t = {}
         t0 = time.perf_counter()
         lr_g = self.lr_passes(i)
         lr = network_channels(lr_g, self.near, self.far)
         t["lr_passes"] = time.perf_counter() - t0
-        cut = False
         if self.model is None:
             t1 = time.perf_counter()
             hr = upscale_passes(lr, lr_g.ao if s.ao else None, f, s.upscale)
             t["upscale"] = time.perf_counter() - t1
-            return hr, lr_g, t, cut
-        h, w = lr.shape[1:]
-        hr = np.empty((6, h * f, w * f), np.float32)
+            return hr, lr_g, t, False
+        hr = np.empty((6, lr.shape[1] * f, lr.shape[2] * f), np.float32)
         hr[:] = np.asarray(HR_BACKGROUND, np.float32)[:, None, None]
-        rf = self.model.receptive_field
-        region = network_region(lr_g.coverage, rf)
-        if region is not None:
-            (r0, r1), (c0, c1) = region
-            inside = (slice(max(r0, 0), min(r1, h)), slice(max(c0, 0), min(c1, w)))
-            pad = ((max(-r0, 0), max(r1 - h, 0)), (max(-c0, 0), max(c1 - w, 0)))   # past the frame's edges
-            hr_inside = tuple(slice(x.start * f, x.stop * f) for x in inside)
-            prev = np.zeros((6, (r1 - r0) * f, (c1 - c0) * f), np.float32)
-            if s.temporal and self._continues(i):
-                t1 = time.perf_counter()
-                cam, pcam = self.lr_cameras[i], self.lr_cameras[self._state[0]]
-                flow = np.moveaxis(screen_flow(lr_g.position, lr_g.coverage, cam, pcam,
-                                               centre_depth(self.scene, cam)), -1, 0)
-                t["flow"] = time.perf_counter() - t1
-                cut = camera_jump(cam, pcam, self.scene.bounding_sphere()[0]) or \
-                    is_cut(flow, lr_g.coverage, self._state[2], s.cut_outside, s.cut_coverage)
-                if not cut:
-                    t2 = time.perf_counter()
-                    prev = np.pad(warp_previous_lr(self._state[1], flow, f, hr_inside),
-                                  ((0, 0), *((a * f, b * f) for a, b in pad)), mode="edge")
-                    t["warp"] = time.perf_counter() - t2
-            t3 = time.perf_counter()
-            lr_run = np.pad(lr[:, inside[0], inside[1]], ((0, 0), *pad), mode="edge")
-            out = self.infer(lr_run, prev)
-            if not np.isfinite(out).all():   # never let a non-finite value into the recurrence
-                t["nonfinite_rerun"] = 1.0
-                out = self.infer(lr_run, np.zeros_like(prev))
-                if not np.isfinite(out).all():
-                    raise IsoSRError(f"the network {self.model.path} gives non-finite values on frame {i} even "
-                                     f"from an empty history; use --upscale bilinear or another model")
-            # kept: the outputs whose receptive field lies inside the region (no zero padding reached them)
-            v0, v1 = max(r0 + rf, 0), min(r1 - rf, h)
-            u0, u1 = max(c0 + rf, 0), min(c1 - rf, w)
-            hr[:, v0 * f:v1 * f, u0 * f:u1 * f] = out[:, (v0 - r0) * f:(v1 - r0) * f, (u0 - c0) * f:(u1 - c0) * f]
-            t["inference"] = time.perf_counter() - t3
+        region = network_region(lr_g.coverage, self.model.receptive_field)
+        self.network_pixels = 0 if region is None else (region[0][1] - region[0][0]) * (region[1][1] - region[1][0])
+        cut = self._network(i, lr, lr_g, region, hr, t) if region is not None else False
         self._state = (i, hr, lr_g.coverage)
         return hr, lr_g, t, cut
+
+    def _network(self, i: int, lr: np.ndarray, lr_g: GBuffer, region, hr: np.ndarray, t: dict) -> bool:
+        """The network over `region` (network_region) of frame i's (5, h, w) LR input, with the previous output
+        warped in; writes the outputs it keeps into the (6, fh, fw) `hr`. Returns whether frame i is a cut."""
+        s, f, rf = self.settings, self.settings.factor, self.model.receptive_field
+        h, w = lr.shape[1:]
+        (r0, r1), (c0, c1) = region
+        inside = (slice(max(r0, 0), min(r1, h)), slice(max(c0, 0), min(c1, w)))
+        pad = ((max(-r0, 0), max(r1 - h, 0)), (max(-c0, 0), max(c1 - w, 0)))   # past the frame's edges
+        cut = False
+        prev = np.zeros((6, (r1 - r0) * f, (c1 - c0) * f), np.float32)
+        if s.temporal and self._continues(i):
+            t1 = time.perf_counter()
+            cam, pcam = self.lr_cameras[i], self.lr_cameras[self._state[0]]
+            flow = np.moveaxis(screen_flow(lr_g.position, lr_g.coverage, cam, pcam,
+                                           centre_depth(self.scene, cam)), -1, 0)
+            t["flow"] = time.perf_counter() - t1
+            cut = camera_jump(cam, pcam, self.scene.bounding_sphere()[0]) or \
+                is_cut(flow, lr_g.coverage, self._state[2], s.cut_outside, s.cut_coverage)
+            if not cut:
+                t2 = time.perf_counter()
+                hr_inside = tuple(slice(x.start * f, x.stop * f) for x in inside)
+                prev = np.pad(warp_previous_lr(self._state[1], flow, f, hr_inside),
+                              ((0, 0), *((a * f, b * f) for a, b in pad)), mode="edge")
+                t["warp"] = time.perf_counter() - t2
+        t3 = time.perf_counter()
+        lr_run = np.pad(lr[:, inside[0], inside[1]], ((0, 0), *pad), mode="edge")
+        out = self.infer(lr_run, prev)
+        if not np.isfinite(out).all():   # never let a non-finite value into the recurrence
+            t["nonfinite_rerun"] = 1.0
+            out = self.infer(lr_run, np.zeros_like(prev))
+            if not np.isfinite(out).all():
+                raise IsoSRError(f"the network {self.model.path} gives non-finite values on frame {i} even "
+                                 f"from an empty history; use --upscale bilinear or another model")
+        # kept: the outputs whose receptive field lies inside the region (no zero padding reached them)
+        v0, v1, u0, u1 = max(r0 + rf, 0), min(r1 - rf, h), max(c0 + rf, 0), min(c1 - rf, w)
+        hr[:, v0 * f:v1 * f, u0 * f:u1 * f] = out[:, (v0 - r0) * f:(v1 - r0) * f, (u0 - c0) * f:(u1 - c0) * f]
+        t["inference"] = time.perf_counter() - t3
+        return cut
 
     def _continues(self, i: int) -> bool:
         """Whether frame i follows the recurrent state (the last frame rendered is 1..max_gap frames before, and

@@ -51,7 +51,9 @@ def soak(vol, iso, cams, settings, checks) -> dict:
     # renderer warming up its 4 frames), both against the reference
     fresh = colour_psnr(SRRenderer(vol, iso, cams, settings).render(len(cams) - 1, vector=False), ref)
     first = checks[0]
-    return dict(frames=len(cams), seconds=round(time.perf_counter() - t0, 1), nonfinite_frames=bad,
+    half = first + (len(cams) - first) // 2   # peaks of the two halves after `first`: growth shows past noise
+    peaks = [round(max(rss[first - 1:half]), 1), round(max(rss[half:]), 1)] if len(cams) - first >= 2 else None
+    return dict(rss_peak_mb_halves=peaks,frames=len(cams), seconds=round(time.perf_counter() - t0, 1), nonfinite_frames=bad,
                 rss_mb_at={str(k): round(rss[k - 1], 1) for k in (first, len(cams))},
                 rss_growth=round(rss[-1] / rss[first - 1] - 1, 4),
                 rss_mb_every_10=[round(x, 1) for x in rss[9::10]], colour_psnr_at=psnr,
@@ -91,12 +93,15 @@ def main():
 
 def table(doc: dict) -> str:
     lines = [f"{doc['volume']}, {doc['size'][0]}x{doc['size'][1]}, {doc['method']}:", "",
-             "| camera path | frames | s | RSS at 50 / last (MiB) | RSS growth | colour PSNR at 50 / last (dB) | "
-             "last frame, rendered fresh (dB) | drift (dB) | non-finite frames |", "|---|---|---|---|---|---|---|---|---|"]
+             "| camera path | frames | s | RSS at 50 / last (MiB) | RSS growth | peak RSS, 1st / 2nd half after 50 (MiB) "
+             "| colour PSNR at 50 / last (dB) | last frame, rendered fresh (dB) | drift (dB) | non-finite frames |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for name, p in doc["paths"].items():
         r, c = list(p["rss_mb_at"].values()), list(p["colour_psnr_at"].values())
+        peaks = " / ".join(f"{x:.0f}" for x in p["rss_peak_mb_halves"]) if p.get("rss_peak_mb_halves") else ""
         lines.append(f"| {name} | {p['frames']} | {p['seconds']:.0f} | {r[0]:.0f} / {r[1]:.0f} | "
-                     f"{100 * p['rss_growth']:.1f}% | {c[0]:.2f} / {c[1]:.2f} | {p['colour_psnr_last_fresh']:.2f} | "
+                     f"{100 * p['rss_growth']:.1f}% | {peaks} | {c[0]:.2f} / {c[1]:.2f} | "
+                     f"{p['colour_psnr_last_fresh']:.2f} | "
                      f"{p['drift_db']:+.2f} | {p['nonfinite_frames']} |")
     return "\n".join(lines)
 
