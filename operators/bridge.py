@@ -64,6 +64,15 @@ def path_cameras(scene, frames, frame_set, camera=None) -> list[Camera]:
     return cams
 
 
+def exr_codec(image_settings) -> str:
+    """The EXR codec (exr.EXR_CODECS name) of Blender's Output > Codec; one IsoSR does not write (B44A, ZSTD)
+    gives IsoSR's default."""
+    from ..isosr_addon.exr import DEFAULT_CODEC, EXR_CODECS
+
+    name = str(getattr(image_settings, "exr_codec", "")).lower()
+    return name if name in EXR_CODECS else DEFAULT_CODEC
+
+
 def path_range(scene) -> tuple[int, int]:
     """Frames of the animation's camera path: the scene's range, widened to the range the file was saved with
     (a farm's -s/-e narrows the scene's range to a chunk; warm-up and depth normalization need the whole)."""

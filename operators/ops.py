@@ -117,6 +117,7 @@ class _RenderToFolder:
         self.kept = len(asked) - len(self.todo)
         # Output > Color Depth: Float (Full) writes every pass 32-bit, else the colour-like ones are half
         self.precision = "full" if scene.render.image_settings.color_depth == "32" else "half"
+        self.codec = bridge.exr_codec(scene.render.image_settings)
         start, end = bridge.path_range(scene)
         path_frames = list(range(start, end + 1))
         if not all(f in path_frames for f in self.todo):
@@ -135,7 +136,7 @@ class _RenderToFolder:
         if scene.frame_current != f:   # this frame's VDB files, cut-aways and lights
             scene.frame_set(f)
             bridge.refresh_job(self.job, scene, bpy.context.evaluated_depsgraph_get())
-        write_whole_frame(self.job.render(f), self.out, f, precision=self.precision)
+        write_whole_frame(self.job.render(f), self.out, f, precision=self.precision, codec=self.codec)
         self.done += 1
 
     def _close(self, context):

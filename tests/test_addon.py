@@ -125,8 +125,12 @@ def test_render_animation_operator_writes_frames_and_reports_errors(addon, tmp_p
     assert bpy.ops.isosr.render_animation() == {"FINISHED"}
     assert os.path.getmtime(tmp_path / "ops" / "0001.exr") == first and (tmp_path / "ops" / "0002.png").exists()
     bpy.context.scene.render.use_overwrite = True
+    bpy.context.scene.render.image_settings.exr_codec = "PIZ"   # Output > Codec is followed
     assert bpy.ops.isosr.render_animation() == {"FINISHED"}
     assert os.path.getmtime(tmp_path / "ops" / "0001.exr") > first
+    import OpenEXR
+    with OpenEXR.File(str(tmp_path / "ops" / "0001.exr")) as f:
+        assert f.header()["compression"] == OpenEXR.PIZ_COMPRESSION
     bpy.ops.isosr.suggest_iso()
     assert bpy.data.objects["nut"].data.isosr.iso == pytest.approx(ISO, rel=0.05)
     bpy.context.scene.camera = None
