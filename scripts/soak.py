@@ -53,9 +53,9 @@ def soak(vol, iso, cams, settings, checks) -> dict:
     first = checks[0]
     half = first + (len(cams) - first) // 2   # peaks of the two halves after `first`: growth shows past noise
     peaks = [round(max(rss[first - 1:half]), 1), round(max(rss[half:]), 1)] if len(cams) - first >= 2 else None
-    return dict(rss_peak_mb_halves=peaks,frames=len(cams), seconds=round(time.perf_counter() - t0, 1), nonfinite_frames=bad,
+    return dict(frames=len(cams), seconds=round(time.perf_counter() - t0, 1), nonfinite_frames=bad,
                 rss_mb_at={str(k): round(rss[k - 1], 1) for k in (first, len(cams))},
-                rss_growth=round(rss[-1] / rss[first - 1] - 1, 4),
+                rss_growth=round(rss[-1] / rss[first - 1] - 1, 4), rss_peak_mb_halves=peaks,
                 rss_mb_every_10=[round(x, 1) for x in rss[9::10]], colour_psnr_at=psnr,
                 colour_psnr_change_db=round(psnr[len(cams)] - psnr[first], 3), colour_psnr_last_fresh=fresh,
                 drift_db=round(psnr[len(cams)] - fresh, 3))
