@@ -208,14 +208,16 @@ class SRModel(OnnxNetwork):
         if getattr(self, "_rf", None) is None:
             size = 33
             while True:
-                rng = np.random.default_rng(0)
-                lr = rng.normal(size=(len(LR_CHANNELS), size, size)).astype(np.float32)
-                prev = rng.normal(size=(len(HR_CHANNELS), size * self.factor, size * self.factor)).astype(np.float32)
+                rng = np.random.default_rng(0)   # inputs in the encodings' [0, 1]
+                lr = rng.uniform(size=(len(LR_CHANNELS), size, size)).astype(np.float32)
+                prev = rng.uniform(size=(len(HR_CHANNELS), size * self.factor, size * self.factor)).astype(np.float32)
                 base = self.run(lr, prev)
                 c, f = size // 2, self.factor
-                lr[:, c, c] += 1.0
-                prev[:, c * f:(c + 1) * f, c * f:(c + 1) * f] += 1.0
-                rows = np.nonzero(np.any(self.run(lr, prev) != base, axis=(0, 2)))[0] // f
+                lr[:, c, c] -= 0.5
+                prev[:, c * f:(c + 1) * f, c * f:(c + 1) * f] -= 0.5
+                after = self.run(lr, prev)
+                changed = ~((after == base) | (np.isnan(after) & np.isnan(base)))
+                rows = np.nonzero(np.any(changed, axis=(0, 2)))[0] // f
                 if not rows.size or (0 < rows[0] and rows[-1] < size - 1):
                     self._rf = int(max(c - rows[0], rows[-1] - c)) if rows.size else 0
                     return self._rf

@@ -29,8 +29,9 @@ METHODS = {   # name -> command after `python -m isosr_addon` (volume, iso, came
     "fast network 8-bit": ["render", "--model", "fast_int8"],
     "LR + bilinear (LR AO 64)": ["render", "--upscale", "bilinear"],
     "full-res geometry, AO bilateral (8 rays)": ["render", "--sr", "ao"],
-    # the IsoSR engine in Blender (`blender -b scene.blend -a`, Blender's own EXR writer: half, ZIP)
-    "Blender -b -a, fast network": ["blender", "FAST"],
+    # the IsoSR engine in Blender (`blender -b scene.blend -a`, Blender's own EXR writer: half, the codec named)
+    "Blender -b -a, fast network": ["blender", "FAST", "ZIP"],
+    "Blender -b -a, fast network, Output > Codec RLE": ["blender", "FAST", "RLE"],
 }
 BLENDER = os.path.join(ROOT, "scripts", "blender_anim.py")
 
@@ -44,12 +45,12 @@ def run_blender(tmp: str, name: str, volume: str, iso: float, camera: str, frame
     def py(*args):
         return run(list(args), script=BLENDER)
     py("build", "--volume", volume, "--iso", str(iso), "--camera", camera, "--blend", blend, "--out", out,
-       "--model", METHODS[name][1])
+       "--model", METHODS[name][1], "--codec", METHODS[name][2])
     py("render", "--blend", blend, "--frames", "1")
     still, _ = py("render", "--blend", blend, "--frames", "1")
     anim, rss = py("render", "--blend", blend)
     return still, anim, rss, f"python scripts/blender_anim.py render --blend scene.blend (built with --model " \
-                             f"{METHODS[name][1]})"
+                             f"{METHODS[name][1]} --codec {METHODS[name][2]})"
 
 
 def run(cmd: list[str], script: str | None = None) -> tuple[float, float]:
@@ -130,8 +131,9 @@ def table(doc: dict) -> str:
     lines = [f"{doc['volume']} (iso {doc['iso']}) at {doc['size'][0]}x{doc['size'][1]}, {doc['cores']} cores, "
              f"whole processes with files written (EXR, {doc.get('default_codec', 'zip')} unless the row names "
              f"another codec, + PNG), warm caches; one more frame = ({doc['frames']}-frame "
-             f"run - still) / {doc['frames'] - 1}. The Blender row is the IsoSR engine in `blender -b -a`, "
-             f"Blender writing the EXR itself (half float, ZIP; no PNG):", "",
+             f"run - still) / {doc['frames'] - 1}. The Blender rows are the IsoSR engine in `blender -b -a`, "
+             f"Blender writing the EXR itself (half float, at the scene's Output > Codec, ZIP unless the row "
+             f"names another; no PNG):", "",
              "| method | still s | vs reference | one more frame s | vs reference | peak RSS MiB |",
              "|---|---|---|---|---|---|"]
     for r in doc["rows"]:

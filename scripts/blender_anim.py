@@ -46,7 +46,7 @@ def build(a) -> None:
     r.resolution_x, r.resolution_y, r.resolution_percentage = c0.width, c0.height, 100
     r.image_settings.media_type = "MULTI_LAYER_IMAGE"
     r.image_settings.color_depth = "16"
-    r.image_settings.exr_codec = "ZIP"
+    r.image_settings.exr_codec = a.codec   # Output > Codec
     r.filepath = os.path.join(os.path.abspath(a.out), "frame_")
     vl = scene.view_layers[0]
     vl.use_pass_z = vl.use_pass_normal = vl.use_pass_ambient_occlusion = vl.use_pass_vector = True
@@ -71,6 +71,7 @@ def main() -> int:
     b.add_argument("--blend", required=True)
     b.add_argument("--out", required=True)
     b.add_argument("--model", default="FAST")
+    b.add_argument("--codec", default="ZIP", help="Output > Codec (Blender's default: ZIP)")
     r = sub.add_parser("render")
     r.add_argument("--blend", required=True)
     r.add_argument("--frames", type=int, help="render only the first N frames")
