@@ -120,15 +120,16 @@ def run_bench(volume, iso: float, cameras, ao_counts=(16, 64, 256), networks=("f
         rend = SRRenderer(volume, iso, cameras, settings)
         if rend.model is not None:
             flops[label] = rend.model.card.get("flops_per_lr_pixel")
-        stage_log = []
+        stage_log, pixel_log = [], []
 
-        def frame(i, rend=rend, stage_log=stage_log):
+        def frame(i, rend=rend, stage_log=stage_log, pixel_log=pixel_log):
             f = rend.render(i, vector=False)
-            stage_log.append(dict(f.timings, network_pixels=rend.network_pixels))
+            stage_log.append(f.timings)
+            pixel_log.append(rend.network_pixels)
             return f.gbuffer
         # a fresh recurrence per run: render(0) resets the state, frames follow in order
         secs, outs, n = _median_time(frame, N, runs, slow_seconds)
-        pixels = float(np.median([t.pop("network_pixels") for t in stage_log]))
+        pixels = float(np.median(pixel_log))
         stages = {k: float(np.median([t[k] for t in stage_log if k in t])) for k in stage_log[-1]}
         extra = {"stages": stages}
         if rend.model is not None and flops[label]:   # the network runs on its region only (pipeline.py)
