@@ -31,7 +31,7 @@ import numpy as np
 from .ao import ao_at_points
 from .camera import Camera
 from .errors import IsoSRError
-from .kernels import bilateral_kernel, reproject_history_kernel
+from .kernels import bilateral_kernel, net_features_kernel, reproject_history_kernel
 from .passes import AO_BACKGROUND, GBuffer
 from .sr import OnnxNetwork
 
@@ -165,23 +165,12 @@ def net_features(g: GBuffer, camera: Camera, ao: np.ndarray, count: np.ndarray, 
     H, W = g.shape
     f, m = factor, factor * multiple
     Hp, Wp = -(-H // m) * m, -(-W // m) * m
-    planes = np.zeros((len(NET_PLANES), Hp, Wp), np.float32)
-    cov = np.clip(g.coverage, 0, 1).astype(np.float32)
-    hit = cov > 0
-    planes[0, :H, :W] = cov
-    planes[1:4, :H, :W] = np.moveaxis(np.where(hit[..., None], g.view_normal, 0.0), -1, 0)
-    depth = np.where(hit, g.depth, 0.0).astype(np.float64)
-    blocks = lambda a: a.reshape(Hp // f, f, Wp // f, f)
-    dsum, dcount = np.zeros((Hp, Wp)), np.zeros((Hp, Wp))
-    dsum[:H, :W], dcount[:H, :W] = depth, hit
-    mean = blocks(dsum).sum((1, 3)) / np.maximum(blocks(dcount).sum((1, 3)), 1)
-    mean_hr = np.repeat(np.repeat(mean, f, 0), f, 1)[:H, :W]
-    foot = np.maximum(np.where(hit, g.depth, 1.0) / camera.focal_px, 1e-30)
-    planes[4, :H, :W] = np.where(hit, np.clip((depth - mean_hr) / foot / NET_RELIEF, -1, 1), 0.0)
-    planes[5, :H, :W] = np.where(hit, ao, 1.0)
-    planes[6, :H, :W] = np.minimum(count, NET_COUNT_CAP) / NET_COUNT_CAP
-    planes[7, :H, :W] = np.where(hit & (count > 0), ao if value is None else value, planes[5, :H, :W])
-    return space_to_depth(planes, f)
+    out = np.zeros((len(NET_PLANES) * f * f, Hp // f, Wp // f), np.float32)
+    f32 = lambda a: np.ascontiguousarray(a, np.float32)
+    net_features_kernel(f32(g.coverage), f32(g.view_normal), f32(g.depth), f32(ao), f32(count),
+                        f32(ao if value is None else value), float(camera.focal_px), int(f), NET_COUNT_CAP,
+                        NET_RELIEF, out)
+    return out
 
 
 NET_MARGIN = 24            # LR pixels of context kept around the covered box (the U-Net's receptive field)

@@ -729,6 +729,46 @@ def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, 
             out[r, c] = num / den if den > 0.0 else background
 
 
+@nb.njit(parallel=True, cache=True, error_model="numpy")
+def net_features_kernel(cov, view_normal, depth, ao, count, value, focal, f, count_cap, relief_scale, out):
+    """aosr.net_features' planes folded to LR in one pass: out (8 f^2, h, w) float32, channel c f^2 + dy f + dx
+    holding plane c at HR pixel (f r + dy, f c + dx); HR pixels past the (H, W) frame stay 0 (out zeroed)."""
+    H, W = cov.shape
+    h, w = out.shape[1], out.shape[2]
+    ff = f * f
+    for br in nb.prange(h):
+        for bc in range(w):
+            dsum = 0.0
+            dn = 0
+            for dy in range(f):
+                for dx in range(f):
+                    r, c = br * f + dy, bc * f + dx
+                    if r < H and c < W and cov[r, c] > 0.0:
+                        dsum += depth[r, c]
+                        dn += 1
+            mean = dsum / max(dn, 1)
+            for dy in range(f):
+                for dx in range(f):
+                    r, c = br * f + dy, bc * f + dx
+                    if r >= H or c >= W:
+                        continue
+                    q = dy * f + dx
+                    k = count[r, c]
+                    out[6 * ff + q, br, bc] = min(k, count_cap) / count_cap
+                    cv = min(max(cov[r, c], 0.0), 1.0)
+                    if cv <= 0.0:
+                        out[5 * ff + q, br, bc] = 1.0
+                        out[7 * ff + q, br, bc] = 1.0
+                        continue
+                    out[q, br, bc] = cv
+                    for j in range(3):
+                        out[(1 + j) * ff + q, br, bc] = view_normal[r, c, j]
+                    foot = max(depth[r, c] / focal, 1e-30)
+                    out[4 * ff + q, br, bc] = min(max((depth[r, c] - mean) / foot / relief_scale, -1.0), 1.0)
+                    out[5 * ff + q, br, bc] = ao[r, c]
+                    out[7 * ff + q, br, bc] = value[r, c] if k > 0.0 else ao[r, c]
+
+
 @nb.njit(cache=True, inline="always")
 def _pixel_ray(r, c, height, rot, focal, cx, cy):
     """World direction through pixel (r, c)'s centre, view-axis component 1 (Camera.pixel_directions)."""

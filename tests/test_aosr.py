@@ -193,6 +193,50 @@ def test_net_features_pad_and_encode_the_passes():
     assert np.abs(planes[4][planes[0] > 0]).max() > 0.01   # the block relief is there to be read
 
 
+def _net_features_numpy(g, camera, ao, count, factor, value, multiple=4):
+    """aosr.net_features written plane by plane in numpy (the twin the kernel is checked against)."""
+    H, W = g.shape
+    f, m = factor, factor * multiple
+    Hp, Wp = -(-H // m) * m, -(-W // m) * m
+    planes = np.zeros((len(aosr.NET_PLANES), Hp, Wp), np.float32)
+    cov = np.clip(g.coverage, 0, 1).astype(np.float32)
+    hit = cov > 0
+    planes[0, :H, :W] = cov
+    planes[1:4, :H, :W] = np.moveaxis(np.where(hit[..., None], g.view_normal, 0.0), -1, 0)
+    depth = np.where(hit, g.depth, 0.0).astype(np.float64)
+    blocks = lambda a: a.reshape(Hp // f, f, Wp // f, f)
+    dsum, dcount = np.zeros((Hp, Wp)), np.zeros((Hp, Wp))
+    dsum[:H, :W], dcount[:H, :W] = depth, hit
+    mean = blocks(dsum).sum((1, 3)) / np.maximum(blocks(dcount).sum((1, 3)), 1)
+    mean_hr = np.repeat(np.repeat(mean, f, 0), f, 1)[:H, :W]
+    foot = np.maximum(np.where(hit, g.depth, 1.0) / camera.focal_px, 1e-30)
+    planes[4, :H, :W] = np.where(hit, np.clip((depth - mean_hr) / foot / aosr.NET_RELIEF, -1, 1), 0.0)
+    planes[5, :H, :W] = np.where(hit, ao, 1.0)
+    planes[6, :H, :W] = np.minimum(count, aosr.NET_COUNT_CAP) / aosr.NET_COUNT_CAP
+    planes[7, :H, :W] = np.where(hit & (count > 0), value, planes[5, :H, :W])
+    return aosr.space_to_depth(planes, f)
+
+
+def test_net_features_kernel_equals_the_numpy_twin():
+    """The one-pass kernel gives the planes of the plane-by-plane numpy version, on a frame not a multiple of
+    16, on a second frame (history counts up to 2, fractional coverage at 2x2 supersampling) and on a box cut
+    out of the frame (strided views)."""
+    vol, cam = corner_scene()
+    cams = [cam.with_size(70, 50), cam.with_size(70, 50)]
+    rend = SRRenderer(vol, 0.5, cams, SRSettings(sr="ao", ssaa=2))
+    for i in range(2):
+        g = rend.render(i, vector=False).gbuffer
+    _, value, count = rend._ao._prev
+    assert 0 < g.coverage[g.coverage < 1].max() and count.max() > 1.5
+    got = aosr.net_features(g, cams[1], g.ao, count, 4, value)
+    np.testing.assert_allclose(got, _net_features_numpy(g, cams[1], g.ao, count, 4, value), atol=2e-6)
+    box = (slice(3, 41), slice(9, 60))
+    sub = GBuffer(coverage=g.coverage[box], position=g.position[box], normal=g.normal[box],
+                  view_normal=g.view_normal[box], depth=g.depth[box])
+    np.testing.assert_allclose(aosr.net_features(sub, cams[1], g.ao[box], count[box], 4, value[box]),
+                               _net_features_numpy(sub, cams[1], g.ao[box], count[box], 4, value[box]), atol=2e-6)
+
+
 def test_covered_box_is_aligned_and_holds_the_surface():
     cov = np.zeros((100, 130), np.float32)
     assert aosr.covered_box(cov, 16, 8) is None

@@ -212,3 +212,50 @@ def test_folded_space_to_depth_graph_equals_torch(tmp_path, arch):
     lr = rng.uniform(-1, 1, (2, 5, 9, 14)).astype(np.float32)
     prev = rng.uniform(-1, 1, (2, 6, 36, 56)).astype(np.float32)
     assert parity(net, path, lr, prev) < 1e-4
+
+
+def test_ao_network_dataset_training_and_resume(tmp_path):
+    """The AO network's one-command path on a tiny manifest: a shard is written once (cached on a rerun, the config
+    a tuple that survives JSON), training checkpoints and resumes; an untrained network's loss terms equal the
+    bilateral filter's, computed here in numpy from the stored ground truth."""
+    import json
+
+    from isosr_addon import aosr
+    from isosr_addon.training import aonet
+    from isosr_addon.volume import save_vdb
+
+    vols = tmp_path / "volumes"
+    vols.mkdir()
+    v = np.zeros((40, 40, 30), np.float32)   # a block on a slab, blurred: a concave contact for AO to darken
+    v[2:38, 2:38, 2:8] = v[14:26, 14:26, 8:20] = 1.0
+    for axis in range(3):
+        for _ in range(2):
+            v = (np.roll(v, 1, axis) + v + np.roll(v, -1, axis)) / 3
+    save_vdb(str(vols / "corner.vdb"), v)
+    (vols / "manifest.json").write_text(json.dumps([{"name": "corner", "file": "corner.vdb"}]))
+    cfg = aonet.AODataConfig(sequences_per_volume=2, frames=4, sample_frames=(1, 3), window=32, virtual=64,
+                             gt_rays=8, min_coverage=0.2, still_fraction=0.0)
+    logs = []
+    paths = aonet.make_dataset(cfg, str(vols), str(tmp_path / "data"), log=logs.append)
+    stamp = (tmp_path / "data" / "corner.npz").stat().st_mtime_ns
+    assert aonet.make_dataset(cfg, str(vols), str(tmp_path / "data"), log=logs.append) == paths
+    assert (tmp_path / "data" / "corner.npz").stat().st_mtime_ns == stamp and len(logs) == 1
+    data = aonet.load_data(paths)
+    assert data["features"].shape == (4, aonet.CHANNELS, 8, 8) and data["gt"].shape == (4, 32, 32)
+
+    x = [torch.from_numpy(data[k].astype(np.float32)) for k in ("features", "gt", "coverage", "normal_z")]
+    t = aonet.loss_terms(aonet.build_net(), *x)
+    hit = data["coverage"] > 0
+    bil = np.stack([aosr.depth_to_space(f[5 * 16:6 * 16].astype(np.float32), 4)[0] for f in data["features"]])
+    err = (np.clip(bil, 0, 1) - data["gt"].astype(np.float32))[hit]
+    assert t["ao_l1"].item() == pytest.approx(np.abs(err).mean(), rel=1e-4) and t["ao_l1"].item() > 0
+    assert t["ao_rmse"].item() == pytest.approx(np.sqrt((err ** 2).mean()), rel=1e-4)
+    assert t["ao_rmse"].item() == pytest.approx(t["bilateral_ao_rmse"].item(), rel=1e-5)
+
+    tc = aonet.AOTrainConfig(steps=4, batch=2, checkpoint_every=2)
+    ckpt = aonet.train(tc, paths, str(tmp_path / "run"), threads=1, log=lambda m: None)
+    first = json.loads(torch.load(ckpt, weights_only=True)["history"])
+    assert [h["step"] for h in first] == [2, 4] and all(np.isfinite(h["val_ao_rmse"]) for h in first)
+    msgs = []
+    aonet.train(tc, paths, str(tmp_path / "run"), threads=1, log=msgs.append)
+    assert msgs == ["resumed at step 4"]

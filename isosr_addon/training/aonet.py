@@ -9,11 +9,15 @@ camera path (training.dataset.sequence_cameras; a quarter of them still) on a vi
 fixed 192x192 HR window of it (origin on the 4-pixel block grid, so sampling matches a full-frame render). The
 pipeline's own AO strategy (`SRRenderer`, sr="ao", bilateral) runs over the sequence; at frames SAMPLE_FRAMES
 the network's input (aosr.net_features, exactly what the runtime feeds it) and the ground truth (AO of the
-full-size ray-cast, `gt_rays` rays, per pixel) are stored.
+full-size ray-cast, `gt_rays` rays, per pixel) are stored. The ground truth takes the reference's 256 rays: at 64
+its own error (L1 0.005 against 512 rays on a CT head, frame 19) was as large as the bilateral filter's (0.006),
+so neither the loss nor the validation could see an improvement.
 
 Network: a small U-Net at LR (levels 1, 1/2, 1/4 of LR, additive skips), 1x1 in, 3x3 out to factor^2 channels
 of a residual over the bilateral AO (zero-initialised: it starts as the bilateral filter). Loss over covered
-pixels: L1 on AO + L1 on the shaded grey level (ambient + diffuse |n_z|) x AO (shading.py's default headlight).
+pixels: L1 on AO + L1 on the shaded grey level (ambient + diffuse |n_z|) x AO (shading.py's default headlight)
++ the RMSE of AO (PSNR is what the bench scores, and the bilateral's error is heavy-tailed: disocclusions,
+creases, where L1 barely looks).
 """
 from __future__ import annotations
 
@@ -37,7 +41,6 @@ from ..volume import load_volume
 from .dataset import VALIDATION_VOLUMES, _covered_window, default_volumes_dir, iso_range, sequence_cameras
 
 FACTOR = 4
-SAMPLE_FRAMES = (0, 5, 11, 19)   # early and late in the accumulation (the 16-phase jitter cycle)
 CHANNELS = len(aosr.NET_PLANES) * FACTOR * FACTOR
 
 
@@ -48,15 +51,16 @@ def cache_dir() -> str:
 @dataclass(frozen=True)
 class AODataConfig:
     seed: int = 0
-    sequences_per_volume: int = 6
-    frames: int = 20
+    sequences_per_volume: int = 8
+    frames: int = 24
+    sample_frames: tuple = (3, 9, 16, 19, 23)   # mostly after the 16-phase jitter cycle, as the bench scores
     window: int = 192          # HR window side (LR 48)
     virtual: int = 1024        # HR side of the frame the window is taken from
     min_coverage: float = 0.3
-    gt_rays: int = 64
+    gt_rays: int = 256
     ao_rays: int = 8
     still_fraction: float = 0.25
-    version: int = 2          # 2: the accumulated samples as an input plane
+    version: int = 3          # 2: the accumulated samples as an input plane; 3: 256-ray ground truth
 
 
 def render_ao_sequence(volume, cfg: AODataConfig, rng: np.random.Generator, tries: int = 20) -> dict | None:
@@ -79,7 +83,7 @@ def render_ao_sequence(volume, cfg: AODataConfig, rng: np.random.Generator, trie
         feats, gts, covs, nz = [], [], [], []
         for i in range(cfg.frames):
             frame = rend.render(i, vector=False)
-            if i in SAMPLE_FRAMES:
+            if i in cfg.sample_frames:
                 g = frame.gbuffer
                 value, count = rend._ao._prev[1], rend._ao._prev[2]
                 feats.append(aosr.net_features(g, crops[i], g.ao, count, FACTOR, value).astype(np.float16))
@@ -103,7 +107,7 @@ def make_dataset(cfg: AODataConfig, volumes_dir: str, out: str, log=print) -> li
         paths.append(path)
         if os.path.exists(path):
             with np.load(path) as z:
-                if json.loads(str(z["config"])) == asdict(cfg):
+                if json.loads(str(z["config"])) == json.loads(json.dumps(asdict(cfg))):
                     continue
         t0 = time.time()
         vol = load_volume(os.path.join(volumes_dir, entry["file"]))
@@ -174,12 +178,14 @@ class AOTrainConfig:
     lr: float = 2e-3
     lr_final: float = 2e-5
     w_colour: float = 1.0
+    w_rmse: float = 1.0
     seed: int = 0
     checkpoint_every: int = 200
     held_out: float = 0.1     # of the samples, for the validation loss in the history (at most 32 used)
 
 
-def loss_terms(net, feats, gt, cov, nz, shading: Shading = Shading()):
+def loss_terms(net, feats, gt, cov, nz, shading: Shading = Shading()) -> dict:
+    """Over covered pixels: AO L1 and RMSE of the network's and of the bilateral result, colour (grey) L1."""
     import torch
 
     bil = unfold(feats[:, 5 * FACTOR * FACTOR:6 * FACTOR * FACTOR])
@@ -187,10 +193,10 @@ def loss_terms(net, feats, gt, cov, nz, shading: Shading = Shading()):
     m = (cov > 0).float()
     denom = m.sum().clamp_min(1.0)
     grey = shading.ambient + shading.diffuse * nz.abs()
-    l_ao = ((pred - gt).abs() * m).sum() / denom
-    l_col = ((pred - gt).abs() * grey * m).sum() / denom
-    l_bil = ((bil - gt).abs() * m).sum() / denom
-    return l_ao, l_col, l_bil
+    mean = lambda e: (e * m).sum() / denom
+    return dict(ao_l1=mean((pred - gt).abs()), colour_l1=mean((pred - gt).abs() * grey),
+                ao_rmse=mean((pred - gt) ** 2).clamp_min(1e-12).sqrt(),
+                bilateral_ao_l1=mean((bil - gt).abs()), bilateral_ao_rmse=mean((bil - gt) ** 2).sqrt())
 
 
 def train(cfg: AOTrainConfig, data_paths: list[str], run_dir: str, threads: int | None = None, log=print) -> str:
@@ -234,7 +240,7 @@ def train(cfg: AOTrainConfig, data_paths: list[str], run_dir: str, threads: int 
         with torch.no_grad():
             vals = [loss_terms(net, *tensors(val_idx[i:i + 16])) for i in range(0, len(val_idx), 16)]
         net.train()
-        return [float(np.mean([v[k].item() for v in vals])) for k in range(3)]
+        return {k: float(np.mean([v[k].item() for v in vals])) for k in vals[0]}
 
     t0 = time.time()
     while step < cfg.steps:
@@ -244,17 +250,18 @@ def train(cfg: AOTrainConfig, data_paths: list[str], run_dir: str, threads: int 
         feats, gt, cov, nz = tensors(idx)
         if rng.random() < 0.5:   # mirror x: columns of blocks and of sub-pixels reversed, normal.x negated
             feats, gt, cov, nz = (mirror_x(feats), gt.flip(-1), cov.flip(-1), nz.flip(-1))
-        l_ao, l_col, _ = loss_terms(net, feats, gt, cov, nz)
-        loss = l_ao + cfg.w_colour * l_col
+        t = loss_terms(net, feats, gt, cov, nz)
+        loss = t["ao_l1"] + cfg.w_colour * t["colour_l1"] + cfg.w_rmse * t["ao_rmse"]
         opt.zero_grad()
         loss.backward()
         opt.step()
         step += 1
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
             v = validate()
-            history.append(dict(step=step, train_ao_l1=float(l_ao), val_ao_l1=v[0], val_colour_l1=v[1],
-                                val_bilateral_ao_l1=v[2], seconds=round(time.time() - t0, 1)))
-            log(f"step {step}: val AO L1 {v[0]:.5f} (bilateral {v[2]:.5f}), colour L1 {v[1]:.5f}")
+            history.append(dict(step=step, train_ao_l1=float(t["ao_l1"]), **{f"val_{k}": x for k, x in v.items()},
+                                seconds=round(time.time() - t0, 1)))
+            log(f"step {step}: val AO L1 {v['ao_l1']:.5f} (bilateral {v['bilateral_ao_l1']:.5f}), RMSE "
+                f"{v['ao_rmse']:.5f} ({v['bilateral_ao_rmse']:.5f}), colour L1 {v['colour_l1']:.5f}")
             save()
     return ckpt
 
