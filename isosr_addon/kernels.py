@@ -1,6 +1,8 @@
 """Every numba kernel of the engine, in one module so numba's on-disk cache (keyed on this file) never mixes
 old and new code: trilinear sampling, gradients, ray/box clipping, the isovalue march with brick skipping and
-bisection, the AO rays (definition in ao.py) and the primary ray-caster (raycast.py wraps it).
+bisection, the AO rays (definition in ao.py) and the primary ray-caster (raycast.py wraps it). The kernels
+called from Python release the GIL (nogil) where numba's threading layer is threadsafe, so Python threads run
+beside them: the CLI's writer, and the Blender engine's frame rendering ahead while Blender needs Python.
 
 All positions here are in the volume's array-index space (see volume.py); a ray is p(s) = o + s * d, where
 the caller chooses what the parameter s means (depth for primary rays, world distance for AO rays) and passes
@@ -10,6 +12,28 @@ import math
 
 import numba as nb
 import numpy as np
+
+def _threadsafe_layer() -> bool:
+    """Whether numba's parallel kernels may run in two threads at once: the layer it will pick is tbb or omp
+    (the workqueue layer aborts on a second concurrent launch)."""
+    import importlib
+
+    layer = nb.config.THREADING_LAYER
+    order = nb.config.THREADING_LAYER_PRIORITY if layer == "default" else \
+        {"threadsafe": ["tbb", "omp"], "safe": ["tbb"]}.get(layer, [layer])
+    for name in order:
+        if name == "workqueue":
+            return False
+        try:
+            importlib.import_module(f"numba.np.ufunc.{name}pool")
+            return True
+        except ImportError:
+            continue
+    return False
+
+
+# Release the GIL only where the layer is threadsafe; elsewhere the GIL keeps two threads' launches apart.
+NOGIL = _threadsafe_layer()
 
 # No 'nnan'/'ninf': axis-parallel rays divide by zero on purpose and must see inf.
 FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
@@ -433,7 +457,7 @@ def ao_point(vols, bstates, sp, clips, j, px, py, pz, nx, ny, nz, n_rays, first,
     return occl
 
 
-@nb.njit(parallel=True, cache=True, fastmath=FASTMATH, error_model="numpy")
+@nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
 def ao_points_kernel(vols, bstates, sp, clips, points, normals, surface, n_rays, radius, ao_step, falloff, seed,
                      out):
     for q in nb.prange(points.shape[0]):
@@ -443,7 +467,7 @@ def ao_points_kernel(vols, bstates, sp, clips, points, normals, surface, n_rays,
         out[q] = 1.0 - occ / n_rays
 
 
-@nb.njit(parallel=True, cache=True, fastmath=FASTMATH, error_model="numpy")
+@nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
 def cast_kernel(vols, bstates, sp, clips, lut, cam_pos, rot, f, cx, cy, k, step, clip_start, clip_end,
                 ao_samples, ao_radius, ao_step, ao_falloff, seed, depth_background, ao_background,
                 cov, pos, nrm, vnrm, depth, ao, color, surf, count):
@@ -559,7 +583,7 @@ def bilinear_taps(col, row, height, width):
     return r0, min(r0 + 1, height - 1), c0, min(c0 + 1, width - 1), rr - r0, cc - c0
 
 
-@nb.njit(parallel=True, cache=True, error_model="numpy")
+@nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")
 def warp_kernel(img, col, row, fill, out):
     """Backward warp (flow.warp): out (H, W, C) = img (H', W', C) sampled bilinearly at continuous array
     coordinates col, row (H, W) of pixel centres; `fill` where they leave the frame (inside_frame)."""
@@ -579,7 +603,7 @@ def warp_kernel(img, col, row, fill, out):
                 out[r, c, ch] = a * (1 - fr) + b * fr
 
 
-@nb.njit(parallel=True, cache=True, fastmath=FASTMATH, error_model="numpy")
+@nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
 def warp_previous_kernel(prev, flow_lr, factor, row0, col0, out):
     """The recurrent warp (sr.warp_previous of sr.upsample_flow, fused): out (C, H, W) = HR pixels [row0,
     row0 + H) x [col0, col0 + W) of prev (C, H', W') sampled bilinearly at each pixel + its flow, the flow
@@ -620,7 +644,7 @@ def warp_previous_kernel(prev, flow_lr, factor, row0, col0, out):
                 out[ch, rb, cb] = v   # the mask interpolates linearly: 2 * lerp(0.5 m + 0.5) - 1 = lerp(m)
 
 
-@nb.njit(parallel=True, cache=True, fastmath=FASTMATH, error_model="numpy")
+@nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
 def reproject_history_kernel(pos, nrm, cov, depth, focal, prev_pos, prev_nrm, prev_cov, prev_value, prev_count,
                              rot_prev, cam_prev, f_prev, cx_prev, cy_prev, plane_tol, normal_tol, max_count,
                              value, count):
@@ -678,7 +702,7 @@ def reproject_history_kernel(pos, nrm, cov, depth, focal, prev_pos, prev_nrm, pr
                 count[r, c] = min(csum / wsum, max_count)
 
 
-@nb.njit(parallel=True, cache=True, fastmath=FASTMATH, error_model="numpy")
+@nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
 def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, sigma_min, plane_tol,
                      normal_power, background, out):
     """Joint bilateral filter of sparse, accumulated samples (value, count) guided by the exact HR geometry
@@ -729,7 +753,7 @@ def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, 
             out[r, c] = num / den if den > 0.0 else background
 
 
-@nb.njit(parallel=True, cache=True, error_model="numpy")
+@nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")
 def net_features_kernel(cov, view_normal, depth, ao, count, value, focal, f, count_cap, relief_scale, out):
     """aosr.net_features' planes folded to LR in one pass: out (8 f^2, h, w) float32, channel c f^2 + dy f + dx
     holding plane c at HR pixel (f r + dy, f c + dx); HR pixels past the (H, W) frame stay 0 (out zeroed)."""
@@ -779,7 +803,7 @@ def _pixel_ray(r, c, height, rot, focal, cx, cy):
             rot[2, 0] * x + rot[2, 1] * y - rot[2, 2])
 
 
-@nb.njit(parallel=True, cache=True, error_model="numpy")
+@nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")
 def points_at_depth_kernel(depth, hit, rot, origin, focal, cx, cy, out):
     """Camera.points_at_depth: out (H, W, 3) float32 = origin + depth * ray where hit, else 0 (float64 math)."""
     H, W = depth.shape
@@ -795,7 +819,7 @@ def points_at_depth_kernel(depth, hit, rot, origin, focal, cx, cy, out):
             out[r, c, 2] = origin[2] + z * dz
 
 
-@nb.njit(parallel=True, cache=True, error_model="numpy")
+@nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")
 def vector_kernel(position, coverage, rot, origin, focal, cx, cy, fill_depth, others, out):
     """The Vector pass (flow.vector_pass) in one pass: each pixel's world point (its hit, or the point at
     fill_depth on its ray) projected into others[k] = (rotation (3, 3) | position (3) | focal, cx, cy, used) as
@@ -835,7 +859,7 @@ def _srgb_byte(x):
     return np.uint8(min(max(np.float64(s), 0.0), 1.0) * 255.0 + 0.5)
 
 
-@nb.njit(parallel=True, cache=True, error_model="numpy")
+@nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")
 def preview_kernel(combined, background, out):
     """8-bit sRGB preview (H, W, 4) uint8 of a (H, W, 4) float32 Combined: premultiplied RGBA over `background`
     (3,) float32, alpha 255; in one pass (pixels with nothing in front take the background's bytes)."""
@@ -855,7 +879,7 @@ def preview_kernel(combined, background, out):
             out[r, c, 3] = 255
 
 
-@nb.njit(parallel=True, cache=True, error_model="numpy")
+@nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")
 def half_planes_kernel(src, out):
     """(H, W, C) float32 -> (C, H, W) uint16 IEEE half bits, rounded to nearest even as numpy's astype(float16)
     (NaN -> quiet NaN 0x7e00, overflow -> inf): the EXR writer's colour-like planes in one pass."""

@@ -291,6 +291,16 @@ class SRRenderer:
         return last is not None and 0 < i - last <= max(1, self.settings.max_gap) and \
             self.restart_of(i) <= last
 
+    def recurrent_state(self) -> tuple:
+        """What the next frame depends on, to roll back a frame rendered ahead (restore_recurrent_state); the
+        arrays are new every frame, never written in place, so holding them is a snapshot."""
+        return self._state, self.network_pixels, None if self._ao is None else (self._ao.last, self._ao._prev)
+
+    def restore_recurrent_state(self, state: tuple) -> None:
+        self._state, self.network_pixels, ao = state
+        if ao is not None:
+            self._ao.last, self._ao._prev = ao
+
     def restart_of(self, i: int) -> int:
         """Path index of the last restart of the recurrence at or before frame i (0 without restarts)."""
         r = self.settings.restart_every

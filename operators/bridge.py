@@ -305,6 +305,57 @@ class RenderJob:
     def render(self, frame: int):
         return self.renderer.render(frame - self.frame_start)
 
+    # --- rendering ahead (`blender -b -a`): frame N+1 computes while Blender writes frame N's file ----------
+    _ahead = None   # (frame, thread, result box, recurrent state before it, the renderer's scene and settings)
+
+    ahead_missed = False   # a frame rendered ahead met another scene (it changes every frame): stop trying
+
+    def render_ahead(self, frame: int) -> None:
+        """Start rendering `frame` in a background thread (Blender releases the GIL while it writes)."""
+        import threading
+
+        if self.ahead_missed:
+            return
+        r, box = self.renderer, {}
+
+        def run():
+            try:
+                box["out"] = r.render(frame - self.frame_start)
+            except Exception as exc:  # noqa: BLE001 - the frame is rendered again in Blender's thread, which reports
+                box["error"] = exc
+        thread = threading.Thread(target=run, name="isosr-render-ahead", daemon=True)
+        self._ahead = (frame, thread, box, r.recurrent_state(), r.scene, r.settings)
+        thread.start()
+
+    def wait_ahead(self) -> None:
+        """Let a frame rendering ahead finish (before anything changes or closes the renderer)."""
+        if self._ahead is not None:
+            self._ahead[1].join()
+
+    def take_ahead(self, frame: int):
+        """The frame rendered ahead, if it is `frame` and was rendered from the renderer's current scene and
+        settings (refresh_job may have changed them: a VDB sequence's next file, animated lights); otherwise
+        None, the recurrent state rolled back to before it."""
+        if self._ahead is None:
+            return None
+        f, thread, box, state, scene, settings = self._ahead
+        self._ahead = None
+        thread.join()
+        r = self.renderer
+        same = scene is r.scene and settings == r.settings
+        if f == frame and "out" in box and same:
+            return box["out"]
+        self.ahead_missed = self.ahead_missed or not same
+        r.restore_recurrent_state(state)
+        return None
+
+
+def wait_ahead() -> None:
+    """Let the cached job's frame rendering ahead finish (engine.py calls this first in every render)."""
+    job = _JOB.get("job")
+    if job is not None:
+        job.wait_ahead()
+
 
 def new_job(scene, cameras: list[Camera], frame_start: int, depsgraph=None, key=None, description=None) -> RenderJob:
     """A render job for the scene (every rendered volume's isosurfaces, cut-aways, lights, settings) over

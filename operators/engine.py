@@ -9,6 +9,7 @@ lives in the cached job (bridge.py): frames rendered in order continue it, other
 is the whole animation as the file was saved (bridge.path_range), so a farm chunk (`blender -b -s S -e E -a`)
 warms up from S - warm-up and normalizes depth like a render of every frame.
 """
+import os
 import traceback
 
 import bpy
@@ -21,6 +22,8 @@ from . import bridge, warmup
 # (name, channels, channel ids, type) as RenderEngine.register_pass takes them
 EXTRA_PASSES = (("ViewNormal", 3, "XYZ", "VECTOR"), ("Coverage", 1, "X", "VALUE"), ("Mask", 1, "X", "VALUE"))
 _PATH = {"dirty": True, "cameras": None, "range": None}
+# bridge.RenderJob.render_ahead during `-a` in background; ISOSR_RENDER_AHEAD=0 turns it off (the bench's baseline)
+RENDER_AHEAD = os.environ.get("ISOSR_RENDER_AHEAD", "1") != "0"
 
 
 def mark_path_dirty():
@@ -98,11 +101,13 @@ class IsoSREngine(bpy.types.RenderEngine):
             self.report({"ERROR"}, f"IsoSR: render failed ({type(exc).__name__}: {exc}); details in the console")
 
     def _render(self, scene, depsgraph):
+        bridge.wait_ahead()   # a frame rendering ahead must finish before the job may change or close
         if scene.camera is None:
             raise IsoSRError("the scene has no camera: add one and make it the scene camera")
         frame = scene.frame_current
         start, end = bridge.path_range(scene)
-        if start <= frame <= end:
+        in_path = start <= frame <= end
+        if in_path:
             cameras, first = self._path_cameras(scene, depsgraph)
             job = bridge.job_for(scene, cameras, depsgraph, first)
             index_frame = frame
@@ -126,7 +131,9 @@ class IsoSREngine(bpy.types.RenderEngine):
             self.status("compiling the ray-caster (once after installing, a few minutes)")
         else:
             self.status(f"frame {frame}")
-        out = job.render(index_frame)
+        out = job.take_ahead(index_frame) if in_path else None
+        if out is None:
+            out = job.render(index_frame)
         self.update_progress(0.9)
         g = out.gbuffer
         H, W = g.coverage.shape
@@ -157,6 +164,12 @@ class IsoSREngine(bpy.types.RenderEngine):
         put("ViewNormal", g.view_normal)
         put("Coverage", g.coverage)
         put("Mask", mask_from_coverage(g.coverage))
+        nxt = frame + scene.frame_step
+        # `-a` in background: the next frame computes while Blender writes this one (not the Cycles route, which
+        # drives bpy itself; not past the range or the path)
+        if RENDER_AHEAD and in_path and self.is_animation and bpy.app.background and nxt <= min(scene.frame_end, end) \
+                and job.renderer.settings.source != "cycles":
+            job.render_ahead(nxt)
         self.end_result(res)
         self.update_progress(1.0)
 

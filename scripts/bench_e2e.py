@@ -32,6 +32,8 @@ METHODS = {   # name -> command after `python -m isosr_addon` (volume, iso, came
     # the IsoSR engine in Blender (`blender -b scene.blend -a`, Blender's own EXR writer: half, the codec named)
     "Blender -b -a, fast network": ["blender", "FAST", "ZIP"],
     "Blender -b -a, fast network, Output > Codec RLE": ["blender", "FAST", "RLE"],
+    # the same without rendering frame N+1 while Blender writes N (engine.RENDER_AHEAD off)
+    "Blender -b -a, fast network, no render-ahead": ["blender", "FAST", "ZIP", {"ISOSR_RENDER_AHEAD": "0"}],
 }
 BLENDER = os.path.join(ROOT, "scripts", "blender_anim.py")
 
@@ -42,22 +44,26 @@ def run_blender(tmp: str, name: str, volume: str, iso: float, camera: str, frame
     blend = os.path.join(tmp, f"{tag}.blend")
     out = os.path.join(tmp, tag)
 
+    env = METHODS[name][3] if len(METHODS[name]) > 3 else None
+
     def py(*args):
-        return run(list(args), script=BLENDER)
+        return run(list(args), script=BLENDER, env=env)
     py("build", "--volume", volume, "--iso", str(iso), "--camera", camera, "--blend", blend, "--out", out,
        "--model", METHODS[name][1], "--codec", METHODS[name][2])
     py("render", "--blend", blend, "--frames", "1")
     still, _ = py("render", "--blend", blend, "--frames", "1")
     anim, rss = py("render", "--blend", blend)
-    return still, anim, rss, f"python scripts/blender_anim.py render --blend scene.blend (built with --model " \
-                             f"{METHODS[name][1]} --codec {METHODS[name][2]})"
+    prefix = "".join(f"{k}={v} " for k, v in (env or {}).items())
+    return still, anim, rss, f"{prefix}python scripts/blender_anim.py render --blend scene.blend (built with " \
+                             f"--model {METHODS[name][1]} --codec {METHODS[name][2]})"
 
 
-def run(cmd: list[str], script: str | None = None) -> tuple[float, float]:
-    """(wall seconds, peak RSS MiB) of one whole process: `python -m isosr_addon CMD` or `python SCRIPT CMD`."""
+def run(cmd: list[str], script: str | None = None, env: dict | None = None) -> tuple[float, float]:
+    """(wall seconds, peak RSS MiB) of one whole process: `python -m isosr_addon CMD` or `python SCRIPT CMD`
+    (env: variables added to this process's)."""
     t0 = time.perf_counter()
     proc = subprocess.Popen([sys.executable, *([script] if script else ["-m", "isosr_addon"]), *cmd], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env={**os.environ, **(env or {})})
     _, status, usage = os.wait4(proc.pid, 0)
     secs = time.perf_counter() - t0
     if os.waitstatus_to_exitcode(status) != 0:

@@ -113,6 +113,77 @@ def test_engine_renders_a_saved_blend_as_an_animation_with_passes(addon, tmp_pat
     np.testing.assert_allclose(ch["ViewLayer.Combined.R"], frames[2].combined[..., 0], atol=1e-3)
 
 
+@pytest.mark.parametrize("model", ["FAST", "AO_BILATERAL"])
+def test_blender_animation_renders_the_next_frame_ahead_and_writes_the_same_files(addon, tmp_path, monkeypatch,
+                                                                                 model):
+    """`-a` in background renders frame N+1 while Blender writes N: frames 2 and 3 come from the thread, and
+    every pass of every file equals a render with it off."""
+    from isosr_addon.exr import read_exr
+
+    bridge_mod, engine_mod = addon.operators.bridge, addon.operators.engine
+
+    blend, _ = build_scene(tmp_path, model)
+    taken = []
+    take = bridge_mod.RenderJob.take_ahead
+    monkeypatch.setattr(bridge_mod.RenderJob, "take_ahead",
+                        lambda self, frame: taken.append((frame, take(self, frame))) or taken[-1][1])
+    files = {}
+    for ahead in (True, False):
+        monkeypatch.setattr(engine_mod, "RENDER_AHEAD", ahead)
+        bridge_mod._JOB.clear()
+        bpy.ops.wm.open_mainfile(filepath=blend)
+        bpy.ops.render.render(animation=True)
+        files[ahead] = [read_exr(str(tmp_path / "frames" / f"f_000{k}.exr"))[0] for k in (1, 2, 3)]
+    assert [(f, out is not None) for f, out in taken] == [(1, False), (2, True), (3, True), (1, False), (2, False),
+                                                          (3, False)]
+    for a, b in zip(files[True], files[False]):
+        assert a.keys() == b.keys()
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_a_frame_rendered_ahead_for_another_scene_is_rolled_back(addon):
+    """A frame rendered ahead whose scene or settings changed before its turn (refresh_job: a sequence's next
+    file, animated lights) is dropped with its recurrent state: the frame rendered again equals a sequential
+    render with the new settings, and the job stops rendering ahead; another frame is dropped the same way."""
+    from dataclasses import replace
+
+    from isosr_addon.camera import orbit_path
+    from isosr_addon.pipeline import Shading, SRRenderer, SRSettings
+    from isosr_addon.scene import as_scene
+    from isosr_addon.volume import load_volume
+
+    vol = load_volume(DEMO)
+    c, r = vol.bounding_sphere()
+    cams = orbit_path(c, r, 4, 64, 48, azimuth_end=9.0)
+    base = SRSettings(model="fast")
+    lit = replace(base, shading=Shading(color=(0.9, 0.3, 0.2)))
+    seq = SRRenderer(vol, ISO, cams, base)
+    want = [seq.render(0), seq.render(1)]
+    seq.settings = lit
+    want += [seq.render(2), seq.render(3)]
+    RenderJob = addon.operators.bridge.RenderJob
+    same = lambda a, b: np.testing.assert_array_equal(a.combined, b.combined)
+    job = RenderJob(None, as_scene(vol, ISO), cams, 1, base)
+    same(job.render(1), want[0])
+    job.render_ahead(2)
+    same(job.take_ahead(2), want[1])
+    job.render_ahead(3)
+    job.wait_ahead()
+    job.renderer.settings = lit   # what refresh_job does when the lights move
+    assert job.take_ahead(3) is None and job.ahead_missed
+    same(job.render(3), want[2])
+    job.render_ahead(4)
+    assert job.take_ahead(4) is None
+    same(job.render(4), want[3])
+
+    gap = SRRenderer(vol, ISO, cams, base)
+    gap.render(0)
+    job = RenderJob(None, as_scene(vol, ISO), cams, 1, base)
+    job.render(1)
+    job.render_ahead(2)
+    assert job.take_ahead(3) is None and not job.ahead_missed   # frame 3 asked for instead: frame 2 undone
+    same(job.render(3), gap.render(2))
 def test_render_animation_operator_writes_frames_and_reports_errors(addon, tmp_path):
     blend, _ = build_scene(tmp_path, "BILINEAR", frames=2)
     bpy.ops.wm.open_mainfile(filepath=blend)

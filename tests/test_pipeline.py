@@ -393,3 +393,17 @@ def test_shading_only_the_covered_pixels_equals_shading_the_whole_frame(lights):
             gc = dataclasses.replace(g, diffuse_color=color)
             whole = sh._frame(gc.view_normal, gc.normal, gc.position, gc.coverage, gc.ao, color, cam)
             np.testing.assert_array_equal(sh.frame(gc, cam), whole)
+
+
+def test_kernels_release_the_gil_only_on_a_threadsafe_threading_layer():
+    """nogil lets a Python thread run beside a kernel (the Blender engine's frame rendering ahead, the CLI's
+    writer); numba's workqueue layer aborts on concurrent launches, so there the kernels keep the GIL."""
+    import subprocess
+    import sys
+
+    def nogil(layer):
+        env = {**os.environ, "NUMBA_THREADING_LAYER": layer}
+        out = subprocess.run([sys.executable, "-c", "from isosr_addon import kernels; print(kernels.NOGIL)"],
+                             cwd=ROOT, env=env, capture_output=True, text=True, check=True)
+        return out.stdout.strip()
+    assert nogil("workqueue") == "False" and nogil("omp") == "True"

@@ -173,7 +173,7 @@ def unfold(t, f: int = FACTOR):
 
 @dataclass(frozen=True)
 class AOTrainConfig:
-    steps: int = 4000
+    steps: int = 20000
     batch: int = 8
     lr: float = 2e-3
     lr_final: float = 2e-5
@@ -258,7 +258,7 @@ def train(cfg: AOTrainConfig, data_paths: list[str], run_dir: str, threads: int 
         step += 1
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
             v = validate()
-            history.append(dict(step=step, train_ao_l1=float(t["ao_l1"]), **{f"val_{k}": x for k, x in v.items()},
+            history.append(dict(step=step, train_ao_l1=t["ao_l1"].item(), **{f"val_{k}": x for k, x in v.items()},
                                 seconds=round(time.time() - t0, 1)))
             log(f"step {step}: val AO L1 {v['ao_l1']:.5f} (bilateral {v['bilateral_ao_l1']:.5f}), RMSE "
                 f"{v['ao_rmse']:.5f} ({v['bilateral_ao_rmse']:.5f}), colour L1 {v['colour_l1']:.5f}")
