@@ -378,6 +378,7 @@ def job_for(scene, cameras: list[Camera], depsgraph, frame_start: int) -> Render
     (its recurrent state kept, as for the files of a VDB sequence)."""
     from dataclasses import replace
 
+    wait_ahead()   # nothing may change or close the renderer under a frame rendering ahead
     desc = describe(scene, depsgraph)
     settings = scene_sr_settings(scene, depsgraph)
     # a sequence's key leaves its current file out: the job and its recurrent state carry on across files
@@ -451,6 +452,7 @@ def close_temporary():
 
 def clear_caches():
     _VIEW.update(key=None, preview=None)
+    wait_ahead()
     job = _JOB.pop("job", None)
     if job is not None:
         job.renderer.close()

@@ -101,7 +101,6 @@ class IsoSREngine(bpy.types.RenderEngine):
             self.report({"ERROR"}, f"IsoSR: render failed ({type(exc).__name__}: {exc}); details in the console")
 
     def _render(self, scene, depsgraph):
-        bridge.wait_ahead()   # a frame rendering ahead must finish before the job may change or close
         if scene.camera is None:
             raise IsoSRError("the scene has no camera: add one and make it the scene camera")
         frame = scene.frame_current
