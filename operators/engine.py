@@ -130,47 +130,56 @@ class IsoSREngine(bpy.types.RenderEngine):
             self.status("compiling the ray-caster (once after installing, a few minutes)")
         else:
             self.status(f"frame {frame}")
-        out = job.take_ahead(index_frame) if in_path else None
-        if out is None:
-            out = job.render(index_frame)
+        ahead = job.take_ahead(index_frame) if in_path else None
+        out, flat = ahead if ahead is not None else (job.render(index_frame), None)
         self.update_progress(0.9)
         g = out.gbuffer
         H, W = g.coverage.shape
         res = self.begin_result(0, 0, W, H)
         layer = res.layers[0]
-        vl = scene.view_layers[0] if len(scene.view_layers) else None
-
-        def put(name, arr):
+        for name, a in (flat or blender_passes(out, job, wanted_passes(scene))).items():
             p = layer.passes.find_by_name(name, "")
             if p is not None:
-                a = np.ascontiguousarray(np.flipud(np.asarray(arr, np.float32)))   # Blender rows: bottom first
-                p.rect.foreach_set(a.reshape(-1))
-
-        put("Combined", out.combined)
-        if vl is None or vl.use_pass_z:
-            put("Depth", g.depth)
-        if vl is None or vl.use_pass_normal:
-            put("Normal", g.normal)
-        if g.ao is not None and (vl is None or vl.use_pass_ambient_occlusion):
-            put("AO", np.repeat(g.ao[..., None], 3, -1))
-        hit = g.coverage > 0
-        if vl is None or vl.use_pass_diffuse_color:   # a scene without colours: its one colour where covered
-            put("DiffCol", g.diffuse_color if g.diffuse_color is not None else
-                hit[..., None] * np.asarray(job.renderer.settings.shading.color, np.float32))
-        if vl is None or vl.use_pass_object_index:
-            put("IndexOB", g.object_index if g.object_index is not None else
-                hit * np.float32(job.renderer.scene.surfaces[0].index))
-        put("ViewNormal", g.view_normal)
-        put("Coverage", g.coverage)
-        put("Mask", mask_from_coverage(g.coverage))
+                p.rect.foreach_set(a)
         nxt = frame + scene.frame_step
         # `-a` in background: the next frame computes while Blender writes this one (not the Cycles route, which
         # drives bpy itself; not past the range or the path)
         if RENDER_AHEAD and in_path and self.is_animation and bpy.app.background and nxt <= min(scene.frame_end, end) \
                 and job.renderer.settings.source != "cycles":
-            job.render_ahead(nxt)
+            wanted = wanted_passes(scene)   # read here: bpy belongs to Blender's thread
+            job.render_ahead(nxt, lambda o: (o, blender_passes(o, job, wanted)))
         self.end_result(res)
         self.update_progress(1.0)
+
+
+def wanted_passes(scene) -> set:
+    """The passes the first view layer's toggles ask for, besides those always written."""
+    vl = scene.view_layers[0] if len(scene.view_layers) else None
+    toggles = (("Depth", "use_pass_z"), ("Normal", "use_pass_normal"), ("AO", "use_pass_ambient_occlusion"),
+               ("DiffCol", "use_pass_diffuse_color"), ("IndexOB", "use_pass_object_index"))
+    return {"Combined", "ViewNormal", "Coverage", "Mask"} | {n for n, t in toggles if vl is None or getattr(vl, t)}
+
+
+def blender_passes(out, job, wanted: set) -> dict:
+    """Frame `out`'s passes in `wanted` as RenderPass.rect takes them: flat float32, rows bottom first (pure
+    numpy, so a frame rendering ahead prepares them in its thread)."""
+    g = out.gbuffer
+    hit = g.coverage > 0
+    arrays = {"Combined": lambda: out.combined, "Depth": lambda: g.depth, "Normal": lambda: g.normal,
+              "AO": lambda: None if g.ao is None else np.repeat(g.ao[..., None], 3, -1),
+              # a scene without colours: its one colour where covered, its surface's index
+              "DiffCol": lambda: g.diffuse_color if g.diffuse_color is not None else
+              hit[..., None] * np.asarray(job.renderer.settings.shading.color, np.float32),
+              "IndexOB": lambda: g.object_index if g.object_index is not None else
+              hit * np.float32(job.renderer.scene.surfaces[0].index),
+              "ViewNormal": lambda: g.view_normal, "Coverage": lambda: g.coverage,
+              "Mask": lambda: mask_from_coverage(g.coverage)}
+    flat = {}
+    for name, make in arrays.items():
+        a = make() if name in wanted else None
+        if a is not None:
+            flat[name] = np.ascontiguousarray(np.flipud(np.asarray(a, np.float32))).reshape(-1)
+    return flat
 
 
 def draw_image(engine, scene, rgba: np.ndarray) -> None:
