@@ -310,9 +310,8 @@ class RenderJob:
 
     ahead_missed = False   # a frame rendered ahead met another scene (it changes every frame): stop trying
 
-    def render_ahead(self, frame: int, finish=lambda out: out) -> None:
-        """Start rendering `frame` in a background thread (Blender releases the GIL while it writes); take_ahead
-        returns finish(the frame), work that also runs in the thread."""
+    def render_ahead(self, frame: int) -> None:
+        """Start rendering `frame` in a background thread (Blender releases the GIL while it writes)."""
         import threading
 
         if self.ahead_missed:
@@ -321,7 +320,7 @@ class RenderJob:
 
         def run():
             try:
-                box["out"] = finish(r.render(frame - self.frame_start))
+                box["out"] = r.render(frame - self.frame_start)
             except Exception as exc:  # noqa: BLE001 - the frame is rendered again in Blender's thread, which reports
                 box["error"] = exc
         thread = threading.Thread(target=run, name="isosr-render-ahead", daemon=True)

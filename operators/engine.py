@@ -130,14 +130,15 @@ class IsoSREngine(bpy.types.RenderEngine):
             self.status("compiling the ray-caster (once after installing, a few minutes)")
         else:
             self.status(f"frame {frame}")
-        ahead = job.take_ahead(index_frame) if in_path else None
-        out, flat = ahead if ahead is not None else (job.render(index_frame), None)
+        out = job.take_ahead(index_frame) if in_path else None
+        if out is None:
+            out = job.render(index_frame)
         self.update_progress(0.9)
         g = out.gbuffer
         H, W = g.coverage.shape
         res = self.begin_result(0, 0, W, H)
         layer = res.layers[0]
-        for name, a in (flat or blender_passes(out, job, wanted_passes(scene))).items():
+        for name, a in blender_passes(out, job, wanted_passes(scene)).items():
             p = layer.passes.find_by_name(name, "")
             if p is not None:
                 p.rect.foreach_set(a)
@@ -146,8 +147,7 @@ class IsoSREngine(bpy.types.RenderEngine):
         # drives bpy itself; not past the range or the path)
         if RENDER_AHEAD and in_path and self.is_animation and bpy.app.background and nxt <= min(scene.frame_end, end) \
                 and job.renderer.settings.source != "cycles":
-            wanted = wanted_passes(scene)   # read here: bpy belongs to Blender's thread
-            job.render_ahead(nxt, lambda o: (o, blender_passes(o, job, wanted)))
+            job.render_ahead(nxt)
         self.end_result(res)
         self.update_progress(1.0)
 
@@ -161,8 +161,7 @@ def wanted_passes(scene) -> set:
 
 
 def blender_passes(out, job, wanted: set) -> dict:
-    """Frame `out`'s passes in `wanted` as RenderPass.rect takes them: flat float32, rows bottom first (pure
-    numpy, so a frame rendering ahead prepares them in its thread)."""
+    """Frame `out`'s passes in `wanted` as RenderPass.rect takes them: flat float32, rows bottom first."""
     g = out.gbuffer
     hit = g.coverage > 0
     arrays = {"Combined": lambda: out.combined, "Depth": lambda: g.depth, "Normal": lambda: g.normal,
