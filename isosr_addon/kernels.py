@@ -13,6 +13,7 @@ import math
 import numba as nb
 import numpy as np
 
+
 def _threadsafe_layer() -> bool:
     """Whether numba's parallel kernels may run in two threads at once: the layer it will pick is tbb or omp
     (the workqueue layer aborts on a second concurrent launch)."""

@@ -351,7 +351,8 @@ class RenderJob:
 
 
 def wait_ahead() -> None:
-    """Let the cached job's frame rendering ahead finish (engine.py calls this first in every render)."""
+    """Let the cached job's frame rendering ahead finish (job_for and clear_caches call this before they may change
+    or close its renderer)."""
     job = _JOB.get("job")
     if job is not None:
         job.wait_ahead()

@@ -7,11 +7,11 @@
 Data (numpy + numba only, so it runs anywhere): per sequence a random training volume and isovalue, a smooth
 camera path (training.dataset.sequence_cameras; a quarter of them still) on a virtual 1024x1024 frame, and a
 fixed 192x192 HR window of it (origin on the 4-pixel block grid, so sampling matches a full-frame render). The
-pipeline's own AO strategy (`SRRenderer`, sr="ao", bilateral) runs over the sequence; at frames SAMPLE_FRAMES
+pipeline's own AO strategy (`SRRenderer`, sr="ao", bilateral) runs over the sequence; at its `sample_frames`
 the network's input (aosr.net_features, exactly what the runtime feeds it) and the ground truth (AO of the
 full-size ray-cast, `gt_rays` rays, per pixel) are stored. The ground truth takes the reference's 256 rays: at 64
-its own error (L1 0.005 against 512 rays on a CT head, frame 19) was as large as the bilateral filter's (0.006),
-so neither the loss nor the validation could see an improvement.
+its own error against 512 rays was about as large as the bilateral filter's (an ad-hoc check), so neither the
+loss nor the validation could see an improvement.
 
 Network: a small U-Net at LR (levels 1, 1/2, 1/4 of LR, additive skips), 1x1 in, 3x3 out to factor^2 channels
 of a residual over the bilateral AO (zero-initialised: it starts as the bilateral filter). Loss over covered
