@@ -46,8 +46,8 @@ def ao_at_points(scene, iso: float | None, points, normals, samples: int = DEFAU
     surface = np.zeros(len(points), np.int64) if surface is None else \
         np.clip(np.asarray(surface, np.int64), 0, len(scene.surfaces) - 1)
     r = default_radius(scene) if radius is None else float(radius)
-    vols, bstates, sp, clips, _ = scene.pack()
+    vols, bricks, cells, sp, clips, _ = scene.pack()
     out = np.empty(len(points), np.float32)
-    ao_points_kernel(vols, bstates, sp, clips, points, normals, surface, int(samples), r, float(step),
+    ao_points_kernel(vols, bricks, cells, sp, clips, points, normals, surface, int(samples), r, float(step),
                      bool(falloff), int(seed), out)
     return out

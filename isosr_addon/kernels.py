@@ -126,26 +126,61 @@ def clip_box(ox, oy, oz, dx, dy, dz, hx, hy, hz):
 
 
 @jit
-def brick_exit(px, py, pz, dx, dy, dz, bi, bj, bk, bsize):
-    """Ray parameter (from p) at which the ray leaves brick (bi, bj, bk) of side bsize."""
-    s = np.inf
-    for a in range(3):
-        p = component(a, px, py, pz)
-        d = component(a, dx, dy, dz)
-        b = component(a, bi, bj, bk)
-        if d > 0.0:
-            s = min(s, ((b + 1) * bsize - p) / d)
-        elif d < 0.0:
-            s = min(s, (b * bsize - p) / d)
-    return max(s, 0.0)
+def dda_axis(p, inv, i, size):
+    """One axis of a grid walk (cells of `size`, p in cell i, inv = 1/d or 0 where d = 0): the ray parameter
+    from p to the next boundary, the parameter per cell, and the index step."""
+    if inv > 0.0:
+        return ((i + 1) * size - p) * inv, size * inv, 1
+    if inv < 0.0:
+        return (i * size - p) * inv, -size * inv, -1
+    return np.inf, np.inf, 0
 
 
 @jit
-def march(vol, bstate, bsize, sign, iso, ox, oy, oz, dx, dy, dz, s0, s1, ds, start_outside, nbisect):
+def skippable_run(bstate, cells, want, px, py, pz, ix, iy, iz, i, j, k, size, s_max):
+    """How far (ray parameter from p) the ray o + s d stays in skippable cells, walking the grid from cell
+    (i, j, k) of side `size`, which is skippable: bricks (size 8, cells None) whose state is `want`, or trilinear
+    cells (size 1) whose uniform bit is set (face neighbours of a uniform cell share 4 corners, so the side the
+    caller checked holds along the run). A cell walk stops where it enters a skippable brick, for the brick
+    walk to take over. Stops at s_max; returns at most where the first non-skippable cell begins, and >= 0
+    (p may lie just outside the clamped start cell, which the trilinear clamp reads as inside it)."""
+    tx, dtx, sx = dda_axis(px, ix, i, size)
+    ty, dty, sy = dda_axis(py, iy, j, size)
+    tz, dtz, sz = dda_axis(pz, iz, k, size)
+    if cells is None:
+        nx, ny, nz = bstate.shape
+    else:
+        nx, ny, nz = cells.shape[0], cells.shape[1], 8 * cells.shape[2]
+    while True:
+        t = max(min(tx, ty, tz), 0.0)
+        if t >= s_max:
+            return t
+        if tx == t:
+            i += sx
+            tx += dtx
+        elif ty == t:
+            j += sy
+            ty += dty
+        else:
+            k += sz
+            tz += dtz
+        if i < 0 or j < 0 or k < 0 or i >= nx or j >= ny or k >= nz:
+            return t
+        if cells is None:
+            if bstate[i, j, k] != want:
+                return t
+        elif not (cells[i, j, k >> 3] >> (k & 7)) & 1 or bstate[i >> 3, j >> 3, k >> 3] == want:
+            return t
+
+
+@jit
+def march(vol, bstate, cells, bsize, sign, iso, ox, oy, oz, dx, dy, dz, s0, s1, ds, start_outside, nbisect):
     """First crossing of the isovalue along o + s*d for s in [s0, s1], either direction.
 
     The ray's starting side is `outside` if start_outside (it comes from outside the box), else the side of
-    the field at s0. Bricks whose whole range lies on the current side are skipped. Returns (s_hit, kind).
+    the field at s0. Bricks whose whole range lies on the current side are skipped (bstate: volume.Volume.
+    brick_state), and inside a brick the surface may cross, the cells whose 8 corners all lie on it (cells:
+    Volume.uniform_cells). Returns (s_hit, kind).
     """
     g0 = sign * (trilinear(vol, ox + s0 * dx, oy + s0 * dy, oz + s0 * dz) - iso)
     if start_outside:
@@ -156,7 +191,12 @@ def march(vol, bstate, bsize, sign, iso, ox, oy, oz, dx, dy, dz, s0, s1, ds, sta
         out0 = g0 > 0.0
     want = 1 if out0 else -1
     nbx, nby, nbz = bstate.shape
+    nx, ny, nz = vol.shape
     inv_b = 1.0 / bsize
+    # per-axis 1/d for the grid walks (0 where the ray is parallel to the axis)
+    ix = 1.0 / dx if dx != 0.0 else 0.0
+    iy = 1.0 / dy if dy != 0.0 else 0.0
+    iz = 1.0 / dz if dz != 0.0 else 0.0
     s_prev = s0
     n = 1  # samples sit at s0 + n * ds
     s = s0 + ds
@@ -169,12 +209,22 @@ def march(vol, bstate, bsize, sign, iso, ox, oy, oz, dx, dy, dz, s0, s1, ds, sta
         bi = min(max(int(px * inv_b), 0), nbx - 1)
         bj = min(max(int(py * inv_b), 0), nby - 1)
         bk = min(max(int(pz * inv_b), 0), nbz - 1)
+        run = -1.0
         if bstate[bi, bj, bk] == want:
-            # The whole brick is on our side: jump to where the ray leaves it, back onto the plain march's
-            # sample grid s0 + n*ds, so skipping changes the cost and never the result.
-            s_exit = s + brick_exit(px, py, pz, dx, dy, dz, bi, bj, bk, bsize)
-            s_prev = s_exit
-            n = max(n + 1, int(math.ceil((s_exit - s0) / ds)))
+            # The whole brick is on our side: walk to where the ray enters a brick that is not.
+            run = skippable_run(bstate, None, want, px, py, pz, ix, iy, iz, bi, bj, bk, bsize, s1 - s)
+        else:
+            # the cell trilinear() reads at p (same clamping): one of 8 corners on one side stands for all
+            ci = min(max(int(px), 0), nx - 2)
+            cj = min(max(int(py), 0), ny - 2)
+            ck = min(max(int(pz), 0), nz - 2)
+            if (cells[ci, cj, ck >> 3] >> (ck & 7)) & 1 and (sign * (vol[ci, cj, ck] - iso) > 0.0) == out0:
+                run = skippable_run(bstate, cells, want, px, py, pz, ix, iy, iz, ci, cj, ck, 1.0, s1 - s)
+        if run >= 0.0:
+            # Back onto the plain march's sample grid s0 + n*ds, so skipping changes the cost and never which
+            # sample first crosses (only the bisection bracket starts at the run's end).
+            s_prev = s + run
+            n = max(n + 1, int(math.ceil((s_prev - s0) / ds)))
             s = s0 + n * ds
             continue
         g = sign * (trilinear(vol, px, py, pz) - iso)
@@ -195,6 +245,25 @@ def march(vol, bstate, bsize, sign, iso, ox, oy, oz, dx, dy, dz, s0, s1, ds, sta
     return s1, HIT_NONE
 
 
+@nb.njit(parallel=True, cache=True, error_model="numpy")
+def uniform_cells_kernel(vol, sign, iso, out):
+    """out[i, j, k >> 3] bit k & 7 set where trilinear cell (i, j, k) has its 8 corners on one side of the
+    isovalue (sign * (value - iso) > 0 at all of them, or at none): no crossing inside it. out: (nx - 1,
+    ny - 1, ceil((nz - 1) / 8)) uint8, zeroed."""
+    nx, ny, nz = vol.shape
+    for i in nb.prange(nx - 1):
+        for j in range(ny - 1):
+            for k in range(nz - 1):
+                above = 0
+                for a in range(2):
+                    for b in range(2):
+                        for c in range(2):
+                            if sign * (vol[i + a, j + b, k + c] - iso) > 0.0:
+                                above += 1
+                if above == 0 or above == 8:
+                    out[i, j, k >> 3] |= np.uint8(1 << (k & 7))
+
+
 @jit
 def hash01(a, b):
     """Two floats in [0, 1) from two integers (a 32-bit integer hash, PCG-style)."""
@@ -209,7 +278,8 @@ def hash01(a, b):
 
 
 # A scene's surfaces as rows of `sp` (scene.pack writes them; the one definition of the layout). A surface is one
-# isovalue of one volume: vols[SP_VOL] its array, bstates[j] its brick table at that isovalue.
+# isovalue of one volume: vols[SP_VOL] its array, bricks[j] and cells[j] what a march at that
+# isovalue may skip (volume.Volume.brick_state, uniform_cells).
 SP_VOL, SP_SIGN, SP_ISO = 0, 1, 2
 SP_MINV = 3       # 9: world -> array index, linear part, row-major
 SP_M = 12         # 9: array index -> world, linear part, row-major
@@ -299,7 +369,7 @@ def clip_interval(clips, k, ox, oy, oz, dx, dy, dz):
     return a, b, nx, ny, nz
 
 
-def _trace(vols, bstates, sp, clips, ox, oy, oz, dx, dy, dz, s_lo, s_hi, step, nbisect):
+def _trace(vols, bricks, cells, sp, clips, ox, oy, oz, dx, dy, dz, s_lo, s_hi, step, nbisect):
     """Nearest hit of the world ray o + s d for s in [s_lo, s_hi] over every surface, outside the cut-aways.
 
     step: march step in voxels of each surface's volume. Returns (s, j, kind, nx, ny, nz): j the surface (-1:
@@ -347,7 +417,7 @@ def _trace(vols, bstates, sp, clips, ox, oy, oz, dx, dy, dz, s_lo, s_hi, step, n
                 continue
             sign = sp[j, SP_SIGN]
             qlen = math.sqrt(qx * qx + qy * qy + qz * qz)
-            s_hit, kind = march(vol, bstates[j], 8, sign, sp[j, SP_ISO], px, py, pz, qx, qy, qz, v0, v1,
+            s_hit, kind = march(vol, bricks[j], cells[j], 8, sign, sp[j, SP_ISO], px, py, pz, qx, qy, qz, v0, v1,
                                 step / qlen, at_box or from_cut, nbisect)
             if kind == HIT_NONE or s_hit > best:
                 continue
@@ -412,7 +482,7 @@ def surface_color(vols, sp, lut, j, wx, wy, wz):
 
 
 @called
-def ao_point(vols, bstates, sp, clips, j, px, py, pz, nx, ny, nz, n_rays, first, total, radius, ao_step,
+def ao_point(vols, bricks, cells, sp, clips, j, px, py, pz, nx, ny, nz, n_rays, first, total, radius, ao_step,
              falloff, seed, pix):
     """Sum of occluded_i * w(d_i) over rays `first .. first+n_rays-1` of a `total`-point lattice.
 
@@ -446,7 +516,7 @@ def ao_point(vols, bstates, sp, clips, j, px, py, pz, nx, ny, nz, n_rays, first,
         wx = lx * tx + ly * bx + lz * nx
         wy = lx * ty + ly * by + lz * ny
         wz = lx * tz + ly * bz + lz * nz
-        d, hit, _, _, _, _ = trace(vols, bstates, sp, clips, ox, oy, oz, wx, wy, wz, 0.0, radius, ao_step, 8)
+        d, hit, _, _, _, _ = trace(vols, bricks, cells, sp, clips, ox, oy, oz, wx, wy, wz, 0.0, radius, ao_step, 8)
         if hit < 0:
             continue
         if falloff:
@@ -459,17 +529,17 @@ def ao_point(vols, bstates, sp, clips, j, px, py, pz, nx, ny, nz, n_rays, first,
 
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
-def ao_points_kernel(vols, bstates, sp, clips, points, normals, surface, n_rays, radius, ao_step, falloff, seed,
+def ao_points_kernel(vols, bricks, cells, sp, clips, points, normals, surface, n_rays, radius, ao_step, falloff, seed,
                      out):
     for q in nb.prange(points.shape[0]):
-        occ = ao_point(vols, bstates, sp, clips, surface[q], points[q, 0], points[q, 1], points[q, 2],
+        occ = ao_point(vols, bricks, cells, sp, clips, surface[q], points[q, 0], points[q, 1], points[q, 2],
                        normals[q, 0], normals[q, 1], normals[q, 2], n_rays, 0, n_rays, radius, ao_step, falloff,
                        seed, q)
         out[q] = 1.0 - occ / n_rays
 
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
-def cast_kernel(vols, bstates, sp, clips, lut, cam_pos, rot, f, cx, cy, k, step, clip_start, clip_end,
+def cast_kernel(vols, bricks, cells, sp, clips, lut, cam_pos, rot, f, cx, cy, k, step, clip_start, clip_end,
                 ao_samples, ao_radius, ao_step, ao_falloff, seed, depth_background, ao_background,
                 cov, pos, nrm, vnrm, depth, ao, color, surf, count):
     H, W = cov.shape
@@ -500,7 +570,7 @@ def cast_kernel(vols, bstates, sp, clips, lut, cam_pos, rot, f, cx, cy, k, step,
                 dwx = rot[0, 0] * dcx + rot[0, 1] * dcy - rot[0, 2]
                 dwy = rot[1, 0] * dcx + rot[1, 1] * dcy - rot[1, 2]
                 dwz = rot[2, 0] * dcx + rot[2, 1] * dcy - rot[2, 2]
-                s_hit, j, kind, nx, ny, nz = trace_inlined(vols, bstates, sp, clips, campos_x, campos_y, campos_z,
+                s_hit, j, kind, nx, ny, nz = trace_inlined(vols, bricks, cells, sp, clips, campos_x, campos_y, campos_z,
                                                    dwx, dwy, dwz, clip_start, clip_end, step, BISECTION_STEPS)
                 samples += 1
                 if j < 0:
@@ -527,7 +597,7 @@ def cast_kernel(vols, bstates, sp, clips, lut, cam_pos, rot, f, cx, cy, k, step,
                     nearest = s_hit
                     nsurf = j
                 if ao_per_sub > 0:
-                    occ = ao_point(vols, bstates, sp, clips, j, wx, wy, wz, nx, ny, nz, ao_per_sub,
+                    occ = ao_point(vols, bricks, cells, sp, clips, j, wx, wy, wz, nx, ny, nz, ao_per_sub,
                                    sub * ao_per_sub, ao_total, ao_radius, ao_step, ao_falloff, seed, r * W + c)
                     aao += 1.0 - occ / ao_per_sub
             surf[r, c] = nsurf

@@ -2,12 +2,14 @@
 
 Per pixel, k x k sub-samples at the centres of a regular sub-pixel grid; each ray is clipped to the near/far
 planes and the scene's cut-aways (kernels.trace), and for every surface to its volume's box (the nearest hit
-over surfaces wins, and marching stops at the nearest so far), marched in array-index space with a step of `step` voxels (skipping bricks that
-lie wholly on the ray's side of the isovalue), and the first crossing of the isovalue in either direction
-(outside -> inside, or inside -> outside for a camera inside the solid) is refined by bisection. Normals are
-the outward gradient of the trilinear field by central differences at +-0.5 voxel; where the ray enters the
-box already inside the solid (the solid is cut by the box), the box face is the surface and its normal is the
-face's; where a cut-away opens the solid, the cut face is the surface, with the cut's normal. Ambient occlusion (ao.py) is computed in the same pass when asked for.
+over surfaces wins, and marching stops at the nearest so far), marched in array-index space with a step of
+`step` voxels (skipping bricks, and inside the others trilinear cells, that lie wholly on the ray's side of the
+isovalue), and the first crossing of the isovalue in either direction (outside -> inside, or inside -> outside
+for a camera inside the solid) is refined by bisection. Normals are the outward gradient of the trilinear field
+by central differences at +-0.5 voxel; where the ray enters the box already inside the solid (the solid is cut
+by the box), the box face is the surface and its normal is the face's; where a cut-away opens the solid, the
+cut face is the surface, with the cut's normal. Ambient occlusion (ao.py) is computed in the same pass when
+asked for.
 """
 from __future__ import annotations
 
@@ -56,9 +58,9 @@ def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = No
     if ao_samples and not (radius > 0 and math.isfinite(radius)):
         raise IsoSRError(f"AO radius must be a positive distance in world units, got {ao_radius}")
     H, W = camera.height, camera.width
-    vols, bstates, sp, clips, lut = scene.pack()
-    if not skip_empty:
-        bstates = tuple(np.zeros_like(b) for b in bstates)
+    vols, bricks, cells, sp, clips, lut = scene.pack()
+    if not skip_empty:   # no brick or cell marked skippable
+        bricks, cells = (tuple(np.zeros_like(g) for g in grids) for grids in (bricks, cells))
     cx, cy = camera.principal_point
     cov = np.empty((H, W), np.float32)
     pos = np.empty((H, W, 3), np.float32)
@@ -70,7 +72,7 @@ def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = No
     surface = np.empty((H, W), np.int32)
     count = np.zeros(H, np.int64)
     t0 = time.perf_counter()
-    cast_kernel(vols, bstates, sp, clips, lut, camera.position, camera.rotation, camera.focal_px, cx, cy,
+    cast_kernel(vols, bricks, cells, sp, clips, lut, camera.position, camera.rotation, camera.focal_px, cx, cy,
                 int(ssaa), float(step), float(camera.clip_start), float(camera.clip_end), int(ao_samples), radius,
                 float(ao_step), bool(ao_falloff), int(seed), DEPTH_BACKGROUND, AO_BACKGROUND, cov, pos, nrm, vnrm,
                 depth, ao, color, surface, count)

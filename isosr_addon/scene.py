@@ -40,6 +40,7 @@ MAX_VOLUMES = 8       # distinct volumes and colour fields
 MAX_SURFACES = 16
 _PAD_VOLUME = np.zeros((2, 2, 2), np.float32)
 _PAD_BRICKS = np.zeros((1, 1, 1), np.int8)
+_PAD_CELLS = np.zeros((1, 1, 1), np.uint8)
 
 
 def color_lut(color_map, size: int) -> np.ndarray:
@@ -204,14 +205,14 @@ class Scene:
         return idx[np.asarray(surface) + 1]
 
     def pack(self) -> tuple:
-        """(vols, bstates, sp, clips, lut): the scene as the kernels read it (kernels.SP_* layout)."""
+        """(vols, bricks, cells, sp, clips, lut): the scene as the kernels read it (kernels.SP_* layout)."""
         if self._packed is None:
             from . import kernels as K
 
             vols = self.volumes
             sp = np.zeros((len(self.surfaces), K.SP_SIZE), np.float64)
             lut = np.zeros((len(self.surfaces), K.LUT_SIZE, 3), np.float32)
-            bstates = []
+            bricks, cells = [], []
             for j, s in enumerate(self.surfaces):
                 v = s.volume
                 l2w = v.local_to_world
@@ -232,7 +233,8 @@ class Scene:
                     lut[j] = color_lut(s.color_map, K.LUT_SIZE)
                 else:
                     lut[j] = np.asarray(s.color, np.float32)
-                bstates.append(v.brick_state(s.iso))
+                bricks.append(v.brick_state(s.iso))
+                cells.append(v.uniform_cells(s.iso))
             clips = np.zeros((len(self.clips), K.CLIP_SIZE), np.float64)
             for k, c in enumerate(self.clips):
                 clips[k, 0] = K.CLIP_BOX if c.kind == "box" else K.CLIP_PLANE
@@ -242,8 +244,9 @@ class Scene:
             values = [v.values for v in vols]
             if self.is_multi:
                 values += [_PAD_VOLUME] * (MAX_VOLUMES - len(values))
-                bstates += [_PAD_BRICKS] * (MAX_SURFACES - len(bstates))
-            self._packed = (tuple(values), tuple(bstates), sp, clips, lut)
+                bricks += [_PAD_BRICKS] * (MAX_SURFACES - len(bricks))
+                cells += [_PAD_CELLS] * (MAX_SURFACES - len(cells))
+            self._packed = (tuple(values), tuple(bricks), tuple(cells), sp, clips, lut)
         return self._packed
 
 

@@ -72,6 +72,8 @@ class Volume:
     # route places its Volume-to-Mesh helper with it.
     object_matrix: np.ndarray = field(default_factory=lambda: np.eye(4))
     _bricks: tuple | None = field(default=None, repr=False)
+    # uniform_cells per (isovalue, sign); not copied by dataclasses.replace, so new values never meet old bits
+    _cells: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def sign(self) -> float:
@@ -128,6 +130,22 @@ class Volume:
         state[g_lo > 0] = 1
         state[g_hi <= 0] = -1
         return state
+
+    def uniform_cells(self, iso: float) -> np.ndarray:
+        """(nx - 1, ny - 1, ceil((nz - 1) / 8)) uint8 bits, one per trilinear cell (bit k & 7 of byte k >> 3 along
+        the last axis): set where the cell's 8 corner voxels lie on one side of the isovalue, so no crossing lies
+        inside it. 1/32 of the float32 volume's memory; the last few isovalues are kept."""
+        from .kernels import uniform_cells_kernel
+
+        key = (float(iso), self.sign)
+        if key not in self._cells:
+            nx, ny, nz = self.values.shape
+            bits = np.zeros((max(nx - 1, 1), max(ny - 1, 1), max(-(-(nz - 1) // 8), 1)), np.uint8)
+            uniform_cells_kernel(self.values, self.sign, key[0], bits)
+            while len(self._cells) >= 4:
+                self._cells.pop(next(iter(self._cells)))
+            self._cells[key] = bits
+        return self._cells[key]
 
 
 def suggest_isovalue(volume: Volume) -> float:

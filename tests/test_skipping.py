@@ -51,3 +51,55 @@ def test_brick_ranges_equal_the_cell_corner_definition_in_a_fraction_of_the_memo
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     assert peak < 0.5 * v.nbytes    # the 8-corner version peaks near 10x the volume
+
+
+def corner_uniform(v, sign, iso):
+    """The definition in numpy: a trilinear cell whose 8 corners all satisfy sign * (v - iso) > 0, or none do."""
+    g = sign * (v.astype(np.float64) - iso) > 0
+    above = sum(g[i:i + v.shape[0] - 1, j:j + v.shape[1] - 1, k:k + v.shape[2] - 1].astype(np.int8)
+                for i in (0, 1) for j in (0, 1) for k in (0, 1))
+    return (above == 0) | (above == 8)
+
+
+@pytest.mark.parametrize("shape", [(3, 3, 3), (5, 7, 9), (12, 10, 17), (9, 4, 33)])
+def test_uniform_cell_bits_equal_the_corner_definition(shape):
+    from isosr_addon.volume import volume_from_array
+
+    rng = np.random.default_rng(sum(shape))
+    v = np.cumsum(rng.normal(size=shape), axis=2).astype(np.float32)   # smooth along z: runs of uniform cells
+    vol = volume_from_array(v, padded=True)
+    for inside, iso in (("above", 0.3), ("below", -0.7), ("above", float(v.max()) + 1)):
+        vol.inside = inside
+        bits = vol.uniform_cells(iso)
+        nz = shape[2] - 1
+        assert bits.shape == (shape[0] - 1, shape[1] - 1, -(-nz // 8)) and bits.dtype == np.uint8
+        unpacked = np.unpackbits(bits, axis=2, bitorder="little")
+        want = corner_uniform(v, vol.sign, iso)
+        np.testing.assert_array_equal(unpacked[..., :nz].astype(bool), want)
+        assert not unpacked[..., nz:].any()   # the padding bits never mark a cell that does not exist
+        if iso > v.max():
+            assert want.all()
+        elif min(shape) > 3:
+            assert 0 < want.mean() < 1
+
+
+@pytest.mark.parametrize("iso,elev", [(135.44, 25.0), (60.0, -40.0)])
+def test_cell_skipping_alone_matches_plain_march(monkeypatch, iso, elev):
+    """With no brick skippable, only the uniform-cell walk skips: the same hits as a march of every sample."""
+    from isosr_addon.volume import Volume
+
+    vol = load_volume(os.path.join(ROOT, "demo_data", "vtk_nut.vdb"))
+    c, r = vol.bounding_sphere()
+    cam = orbit_path(c, r, 1, 120, 90, azimuth_start=20.0, elevation=elev, distance=1.6)[0]
+    plain = render_gbuffer(vol, cam, iso, step=0.5, skip_empty=False)
+    monkeypatch.setattr(Volume, "brick_state", lambda self, iso: np.zeros(self.bricks()[0].shape, np.int8))
+    cells = render_gbuffer(vol, cam, iso, step=0.5)
+    assert corner_uniform(vol.values, vol.sign, iso).mean() > 0.8   # the cells skip most of the box
+    assert np.array_equal(cells.hit, plain.hit) and cells.hit.sum() > 100
+    assert np.abs(cells.depth - plain.depth).max() < 0.5 / 1024 * vol.voxel_size.max()
+    assert np.abs(cells.normal - plain.normal).max() < 1e-2
+    # the march reads the bits: with every cell marked uniform, rays walk through the surface
+    real = Volume.uniform_cells
+    monkeypatch.setattr(Volume, "uniform_cells", lambda self, iso: np.full_like(real(self, iso), 255))
+    wrong = render_gbuffer(vol, cam, iso, step=0.5)
+    assert wrong.hit.sum() < 0.5 * plain.hit.sum()
