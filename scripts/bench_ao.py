@@ -175,6 +175,25 @@ def choice(doc: dict) -> str:
         front = "; ".join(f"{r['method']} ({r['seconds_per_frame']:.2f} s, {r['metrics']['colour_psnr']:.1f} dB)"
                           for r in rows)
         lines.append(f"| {v['volume']} | {100 * v['covered_fraction']:.0f}% | {front} |")
+    return "\n".join(lines) + "\n\n" + against_64(doc)
+
+
+def against_64(doc: dict) -> str:
+    """Markdown: each AO-upscaling row against ray-casting 64 AO rays per pixel (colour, frames 17+; time), the
+    `--sr ao` issue's target being within 1 dB at <= 1/8 of its time."""
+    lines = ["| volume | method | colour vs raycast AO 64 (17+) | time vs raycast AO 64 | within 1 dB at <= 1/8 |",
+             "|---|---|---|---|---|"]
+    for v in doc["volumes"]:
+        ref = next((r for r in v["rows"] if r["method"] == "raycast AO 64"), None)
+        if ref is None:
+            continue
+        for r in v["rows"]:
+            if r["kind"] != "ao-sr":
+                continue
+            dc = r["metrics_17_on"]["colour_psnr"] - ref["metrics_17_on"]["colour_psnr"]
+            ratio = r["seconds_per_frame"] / ref["seconds_per_frame"]
+            lines.append(f"| {v['volume']} | {r['method']} | {dc:+.2f} dB | {ratio:.2f}x | "
+                         f"{'yes' if dc >= -1 and ratio <= 1 / 8 else 'no'} |")
     return "\n".join(lines)
 
 
