@@ -417,8 +417,8 @@ def _trace(vols, bricks, cells, sp, clips, ox, oy, oz, dx, dy, dz, s_lo, s_hi, s
                 continue
             sign = sp[j, SP_SIGN]
             qlen = math.sqrt(qx * qx + qy * qy + qz * qz)
-            s_hit, kind = march(vol, bricks[j], cells[j], 8, sign, sp[j, SP_ISO], px, py, pz, qx, qy, qz, v0, v1,
-                                step / qlen, at_box or from_cut, nbisect)
+            s_hit, kind = march(vol, bricks[j], cells[j], 8, sign, sp[j, SP_ISO], px, py, pz, qx, qy, qz, v0,
+                                v1, step / qlen, at_box or from_cut, nbisect)
             if kind == HIT_NONE or s_hit > best:
                 continue
             # Faces on one cut tie: the nested solid shows (of one volume's isosurfaces, the one whose inside is
@@ -529,8 +529,8 @@ def ao_point(vols, bricks, cells, sp, clips, j, px, py, pz, nx, ny, nz, n_rays, 
 
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
-def ao_points_kernel(vols, bricks, cells, sp, clips, points, normals, surface, n_rays, radius, ao_step, falloff, seed,
-                     out):
+def ao_points_kernel(vols, bricks, cells, sp, clips, points, normals, surface, n_rays, radius, ao_step, falloff,
+                     seed, out):
     for q in nb.prange(points.shape[0]):
         occ = ao_point(vols, bricks, cells, sp, clips, surface[q], points[q, 0], points[q, 1], points[q, 2],
                        normals[q, 0], normals[q, 1], normals[q, 2], n_rays, 0, n_rays, radius, ao_step, falloff,
@@ -570,8 +570,9 @@ def cast_kernel(vols, bricks, cells, sp, clips, lut, cam_pos, rot, f, cx, cy, k,
                 dwx = rot[0, 0] * dcx + rot[0, 1] * dcy - rot[0, 2]
                 dwy = rot[1, 0] * dcx + rot[1, 1] * dcy - rot[1, 2]
                 dwz = rot[2, 0] * dcx + rot[2, 1] * dcy - rot[2, 2]
-                s_hit, j, kind, nx, ny, nz = trace_inlined(vols, bricks, cells, sp, clips, campos_x, campos_y, campos_z,
-                                                   dwx, dwy, dwz, clip_start, clip_end, step, BISECTION_STEPS)
+                s_hit, j, kind, nx, ny, nz = trace_inlined(vols, bricks, cells, sp, clips, campos_x, campos_y,
+                                                           campos_z, dwx, dwy, dwz, clip_start, clip_end, step,
+                                                           BISECTION_STEPS)
                 samples += 1
                 if j < 0:
                     continue
