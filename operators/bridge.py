@@ -246,8 +246,11 @@ def load_volume_cached(path: str, grid: str | None, inside: str, matrix=None):
     m = np.eye(4) if matrix is None else np.asarray(matrix, np.float64)
     if np.allclose(m, np.eye(4)):
         return v
-    # values and brick tables are shared; only the placement differs
-    return replace(v, index_to_world=m @ v.index_to_world, object_matrix=m, _bricks=v.bricks())
+    # values, brick tables and cell bits are shared; only the placement differs (a moving object rebuilds its
+    # scene every frame, and recomputing the bits would cost a pass over the volume each time)
+    placed = replace(v, index_to_world=m @ v.index_to_world, object_matrix=m, _bricks=v.bricks())
+    placed._cells = v._cells
+    return placed
 
 
 def world_color(world) -> tuple:

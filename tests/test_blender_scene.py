@@ -340,3 +340,19 @@ def test_an_animated_cut_away_keeps_the_job_and_cuts_each_frame_where_it_is(addo
             ch = read_exr(str(exr))[0]
             centre = ch["ViewLayer.Depth.Z"][H // 2 - 2:H // 2 + 2, W // 2 - 2:W // 2 + 2]
             np.testing.assert_allclose(centre, 10.0 - off, atol=2e-3, err_msg=str(exr))
+
+
+def test_a_moved_volume_object_shares_its_files_cell_bits(addon, tmp_path):  # noqa: F811
+    """A scene rebuilt for a moving object places the cached grid again: the placement is new, the skip tables
+    (which depend on the values only) are the file's, not recomputed every frame."""
+    bridge = addon.operators.bridge
+    path = write_level_set_sphere(str(tmp_path / "s.vdb"))
+    base = bridge.load_volume_cached(path, None, "AUTO")
+    m = np.eye(4)
+    m[:3, 3] = (0.5, 0.0, 0.0)
+    bits = base.uniform_cells(0.0)
+    for shift in (0.5, 0.75):
+        m[0, 3] = shift
+        moved = bridge.load_volume_cached(path, None, "AUTO", m)
+        assert moved is not base and np.allclose(moved.index_to_world[:3, 3], base.index_to_world[:3, 3] + m[:3, 3])
+        assert moved.uniform_cells(0.0) is bits and moved.bricks() is base.bricks()
