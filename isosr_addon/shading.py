@@ -122,13 +122,16 @@ class Shading:
             pos = g.position if g.position is not None else camera.points_at_depth(g.depth, hit)
         if hit.all() or not hit.any():
             return self._frame(g.view_normal, g.normal, pos, g.coverage, g.ao, g.diffuse_color, camera)
-        pick = lambda a: None if a is None else np.asarray(a)[hit][:, None]
+        # flat indices: gathering and scattering by them is several times faster than by the boolean mask
+        idx = np.flatnonzero(hit)
+        n = hit.size
+        pick = lambda a: None if a is None else np.asarray(a).reshape((n,) + np.shape(a)[2:])[idx][:, None]
         sub = self._frame(pick(g.view_normal), pick(g.normal), pick(pos), pick(g.coverage), pick(g.ao),
                           pick(g.diffuse_color), camera)
         out = np.zeros(g.shape + (4,), np.float32)
         if self.background is not None:
             out[..., :3], out[..., 3] = np.asarray(self.background, np.float32)[:3], 1.0
-        out[hit] = sub[:, 0]
+        out.reshape(n, 4)[idx] = sub[:, 0]
         return out
 
     def _frame(self, view_normal, normal, pos, coverage, ao, diffuse_color, camera) -> np.ndarray:
