@@ -16,7 +16,7 @@ import glob
 import importlib.util
 import os
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -130,6 +130,14 @@ class Volume:
         state[g_lo > 0] = 1
         state[g_hi <= 0] = -1
         return state
+
+    def placed(self, matrix: np.ndarray) -> "Volume":
+        """This grid moved by a (4, 4) object matrix (Blender's matrix_world): a new placement sharing the values,
+        brick ranges and cell bits, which depend on the values only (a moving object is placed every frame)."""
+        m = np.asarray(matrix, np.float64)
+        out = replace(self, index_to_world=m @ self.index_to_world, object_matrix=m, _bricks=self.bricks())
+        out._cells = self._cells
+        return out
 
     def uniform_cells(self, iso: float) -> np.ndarray:
         """(nx - 1, ny - 1, ceil((nz - 1) / 8)) uint8 bits, one per trilinear cell (bit k & 7 of byte k >> 3 along

@@ -233,8 +233,6 @@ def remove_temporary_files() -> None:
 
 def load_volume_cached(path: str, grid: str | None, inside: str, matrix=None):
     """The grid (loaded once per file version) placed by a volume object's matrix_world (4, 4)."""
-    from dataclasses import replace
-
     from ..isosr_addon.volume import load_volume
 
     key = (path, os.path.getmtime(path), grid, inside)
@@ -246,11 +244,7 @@ def load_volume_cached(path: str, grid: str | None, inside: str, matrix=None):
     m = np.eye(4) if matrix is None else np.asarray(matrix, np.float64)
     if np.allclose(m, np.eye(4)):
         return v
-    # values, brick tables and cell bits are shared; only the placement differs (a moving object rebuilds its
-    # scene every frame, and recomputing the bits would cost a pass over the volume each time)
-    placed = replace(v, index_to_world=m @ v.index_to_world, object_matrix=m, _bricks=v.bricks())
-    placed._cells = v._cells
-    return placed
+    return v.placed(m)
 
 
 def world_color(world) -> tuple:
