@@ -31,7 +31,7 @@ import numpy as np
 from .ao import ao_at_points
 from .camera import Camera
 from .errors import IsoSRError
-from .kernels import bilateral_kernel, net_features_kernel, reproject_history_kernel
+from .kernels import bilateral_kernel, block_sample_kernel, net_features_kernel, reproject_history_kernel
 from .passes import AO_BACKGROUND, GBuffer
 from .sr import OnnxNetwork
 
@@ -56,17 +56,15 @@ def jitter_order(factor: int) -> np.ndarray:
 
 
 def sample_pixels(coverage: np.ndarray, factor: int, phase: int) -> tuple[np.ndarray, np.ndarray]:
-    """HR (rows, cols) int64 of this frame's AO samples: per factor x factor block the pixel of jitter phase
-    `phase`, or the block's next covered pixel in jitter order; blocks without coverage have none."""
+    """HR (rows, cols) int64 of this frame's AO samples, blocks in row-major order: per factor x factor block
+    the pixel of jitter phase `phase`, or the block's next covered pixel in jitter order; blocks without
+    coverage have none."""
     H, W = coverage.shape
-    h, w = -(-H // factor), -(-W // factor)
-    cov = np.zeros((h * factor, w * factor), bool)
-    cov[:H, :W] = coverage > 0
-    order = np.roll(jitter_order(factor), -(phase % (factor * factor)))
-    cells = cov.reshape(h, factor, w, factor).transpose(0, 2, 1, 3).reshape(h, w, factor * factor)[..., order]
-    has = cells.any(-1)
-    cell = order[np.argmax(cells, -1)][has]
-    br, bc = np.nonzero(has)
+    order = np.roll(jitter_order(factor), -(phase % (factor * factor))).astype(np.int64)
+    cell = np.empty((-(-H // factor), -(-W // factor)), np.int64)
+    block_sample_kernel(np.ascontiguousarray(coverage, np.float32), int(factor), order, cell)
+    br, bc = np.nonzero(cell >= 0)
+    cell = cell[br, bc]
     return br * factor + cell // factor, bc * factor + cell % factor
 
 
@@ -91,6 +89,7 @@ class FilterSettings:
     history: float = 8.0        # most samples a pixel's history may count (limits blur of repeated warps)
     sigma: float = 0.4          # spatial width at an empty history, in units of the factor
     sigma_min: float = 0.5      # pixels
+    truncate: float = 1.5       # spatial taps out to this many sigmas (2 cost 1.5x the time for < 0.2 dB AO)
     plane_tol: float = 2.0      # tangent-plane distance, in pixel footprints
     normal_power: int = 8       # a power of 2
     reproject_normal: float = 0.9
@@ -121,8 +120,8 @@ def bilateral(g: GBuffer, camera: Camera, value: np.ndarray, count: np.ndarray, 
     """(H, W) float32 HR AO: the accumulated samples filtered by the joint bilateral kernel (AO 1 off the surface)."""
     out = np.empty(g.shape, np.float32)
     bilateral_kernel(value, count, g.position, g.normal, g.coverage, g.depth, float(camera.focal_px),
-                     int(factor), float(fs.sigma * factor), float(fs.sigma_min), float(fs.plane_tol),
-                     int(fs.normal_power), AO_BACKGROUND, out)
+                     int(factor), float(fs.sigma * factor), float(fs.sigma_min), float(fs.truncate),
+                     float(fs.plane_tol), int(fs.normal_power), AO_BACKGROUND, out)
     return out
 
 

@@ -137,6 +137,12 @@ def dda_axis(p, inv, i, size):
 
 
 @jit
+def uniform_cell(cells, i, j, k):
+    """Whether trilinear cell (i, j, k) has its uniform bit set (Volume.uniform_cells: 8 corners on one side)."""
+    return (cells[i, j, k >> 3] >> (k & 7)) & 1 != 0
+
+
+@jit
 def skippable_run(bstate, cells, want, px, py, pz, ix, iy, iz, i, j, k, size, s_max):
     """How far (ray parameter from p) the ray o + s d stays in skippable cells, walking the grid from cell
     (i, j, k) of side `size`, which is skippable: bricks (size 8, cells None) whose state is `want`, or trilinear
@@ -169,8 +175,8 @@ def skippable_run(bstate, cells, want, px, py, pz, ix, iy, iz, i, j, k, size, s_
         if cells is None:
             if bstate[i, j, k] != want:
                 return t
-        elif not (cells[i, j, k >> 3] >> (k & 7)) & 1 or bstate[i >> 3, j >> 3, k >> 3] == want:
-            return t
+        elif not uniform_cell(cells, i, j, k) or bstate[i >> 3, j >> 3, k >> 3] == want:
+            return t   # (i >> 3: the brick of a cell, bricks being 8 cells a side, as scene.pack asserts)
 
 
 @jit
@@ -218,7 +224,7 @@ def march(vol, bstate, cells, bsize, sign, iso, ox, oy, oz, dx, dy, dz, s0, s1, 
             ci = min(max(int(px), 0), nx - 2)
             cj = min(max(int(py), 0), ny - 2)
             ck = min(max(int(pz), 0), nz - 2)
-            if (cells[ci, cj, ck >> 3] >> (ck & 7)) & 1 and (sign * (vol[ci, cj, ck] - iso) > 0.0) == out0:
+            if uniform_cell(cells, ci, cj, ck) and (sign * (vol[ci, cj, ck] - iso) > 0.0) == out0:
                 run = skippable_run(bstate, cells, want, px, py, pz, ix, iy, iz, ci, cj, ck, 1.0, s1 - s)
         if run >= 0.0:
             # Back onto the plain march's sample grid s0 + n*ds, so skipping changes the cost and never which
@@ -775,18 +781,21 @@ def reproject_history_kernel(pos, nrm, cov, depth, focal, prev_pos, prev_nrm, pr
 
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
-def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, sigma_min, plane_tol,
-                     normal_power, background, out):
-    """Joint bilateral filter of sparse, accumulated samples (value, count) guided by the exact HR geometry
-    (aosr.py): out[p] = sum_q w(p, q) count_q value_q / sum_q w(p, q) count_q over covered q within
-    min(radius, ceil(2 sigma)) pixels; w = spatial Gaussian (sigma = sigma0 / sqrt(1 + count_p), at least
-    sigma_min, pixels) x (1 - x/4)^4 for x = (distance of q's point from p's tangent plane / (plane_tol pixel
-    footprints))^2 (exp(-x) near 0, exactly 0 from x = 4: no exp per tap) x max(n_p . n_q, 0)^normal_power
-    (normal_power a power of 2), plus 1e-6 of the spatial weight so a pixel whose neighbours all differ still
-    takes their mean; `background` where nothing is covered or sampled nearby."""
+def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, sigma_min, truncate,
+                     plane_tol, normal_power, background, out):
+    """Joint bilateral filter of sparse, accumulated samples (value, count; count 0 off the surface, as
+    reproject and add_samples leave it) guided by the exact HR geometry (aosr.py): out[p] = sum_q w(p, q)
+    count_q value_q / sum_q w(p, q) count_q over q within min(radius, ceil(truncate sigma)) pixels; w = spatial
+    Gaussian (sigma = sigma0 / sqrt(1 + count_p), at least sigma_min, pixels) x max(1 - x/4, 0)^4 for x =
+    (distance of q's point from p's tangent plane / (plane_tol pixel footprints))^2 (exp(-x) near 0, exactly 0
+    from x = 4: no exp per tap) x max(n_p . n_q, 0)^normal_power (normal_power a power of 2), plus 1e-6 of
+    the spatial weight so a pixel whose neighbours all differ still takes their mean; `background` at
+    uncovered pixels and where nothing is sampled nearby. float32 sums; the taps have no branch (a tap of count
+    0 weighs 0), which is what makes the inner loop fast."""
     H, W = cov.shape
+    one, zero = np.float32(1.0), np.float32(0.0)
     for r in nb.prange(H):
-        gauss = np.empty(2 * radius + 1)
+        gauss = np.empty(2 * radius + 1, np.float32)
         for c in range(W):
             if cov[r, c] <= 0.0:
                 out[r, c] = background
@@ -794,35 +803,107 @@ def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, 
             px, py, pz = pos[r, c, 0], pos[r, c, 1], pos[r, c, 2]
             nx, ny, nz = nrm[r, c, 0], nrm[r, c, 1], nrm[r, c, 2]
             foot = plane_tol * depth[r, c] / focal
-            inv_foot2 = 1.0 / max(foot * foot, 1e-300)
+            quarter_inv_foot2 = np.float32(0.25 / max(foot * foot, 1e-30))
             sigma = max(sigma_min, sigma0 / math.sqrt(1.0 + count[r, c]))
-            rad = min(radius, int(math.ceil(2.0 * sigma)))
+            rad = min(radius, int(math.ceil(truncate * sigma)))
             for k in range(-rad, rad + 1):   # separable spatial weights: one exp per offset, not per tap
                 gauss[k + rad] = math.exp(-0.5 * k * k / (sigma * sigma))
-            num = 0.0
-            den = 0.0
+            num = zero
+            den = zero
+            c0, c1 = max(c - rad, 0), min(c + rad + 1, W)
             for rr in range(max(r - rad, 0), min(r + rad + 1, H)):
                 gy = gauss[rr - r + rad]
-                for cc in range(max(c - rad, 0), min(c + rad + 1, W)):
-                    k = count[rr, cc]
-                    if k <= 0.0 or cov[rr, cc] <= 0.0:
-                        continue
-                    ws = gy * gauss[cc - c + rad] * k
+                for cc in range(c0, c1):
+                    ws = gy * gauss[cc - c + rad] * count[rr, cc]
                     d = nx * (pos[rr, cc, 0] - px) + ny * (pos[rr, cc, 1] - py) + nz * (pos[rr, cc, 2] - pz)
-                    x = d * d * inv_foot2
-                    wg = 0.0
-                    if x < 4.0:
-                        wn = max(nx * nrm[rr, cc, 0] + ny * nrm[rr, cc, 1] + nz * nrm[rr, cc, 2], 0.0)
-                        p = normal_power
-                        while p > 1:
-                            wn *= wn
-                            p //= 2
-                        t = 1.0 - 0.25 * x
-                        t *= t
-                        wg = t * t * wn
-                    num += ws * (wg + 1e-6) * value[rr, cc]
-                    den += ws * (wg + 1e-6)
+                    t = max(one - d * d * quarter_inv_foot2, zero)
+                    t *= t
+                    wn = max(nx * nrm[rr, cc, 0] + ny * nrm[rr, cc, 1] + nz * nrm[rr, cc, 2], zero)
+                    p = normal_power
+                    while p > 1:
+                        wn *= wn
+                        p //= 2
+                    w = ws * (t * t * wn + np.float32(1e-6))
+                    num += w * value[rr, cc]
+                    den += w
             out[r, c] = num / den if den > 0.0 else background
+
+
+@nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")
+def block_sample_kernel(cov, f, order, out):
+    """aosr.sample_pixels per f x f block: out[br, bc] = the first cell of `order` (row * f + col within the
+    block) whose HR pixel lies on the (H, W) frame and is covered, -1 where none is. out: (ceil(H / f),
+    ceil(W / f)) int64."""
+    H, W = cov.shape
+    h, w = out.shape
+    for br in nb.prange(h):
+        for bc in range(w):
+            out[br, bc] = -1
+            for q in range(order.size):
+                cell = order[q]
+                r = br * f + cell // f
+                c = bc * f + cell % f
+                if r < H and c < W and cov[r, c] > 0.0:
+                    out[br, bc] = cell
+                    break
+
+
+@jit
+def film_pixel(r, g, b, coverage, ao, ao_strength, has_ao, background, has_background, out, i):
+    """shading.finish at pixel i of out (N, 4): lit colour (r, g, b) times AO, premultiplied by coverage, over
+    the background RGB when has_background (alpha 1), else alpha = coverage."""
+    if has_ao:
+        m = ao_strength * ao + (1.0 - ao_strength)
+        r, g, b = r * m, g * m, b * m
+    a = min(max(coverage, 0.0), 1.0)
+    if has_background:
+        out[i, 0] = r * a + background[0] * (1.0 - a)
+        out[i, 1] = g * a + background[1] * (1.0 - a)
+        out[i, 2] = b * a + background[2] * (1.0 - a)
+        out[i, 3] = 1.0
+    else:
+        out[i, 0] = r * a
+        out[i, 1] = g * a
+        out[i, 2] = b * a
+        out[i, 3] = a
+
+
+@nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")
+def shade_kernel(view_normal, cov, ao, has_ao, color, ambient, diffuse, specular, shininess, ao_strength, light,
+                 background, has_background, out):
+    """shading.shade over N pixels: view_normal (N, 3), cov (N,), ao (N,) (read when has_ao), color (N, 3) or
+    (1, 3) for all, light (3,) unit, background (3,) (read when has_background) -> out (N, 4) float32; an
+    uncovered pixel is the film's colour without reading its normal."""
+    N = cov.shape[0]
+    per_pixel = color.shape[0] > 1
+    lx, ly, lz = light[0], light[1], light[2]
+    for i in nb.prange(N):
+        if cov[i] <= 0.0:
+            film_pixel(0.0, 0.0, 0.0, 0.0, 1.0, 0.0, False, background, has_background, out, i)
+            continue
+        if per_pixel:
+            cr, cg, cb = color[i, 0], color[i, 1], color[i, 2]
+        else:
+            cr, cg, cb = color[0, 0], color[0, 1], color[0, 2]
+        nx, ny, nz = view_normal[i, 0], view_normal[i, 1], view_normal[i, 2]
+        k = ambient + diffuse * abs(nx * lx + ny * ly + nz * lz)
+        spec = 0.0
+        if specular != 0.0:
+            if nz < 0.0:   # two-sided: the side the camera sees
+                nx, ny, nz = -nx, -ny, -nz
+            fdl = nx * lx + ny * ly + nz * lz
+            if fdl > 0.0:   # no highlight from behind
+                spec = specular * min(max(2.0 * fdl * nz - lz, 0.0), 1.0) ** shininess
+        film_pixel(k * cr + spec, k * cg + spec, k * cb + spec, cov[i],
+                   ao[i] if has_ao else 1.0, ao_strength, has_ao, background, has_background, out, i)
+
+
+@nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")
+def finish_kernel(intensity, cov, ao, has_ao, ao_strength, background, has_background, out):
+    """shading.finish over N pixels: intensity (N, 3), cov (N,), ao (N,) (read when has_ao) -> out (N, 4)."""
+    for i in nb.prange(cov.shape[0]):
+        film_pixel(intensity[i, 0], intensity[i, 1], intensity[i, 2], cov[i], ao[i] if has_ao else 1.0,
+                   ao_strength, has_ao, background, has_background, out, i)
 
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")

@@ -116,10 +116,10 @@ class Shading:
         """The Combined of a G-buffer (passes.GBuffer) seen by camera: its DiffCol as the colour where the scene
         has colours, the scene lights (world space) where given, else the camera-space light. Shaded only where
         the surface covers (as an (N, 1) image; elsewhere the result is the film's, which shading gives there)."""
+        if not self.lights:   # one pass over the frame: shade() leaves the uncovered pixels to the film
+            return self._frame(g.view_normal, g.normal, None, g.coverage, g.ao, g.diffuse_color, camera)
         hit = g.coverage > 0
-        pos = None
-        if self.lights:
-            pos = g.position if g.position is not None else camera.points_at_depth(g.depth, hit)
+        pos = g.position if g.position is not None else camera.points_at_depth(g.depth, hit)
         if hit.all() or not hit.any():
             return self._frame(g.view_normal, g.normal, pos, g.coverage, g.ao, g.diffuse_color, camera)
         # flat indices: gathering and scattering by them is several times faster than by the boolean mask
@@ -170,28 +170,42 @@ def shade(view_normal: np.ndarray, coverage: np.ndarray, ao: np.ndarray | None =
     view_normal (H, W, 3), coverage (H, W) in [0, 1], ao (H, W) or None; color RGB or (H, W, 3); light_dir in camera space (default: a
     headlight). rgb = [(ambient + diffuse |n.l|) color + specular max(r.v, 0)^shininess] x
     (ao_strength ao + 1 - ao_strength), with n turned towards the viewer and r = l mirrored about n."""
-    l = np.asarray(light_dir, np.float32)
-    l = l / np.linalg.norm(l)
-    n = np.asarray(view_normal, np.float32)
-    ndl = n @ l
-    intensity = (ambient + diffuse * np.abs(ndl))[..., None] * np.asarray(color, np.float32)
-    if specular:
-        facing = np.where(n[..., 2:3] < 0, -n, n)  # two-sided: the side the camera sees
-        fdl = facing @ l
-        r_z = 2.0 * fdl * facing[..., 2] - l[2]   # (r . v) with v = +z
-        lit = (fdl > 0) * np.power(np.clip(r_z, 0.0, 1.0), shininess)   # no highlight from behind
-        intensity = intensity + (specular * lit)[..., None]
-    return finish(intensity, coverage, ao, ao_strength, background)
+    from .kernels import shade_kernel
+
+    l = np.asarray(light_dir, np.float64)[:3]
+    cov, n = _pixels(coverage, view_normal)
+    out = np.empty((cov.size, 4), np.float32)
+    col = np.asarray(color, np.float32)
+    col = np.ascontiguousarray(col[:3][None] if col.ndim == 1 else col.reshape(cov.size, 3))   # one, or per pixel
+    shade_kernel(n, cov, *_ao(ao, cov), col, float(ambient), float(diffuse),
+                 float(specular), float(shininess), float(ao_strength), l / np.linalg.norm(l),
+                 *_background(background), out)
+    return out.reshape(np.shape(coverage) + (4,))
+
+
+def _pixels(coverage, vectors) -> tuple[np.ndarray, np.ndarray]:
+    """coverage as (N,) float32 and its pixels' (..., 3) vectors as (N, 3) float32, contiguous (the kernels'
+    layout)."""
+    cov = np.ascontiguousarray(np.asarray(coverage, np.float32).reshape(-1))
+    return cov, np.ascontiguousarray(np.asarray(vectors, np.float32).reshape(cov.size, 3))
+
+
+def _ao(ao, cov: np.ndarray) -> tuple[np.ndarray, bool]:
+    return (cov, False) if ao is None else (np.ascontiguousarray(np.asarray(ao, np.float32).reshape(-1)), True)
+
+
+def _background(background) -> tuple[np.ndarray, bool]:
+    if background is None:
+        return np.zeros(3, np.float64), False
+    return np.asarray(background, np.float64)[:3], True
 
 
 def finish(intensity: np.ndarray, coverage: np.ndarray, ao: np.ndarray | None, ao_strength: float,
            background) -> np.ndarray:
     """shade's last step: (H, W, 3) lit colour times AO, premultiplied by coverage, over the background."""
-    if ao is not None:
-        intensity = intensity * (ao_strength * np.asarray(ao, np.float32) + (1.0 - ao_strength))[..., None]
-    a = np.clip(np.asarray(coverage, np.float32), 0.0, 1.0)[..., None]
-    rgb = intensity * a
-    if background is None:
-        return np.concatenate([rgb, a], -1).astype(np.float32)
-    rgb = rgb + np.asarray(background, np.float32)[:3] * (1.0 - a)
-    return np.concatenate([rgb, np.ones_like(a)], -1).astype(np.float32)
+    from .kernels import finish_kernel
+
+    cov, rgb = _pixels(coverage, intensity)
+    out = np.empty((cov.size, 4), np.float32)
+    finish_kernel(rgb, cov, *_ao(ao, cov), float(ao_strength), *_background(background), out)
+    return out.reshape(np.shape(coverage) + (4,))

@@ -3,7 +3,8 @@ held-out (validation) volumes, a slow orbit, scored against the reference (ray-c
 
 Every pipeline method renders all frames in order (the accumulation and the networks carry their state); the
 reference and the full-resolution ray-casts (no state) render only the scored frames. Seconds per frame: the
-median over the frames rendered. Scores: frame_metrics (metrics.py) averaged over the scored frames, split into
+median over the frames rendered, each a shaded frame (the ray-casts' times include the shading that the
+pipeline's frames include). Scores: frame_metrics (metrics.py) averaged over the scored frames, split into
 frames before the 16-phase jitter cycle completes and frames 17+.
 
     python scripts/bench_ao.py [--size 1920x1080] [--frames 32] [--volumes engine,tooth,...] --out bench/ao_sr_1080.json
@@ -43,6 +44,7 @@ PIPELINE = {
     "LR + fast network": SRSettings(model="fast"),
 }
 RAYCAST_AO = (8, 16, 64)
+SHADING = SRSettings().shading
 KEYS = ("normal_psnr", "ao_psnr", "colour_psnr", "colour_ssim")
 
 
@@ -111,8 +113,10 @@ def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], lo
         outs, ts = {}, []
         for i in scored:
             t0 = time.perf_counter()
-            outs[i] = enc(render_gbuffer(vol, cams[i], iso, ssaa=ssaa, ao_samples=k, seed=i))
+            g = render_gbuffer(vol, cams[i], iso, ssaa=ssaa, ao_samples=k, seed=i)
+            SHADING.frame(g, cams[i])   # timed as the pipeline's frames are: passes and the shaded Combined
             ts.append(time.perf_counter() - t0)
+            outs[i] = enc(g)
         add(f"raycast AO {k}" if k else "raycast no AO", "raycast", float(np.median(ts)), outs)
         if not k:   # the bound of any AO upscaler on 1-spp geometry: this geometry with the reference's own AO
             oracle = {i: np.concatenate([o[:5], ref[i][5:6]]) for i, o in outs.items()}

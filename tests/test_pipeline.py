@@ -53,6 +53,36 @@ def test_shading_matches_a_hand_computation():
     assert transparent[1, 1].tolist() == [0, 0, 0, 0]
 
 
+def test_shading_kernel_equals_the_formula_in_numpy():
+    """shade() runs as a numba kernel; here its docstring's formula in plain numpy, on random normals (back
+    faces, grazing), fractional coverage, per-pixel or one colour, AO or none, transparent or opaque film."""
+    from isosr_addon.shading import shade
+
+    rng = np.random.default_rng(3)
+    n = rng.normal(size=(40, 30, 3)).astype(np.float32)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    cov = np.clip(rng.uniform(-0.3, 1.3, (40, 30)), 0, 1).astype(np.float32)
+    ao = rng.uniform(0, 1, (40, 30)).astype(np.float32)
+    l = np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])
+    for color in ((0.9, 0.5, 0.2), rng.uniform(0, 1, (40, 30, 3)).astype(np.float32)):
+        for spec, a, bg in ((0.0, ao, None), (0.6, ao, (0.1, 0.2, 0.3)), (0.6, None, None)):
+            got = shade(n, cov, a, color=color, ambient=0.15, diffuse=0.8, specular=spec, shininess=12,
+                        ao_strength=0.7, light_dir=(0.3, -0.2, 1.0), background=bg)
+            facing = np.where(n[..., 2:] < 0, -n, n)
+            fdl = facing @ l
+            rz = np.clip(2 * fdl * facing[..., 2] - l[2], 0, 1)
+            rgb = (0.15 + 0.8 * np.abs(n @ l))[..., None] * np.asarray(color) + (spec * (fdl > 0) * rz ** 12)[..., None]
+            if a is not None:
+                rgb = rgb * (0.7 * a + 0.3)[..., None]
+            rgb = rgb * cov[..., None]
+            if bg is None:
+                want = np.concatenate([rgb, cov[..., None]], -1)
+            else:
+                want = np.concatenate([rgb + np.asarray(bg) * (1 - cov[..., None]), np.ones_like(cov)[..., None]], -1)
+            assert got.shape == (40, 30, 4) and got.dtype == np.float32
+            np.testing.assert_allclose(got, want, atol=2e-6)
+
+
 def test_lr_camera_pads_odd_sizes_to_whole_blocks():
     cam = Camera(look_at((5, -3, 2), (0, 0, 0)), width=203, height=117)
     lr = lr_camera(cam, 4)
