@@ -836,15 +836,16 @@ def block_sample_kernel(cov, f, order, out):
     ceil(W / f)) int64."""
     H, W = cov.shape
     h, w = out.shape
+    dy = order // f   # outside the loop: an integer division per tap would cost more than the rest
+    dx = order % f
     for br in nb.prange(h):
         for bc in range(w):
             out[br, bc] = -1
             for q in range(order.size):
-                cell = order[q]
-                r = br * f + cell // f
-                c = bc * f + cell % f
+                r = br * f + dy[q]
+                c = bc * f + dx[q]
                 if r < H and c < W and cov[r, c] > 0.0:
-                    out[br, bc] = cell
+                    out[br, bc] = order[q]
                     break
 
 
