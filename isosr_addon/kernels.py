@@ -546,8 +546,12 @@ def ao_points_kernel(vols, bricks, cells, sp, clips, points, normals, surface, n
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
 def cast_kernel(vols, bricks, cells, sp, clips, lut, cam_pos, rot, f, cx, cy, k, step, clip_start, clip_end,
-                ao_samples, ao_radius, ao_step, ao_falloff, seed, depth_background, ao_background,
+                ao_samples, ao_radius, ao_step, ao_falloff, seed, depth_background, ao_background, with_color,
                 cov, pos, nrm, vnrm, depth, ao, color, surf, count):
+    """raycast.render_gbuffer's passes, k x k sub-rays per pixel. cov, pos, nrm, vnrm and color arrive zeroed
+    and only covered pixels are written: a miss leaves them untouched, and untouched pages of np.zeros cost
+    neither a write nor a page fault (most of a frame misses). ao is written only when ao_samples > 0, color
+    only when with_color (either may then be a dummy)."""
     H, W = cov.shape
     campos_x, campos_y, campos_z = cam_pos[0], cam_pos[1], cam_pos[2]
     kk = k * k
@@ -596,10 +600,11 @@ def cast_kernel(vols, bricks, cells, sp, clips, lut, cam_pos, rot, f, cx, cy, k,
                 avy += rot[0, 1] * nx + rot[1, 1] * ny + rot[2, 1] * nz
                 avz += rot[0, 2] * nx + rot[1, 2] * ny + rot[2, 2] * nz
                 adep += s_hit
-                cr, cg, cb = surface_color(vols, sp, lut, j, wx, wy, wz)
-                acr += cr
-                acg += cg
-                acb += cb
+                if with_color:
+                    cr, cg, cb = surface_color(vols, sp, lut, j, wx, wy, wz)
+                    acr += cr
+                    acg += cg
+                    acb += cb
                 if s_hit < nearest:
                     nearest = s_hit
                     nsurf = j
@@ -609,14 +614,9 @@ def cast_kernel(vols, bricks, cells, sp, clips, lut, cam_pos, rot, f, cx, cy, k,
                     aao += 1.0 - occ / ao_per_sub
             surf[r, c] = nsurf
             if hits == 0:
-                cov[r, c] = 0.0
                 depth[r, c] = depth_background
-                ao[r, c] = ao_background
-                for a in range(3):
-                    pos[r, c, a] = 0.0
-                    nrm[r, c, a] = 0.0
-                    vnrm[r, c, a] = 0.0
-                    color[r, c, a] = 0.0
+                if ao_per_sub > 0:
+                    ao[r, c] = ao_background
                 continue
             inv = 1.0 / hits
             cov[r, c] = hits / kk
@@ -624,10 +624,12 @@ def cast_kernel(vols, bricks, cells, sp, clips, lut, cam_pos, rot, f, cx, cy, k,
             pos[r, c, 1] = apy * inv
             pos[r, c, 2] = apz * inv
             depth[r, c] = adep * inv
-            ao[r, c] = aao * inv
-            color[r, c, 0] = acr * inv
-            color[r, c, 1] = acg * inv
-            color[r, c, 2] = acb * inv
+            if ao_per_sub > 0:
+                ao[r, c] = aao * inv
+            if with_color:
+                color[r, c, 0] = acr * inv
+                color[r, c, 1] = acg * inv
+                color[r, c, 2] = acb * inv
             ln = math.sqrt(anx * anx + any_ * any_ + anz * anz)
             lv = math.sqrt(avx * avx + avy * avy + avz * avz)
             if ln > 1e-12:  # opposite normals inside one pixel can cancel: keep a zero vector then
@@ -637,10 +639,6 @@ def cast_kernel(vols, bricks, cells, sp, clips, lut, cam_pos, rot, f, cx, cy, k,
                 vnrm[r, c, 0] = avx / lv
                 vnrm[r, c, 1] = avy / lv
                 vnrm[r, c, 2] = avz / lv
-            else:
-                for a in range(3):
-                    nrm[r, c, a] = 0.0
-                    vnrm[r, c, a] = 0.0
         count[r] = samples
 
 

@@ -62,20 +62,21 @@ def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = No
     if not skip_empty:   # no brick or cell marked skippable
         bricks, cells = (tuple(np.zeros_like(g) for g in grids) for grids in (bricks, cells))
     cx, cy = camera.principal_point
-    cov = np.empty((H, W), np.float32)
-    pos = np.empty((H, W, 3), np.float32)
-    nrm = np.empty((H, W, 3), np.float32)
-    vnrm = np.empty((H, W, 3), np.float32)
+    # zeroed: the kernel writes these at covered pixels only (a miss costs no write; see cast_kernel)
+    cov = np.zeros((H, W), np.float32)
+    pos = np.zeros((H, W, 3), np.float32)
+    nrm = np.zeros((H, W, 3), np.float32)
+    vnrm = np.zeros((H, W, 3), np.float32)
+    color = np.zeros((H, W, 3) if scene.has_colors else (1, 1, 3), np.float32)
     depth = np.empty((H, W), np.float32)
-    ao = np.empty((H, W), np.float32)
-    color = np.empty((H, W, 3), np.float32)
+    ao = np.empty((H, W) if ao_samples else (1, 1), np.float32)
     surface = np.empty((H, W), np.int32)
     count = np.zeros(H, np.int64)
     t0 = time.perf_counter()
     cast_kernel(vols, bricks, cells, sp, clips, lut, camera.position, camera.rotation, camera.focal_px, cx, cy,
                 int(ssaa), float(step), float(camera.clip_start), float(camera.clip_end), int(ao_samples), radius,
-                float(ao_step), bool(ao_falloff), int(seed), DEPTH_BACKGROUND, AO_BACKGROUND, cov, pos, nrm, vnrm,
-                depth, ao, color, surface, count)
+                float(ao_step), bool(ao_falloff), int(seed), DEPTH_BACKGROUND, AO_BACKGROUND, bool(scene.has_colors),
+                cov, pos, nrm, vnrm, depth, ao, color, surface, count)
     seconds = time.perf_counter() - t0
     first = scene.surfaces[0]
     meta = {"iso": first.iso, "step_voxels": float(step), "ssaa": int(ssaa), "inside": first.volume.inside,

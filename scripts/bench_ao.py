@@ -2,7 +2,8 @@
 held-out (validation) volumes, a slow orbit, scored against the reference (ray-caster, 2x2 spp, 256 AO rays).
 
 Every pipeline method renders all frames in order (the accumulation and the networks carry their state); the
-reference and the full-resolution ray-casts (no state) render only the scored frames. Seconds per frame: the
+reference and the full-resolution ray-casts (no state) render only the scored frames. All methods render in
+lockstep, frame by frame, so the machine's drift in speed reaches every row alike. Seconds per frame: the
 median over the frames rendered, each a shaded frame (the ray-casts' times include the shading that the
 pipeline's frames include). Scores: frame_metrics (metrics.py) averaged over the scored frames, split into
 frames before the 16-phase jitter cycle completes and frames 17+.
@@ -109,30 +110,38 @@ def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], lo
             f"colour {rows[-1]['metrics']['colour_psnr']:.2f} dB")
 
     spp = f"{ssaa}x{ssaa}-spp" if ssaa > 1 else "1-spp"
-    for k in (0,) + tuple(raycast_ao):
-        outs, ts = {}, []
-        for i in scored:
-            t0 = time.perf_counter()
-            g = render_gbuffer(vol, cams[i], iso, ssaa=ssaa, ao_samples=k, seed=i)
-            SHADING.frame(g, cams[i])   # timed as the pipeline's frames are: passes and the shaded Combined
-            ts.append(time.perf_counter() - t0)
-            outs[i] = enc(g)
-        add(f"raycast AO {k}" if k else "raycast no AO", "raycast", float(np.median(ts)), outs)
-        if not k:   # the bound of any AO upscaler on 1-spp geometry: this geometry with the reference's own AO
-            oracle = {i: np.concatenate([o[:5], ref[i][5:6]]) for i, o in outs.items()}
-            add(f"bound: {spp} geometry + reference AO", "bound", float(np.median(ts)), oracle)
+    raycasts = {f"raycast AO {k}" if k else "raycast no AO": k for k in (0,) + tuple(raycast_ao)}
+    pipelines = {}
     for method, settings in PIPELINE.items():
         if settings.sr == "ao" and ssaa > 1:   # the AO modes on the same supersampled geometry as the bound
             settings, method = dataclasses.replace(settings, ssaa=ssaa), f"{method}, {spp} geometry"
-        rend = SRRenderer(vol, iso, cams, settings)
-        outs, ts = {}, []
-        for i in range(frames):
+        pipelines[method] = SRRenderer(vol, iso, cams, settings)
+    outs = {m: {} for m in (*raycasts, *pipelines)}
+    ts = {m: [] for m in outs}
+    # Lockstep: frame by frame, every method renders its frame i before any renders i + 1, so a drift of the
+    # machine's speed (up to 1.5x within a run here) reaches every row alike and the ratios hold.
+    for i in range(frames):
+        if i in ref:
+            for method, k in raycasts.items():
+                t0 = time.perf_counter()
+                g = render_gbuffer(vol, cams[i], iso, ssaa=ssaa, ao_samples=k, seed=i)
+                SHADING.frame(g, cams[i])   # timed as the pipeline's frames are: passes and the shaded Combined
+                ts[method].append(time.perf_counter() - t0)
+                outs[method][i] = enc(g)
+        for method, rend in pipelines.items():
             t0 = time.perf_counter()
             g = rend.render(i, vector=False).gbuffer
-            ts.append(time.perf_counter() - t0)
+            ts[method].append(time.perf_counter() - t0)
             if i in ref:
-                outs[i] = enc(g)
-        add(method, "ao-sr" if settings.sr == "ao" else "geometry-sr", float(np.median(ts)), outs)
+                outs[method][i] = enc(g)
+    for method in raycasts:
+        add(method, "raycast", float(np.median(ts[method])), outs[method])
+        if method == "raycast no AO":   # the bound of any AO upscaler on 1-spp geometry: its geometry, ref AO
+            oracle = {i: np.concatenate([o[:5], ref[i][5:6]]) for i, o in outs[method].items()}
+            add(f"bound: {spp} geometry + reference AO", "bound", float(np.median(ts[method])), oracle)
+    for method, rend in pipelines.items():
+        add(method, "ao-sr" if rend.settings.sr == "ao" else "geometry-sr", float(np.median(ts[method])),
+            outs[method])
     if 0 in ref:   # a still: `--accumulate 16` jittered AO sub-frames of frame 1's camera
         for acc in (1, 16):
             t0 = time.perf_counter()
