@@ -196,6 +196,7 @@ def against_64(doc: dict) -> str:
     `--sr ao` issue's target being within 1 dB at <= 1/8 of its time."""
     lines = ["| volume | method | colour vs raycast AO 64 (17+) | time vs raycast AO 64 | within 1 dB at <= 1/8 |",
              "|---|---|---|---|---|"]
+    per_method = {}
     for v in doc["volumes"]:
         ref = next((r for r in v["rows"] if r["method"] == "raycast AO 64"), None)
         if ref is None:
@@ -205,8 +206,15 @@ def against_64(doc: dict) -> str:
                 continue
             dc = r["metrics_17_on"]["colour_psnr"] - ref["metrics_17_on"]["colour_psnr"]
             ratio = r["seconds_per_frame"] / ref["seconds_per_frame"]
-            lines.append(f"| {v['volume']} | {r['method']} | {dc:+.2f} dB | {ratio:.2f}x | "
-                         f"{'yes' if dc >= -1 and ratio <= 1 / 8 else 'no'} |")
+            ok = dc >= -1 and ratio <= 1 / 8
+            per_method.setdefault(r["method"], []).append((dc, ratio, ok))
+            lines.append(f"| {v['volume']} | {r['method']} | {dc:+.2f} dB | {ratio:.2f}x | {'yes' if ok else 'no'} |")
+    lines.append("")
+    for method, got in per_method.items():   # the summary the README's prose refers to
+        dcs, ratios = [g[0] for g in got], [g[1] for g in got]
+        lines.append(f"- {method}: {min(dcs):+.2f} to {max(dcs):+.2f} dB colour at {min(ratios):.2f}-"
+                     f"{max(ratios):.2f}x the time; within 1 dB at <= 1/8 on {sum(g[2] for g in got)} of "
+                     f"{len(got)} volumes.")
     return "\n".join(lines)
 
 
