@@ -89,7 +89,11 @@ class FilterSettings:
     history: float = 8.0        # most samples a pixel's history may count (limits blur of repeated warps)
     sigma: float = 0.4          # spatial width at an empty history, in units of the factor
     sigma_min: float = 0.5      # pixels
-    truncate: float = 1.5       # spatial taps out to this many sigmas (2 cost 1.5x the time for < 0.2 dB AO)
+    # spatial taps out to this many sigmas at a pixel with samples of its own (2 took 1.5x the time for <= 0.01
+    # dB colour), and at one without (sparse samples need the width: 1.5 lost up to 0.16 dB on frames without
+    # history); ad-hoc runs and bench/ao_sr_1080.json
+    truncate: float = 1.5
+    truncate_empty: float = 2.0
     plane_tol: float = 2.0      # tangent-plane distance, in pixel footprints
     normal_power: int = 8       # a power of 2
     reproject_normal: float = 0.9
@@ -121,7 +125,7 @@ def bilateral(g: GBuffer, camera: Camera, value: np.ndarray, count: np.ndarray, 
     out = np.empty(g.shape, np.float32)
     bilateral_kernel(value, count, g.position, g.normal, g.coverage, g.depth, float(camera.focal_px),
                      int(factor), float(fs.sigma * factor), float(fs.sigma_min), float(fs.truncate),
-                     float(fs.plane_tol), int(fs.normal_power), AO_BACKGROUND, out)
+                     float(fs.truncate_empty), float(fs.plane_tol), int(fs.normal_power), AO_BACKGROUND, out)
     return out
 
 

@@ -780,10 +780,11 @@ def reproject_history_kernel(pos, nrm, cov, depth, focal, prev_pos, prev_nrm, pr
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
 def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, sigma_min, truncate,
-                     plane_tol, normal_power, background, out):
+                     truncate_empty, plane_tol, normal_power, background, out):
     """Joint bilateral filter of sparse, accumulated samples (value, count; count 0 off the surface, as
     reproject and add_samples leave it) guided by the exact HR geometry (aosr.py): out[p] = sum_q w(p, q)
-    count_q value_q / sum_q w(p, q) count_q over q within min(radius, ceil(truncate sigma)) pixels; w = spatial
+    count_q value_q / sum_q w(p, q) count_q over q within min(radius, ceil(t sigma)) pixels (t = truncate, or
+    truncate_empty where p has no sample of its own: sparse samples need the wider window); w = spatial
     Gaussian (sigma = sigma0 / sqrt(1 + count_p), at least sigma_min, pixels) x max(1 - x/4, 0)^4 for x =
     (distance of q's point from p's tangent plane / (plane_tol pixel footprints))^2 (exp(-x) near 0, exactly 0
     from x = 4: no exp per tap) x max(n_p . n_q, 0)^normal_power (normal_power a power of 2), plus 1e-6 of
@@ -803,7 +804,7 @@ def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, 
             foot = plane_tol * depth[r, c] / focal
             quarter_inv_foot2 = np.float32(0.25 / max(foot * foot, 1e-30))
             sigma = max(sigma_min, sigma0 / math.sqrt(1.0 + count[r, c]))
-            rad = min(radius, int(math.ceil(truncate * sigma)))
+            rad = min(radius, int(math.ceil((truncate if count[r, c] > 0.0 else truncate_empty) * sigma)))
             for k in range(-rad, rad + 1):   # separable spatial weights: one exp per offset, not per tap
                 gauss[k + rad] = math.exp(-0.5 * k * k / (sigma * sigma))
             num = zero
