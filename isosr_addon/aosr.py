@@ -89,9 +89,9 @@ class FilterSettings:
     history: float = 8.0        # most samples a pixel's history may count (limits blur of repeated warps)
     sigma: float = 0.4          # spatial width at an empty history, in units of the factor
     sigma_min: float = 0.5      # pixels
-    # spatial taps out to this many sigmas at a pixel with samples of its own (2 took 1.5x the time for <= 0.01
-    # dB colour), and at one without (sparse samples need the width: 1.5 lost up to 0.16 dB on frames without
-    # history); ad-hoc runs and bench/ao_sr_1080.json
+    # spatial taps out to this many sigmas at a pixel with samples of its own (2 took ~1.5x the time, for <= 0.006
+    # dB colour in the bench's temporal rows, <= 0.04 dB in its --accumulate 16 stills), and at one without, as
+    # at an empty history (sparse samples need the width: 1.5 there lost up to 0.16 dB); bench/ao_sr_1080.json
     truncate: float = 1.5
     truncate_empty: float = 2.0
     plane_tol: float = 2.0      # tangent-plane distance, in pixel footprints

@@ -95,6 +95,27 @@ def test_bilateral_keeps_constants_and_does_not_bleed_across_depth_edges():
     assert np.all(out[:, :4] == 1.0) and np.all(np.isfinite(out))
 
 
+def test_bilateral_window_is_wider_where_a_pixel_has_no_sample_of_its_own():
+    """Taps reach ceil(truncate sigma) pixels; truncate_empty where the pixel has no sample (count 0), so sparse
+    samples 4 pixels away still reach it at an empty history (sigma 1.6 px: 2 sigma reaches 4, 1.5 sigma 3)."""
+    import dataclasses
+
+    g = plane_gbuffer(1.0, 1.0)
+    cam = camera_towards((0, 0, 0), (0, 0, 1), 5.0, width=32, height=16)
+    value = np.zeros((16, 32), np.float32)
+    count = np.zeros((16, 32), np.float32)
+    value[8, 12], count[8, 12] = 0.3, 1.0
+    value[8, 15], count[8, 15] = 0.9, 1.0
+    fs = aosr.FilterSettings()
+    out = aosr.bilateral(g, cam, value, count, 4, fs)
+    assert abs(out[8, 8] - 0.3) < 1e-6          # empty pixel: the sample 4 px away is inside 2 sigma
+    assert abs(out[8, 12] - 0.3) < 1e-6         # own sample (sigma 1.13): 1.5 sigma stops short of 3 px
+    narrow = aosr.bilateral(g, cam, value, count, 4, dataclasses.replace(fs, truncate_empty=1.5))
+    assert narrow[8, 8] == 1.0                  # nothing within 3 px: the background
+    wide = aosr.bilateral(g, cam, value, count, 4, dataclasses.replace(fs, truncate=2.0))
+    assert 0.3 + 1e-3 < wide[8, 12] < 0.9       # 2 sigma reaches the sample 3 px away
+
+
 def test_reproject_keeps_the_same_surface_and_drops_another():
     vol = load_volume(NUT)
     cams = orbit_path(*vol.bounding_sphere(), 2, 96, 64, azimuth_start=30, azimuth_end=33)
