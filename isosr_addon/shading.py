@@ -114,25 +114,21 @@ class Shading:
 
     def frame(self, g, camera) -> np.ndarray:
         """The Combined of a G-buffer (passes.GBuffer) seen by camera: its DiffCol as the colour where the scene
-        has colours, the scene lights (world space) where given, else the camera-space light. Shaded only where
-        the surface covers (as an (N, 1) image; elsewhere the result is the film's, which shading gives there)."""
+        has colours, the scene lights (world space) where given, else the camera-space light; the uncovered pixels
+        are the film's."""
         if not self.lights:   # one pass over the frame: shade() leaves the uncovered pixels to the film
             return self._frame(g.view_normal, g.normal, None, g.coverage, g.ao, g.diffuse_color, camera)
+        # The lights' numpy arithmetic runs on the covered pixels only, gathered by flat index (several times
+        # faster than by the boolean mask); finish() then gives the uncovered pixels the film.
         hit = g.coverage > 0
-        pos = g.position if g.position is not None else camera.points_at_depth(g.depth, hit)
-        if hit.all() or not hit.any():
-            return self._frame(g.view_normal, g.normal, pos, g.coverage, g.ao, g.diffuse_color, camera)
-        # flat indices: gathering and scattering by them is several times faster than by the boolean mask
         idx = np.flatnonzero(hit)
         n = hit.size
-        pick = lambda a: None if a is None else np.asarray(a).reshape((n,) + np.shape(a)[2:])[idx][:, None]
-        sub = self._frame(pick(g.view_normal), pick(g.normal), pick(pos), pick(g.coverage), pick(g.ao),
-                          pick(g.diffuse_color), camera)
-        out = np.zeros(g.shape + (4,), np.float32)
-        if self.background is not None:
-            out[..., :3], out[..., 3] = np.asarray(self.background, np.float32)[:3], 1.0
-        out.reshape(n, 4)[idx] = sub[:, 0]
-        return out
+        pick = lambda a: np.asarray(a).reshape((n,) + np.shape(a)[2:])[idx]
+        pos = g.position if g.position is not None else camera.points_at_depth(g.depth, hit)
+        color = self.color if g.diffuse_color is None else pick(g.diffuse_color)
+        intensity = np.zeros((n, 3))
+        intensity[idx] = self._lit(pick(g.normal), pick(pos), color, camera)
+        return finish(intensity.reshape(g.shape + (3,)), g.coverage, g.ao, self.ao_strength, self.background)
 
     def _frame(self, view_normal, normal, pos, coverage, ao, diffuse_color, camera) -> np.ndarray:
         color = self.color if diffuse_color is None else diffuse_color
@@ -140,7 +136,12 @@ class Shading:
             return shade(view_normal, coverage, ao, color=color, ambient=self.ambient, diffuse=self.diffuse,
                          specular=self.specular, shininess=self.shininess, ao_strength=self.ao_strength,
                          light_dir=self.light_dir, background=self.background)
-        shape = coverage.shape
+        return finish(self._lit(normal, pos, color, camera), coverage, ao, self.ao_strength, self.background)
+
+    def _lit(self, normal, pos, color, camera) -> np.ndarray:
+        """(..., 3) float64 lit colour of world normals and points (..., 3) under the scene lights (before AO
+        and the film)."""
+        shape = np.shape(normal)[:-1]
         pos = np.asarray(pos, np.float64)
         n = np.asarray(normal, np.float64)
         v = np.asarray(camera.position, np.float64) - pos
@@ -156,8 +157,7 @@ class Shading:
             if self.specular:
                 rdv = (2.0 * ndl[..., None] * n - l) * v
                 spec += ec * np.power(np.clip(rdv.sum(-1), 0.0, 1.0), self.shininess)[..., None]
-        intensity = (self.ambient + self.diffuse * lit) * np.asarray(color, np.float64) + self.specular * spec
-        return finish(intensity, coverage, ao, self.ao_strength, self.background)
+        return (self.ambient + self.diffuse * lit) * np.asarray(color, np.float64) + self.specular * spec
 
 
 def shade(view_normal: np.ndarray, coverage: np.ndarray, ao: np.ndarray | None = None,
