@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import math
 import os
+import signal
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 from .atomic import temp_path
@@ -114,6 +116,26 @@ def write_whole_frame(frame, out: str, n: int, passes=None, precision: str = "ha
     return time.perf_counter() - t0
 
 
+@contextmanager
+def sigint_deferred():
+    """Hold a Ctrl-C that arrives inside the block and raise it at its end (main thread only; elsewhere a
+    no-op, as Python delivers signals to the main thread alone). Thread.start() interrupted half-way leaves a
+    thread that may run yet cannot be joined."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught = []
+    previous = signal.signal(signal.SIGINT, lambda signum, stack: caught.append(stack))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if caught and callable(previous):
+            previous(signal.SIGINT, caught[0])
+        elif caught and previous == signal.SIG_DFL:
+            raise KeyboardInterrupt
+
+
 class FrameWriter:
     """Writes each frame in a background thread while the next one renders, one frame in flight at most (the
     EXR and PNG encoders release the GIL for much of their work). The written frame's timings, or its error, come
@@ -136,9 +158,11 @@ class FrameWriter:
     def submit(self, n: int, frame) -> None:
         t0 = time.perf_counter()
         self.finish()
-        self._thread = threading.Thread(target=self._run, args=(n, frame, time.perf_counter() - t0),
-                                        name=f"isosr-writer-{n}")
-        self._thread.start()
+        thread = threading.Thread(target=self._run, args=(n, frame, time.perf_counter() - t0),
+                                  name=f"isosr-writer-{n}")
+        with sigint_deferred():   # a Ctrl-C now comes after the thread is started and kept, so finish() joins it
+            thread.start()
+            self._thread = thread
 
     def finish(self) -> None:
         """Wait for the frame in flight (also when interrupted: it is finished first), then report it."""

@@ -293,3 +293,18 @@ def test_frames_are_written_while_the_next_one_renders_and_write_errors_surface(
     with pytest.raises(OSError, match="No space"):
         batch.render_frames(Stub(), spec, [4, 5])
     assert not os.path.exists(tmp_path / "0004.exr") and batch.is_done(str(tmp_path), 3)
+
+
+def test_a_ctrl_c_while_the_writer_thread_starts_comes_after_it_is_kept():
+    """A SIGINT raised inside sigint_deferred() is held: the block runs to its end (the started thread is kept, so
+    finish() can join it) and the KeyboardInterrupt comes at its end; the previous handler is back afterwards."""
+    before = signal.getsignal(signal.SIGINT)
+    reached_end = False
+    with pytest.raises(KeyboardInterrupt):
+        with batch.sigint_deferred():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)           # the handler runs here, in the main thread, and must not raise
+            reached_end = True
+    assert reached_end and signal.getsignal(signal.SIGINT) is before
+    with batch.sigint_deferred():      # nothing pending: nothing raised
+        pass
