@@ -375,12 +375,12 @@ def clip_interval(clips, k, ox, oy, oz, dx, dy, dz):
     return a, b, nx, ny, nz
 
 
-def _trace(vols, bricks, cells, sp, clips, ox, oy, oz, dx, dy, dz, s_lo, s_hi, step, nbisect):
+def _trace(vols, bricks, cells, sp, clips, ox, oy, oz, dx, dy, dz, s_lo, s_hi, step, nbisect, normal):
     """Nearest hit of the world ray o + s d for s in [s_lo, s_hi] over every surface, outside the cut-aways.
 
     step: march step in voxels of each surface's volume. Returns (s, j, kind, nx, ny, nz): j the surface (-1:
     none), kind HIT_SURFACE / HIT_BOX (the solid cut by its box or by a cut-away: the face is the surface),
-    n the outward world normal (unit) there. A ray that starts inside a solid finds where it leaves it (a
+    n the outward world normal (unit) there, or 0 where `normal` is False (AO rays need only s and j). A ray that starts inside a solid finds where it leaves it (a
     camera inside the volume sees the inner wall)."""
     best = s_hi
     bj = -1
@@ -435,6 +435,8 @@ def _trace(vols, bricks, cells, sp, clips, ox, oy, oz, dx, dy, dz, s_lo, s_hi, s
             best = s_hit
             bj = j
             bkind = kind
+            if not normal:
+                continue
             if kind == HIT_BOX and not at_box:
                 bnx, bny, bnz = cnx, cny, cnz
                 continue
@@ -522,7 +524,8 @@ def ao_point(vols, bricks, cells, sp, clips, j, px, py, pz, nx, ny, nz, n_rays, 
         wx = lx * tx + ly * bx + lz * nx
         wy = lx * ty + ly * by + lz * ny
         wz = lx * tz + ly * bz + lz * nz
-        d, hit, _, _, _, _ = trace(vols, bricks, cells, sp, clips, ox, oy, oz, wx, wy, wz, 0.0, radius, ao_step, 8)
+        d, hit, _, _, _, _ = trace(vols, bricks, cells, sp, clips, ox, oy, oz, wx, wy, wz, 0.0, radius, ao_step, 8,
+                                     False)
         if hit < 0:
             continue
         if falloff:
@@ -582,7 +585,7 @@ def cast_kernel(vols, bricks, cells, sp, clips, lut, cam_pos, rot, f, cx, cy, k,
                 dwz = rot[2, 0] * dcx + rot[2, 1] * dcy - rot[2, 2]
                 s_hit, j, kind, nx, ny, nz = trace_inlined(vols, bricks, cells, sp, clips, campos_x, campos_y,
                                                            campos_z, dwx, dwy, dwz, clip_start, clip_end, step,
-                                                           BISECTION_STEPS)
+                                                           BISECTION_STEPS, True)
                 samples += 1
                 if j < 0:
                     continue
