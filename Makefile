@@ -63,6 +63,7 @@ bench: $(STAMP)
 	$(PY) scripts/bench_raycast.py
 	$(PY) scripts/bench_e2e.py --out bench/e2e_1080.json --readme README.md
 	$(PY) scripts/bench_inprocess.py --out bench/inprocess_1080.json --readme README.md
+	$(PY) scripts/ao_floor.py --out bench/ao_floor_1080.json --readme README.md
 
 $(TRAIN_STAMP): $(STAMP) requirements-train.txt
 	$(PY) -m pip install --quiet -r requirements-train.txt

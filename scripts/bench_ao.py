@@ -66,6 +66,16 @@ def reference(vol, name: str, iso: float, cam, i: int, enc) -> np.ndarray:
     return frame
 
 
+def orbit(vol, size, frames: int, degrees: float):
+    """The bench's camera path around vol (`frames` cameras `degrees` apart) and its encoding of a GBuffer into
+    the network encoding that frame_metrics scores (depth normalized over the path's range)."""
+    c, r = vol.bounding_sphere()
+    cams = orbit_path(c, r, frames, *size, azimuth_start=30.0, azimuth_end=30.0 + degrees * (frames - 1),
+                      elevation=25.0)
+    near, far = depth_range(c, r, cams)
+    return cams, lambda g: network_channels(g, near, far, with_ao=True)
+
+
 def upsample(vol, k: int):
     """The volume resampled k times finer per axis by trilinear interpolation (same world extent and surface)."""
     v = vol.values[PAD:-PAD, PAD:-PAD, PAD:-PAD]
@@ -90,11 +100,7 @@ def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], lo
         vol = upsample(vol, resample)
         name = f"{name} x{resample}"
     iso = float(entry["otsu_isovalue"])
-    c, r = vol.bounding_sphere()
-    cams = orbit_path(c, r, frames, *size, azimuth_start=30.0, azimuth_end=30.0 + degrees * (frames - 1),
-                      elevation=25.0)
-    near, far = depth_range(c, r, cams)
-    enc = lambda g: network_channels(g, near, far, with_ao=True)
+    cams, enc = orbit(vol, size, frames, degrees)
     ref = {i: reference(vol, name, iso, cams[i], i, enc) for i in scored}
     if references_only:
         return {}

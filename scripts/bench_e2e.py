@@ -24,6 +24,7 @@ SHARED = os.path.normpath(os.path.join(ROOT, "..", "shared", "volumes"))
 METHODS = {   # name -> command after `python -m isosr_addon` (volume, iso, camera and out added)
     "reference (2x2 spp, 256 AO rays)": ["gbuffer", "--ssaa", "2", "--ao-samples", "256", "--preview"],
     "full-res ray-cast, no AO": ["gbuffer", "--ao-samples", "0", "--preview"],
+    "full-res ray-cast, 64 AO rays": ["gbuffer", "--ao-samples", "64", "--preview"],
     "fast network": ["render", "--model", "fast"],
     "fast network, EXR zip": ["render", "--model", "fast", "--exr-codec", "zip"],
     "fast network 8-bit": ["render", "--model", "fast_int8"],

@@ -1,0 +1,118 @@
+"""How much better than `--sr ao` can any AO upscaler score on 1-spp geometry? On bench_ao's frames (same
+volumes, orbit, reference and encoding), per scored frame: the reference's own noise (a second reference with
+other seeds), the 1-spp floor (1-spp geometry with `--rays` AO rays a pixel: the AO an exact 1-spp upscaler
+would output, as the reference's 2x2 sub-pixels see more than one point of the pixel), and the AO PSNR of the
+temporal bilateral (`--sr ao`, 8 rays) and of ray-casting 64 rays, against the reference and against the floor
+frame. Writes JSON; with --readme the table goes into README.md's <!-- ao_floor --> block.
+
+    python scripts/ao_floor.py --out bench/ao_floor_1080.json --readme README.md
+    python scripts/ao_floor.py --table bench/ao_floor_1080.json --readme README.md   # the table only
+"""
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import bench_ao  # noqa: E402
+from isosr_addon.atomic import write_json_atomic  # noqa: E402
+from isosr_addon.metrics import frame_metrics  # noqa: E402
+from isosr_addon.pipeline import SRRenderer, SRSettings  # noqa: E402
+from isosr_addon.raycast import render_gbuffer  # noqa: E402
+from isosr_addon.training.dataset import VALIDATION_VOLUMES  # noqa: E402
+from isosr_addon.volume import load_volume  # noqa: E402
+
+TARGET_DB = 1.5   # issue 10: the AO network over the bilateral
+
+
+def ao_psnr(pred, gt) -> float:
+    return float(frame_metrics(pred, gt, ssim=False)["ao_psnr"])
+
+
+def evaluate(name: str, size, frames: int, scored: list[int], rays: int, log) -> dict:
+    entry = {m["name"]: m for m in json.load(open(os.path.join(bench_ao.SHARED, "manifest.json")))}[name]
+    vol = load_volume(os.path.join(bench_ao.SHARED, entry["file"]))
+    iso = float(entry["otsu_isovalue"])
+    cams, enc = bench_ao.orbit(vol, size, frames, 1.0)
+    bilateral = SRRenderer(vol, iso, cams, SRSettings(sr="ao", ao_rays=8))
+    per = []
+    for i in range(max(scored) + 1):
+        frame = bilateral.render(i)
+        if i not in scored:
+            continue
+        ref = bench_ao.reference(vol, name, iso, cams[i], i, enc)
+        t0 = time.perf_counter()
+        floor = enc(render_gbuffer(vol, cams[i], iso, ao_samples=rays, seed=2000 + i))
+        floor_s = time.perf_counter() - t0
+        second = enc(render_gbuffer(vol, cams[i], iso, ssaa=2, ao_samples=256, seed=1000 + i))
+        ray64 = enc(render_gbuffer(vol, cams[i], iso, ao_samples=64, seed=i))
+        bil = enc(frame.gbuffer)
+        per.append(dict(frame=i + 1, reference_vs_second_seed=ao_psnr(second, ref), floor=ao_psnr(floor, ref),
+                        bilateral=ao_psnr(bil, ref), raycast_64=ao_psnr(ray64, ref),
+                        bilateral_vs_floor=ao_psnr(bil, floor), raycast_64_vs_floor=ao_psnr(ray64, floor),
+                        floor_seconds=round(floor_s, 1)))
+        log(f"{name} frame {i + 1}: " + ", ".join(f"{k} {v:.2f}" for k, v in per[-1].items() if k != "frame"))
+    mean = {k: round(float(np.mean([p[k] for p in per])), 2) for k in per[0] if k not in ("frame", "floor_seconds")}
+    # MSE against the reference = the method's own error + the floor's (independent): the share of its own error
+    # that a method must remove to gain TARGET_DB over the bilateral
+    mse = lambda db: 10.0 ** (-db / 10.0)
+    own = mse(mean["bilateral"]) - mse(mean["floor"])
+    need = mse(mean["bilateral"] + TARGET_DB) - mse(mean["floor"])
+    return dict(volume=name, iso=iso, frames=[p["frame"] for p in per], per_frame=per, mean=mean,
+                room_db=round(mean["floor"] - mean["bilateral"], 2),
+                own_error_to_remove_for_target=round(1.0 - need / own, 3) if own > 0 and need > 0 else None)
+
+
+def table(doc: dict) -> str:
+    lines = [f"{doc['size'][0]}x{doc['size'][1]}, bench_ao's orbit, frames {', '.join(map(str, doc['frames']))} "
+             f"(mean); AO PSNR in dB over the covered pixels. Floor: 1-spp geometry with {doc['rays']} AO rays a "
+             f"pixel, scored against the 2x2-spp reference. `to remove`: the share of the bilateral's own error "
+             f"(its MSE above the floor's) that a method must remove to score +{TARGET_DB} dB over it.", "",
+             "| volume | reference vs a second seed | floor (1-spp, exact AO) | `--sr ao` (bilateral, 8 rays) | "
+             "64 rays | room above `--sr ao` | to remove for +1.5 dB |", "|---|---|---|---|---|---|---|"]
+    for v in doc["volumes"]:
+        m = v["mean"]
+        share = "unreachable" if v["own_error_to_remove_for_target"] is None else \
+            f"{100 * v['own_error_to_remove_for_target']:.0f}%"
+        lines.append(f"| {v['volume']} | {m['reference_vs_second_seed']:.2f} | {m['floor']:.2f} | "
+                     f"{m['bilateral']:.2f} | {m['raycast_64']:.2f} | {v['room_db']:+.2f} | {share} |")
+    return "\n".join(lines)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--size", default="1920x1080")
+    ap.add_argument("--frames", type=int, default=32, help="bench_ao's orbit length (default 32)")
+    ap.add_argument("--scored", default="21,29", help="frame numbers scored (1-based, default 21,29)")
+    ap.add_argument("--rays", type=int, default=1024, help="AO rays a pixel of the floor frame (default 1024)")
+    ap.add_argument("--volumes", default=",".join(VALIDATION_VOLUMES))
+    ap.add_argument("--out")
+    ap.add_argument("--table", help="print the markdown table of a JSON this script wrote")
+    ap.add_argument("--readme", help="write the table into this file's <!-- ao_floor:begin/end --> block")
+    args = ap.parse_args()
+    if args.table:
+        doc = json.load(open(args.table))
+    else:
+        size = tuple(int(x) for x in args.size.split("x"))
+        scored = [int(x) - 1 for x in args.scored.split(",")]
+        doc = dict(size=list(size), frames=[i + 1 for i in scored], rays=args.rays, command=" ".join(sys.argv),
+                   machine=f"{platform.machine()}, {os.cpu_count()} cores", volumes=[])
+        log = lambda m: print(m, file=sys.stderr, flush=True)
+        for name in args.volumes.split(","):
+            doc["volumes"].append(evaluate(name, size, args.frames, scored, args.rays, log))
+            if args.out:
+                write_json_atomic(args.out, doc)
+    if args.readme:
+        from readme_block import replace_block
+        replace_block(args.readme, "ao_floor", table(doc))
+    print(table(doc))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
