@@ -119,9 +119,9 @@ def write_whole_frame(frame, out: str, n: int, passes=None, precision: str = "ha
 @contextmanager
 def sigint_deferred():
     """Hold a Ctrl-C that arrives inside the block and raise it at its end (main thread only; elsewhere a
-    no-op, as Python delivers signals to the main thread alone). Thread.start() interrupted half-way leaves a
-    thread that may run yet cannot be joined."""
-    if threading.current_thread() is not threading.main_thread():
+    no-op, as Python delivers signals to the main thread alone, and where the handler is not Python's, as in an
+    embedding host). Thread.start() interrupted half-way leaves a thread that may run yet cannot be joined."""
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) is None:
         yield
         return
     caught = []
@@ -165,21 +165,19 @@ class FrameWriter:
             self._thread = thread
 
     def finish(self) -> None:
-        """Wait for the frame in flight (also when interrupted: it is finished first), then report it."""
+        """Wait for the frame in flight, then report it. A Ctrl-C meanwhile waits too: the frame ends whole and
+        is reported first (a Thread.join() interrupted on Python 3.11 may return before the thread ends)."""
         if self._thread is None:
             return
-        try:
+        with sigint_deferred():   # a frame on disk is always in the timings the caller keeps
             self._thread.join()
-        except BaseException:
-            self._thread.join()   # a Ctrl-C while waiting: the frame still ends whole before the cancel goes on
-            raise
-        finally:
             self._thread = None
-        n, frame, exc = self._outcome
-        self._outcome = None
+            n, frame, exc = self._outcome
+            self._outcome = None
+            if exc is None:
+                self.on_written(n, frame)
         if exc is not None:
             raise exc
-        self.on_written(n, frame)
 
 
 def render_frames(renderer, spec: RenderJobSpec, frames: list[int], on_frame=None, cancelled=None) -> list[dict]:

@@ -79,13 +79,16 @@ def main():
     ap.add_argument("--size", default="1920x1080")
     ap.add_argument("--frames", type=int, default=12)
     ap.add_argument("--methods", default=";".join(METHODS), help="semicolon-separated names of METHODS")
-    ap.add_argument("--out", required=True)
+    ap.add_argument("--out")
     ap.add_argument("--readme")
+    ap.add_argument("--tag", default="bench_e2e", help="the README block (<!-- TAG:begin/end -->) of the table")
     ap.add_argument("--table", metavar="JSON", help="only regenerate the --readme table from this run's JSON")
     args = ap.parse_args()
+    if not (args.table or args.out):
+        ap.error("--out is required (or --table JSON --readme README.md)")
     if args.table:
         from readme_block import replace_block
-        replace_block(args.readme, "bench_e2e", table(json.load(open(args.table))))
+        replace_block(args.readme, args.tag, table(json.load(open(args.table))))
         return 0
     if args.volume.endswith(".vdb"):
         path, iso = args.volume, args.iso
@@ -130,7 +133,7 @@ def main():
     write_json_atomic(args.out, doc)
     if args.readme:
         from readme_block import replace_block
-        replace_block(args.readme, "bench_e2e", table(doc))
+        replace_block(args.readme, args.tag, table(doc))
     return 0
 
 
@@ -138,9 +141,10 @@ def table(doc: dict) -> str:
     lines = [f"{doc['volume']} (iso {doc['iso']}) at {doc['size'][0]}x{doc['size'][1]}, {doc['cores']} cores, "
              f"whole processes with files written (EXR, {doc.get('default_codec', 'zip')} unless the row names "
              f"another codec, + PNG), warm caches; one more frame = ({doc['frames']}-frame "
-             f"run - still) / {doc['frames'] - 1}. The Blender rows are the IsoSR engine in `blender -b -a`, "
-             f"Blender writing the EXR itself (half float, at the scene's Output > Codec, ZIP unless the row "
-             f"names another; no PNG):", "",
+             f"run - still) / {doc['frames'] - 1}" +
+             (". The Blender rows are the IsoSR engine in `blender -b -a`, Blender writing the EXR itself (half "
+              "float, at the scene's Output > Codec, ZIP unless the row names another; no PNG):"
+              if any(r["method"].startswith("Blender") for r in doc["rows"]) else ":"), "",
              "| method | still s | vs reference | one more frame s | vs reference | peak RSS MiB |",
              "|---|---|---|---|---|---|"]
     for r in doc["rows"]:

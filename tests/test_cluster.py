@@ -308,3 +308,28 @@ def test_a_ctrl_c_while_the_writer_thread_starts_comes_after_it_is_kept():
     assert reached_end and signal.getsignal(signal.SIGINT) is before
     with batch.sigint_deferred():      # nothing pending: nothing raised
         pass
+
+
+def test_a_ctrl_c_while_a_frame_is_written_reports_that_frame_before_the_cancel(tmp_path, monkeypatch):
+    """Ctrl-C during FrameWriter.finish()'s wait: the frame in flight ends whole on disk and reaches on_written
+    (so its timings are kept with it), then the KeyboardInterrupt goes on."""
+    import threading
+    from types import SimpleNamespace
+
+    from isosr_addon.pipeline import SRSettings
+
+    def slow_write(g, out, n, **kw):
+        time.sleep(0.5)
+        for ext in ("exr", "png"):
+            open(os.path.join(out, f"{n:04d}.{ext}"), "w").close()
+
+    monkeypatch.setattr(batch, "write_frame", slow_write)
+    spec = batch.RenderJobSpec(volume="", grid=None, inside=None, iso=0.0, cameras=(), start_frame=1,
+                               settings=SRSettings(), out=str(tmp_path))
+    reported = []
+    writer = batch.FrameWriter(spec, lambda n, frame: reported.append(n))
+    writer.submit(7, SimpleNamespace(gbuffer=None, combined=None, cut=False, timings={"total": 0.0}))
+    threading.Timer(0.1, os.kill, (os.getpid(), signal.SIGINT)).start()
+    with pytest.raises(KeyboardInterrupt):
+        writer.finish()
+    assert reported == [7] and batch.is_done(str(tmp_path), 7)
