@@ -380,8 +380,8 @@ def _trace(vols, bricks, cells, sp, clips, ox, oy, oz, dx, dy, dz, s_lo, s_hi, s
 
     step: march step in voxels of each surface's volume. Returns (s, j, kind, nx, ny, nz): j the surface (-1:
     none), kind HIT_SURFACE / HIT_BOX (the solid cut by its box or by a cut-away: the face is the surface),
-    n the outward world normal (unit) there, or 0 where `normal` is False (AO rays need only s and j). A ray that starts inside a solid finds where it leaves it (a
-    camera inside the volume sees the inner wall)."""
+    n the outward world normal (unit) there, or 0 where `normal` is False (AO rays need only s and j). A ray
+    that starts inside a solid finds where it leaves it (a camera inside the volume sees the inner wall)."""
     best = s_hi
     bj = -1
     bkind = HIT_NONE
