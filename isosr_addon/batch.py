@@ -8,13 +8,12 @@ from __future__ import annotations
 
 import math
 import os
-import signal
 import threading
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass
 
 from .atomic import temp_path
+from .cancel import sigint_deferred
 from .errors import IsoSRError
 from .exr import DEFAULT_CODEC
 from .gbuffer import frame_name, write_frame
@@ -114,26 +113,6 @@ def write_whole_frame(frame, out: str, n: int, passes=None, precision: str = "ha
                 os.remove(p)
         raise
     return time.perf_counter() - t0
-
-
-@contextmanager
-def sigint_deferred():
-    """Hold a Ctrl-C that arrives inside the block and raise it at its end (main thread only; elsewhere a
-    no-op, as Python delivers signals to the main thread alone, and where the handler is not Python's, as in an
-    embedding host). Thread.start() interrupted half-way leaves a thread that may run yet cannot be joined."""
-    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) is None:
-        yield
-        return
-    caught = []
-    previous = signal.signal(signal.SIGINT, lambda signum, stack: caught.append(stack))
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
-        if caught and callable(previous):
-            previous(signal.SIGINT, caught[0])
-        elif caught and previous == signal.SIG_DFL:
-            raise KeyboardInterrupt
 
 
 class FrameWriter:

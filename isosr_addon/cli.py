@@ -9,6 +9,7 @@ import sys
 import time
 
 from .ao import DEFAULT_AO_SAMPLES
+from .cancel import GracefulStop, sigint_deferred
 from .errors import IsoSRError
 from .exr import DEFAULT_CODEC, EXR_CODECS, LOSSY_CODECS
 from .passes import EXR_PASSES, EXR_PRECISIONS
@@ -301,7 +302,16 @@ def _cameras(args, volume):
                       args.azimuth_end, args.elevation, args.distance, args.fov)
 
 
-def cmd_gbuffer(args) -> int:
+def _stops_between_frames(command):
+    """command(args, stop) under a GracefulStop: a first Ctrl-C ends the run after the frame in progress."""
+    def run(args) -> int:
+        with GracefulStop() as stop:
+            return command(args, stop)
+    return run
+
+
+@_stops_between_frames
+def cmd_gbuffer(args, stop) -> int:
     from .camera import save_camera_path
     from .gbuffer import frame_name, render_frame, write_frame
     from .volume import load_volume
@@ -318,11 +328,14 @@ def cmd_gbuffer(args) -> int:
     save_camera_path(os.path.join(args.out, "camera.json"), cameras, args.start_frame)
     progress = Progress(len(cameras), "gbuffer")
     for i, frame in enumerate(frames):
+        if stop.requested:
+            break
         g = render_frame(scene, cameras, i, None, step=args.step, ssaa=args.ssaa,
                          ao_samples=args.ao_samples, ao_radius=args.ao_radius,
                          ao_falloff=not args.no_ao_falloff, seed=args.seed)
         write_frame(g, args.out, frame, preview=args.preview, precision=args.exr_depth, codec=args.exr_codec)
         progress.step(i + 1)
+    stop.check()
     return 0
 
 
@@ -337,7 +350,8 @@ def _check_out(out: str, names: list[str], overwrite: bool) -> None:
                          f"pass --overwrite to replace them")
 
 
-def cmd_render(args) -> int:
+@_stops_between_frames
+def cmd_render(args, stop) -> int:
     from .batch import FRAME_FILES, RenderJobSpec, is_done, render_frames
     from .camera import save_camera_path
     from .gbuffer import frame_name
@@ -403,9 +417,11 @@ def cmd_render(args) -> int:
         if args.cluster and todo:
             from .cluster import run_cluster
 
+            stop.release()   # Dask's gather takes a Ctrl-C as it comes (cluster.run_cluster stops the chunks)
             run_cluster(spec, todo, args.cluster, chunk=args.chunk, recurrent=renderer.recurrent, on_frame=on_frame)
         else:
-            render_frames(renderer, spec, todo, on_frame=on_frame)
+            render_frames(renderer, spec, todo, on_frame=on_frame, cancelled=lambda: stop.requested)
+            stop.check()
     finally:   # also when cancelled: the finished frames' timings are kept with them
         renderer.close()
         if timings:
@@ -485,11 +501,29 @@ def cmd_info(args) -> int:
     return 0
 
 
+def _load_libraries() -> None:
+    """Import the native libraries a command may load later (OpenVDB, OpenEXR, onnxruntime; ~30 ms), so that
+    main() loads them with Ctrl-C held; one that is missing is left to report itself where it is used."""
+    from .volume import import_openvdb
+
+    try:
+        import_openvdb()
+    except IsoSRError:
+        pass
+    for name in ("OpenEXR", "onnxruntime"):
+        try:
+            __import__(name)
+        except ImportError:
+            pass
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv   # anywhere on the line: show the traceback of an unexpected error
-    args = build_parser().parse_args([a for a in argv if a != "--debug"])
     try:
+        with sigint_deferred():   # a Ctrl-C while the libraries load is taken after (see cancel.py)
+            args = build_parser().parse_args([a for a in argv if a != "--debug"])
+            _load_libraries()
         return {"gbuffer": cmd_gbuffer, "render": cmd_render, "bench": cmd_bench, "info": cmd_info}[args.command](args)
     except IsoSRError as exc:
         print(f"isosr: error: {exc}", file=sys.stderr)

@@ -13,6 +13,7 @@ import psutil
 import pytest
 
 from isosr_addon import batch, cluster
+from isosr_addon.cancel import sigint_deferred
 from isosr_addon.cli import main
 from isosr_addon.errors import IsoSRError
 from isosr_addon.exr import read_exr
@@ -229,6 +230,18 @@ def test_ctrl_c_of_a_sequential_render_keeps_whole_frames_and_their_timings(tmp_
     assert [f["frame"] for f in t] == done
 
 
+def test_ctrl_c_while_the_cli_starts_is_a_clean_cancel(tmp_path, path48):
+    """Ctrl-C at moments of start-up (libraries loading, arguments, the first frames): every time exit 130 and
+    the one-line cancel, never a traceback, an ImportError or a render that goes on (numpy and numba, imported
+    under a Ctrl-C, fail as an ImportError or swallow it). Delays past the interpreter's own ~25 ms start."""
+    for i, delay in enumerate((0.08, 0.15, 0.25, 0.4, 0.7)):
+        proc = _start_cli(str(tmp_path / f"start{i}"), path48)
+        time.sleep(delay)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=300)
+        assert proc.returncode == 130 and "cancelled" in err and "Traceback" not in err, (delay, err)
+
+
 def test_resume_renders_only_missing_frames_and_refuses_another_path(tmp_path, path48):
     out = render(str(tmp_path / "r"), path48, "--upscale", "bilinear", "--end", "8")
     os.remove(os.path.join(out, "0003.exr"))
@@ -295,22 +308,32 @@ def test_frames_are_written_while_the_next_one_renders_and_write_errors_surface(
     assert not os.path.exists(tmp_path / "0004.exr") and batch.is_done(str(tmp_path), 3)
 
 
-def test_a_ctrl_c_while_the_writer_thread_starts_comes_after_it_is_kept():
+@pytest.fixture
+def python_sigint():
+    """Python's own SIGINT handler, as in a terminal, also when pytest runs as a background job (`cmd &` in a
+    script starts it with SIGINT ignored)."""
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, before)
+
+
+def test_a_ctrl_c_while_the_writer_thread_starts_comes_after_it_is_kept(python_sigint):
     """A SIGINT raised inside sigint_deferred() is held: the block runs to its end (the started thread is kept, so
     finish() can join it) and the KeyboardInterrupt comes at its end; the previous handler is back afterwards."""
     before = signal.getsignal(signal.SIGINT)
     reached_end = False
     with pytest.raises(KeyboardInterrupt):
-        with batch.sigint_deferred():
+        with sigint_deferred():
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(0.05)           # the handler runs here, in the main thread, and must not raise
             reached_end = True
     assert reached_end and signal.getsignal(signal.SIGINT) is before
-    with batch.sigint_deferred():      # nothing pending: nothing raised
+    with sigint_deferred():      # nothing pending: nothing raised
         pass
 
 
-def test_a_ctrl_c_while_a_frame_is_written_reports_that_frame_before_the_cancel(tmp_path, monkeypatch):
+def test_a_ctrl_c_while_a_frame_is_written_reports_that_frame_before_the_cancel(tmp_path, monkeypatch,
+                                                                               python_sigint):
     """Ctrl-C during FrameWriter.finish()'s wait: the frame in flight ends whole on disk and reaches on_written
     (so its timings are kept with it), then the KeyboardInterrupt goes on."""
     import threading
@@ -333,3 +356,22 @@ def test_a_ctrl_c_while_a_frame_is_written_reports_that_frame_before_the_cancel(
     with pytest.raises(KeyboardInterrupt):
         writer.finish()
     assert reported == [7] and batch.is_done(str(tmp_path), 7)
+
+
+def test_a_first_ctrl_c_asks_to_stop_between_frames_and_a_second_stops_at_once(python_sigint, capsys):
+    """GracefulStop: the first SIGINT only sets `requested` (and says so); check() then raises it; a second
+    SIGINT raises KeyboardInterrupt where the code is; the handler before it is back afterwards."""
+    from isosr_addon.cancel import GracefulStop
+
+    with GracefulStop() as stop:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)
+        assert stop.requested and "Ctrl-C again" in capsys.readouterr().err
+        with pytest.raises(KeyboardInterrupt):
+            stop.check()
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.5)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    with GracefulStop() as stop:   # nothing asked: nothing raised
+        stop.check()
