@@ -501,16 +501,25 @@ def cmd_info(args) -> int:
     return 0
 
 
-def _load_libraries() -> None:
-    """Import the native libraries a command may load later (OpenVDB, OpenEXR, onnxruntime; ~30 ms), so that
-    main() loads them with Ctrl-C held; one that is missing is left to report itself where it is used."""
+def _uses_network(args) -> bool:
+    if args.command == "bench":
+        return True
+    if args.command != "render":
+        return False
+    return args.ao_upscale == "network" if args.sr == "ao" else args.upscale is None
+
+
+def _load_libraries(args) -> None:
+    """Import the native libraries the command loads later (OpenVDB and OpenEXR, ~40 ms; onnxruntime, 18 MiB and
+    30 ms, only where a network runs), so that main() loads them with Ctrl-C held; one that is missing is left to
+    report itself where it is used."""
     from .volume import import_openvdb
 
     try:
         import_openvdb()
     except IsoSRError:
         pass
-    for name in ("OpenEXR", "onnxruntime"):
+    for name in ("OpenEXR",) + (("onnxruntime",) if _uses_network(args) else ()):
         try:
             __import__(name)
         except ImportError:
@@ -523,7 +532,7 @@ def main(argv=None) -> int:
     try:
         with sigint_deferred():   # a Ctrl-C while the libraries load is taken after (see cancel.py)
             args = build_parser().parse_args([a for a in argv if a != "--debug"])
-            _load_libraries()
+            _load_libraries(args)
         return {"gbuffer": cmd_gbuffer, "render": cmd_render, "bench": cmd_bench, "info": cmd_info}[args.command](args)
     except IsoSRError as exc:
         print(f"isosr: error: {exc}", file=sys.stderr)
