@@ -403,10 +403,11 @@ def test_half_planes_round_exactly_as_numpy():
     assert (got[~nan].view(np.uint16) == want[~nan].view(np.uint16)).all()
 
 
-@pytest.mark.parametrize("lights", [False, True])
-def test_shading_only_the_covered_pixels_equals_shading_the_whole_frame(lights):
-    """Shading.frame shades the covered pixels only: bit-identical to its arithmetic on the whole frame, with a
-    per-pixel colour, scene lights or the camera light, an opaque or a transparent film."""
+def test_shading_only_the_covered_pixels_equals_shading_the_whole_frame():
+    """With scene lights, Shading.frame lights the covered pixels only (gathered, then finish() over the frame):
+    bit-identical to its arithmetic on the whole frame, with a per-pixel colour or none, an opaque or a
+    transparent film. (Without lights frame() is one shade() pass over the whole frame, checked against the
+    formula by test_shading_kernel_equals_the_formula_in_numpy.)"""
     import dataclasses
 
     from isosr_addon.shading import Light, Shading
@@ -417,7 +418,7 @@ def test_shading_only_the_covered_pixels_equals_shading_the_whole_frame(lights):
     assert 0.05 < (g.coverage > 0).mean() < 0.95
     g.diffuse_color = np.random.default_rng(0).uniform(0, 1, g.shape + (3,)).astype(np.float32)
     ls = (Light(kind="sun", direction=(1.0, 0.0, -1.0)), Light(kind="point", position=tuple(cam.position),
-                                                                 strength=500.0)) if lights else ()
+                                                                 strength=500.0))
     for sh in (Shading(lights=ls), Shading(lights=ls, background=None)):
         for color in (None, g.diffuse_color):
             gc = dataclasses.replace(g, diffuse_color=color)
