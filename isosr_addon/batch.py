@@ -98,15 +98,12 @@ def remove_stale_temps(out: str, frames) -> int:
     return removed
 
 
-def write_whole_frame(frame, out: str, n: int, passes=None, precision: str = "half", codec: str = DEFAULT_CODEC
-                      ) -> float:
-    """Write a rendered frame (pipeline.Frame) as out/NNNN.exr and NNNN.png (each atomically; passes, precision,
-    codec as gbuffer.write_frame takes them); on any error or Ctrl-C in between, neither stays, so a frame on disk
-    is always whole. Returns the seconds it took."""
+def write_whole(out: str, n: int, write) -> float:
+    """Run write(), which writes frame n's files into out (each atomically); on any error or Ctrl-C in between,
+    none of them stays, so a frame on disk is always whole. Returns the seconds it took."""
     t0 = time.perf_counter()
     try:
-        write_frame(frame.gbuffer, out, n, preview=True, combined=frame.combined, passes=passes,
-                    precision=precision, codec=codec)
+        write()
     except BaseException:
         for p in frame_files(out, n):
             if os.path.exists(p):
@@ -115,21 +112,28 @@ def write_whole_frame(frame, out: str, n: int, passes=None, precision: str = "ha
     return time.perf_counter() - t0
 
 
+def write_whole_frame(frame, out: str, n: int, passes=None, precision: str = "half", codec: str = DEFAULT_CODEC
+                      ) -> float:
+    """Write a rendered frame (pipeline.Frame) as out/NNNN.exr and NNNN.png (write_whole; passes, precision,
+    codec as gbuffer.write_frame takes them). Returns the seconds it took."""
+    return write_whole(out, n, lambda: write_frame(frame.gbuffer, out, n, preview=True, combined=frame.combined,
+                                                   passes=passes, precision=precision, codec=codec))
+
+
 class FrameWriter:
     """Writes each frame in a background thread while the next one renders, one frame in flight at most (the
-    EXR and PNG encoders release the GIL for much of their work). The written frame's timings, or its error, come
-    back in the caller's thread at the next submit() or at finish(); a Ctrl-C in the caller never reaches the
-    writer, so the frame in flight is finished whole."""
+    EXR and PNG encoders release the GIL for much of their work): write(n, frame, waited) in that thread,
+    waited the seconds submit() waited for the frame before. The frame's error, if any, comes back in the
+    caller's thread at the next submit() or at finish(), else on_written(n, frame) there; a Ctrl-C in the
+    caller never reaches the writer, so the frame in flight is finished whole."""
 
-    def __init__(self, spec: RenderJobSpec, on_written):
-        self.spec, self.on_written = spec, on_written
+    def __init__(self, write, on_written):
+        self.write, self.on_written = write, on_written
         self._thread, self._outcome = None, None
 
     def _run(self, n, frame, waited):
         try:
-            s = self.spec
-            frame.timings["write"] = write_whole_frame(frame, s.out, n, s.passes, s.precision, s.codec)
-            frame.timings["write_wait"] = waited
+            self.write(n, frame, waited)
             self._outcome = (n, frame, None)
         except BaseException as exc:  # noqa: BLE001 - handed to the caller's thread
             self._outcome = (n, frame, exc)
@@ -171,7 +175,11 @@ def render_frames(renderer, spec: RenderJobSpec, frames: list[int], on_frame=Non
         if on_frame is not None:
             on_frame(timings[-1])
 
-    writer = FrameWriter(spec, written)
+    def write(n, frame, waited):
+        frame.timings["write"] = write_whole_frame(frame, spec.out, n, spec.passes, spec.precision, spec.codec)
+        frame.timings["write_wait"] = waited
+
+    writer = FrameWriter(write, written)
     try:
         for n in frames:
             if cancelled is not None and cancelled():

@@ -312,6 +312,7 @@ def _stops_between_frames(command):
 
 @_stops_between_frames
 def cmd_gbuffer(args, stop) -> int:
+    from .batch import FrameWriter, write_whole
     from .camera import save_camera_path
     from .gbuffer import frame_name, render_frame, write_frame
     from .volume import load_volume
@@ -327,14 +328,22 @@ def cmd_gbuffer(args, stop) -> int:
                args.overwrite)
     save_camera_path(os.path.join(args.out, "camera.json"), cameras, args.start_frame)
     progress = Progress(len(cameras), "gbuffer")
-    for i, frame in enumerate(frames):
-        if stop.requested:
-            break
-        g = render_frame(scene, cameras, i, None, step=args.step, ssaa=args.ssaa,
-                         ao_samples=args.ao_samples, ao_radius=args.ao_radius,
-                         ao_falloff=not args.no_ao_falloff, seed=args.seed)
-        write_frame(g, args.out, frame, preview=args.preview, precision=args.exr_depth, codec=args.exr_codec)
-        progress.step(i + 1)
+    written = []
+
+    def write(n, g, waited):
+        write_whole(args.out, n, lambda: write_frame(g, args.out, n, preview=args.preview, precision=args.exr_depth,
+                                                     codec=args.exr_codec))
+
+    writer = FrameWriter(write, lambda n, g: (written.append(n), progress.step(len(written))))
+    try:   # frame N is written while N+1 renders, as in `render`
+        for i, frame in enumerate(frames):
+            if stop.requested:
+                break
+            writer.submit(frame, render_frame(scene, cameras, i, None, step=args.step, ssaa=args.ssaa,
+                                              ao_samples=args.ao_samples, ao_radius=args.ao_radius,
+                                              ao_falloff=not args.no_ao_falloff, seed=args.seed))
+    finally:
+        writer.finish()
     stop.check()
     return 0
 

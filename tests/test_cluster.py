@@ -230,6 +230,22 @@ def test_ctrl_c_of_a_sequential_render_keeps_whole_frames_and_their_timings(tmp_
     assert [f["frame"] for f in t] == done
 
 
+def test_ctrl_c_of_a_gbuffer_render_keeps_whole_frames(tmp_path, path48):
+    """`gbuffer --preview` writes frame N in a thread while N+1 renders: a Ctrl-C after 2 frames stops it after the
+    frame in progress, with every frame on disk whole (EXR and PNG) and no temporary file."""
+    out = str(tmp_path / "gb_cancel")
+    proc = subprocess.Popen([sys.executable, "-m", "isosr_addon", "gbuffer", DEMO, "--iso", ISO, "--camera", path48,
+                             "--size", "320x240", "--ao-samples", "4", "--preview", "--out", out],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    _wait_for_frames(proc, out, 2)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130 and "cancelled" in err and "Traceback" not in err, err
+    done = frames_of(out)
+    assert 2 <= len(done) < 48 and not leftovers(out) and all(batch.is_done(out, n) for n in done)
+
+
 def test_ctrl_c_while_the_cli_starts_is_a_clean_cancel(tmp_path, path48):
     """Ctrl-C at moments of start-up (libraries loading, arguments, the first frames): every time exit 130 and
     the one-line cancel, never a traceback, an ImportError or a render that goes on (numpy and numba, imported
@@ -339,18 +355,15 @@ def test_a_ctrl_c_while_a_frame_is_written_reports_that_frame_before_the_cancel(
     import threading
     from types import SimpleNamespace
 
-    from isosr_addon.pipeline import SRSettings
-
     def slow_write(g, out, n, **kw):
         time.sleep(0.5)
         for ext in ("exr", "png"):
             open(os.path.join(out, f"{n:04d}.{ext}"), "w").close()
 
     monkeypatch.setattr(batch, "write_frame", slow_write)
-    spec = batch.RenderJobSpec(volume="", grid=None, inside=None, iso=0.0, cameras=(), start_frame=1,
-                               settings=SRSettings(), out=str(tmp_path))
     reported = []
-    writer = batch.FrameWriter(spec, lambda n, frame: reported.append(n))
+    writer = batch.FrameWriter(lambda n, frame, waited: batch.write_whole_frame(frame, str(tmp_path), n),
+                               lambda n, frame: reported.append(n))
     writer.submit(7, SimpleNamespace(gbuffer=None, combined=None, cut=False, timings={"total": 0.0}))
     threading.Timer(0.1, os.kill, (os.getpid(), signal.SIGINT)).start()
     with pytest.raises(KeyboardInterrupt):
