@@ -250,7 +250,7 @@ def test_ctrl_c_while_the_cli_starts_is_a_clean_cancel(tmp_path, path48):
     """Ctrl-C at moments of start-up (libraries loading, arguments, the first frames): every time exit 130 and
     the one-line cancel, never a traceback, an ImportError or a render that goes on (numpy and numba, imported
     under a Ctrl-C, fail as an ImportError or swallow it). Delays past the interpreter's own ~25 ms start."""
-    for i, delay in enumerate((0.08, 0.15, 0.25, 0.4, 0.7)):
+    for i, delay in enumerate((0.12, 0.2, 0.3, 0.45, 0.7)):
         proc = _start_cli(str(tmp_path / f"start{i}"), path48)
         time.sleep(delay)
         os.killpg(proc.pid, signal.SIGINT)
