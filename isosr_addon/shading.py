@@ -107,17 +107,19 @@ class Shading:
         if not any(float(x) for x in self.light_dir[:3]):
             raise IsoSRError("shading light_dir must not be zero (it is a direction)")
 
-    def __call__(self, view_normal, coverage, ao) -> np.ndarray:
-        return shade(view_normal, coverage, ao, color=self.color, ambient=self.ambient, diffuse=self.diffuse,
-                     specular=self.specular, shininess=self.shininess, ao_strength=self.ao_strength,
-                     light_dir=self.light_dir, background=self.background)
+    def __call__(self, view_normal, coverage, ao, color=None) -> np.ndarray:
+        """shade() with these settings and the camera-space light; color: per-pixel (H, W, 3) instead of
+        self.color."""
+        return shade(view_normal, coverage, ao, color=self.color if color is None else color, ambient=self.ambient,
+                     diffuse=self.diffuse, specular=self.specular, shininess=self.shininess,
+                     ao_strength=self.ao_strength, light_dir=self.light_dir, background=self.background)
 
     def frame(self, g, camera) -> np.ndarray:
         """The Combined of a G-buffer (passes.GBuffer) seen by camera: its DiffCol as the colour where the scene
         has colours, the scene lights (world space) where given, else the camera-space light; the uncovered pixels
         are the film's."""
         if not self.lights:   # one pass over the frame: shade() leaves the uncovered pixels to the film
-            return self._frame(g.view_normal, g.normal, None, g.coverage, g.ao, g.diffuse_color, camera)
+            return self(g.view_normal, g.coverage, g.ao, g.diffuse_color)
         # The lights' numpy arithmetic runs on the covered pixels only, gathered by flat index (several times
         # faster than by the boolean mask); finish() then gives the uncovered pixels the film.
         hit = g.coverage > 0
@@ -129,14 +131,6 @@ class Shading:
         intensity = np.zeros((n, 3))
         intensity[idx] = self._lit(pick(g.normal), pick(pos), color, camera)
         return finish(intensity.reshape(g.shape + (3,)), g.coverage, g.ao, self.ao_strength, self.background)
-
-    def _frame(self, view_normal, normal, pos, coverage, ao, diffuse_color, camera) -> np.ndarray:
-        color = self.color if diffuse_color is None else diffuse_color
-        if not self.lights:
-            return shade(view_normal, coverage, ao, color=color, ambient=self.ambient, diffuse=self.diffuse,
-                         specular=self.specular, shininess=self.shininess, ao_strength=self.ao_strength,
-                         light_dir=self.light_dir, background=self.background)
-        return finish(self._lit(normal, pos, color, camera), coverage, ao, self.ao_strength, self.background)
 
     def _lit(self, normal, pos, color, camera) -> np.ndarray:
         """(..., 3) float64 lit colour of world normals and points (..., 3) under the scene lights (before AO

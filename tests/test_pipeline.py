@@ -410,7 +410,7 @@ def test_shading_only_the_covered_pixels_equals_shading_the_whole_frame():
     formula by test_shading_kernel_equals_the_formula_in_numpy.)"""
     import dataclasses
 
-    from isosr_addon.shading import Light, Shading
+    from isosr_addon.shading import Light, Shading, finish
 
     vol = load_volume(DEMO)
     cam = orbit_path(*vol.bounding_sphere(), 1, 96, 54)[0]
@@ -422,7 +422,8 @@ def test_shading_only_the_covered_pixels_equals_shading_the_whole_frame():
     for sh in (Shading(lights=ls), Shading(lights=ls, background=None)):
         for color in (None, g.diffuse_color):
             gc = dataclasses.replace(g, diffuse_color=color)
-            whole = sh._frame(gc.view_normal, gc.normal, gc.position, gc.coverage, gc.ao, color, cam)
+            lit = sh._lit(gc.normal, gc.position, sh.color if color is None else color, cam)
+            whole = finish(lit, gc.coverage, gc.ao, sh.ao_strength, sh.background)
             np.testing.assert_array_equal(sh.frame(gc, cam), whole)
 
 
