@@ -64,9 +64,7 @@ class GracefulStop:
         """Back to Python's handler (a Ctrl-C raises at once), after check(): for work that is not a loop of
         frames asking `requested`."""
         self.check()
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
-            self._previous = None
+        self.__exit__()
 
     def __exit__(self, *exc):
         if self._previous is not None:
