@@ -35,16 +35,17 @@ Existing frames are never replaced unless --overwrite is given.
 
 RENDER_EXAMPLES = """
 examples:
-  # 24-frame orbit at 960x540 through the fast network (LR 240x135), PNG + EXR + timings.json
-  python -m isosr_addon render demo_data/vtk_nut.vdb --iso 135 --size 960x540 --frames 24 --out out/sr
-  # the bilinear baseline on the same cameras
-  python -m isosr_addon render demo_data/vtk_nut.vdb --iso 135 --camera out/sr/camera.json \\
+  # 24-frame orbit at 960x540: exact geometry at full size, AO sampled at 1/4 size (8 rays, jittered) and
+  # upscaled over frames (the default, --sr ao), PNG + EXR + timings.json
+  python -m isosr_addon render demo_data/vtk_nut.vdb --iso 135 --size 960x540 --frames 24 --out out/ao
+  # the same cameras through the fast network (LR 240x135: every pass super-resolved, --sr geometry)
+  python -m isosr_addon render demo_data/vtk_nut.vdb --iso 135 --camera out/ao/camera.json --model fast \\
+      --out out/sr
+  # the bilinear baseline of the LR ray-cast on the same cameras
+  python -m isosr_addon render demo_data/vtk_nut.vdb --iso 135 --camera out/ao/camera.json \\
       --upscale bilinear --out out/bilinear
-  # exact geometry at full size, AO sampled at 1/4 size (8 rays, jittered) and upscaled over frames
-  python -m isosr_addon render demo_data/vtk_nut.vdb --iso 135 --camera out/sr/camera.json --sr ao \
-      --out out/ao
   # frames 13..24 only (a chunk of a distributed render), with 4 warm-up frames before 13
-  python -m isosr_addon render demo_data/vtk_nut.vdb --iso 135 --camera out/sr/camera.json \\
+  python -m isosr_addon render demo_data/vtk_nut.vdb --iso 135 --camera out/ao/camera.json \\
       --start 13 --warmup 4 --out out/chunk
 
 outputs: DIR/NNNN.exr (Combined, Depth, Normal, ViewNormal, Ambient Occlusion, Mask, Vector, or --passes),
@@ -191,13 +192,16 @@ def build_parser() -> argparse.ArgumentParser:
     m = r.add_argument_group("super-resolution")
     m.add_argument("--factor", type=int, default=S.factor,
                    help=f"upscaling factor (default {S.factor}; models exist for 4)")
-    m.add_argument("--model", default=S.model,
-                   help=f"fast, fast_int8 (8-bit), quality, or the path of an .onnx model (default {S.model})")
+    m.add_argument("--model",
+                   help=f"--sr geometry: fast, fast_int8 (8-bit), quality, or the path of an .onnx model "
+                        f"(default {S.model}); naming one picks --sr geometry")
     m.add_argument("--upscale", choices=("nearest", "bilinear", "bicubic"),
-                   help="classical upscaling instead of a network (AO rendered at LR and upscaled)")
-    m.add_argument("--sr", choices=("geometry", "ao"), default=S.sr,
-                   help="what is super-resolved: geometry (default: every pass from the LR ray-cast) or ao (mask, "
-                        "normals, depth ray-cast at full size; only AO sampled at 1/factor and upscaled)")
+                   help="--sr geometry: classical upscaling instead of a network (AO rendered at LR and "
+                        "upscaled); picks --sr geometry")
+    m.add_argument("--sr", choices=("geometry", "ao"),
+                   help="what is super-resolved: ao (mask, normals, depth ray-cast at full size; only AO sampled "
+                        "at 1/factor and upscaled: the default) or geometry (every pass from the LR ray-cast; the "
+                        "default where --model, --upscale or --source cycles is given)")
     m.add_argument("--ao-upscale", choices=("bilateral", "network", "bilinear"), default=S.ao_upscale,
                    help="--sr ao: joint bilateral of jittered samples accumulated over frames (default), the "
                         "same plus an AO network's residual (--ao-model), or LR-ray-cast AO upsampled bilinearly")
@@ -399,13 +403,13 @@ def cmd_render(args, stop) -> int:
         if given:
             raise IsoSRError(f"{', '.join(given)}: only with --sr ao (the geometry networks run one LR frame "
                              f"per frame)")
-    elif args.source != "raycast" or args.upscale:
-        raise IsoSRError("--sr ao ray-casts the geometry at full size: leave out --source and --upscale "
+    elif args.source != "raycast" or args.upscale or args.model is not None:
+        raise IsoSRError("--sr ao ray-casts the geometry at full size: leave out --source, --upscale and --model "
                          "(--ao-upscale picks the AO upscaler)")
     if args.cluster and args.source != "raycast":
         raise IsoSRError("--cluster renders with the ray-caster: leave out --source cycles")
-    settings = SRSettings(factor=args.factor, model=args.model, upscale=args.upscale, ao=not args.no_ao,
-                          temporal=not args.no_temporal, warmup=args.warmup, restart_every=args.restart_every,
+    settings = SRSettings(factor=args.factor, model=args.model or SRSettings.model, upscale=args.upscale,
+                          ao=not args.no_ao, temporal=not args.no_temporal, warmup=args.warmup, restart_every=args.restart_every,
                           tile=args.tile, step=args.step, threads=args.threads, source=args.source, sr=args.sr,
                           ao_upscale=args.ao_upscale, ao_rays=args.ao_rays, ssaa=args.ssaa,
                           accumulate=args.accumulate, ao_model=args.ao_model,
@@ -510,6 +514,13 @@ def cmd_info(args) -> int:
     return 0
 
 
+def _resolve_sr(args) -> None:
+    """render's --sr where not given: geometry where a geometry upscaler is named (--model, --upscale, --source
+    cycles), else ao, the mode that holds this CPU's time-vs-colour front (bench/ao_sr_1080.json)."""
+    if args.command == "render" and args.sr is None:
+        args.sr = "geometry" if args.model is not None or args.upscale or args.source != "raycast" else "ao"
+
+
 def _uses_network(args) -> bool:
     if args.command == "bench":
         return True
@@ -541,6 +552,7 @@ def main(argv=None) -> int:
     try:
         with sigint_deferred():   # a Ctrl-C while the libraries load is taken after (see cancel.py)
             args = build_parser().parse_args([a for a in argv if a != "--debug"])
+            _resolve_sr(args)
             _load_libraries(args)
         return {"gbuffer": cmd_gbuffer, "render": cmd_render, "bench": cmd_bench, "info": cmd_info}[args.command](args)
     except IsoSRError as exc:

@@ -45,8 +45,9 @@ EXR_PASSES = {
 }
 
 
-# EXR channel precision (as Blender's "Float (Half)" / "Float (Full)"): at "half" the colour-like passes are
-# 16-bit floats, while Depth (background 1e10, beyond half's range) and Vector (pixel offsets) stay 32-bit.
+# EXR channel precision (after Blender's "Float (Half)" / "Float (Full)"): at "half" the colour-like passes and the
+# normals are 16-bit floats (Blender keeps Normal 32-bit; a unit vector in half is within 0.06 degrees), while Depth
+# (background 1e10, beyond half's range) and Vector (pixel offsets) stay 32-bit.
 EXR_PRECISIONS = ("half", "full")
 FULL_PRECISION_PASSES = ("Depth", "Vector", "IndexOB")
 

@@ -274,12 +274,18 @@ def scene_sr_settings(scene, depsgraph=None):
     return sr_settings(s, bool(scene.render.film_transparent), scene.frame_step, lights, scene.world)
 
 
+# the Upscaler property's items -> SRSettings fields
+UPSCALER_MODES = {"FAST": dict(model="fast"), "FAST_INT8": dict(model="fast_int8"), "QUALITY": dict(model="quality"),
+                  "BILINEAR": dict(upscale="bilinear"), "AO_BILATERAL": dict(sr="ao", ao_upscale="bilateral")}
+# a new scene's Upscaler: the mode on this CPU's time-vs-colour front on every held-out volume (README,
+# bench/ao_sr_1080.json), as the CLI's default --sr
+DEFAULT_UPSCALER = "AO_BILATERAL"
+
+
 def sr_settings(settings, transparent: bool, frame_step: int = 1, lights: tuple = (), world=None):
     from ..isosr_addon.pipeline import SRSettings
 
-    mode = {"FAST": dict(model="fast"), "FAST_INT8": dict(model="fast_int8"), "QUALITY": dict(model="quality"),
-            "BILINEAR": dict(upscale="bilinear"),
-            "AO_BILATERAL": dict(sr="ao", ao_upscale="bilateral")}[settings.model]
+    mode = UPSCALER_MODES[settings.model]
     if mode.get("sr") == "ao" and settings.source != "RAYCAST":
         raise IsoSRError("the full-res geometry modes ray-cast the volume: set G-buffer to IsoSR ray-caster")
     return SRSettings(factor=int(settings.factor), ao=settings.ao, temporal=settings.temporal,

@@ -6,6 +6,7 @@ from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProp
                        IntProperty, PointerProperty, StringProperty)
 
 from ..isosr_addon.scene import COLOR_MAPS
+from .bridge import DEFAULT_UPSCALER
 from ..isosr_addon.shading import DEFAULT_BACKGROUND, Shading
 
 _S = Shading()   # the shading defaults, defined once in the core
@@ -69,7 +70,7 @@ class IsoSRSettings(bpy.types.PropertyGroup):
         ("RAYCAST", "IsoSR ray-caster", "Ray-cast the grid directly (fast, exact isosurface)"),
         ("CYCLES", "Cycles", "Render a Volume to Mesh isosurface with Cycles at low resolution")])
     factor: EnumProperty(name="Factor", default="4", items=[("4", "4x", "Render at 1/4 size and upscale 4x")])
-    model: EnumProperty(name="Upscaler", default="FAST", items=[
+    model: EnumProperty(name="Upscaler", default=DEFAULT_UPSCALER, items=[
         ("FAST", "Fast", "Fast network (CPU friendly)"),
         ("FAST_INT8", "Fast (8-bit)", "The fast network quantized to 8-bit integers: faster inference on CPUs, "
                                      "colour within a tenth of a dB of Fast (models/README.md)"),

@@ -13,8 +13,8 @@ COMPILING = "compiling the ray-caster in the background (once after installing, 
 
 
 def start(settings=None) -> bool:
-    """Start the warm-up thread (pipeline.warm_up with `settings`, default SRSettings()) unless one runs or has
-    finished; returns whether one was started."""
+    """Start the warm-up thread (pipeline.warm_up with `settings`, default: a new scene's Upscaler) unless one runs
+    or has finished; returns whether one was started."""
     if _STATE["thread"] is not None:
         return False
 
@@ -22,11 +22,13 @@ def start(settings=None) -> bool:
         t0 = time.perf_counter()
         try:
             from ..isosr_addon.pipeline import SRSettings, warm_up
+            from .bridge import DEFAULT_UPSCALER, UPSCALER_MODES
 
-            warm_up(settings or SRSettings())
+            chosen = settings or SRSettings(**UPSCALER_MODES[DEFAULT_UPSCALER])
+            warm_up(chosen)
             _STATE.update(state="ready", seconds=time.perf_counter() - t0)
             ready.set()
-            warm_up(settings or SRSettings(), surfaces=2)
+            warm_up(chosen, surfaces=2)
         except Exception as exc:   # a render reports the same error with its context; never kill the thread
             if not ready.is_set():
                 _STATE.update(state="failed", message=str(exc).splitlines()[0] if str(exc) else type(exc).__name__)

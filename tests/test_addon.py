@@ -377,6 +377,16 @@ class _Layout:
             self.prop(owner, name)
 
 
+def test_a_new_scene_renders_full_res_geometry_with_upscaled_ao_by_default(addon):
+    # the default Upscaler is the mode on this CPU's time-vs-colour front (README), as the CLI's default --sr
+    s = bpy.context.scene.isosr
+    assert s.model == "AO_BILATERAL"
+    settings = addon.operators.bridge.scene_sr_settings(bpy.context.scene)
+    assert (settings.sr, settings.ao_upscale) == ("ao", "bilateral")
+    s.model = "FAST"
+    assert addon.operators.bridge.scene_sr_settings(bpy.context.scene).sr == "geometry"
+
+
 def test_panels_draw_existing_properties_and_operators(addon, tmp_path):
     build_scene(tmp_path, "BILINEAR", frames=1)
     panels = addon.operators.panels
@@ -461,8 +471,11 @@ def test_warm_up_thread_runs_once_reports_failures_and_f12_waits_for_it(addon, t
     gates, order = {1: threading.Event(), 2: threading.Event()}, []
 
     def slow(settings, surfaces=1):   # each phase ends when its gate opens
+        warmed.append((settings.sr, settings.ao_upscale))
         gates[surfaces].wait(30)
         order.append(f"warm-up of {surfaces} surface(s) done")
+
+    warmed = []
 
     gate = gates[1]
     gates[2].set()
@@ -478,6 +491,7 @@ def test_warm_up_thread_runs_once_reports_failures_and_f12_waits_for_it(addon, t
     bpy.ops.render.render(write_still=True)
     warmup._STATE["thread"].join(5)
     assert order == ["F12 waits", "warm-up of 1 surface(s) done", "warm-up of 2 surface(s) done"]
+    assert warmed == [("ao", "bilateral")] * 2   # the kernels of a new scene's default Upscaler
     assert warmup.state() == "ready" and warmup.status_line() is None
     assert len(os.listdir(tmp_path / "frames")) == 1                 # and then it rendered
 

@@ -174,6 +174,25 @@ def test_ao_mode_rejects_bad_settings():
             SRRenderer(vol, 0.5, [cam], SRSettings(**{"sr": "ao", **kw}))
 
 
+def test_render_cli_defaults_to_sr_ao_and_a_named_geometry_upscaler_picks_geometry(tmp_path, capsys):
+    import json
+
+    from isosr_addon.cli import main
+
+    args = [NUT, "--iso", str(NUT_ISO), "--size", "32x24"]
+    method = lambda out: json.load(open(out / "timings.json"))["method"]  # noqa: E731
+    assert main(["render", *args, "--out", str(tmp_path / "default")]) == 0
+    assert method(tmp_path / "default") == "ao:bilateral"
+    assert main(["render", *args, "--upscale", "bilinear", "--out", str(tmp_path / "bilinear")]) == 0
+    assert method(tmp_path / "bilinear") == "bilinear"
+    assert main(["render", *args, "--model", "fast", "--out", str(tmp_path / "fast")]) == 0
+    assert method(tmp_path / "fast").endswith("isosr_fast_x4.onnx")
+    capsys.readouterr()
+    assert main(["render", *args, "--sr", "ao", "--model", "fast", "--out", str(tmp_path / "both")]) == 2
+    err = capsys.readouterr().err
+    assert "leave out --source, --upscale and --model" in err and err.count("\n") == 1, err
+
+
 def test_render_cli_ao_mode_writes_exact_geometry(tmp_path):
     from isosr_addon.cli import main
 
@@ -188,7 +207,7 @@ def test_render_cli_ao_mode_writes_exact_geometry(tmp_path):
         np.testing.assert_array_equal(a["ViewLayer.Normal.X"], b["ViewLayer.Normal.X"])
         ao = a["ViewLayer.Ambient Occlusion.R"]
         assert np.all(np.isfinite(ao)) and ao.min() >= 0 and ao.max() <= 1
-    assert main(["render", *args, "--accumulate", "4", "--out", str(tmp_path / "x")]) == 2
+    assert main(["render", *args, "--model", "fast", "--accumulate", "4", "--out", str(tmp_path / "x")]) == 2
 
 
 def test_space_to_depth_round_trip_and_layout():

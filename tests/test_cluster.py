@@ -88,27 +88,27 @@ def test_parse_cluster_and_clear_errors(tmp_path, path48, capsys):
 
 
 def test_cluster_render_equals_a_sequential_render_on_every_pass(tmp_path, path48):
-    cam = path48
+    cam, fast = path48, ("--model", "fast")
     # the fast network, restarting every 12 frames in both renders: chunks of 12 start on restarts -> exact
-    seq = render(str(tmp_path / "seq"), cam, "--restart-every", "12")
-    dist = render(str(tmp_path / "dist"), cam, "--restart-every", "12", "--cluster", "local:2", "--chunk", "12")
+    seq = render(str(tmp_path / "seq"), cam, *fast, "--restart-every", "12")
+    dist = render(str(tmp_path / "dist"), cam, *fast, "--restart-every", "12", "--cluster", "local:2", "--chunk", "12")
     assert frames_of(dist) == list(range(1, 49)) and not leftovers(dist)
     assert largest_difference(seq, dist, range(1, 49)) <= 1e-3
     t = json.load(open(os.path.join(dist, "timings.json")))["frames"]
     assert [f["frame"] for f in t] == list(range(1, 49)) and not any("warmup" in f for f in t)
     # a restart is a real cold start: frames before the first restart equal a render without restarts, later
     # ones differ (the recurrence is not trivially memoryless)
-    plain = render(str(tmp_path / "plain"), cam)
+    plain = render(str(tmp_path / "plain"), cam, *fast)
     assert largest_difference(seq, plain, range(1, 13)) == 0.0
     assert largest_difference(seq, plain, [13]) > 1e-3
     # without restarts each chunk warms up 4 frames: the cluster equals the same chunks rendered one by one in
     # this process exactly, and the sequential render as closely as the warm-up allows (scripts/bench_cluster.py)
-    warm = render(str(tmp_path / "warm"), cam, "--cluster", "local:2", "--chunk", "12")
+    warm = render(str(tmp_path / "warm"), cam, *fast, "--cluster", "local:2", "--chunk", "12")
     t = json.load(open(os.path.join(warm, "timings.json")))["frames"]
     assert [f["frame"] for f in t if "warmup" in f] == [13, 25, 37]
     by_chunk = str(tmp_path / "by_chunk")
     for s in (1, 13, 25, 37):
-        render(by_chunk, cam, "--start", str(s), "--end", str(s + 11), "--resume")
+        render(by_chunk, cam, *fast, "--start", str(s), "--end", str(s + 11), "--resume")
     assert largest_difference(warm, by_chunk, range(1, 49)) == 0.0
     assert largest_difference(warm, plain, range(1, 13)) == 0.0
     # frames that do not depend on each other (bilinear) need no restarts to be exact

@@ -293,7 +293,7 @@ def test_render_cli_bilinear_end_to_end_and_only_what_is_asked(tmp_path, nut):
 def test_render_cli_network_chunk_with_warmup(tmp_path):
     out = str(tmp_path / "chunk")
     assert main(["render", DEMO, "--iso", str(ISO), "--size", "80x60", "--frames", "10", "--start", "7",
-                 "--warmup", "3", "--out", out]) == 0
+                 "--warmup", "3", "--model", "fast", "--out", out]) == 0
     assert sorted(n for n in os.listdir(out) if n.endswith(".exr")) == [f"{i:04d}.exr" for i in (7, 8, 9, 10)]
     t = json.load(open(os.path.join(out, "timings.json")))["frames"]
     assert "warmup" in t[0] and "warmup" not in t[1]
