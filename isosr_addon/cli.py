@@ -409,7 +409,8 @@ def cmd_render(args, stop) -> int:
     if args.cluster and args.source != "raycast":
         raise IsoSRError("--cluster renders with the ray-caster: leave out --source cycles")
     settings = SRSettings(factor=args.factor, model=args.model or SRSettings.model, upscale=args.upscale,
-                          ao=not args.no_ao, temporal=not args.no_temporal, warmup=args.warmup, restart_every=args.restart_every,
+                          ao=not args.no_ao, temporal=not args.no_temporal, warmup=args.warmup,
+                          restart_every=args.restart_every,
                           tile=args.tile, step=args.step, threads=args.threads, source=args.source, sr=args.sr,
                           ao_upscale=args.ao_upscale, ao_rays=args.ao_rays, ssaa=args.ssaa,
                           accumulate=args.accumulate, ao_model=args.ao_model,
