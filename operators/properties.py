@@ -6,8 +6,8 @@ from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProp
                        IntProperty, PointerProperty, StringProperty)
 
 from ..isosr_addon.scene import COLOR_MAPS
-from .bridge import DEFAULT_UPSCALER
 from ..isosr_addon.shading import DEFAULT_BACKGROUND, Shading
+from .bridge import DEFAULT_UPSCALER
 
 _S = Shading()   # the shading defaults, defined once in the core
 
