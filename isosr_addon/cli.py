@@ -35,7 +35,7 @@ Existing frames are never replaced unless --overwrite is given.
 
 RENDER_EXAMPLES = """
 examples:
-  # 24-frame orbit at 960x540: exact geometry at full size, AO sampled at 1/4 size (8 rays, jittered) and
+  # 24-frame orbit at 960x540: exact geometry at full size, AO sampled at 1/4 size (16 rays, jittered) and
   # upscaled over frames (the default, --sr ao), PNG + EXR + timings.json
   python -m isosr_addon render demo_data/vtk_nut.vdb --iso 135 --size 960x540 --frames 24 --out out/ao
   # the same cameras through the fast network (LR 240x135: every pass super-resolved, --sr geometry)
@@ -394,8 +394,6 @@ def cmd_render(args, stop) -> int:
         _check_same_path(args.out, cameras)
         kept = [n for n in todo if is_done(args.out, n)]
         todo = [n for n in todo if n not in kept]
-        print(f"isosr: --resume: {len(kept)} frame(s) already in {args.out} kept, {len(todo)} to render",
-              file=sys.stderr)
     else:
         _check_out(args.out, [frame_name(n, e) for n in todo for e in FRAME_FILES], args.overwrite)
     if args.sr == "geometry":
@@ -419,6 +417,10 @@ def cmd_render(args, stop) -> int:
                                           ao_strength=args.ao_strength, light_dir=args.light,
                                           background=args.background, lights=scene_spec.lights()))
     renderer = SRRenderer(scene, None, cameras, settings)   # checks settings and model here, not in a worker
+    if args.resume:
+        _check_same_method(args.out, renderer.method)
+        print(f"isosr: --resume: {len(kept)} frame(s) already in {args.out} kept, {len(todo)} to render",
+              file=sys.stderr)
     save_camera_path(os.path.join(args.out, "camera.json"), cameras, args.start_frame)
     spec = RenderJobSpec(volume=args.volume, grid=args.grid, inside=args.inside, iso=args.iso,
                          cameras=tuple(c.to_dict() for c in cameras), start_frame=args.start_frame,
@@ -459,6 +461,19 @@ def _check_same_path(out: str, cameras) -> None:
     if not same:
         raise IsoSRError(f"--resume: the frames in {out} were rendered along another camera path "
                          f"({path}); render into a new folder or pass --overwrite")
+
+
+def _check_same_method(out: str, method: str) -> None:
+    """--resume continues a render only with the method (timings.json's) its frames were rendered with."""
+    try:
+        with open(os.path.join(out, "timings.json")) as f:
+            old = json.load(f)["method"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return   # no frames' record to compare with
+    if old != method:
+        raise IsoSRError(f"--resume: the frames in {out} were rendered by {old}, this run would render by "
+                         f"{method}; give the options of that run (--sr, --model, --upscale, --ao-upscale) or "
+                         f"render into a new folder")
 
 
 def _write_timings(args, renderer, cameras, timings) -> None:

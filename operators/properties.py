@@ -79,7 +79,7 @@ class IsoSRSettings(bpy.types.PropertyGroup):
         ("AO_BILATERAL", "Full-res Geometry, AO Upscaled",
          "Geometry ray-cast at full size (exact); only AO sampled at 1/4 size, jittered, accumulated over "
          "frames and upscaled by a joint bilateral filter")])
-    ao_rays: IntProperty(name="AO Rays", default=8, min=1, max=256,
+    ao_rays: IntProperty(name="AO Rays", default=16, min=1, max=256,
                          description="Full-res geometry modes: AO rays per sample (one sample per 4x4 pixels)")
     accumulate: IntProperty(name="Accumulate", default=1, min=1, max=64,
                             description="Full-res geometry modes: jittered AO sub-frames per frame (16 samples "

@@ -36,8 +36,9 @@ from isosr_addon.volume import PAD, load_volume, volume_from_array  # noqa: E402
 
 SHARED = os.path.normpath(os.path.join(ROOT, "..", "shared", "volumes"))
 PIPELINE = {
-    "HR + AO bilinear (LR AO 8)": SRSettings(sr="ao", ao_upscale="bilinear", ao_rays=8),
-    "HR + AO bilateral, one frame (8 rays)": SRSettings(sr="ao", ao_rays=8, temporal=False),
+    "HR + AO bilinear (LR AO 16)": SRSettings(sr="ao", ao_upscale="bilinear", ao_rays=16),
+    "HR + AO bilateral, one frame (16 rays)": SRSettings(sr="ao", ao_rays=16, temporal=False),
+    "HR + AO bilateral, temporal (16 rays)": SRSettings(sr="ao", ao_rays=16),   # the default of --sr ao
     "HR + AO bilateral, temporal (8 rays)": SRSettings(sr="ao", ao_rays=8),
     "HR + AO network, temporal (8 rays)": SRSettings(sr="ao", ao_rays=8, ao_upscale="network"),
     "HR + AO bilateral, temporal (1/2 size, 8 rays)": SRSettings(sr="ao", ao_rays=8, factor=2),

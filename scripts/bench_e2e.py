@@ -29,7 +29,8 @@ METHODS = {   # name -> command after `python -m isosr_addon` (volume, iso, came
     "fast network, EXR zip": ["render", "--model", "fast", "--exr-codec", "zip"],
     "fast network 8-bit": ["render", "--model", "fast_int8"],
     "LR + bilinear (LR AO 64)": ["render", "--upscale", "bilinear"],
-    "full-res geometry, AO bilateral (8 rays)": ["render", "--sr", "ao"],
+    "full-res geometry, AO bilateral (8 rays)": ["render", "--sr", "ao", "--ao-rays", "8"],
+    "full-res geometry, AO bilateral (16 rays)": ["render", "--sr", "ao"],
     # the IsoSR engine in Blender (`blender -b scene.blend -a`, Blender's own EXR writer: half, the codec named)
     "Blender -b -a, fast network": ["blender", "FAST", "ZIP"],
     "Blender -b -a, fast network, Output > Codec RLE": ["blender", "FAST", "RLE"],

@@ -378,11 +378,15 @@ class _Layout:
 
 
 def test_a_new_scene_renders_full_res_geometry_with_upscaled_ao_by_default(addon):
+    from isosr_addon.pipeline import SRSettings
+
     # the default Upscaler is the mode on this CPU's time-vs-colour front (README), as the CLI's default --sr
     s = bpy.context.scene.isosr
     assert s.model == "AO_BILATERAL"
     settings = addon.operators.bridge.scene_sr_settings(bpy.context.scene)
     assert (settings.sr, settings.ao_upscale) == ("ao", "bilateral")
+    core = SRSettings()   # the panel's defaults are the core's
+    assert (settings.ao_rays, settings.accumulate, settings.warmup) == (core.ao_rays, core.accumulate, core.warmup)
     s.model = "FAST"
     assert addon.operators.bridge.scene_sr_settings(bpy.context.scene).sr == "geometry"
 

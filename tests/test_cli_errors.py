@@ -152,6 +152,19 @@ def test_render_numeric_options_are_checked(tmp_path, capsys, extra, msg):
     assert not (tmp_path / "o").exists() or not [f for f in os.listdir(tmp_path / "o") if f.endswith(".exr")]
 
 
+def test_resume_continues_only_with_the_method_the_frames_were_rendered_by(tmp_path, capsys):
+    out = str(tmp_path / "o")
+    args = ["render", NUT, "--iso", "135", "--size", "32x24", "--frames", "2", "--out", out]
+    assert main([*args, "--upscale", "bilinear", "--end", "1"]) == 0
+    capsys.readouterr()
+    assert main([*args, "--resume"]) == 2   # the default is --sr ao now: frame 2 would be of another method
+    err = capsys.readouterr().err
+    assert "were rendered by bilinear, this run would render by ao:bilateral" in err and err.count("\n") == 1, err
+    assert sorted(f for f in os.listdir(out) if f.endswith(".exr")) == ["0001.exr"]
+    assert main([*args, "--resume", "--upscale", "bilinear"]) == 0
+    assert sorted(f for f in os.listdir(out) if f.endswith(".exr")) == ["0001.exr", "0002.exr"]
+
+
 @pytest.mark.parametrize("entry,msg", [
     ({"shift_x": float("nan")}, "shift_x must be a finite number"),
     ({"width": 10 ** 6, "height": 10 ** 6}, "image size must be from 1x1 to 16384x16384"),
