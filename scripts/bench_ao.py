@@ -228,29 +228,34 @@ def against_64(doc: dict) -> str:
 def plot(doc: dict, path: str) -> None:
     """Time vs colour PSNR (frames 17+), one panel per volume; the front drawn dashed."""
     import matplotlib
+    import matplotlib.ticker
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     vols = doc["volumes"]
-    fig, axes = plt.subplots(1, len(vols), figsize=(4.2 * len(vols), 4.2), squeeze=False)
+    fig, axes = plt.subplots(1, len(vols), figsize=(4.2 * len(vols), 5.2), squeeze=False)
     marks = {"raycast": "o", "ao-sr": "P", "geometry-sr": "D", "still": "x"}
-    for ax, v in zip(axes[0], vols):
+    methods = list(dict.fromkeys(r["method"] for v in vols for r in v["rows"] if r["kind"] not in ("still", "bound")))
+    colours = {m: plt.get_cmap("tab10" if len(methods) <= 10 else "tab20")(i) for i, m in enumerate(methods)}
+    for ax, v in zip(axes[0], vols):   # one colour per method in every panel, named once in the legend
         for r in v["rows"]:
             if r["kind"] in ("still", "bound"):
                 continue
-            ax.scatter(r["seconds_per_frame"], r["metrics_17_on"]["colour_psnr"], marker=marks[r["kind"]], s=40,
+            ax.scatter(r["seconds_per_frame"], r["metrics_17_on"]["colour_psnr"], marker=marks[r["kind"]], s=45,
+                       color=colours[r["method"]], label=r["method"], zorder=3,
                        edgecolors="black" if r["method"] in v["pareto_colour_psnr"] else "none")
-            ax.annotate(r["method"].replace("HR + AO ", "AO ").replace(" (8 rays)", ""),
-                        (r["seconds_per_frame"], r["metrics_17_on"]["colour_psnr"]), fontsize=6,
-                        xytext=(3, 2), textcoords="offset points")
         front = sorted((r for r in v["rows"] if r["method"] in v["pareto_colour_psnr"]),
                        key=lambda r: r["seconds_per_frame"])
         ax.plot([r["seconds_per_frame"] for r in front], [r["metrics_17_on"]["colour_psnr"] for r in front], "k--",
                 lw=0.7)
         ax.set(xscale="log", title=v["volume"], xlabel="s/frame (log)", ylabel="colour PSNR, frames 17+ (dB)")
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())   # unlabelled minor ticks: no overlap
         ax.grid(alpha=0.3, which="both")
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=7, frameon=False,
+               title="black edge: on the front of its volume (dashed)", title_fontsize=7)
     fig.suptitle(f"{doc['size'][0]}x{doc['size'][1]}: time vs colour error, held-out volumes")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.17, 1, 1))
     with atomic_write(path, ".png") as tmp:
         fig.savefig(tmp, dpi=100)
     plt.close(fig)
