@@ -25,7 +25,6 @@ from isosr_addon.metrics import frame_metrics  # noqa: E402
 from isosr_addon.pipeline import SRRenderer, SRSettings  # noqa: E402
 from isosr_addon.raycast import render_gbuffer  # noqa: E402
 from isosr_addon.training.dataset import VALIDATION_VOLUMES  # noqa: E402
-from isosr_addon.volume import load_volume  # noqa: E402
 
 TARGET_DB = 1.5   # issue 10: the AO network over the bilateral
 
@@ -35,9 +34,7 @@ def ao_psnr(pred, gt) -> float:
 
 
 def evaluate(name: str, size, frames: int, scored: list[int], rays: int, log) -> dict:
-    entry = {m["name"]: m for m in json.load(open(os.path.join(bench_ao.SHARED, "manifest.json")))}[name]
-    vol = load_volume(os.path.join(bench_ao.SHARED, entry["file"]))
-    iso = float(entry["otsu_isovalue"])
+    vol, iso = bench_ao.shared_volume(name)
     cams, enc = bench_ao.orbit(vol, size, frames, 1.0)
     bilateral = SRRenderer(vol, iso, cams, SRSettings(sr="ao", ao_rays=8))
     per = []

@@ -50,6 +50,12 @@ SHADING = SRSettings().shading
 KEYS = ("normal_psnr", "ao_psnr", "colour_psnr", "colour_ssim")
 
 
+def shared_volume(name: str):
+    """(Volume, Otsu isovalue) of a volume of ../shared/volumes by its manifest name."""
+    entry = {m["name"]: m for m in json.load(open(os.path.join(SHARED, "manifest.json")))}[name]
+    return load_volume(os.path.join(SHARED, entry["file"])), float(entry["otsu_isovalue"])
+
+
 def reference(vol, name: str, iso: float, cam, i: int, enc) -> np.ndarray:
     """The reference frame (2x2 spp, 256 AO rays) in the network encoding, cached outside the work tree (it
     is deterministic: same volume, camera and seed give the same frame)."""
@@ -95,12 +101,10 @@ def upsample(vol, k: int):
 
 def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], log, resample: int = 1,
              references_only: bool = False, ssaa: int = 1, raycast_ao=RAYCAST_AO) -> dict:
-    entry = {m["name"]: m for m in json.load(open(os.path.join(SHARED, "manifest.json")))}[name]
-    vol = load_volume(os.path.join(SHARED, entry["file"]))
+    vol, iso = shared_volume(name)
     if resample > 1:
         vol = upsample(vol, resample)
         name = f"{name} x{resample}"
-    iso = float(entry["otsu_isovalue"])
     cams, enc = orbit(vol, size, frames, degrees)
     ref = {i: reference(vol, name, iso, cams[i], i, enc) for i in scored}
     if references_only:

@@ -27,6 +27,7 @@ from isosr_addon.gbuffer import frame_name, preview_u8  # noqa: E402
 from isosr_addon.metrics import colour, masked_psnr  # noqa: E402
 from isosr_addon.passes import LAYER, mask_from_coverage  # noqa: E402
 from isosr_addon.pipeline import Shading  # noqa: E402
+from isosr_addon.pngio import write_png  # noqa: E402
 from isosr_addon.raycast import render_gbuffer  # noqa: E402
 from isosr_addon.volume import load_volume  # noqa: E402
 
@@ -97,7 +98,7 @@ def main():
         panels.append(labelled(png, [label, f"{secs:.3f} s/frame, colour {psnr:.1f} dB"]))
         summary.append(f"{label} {secs:.3f} s/frame {psnr:.2f} dB")
     ref_u8 = preview_u8(ref_combined)
-    Image.fromarray(ref_u8).save(ref_png)
+    write_png(ref_png, ref_u8)
     panels.append(labelled(ref_u8, ["reference: 2x2 samples, 256 AO rays", f"{t_ref:.2f} s"]))
     w, h = SIZE
     grid = Image.new("RGB", (2 * w + 4, 2 * h + 4), (255, 255, 255))

@@ -19,13 +19,12 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.join(ROOT, "scripts"))
 
-from bench_ao import KEYS, SHARED, orbit, reference  # noqa: E402
+from bench_ao import KEYS, orbit, reference, shared_volume  # noqa: E402
 from isosr_addon.aosr import FilterSettings  # noqa: E402
 from isosr_addon.atomic import write_json_atomic  # noqa: E402
 from isosr_addon.metrics import frame_metrics  # noqa: E402
 from isosr_addon.pipeline import SRRenderer, SRSettings  # noqa: E402
 from isosr_addon.training.dataset import VALIDATION_VOLUMES  # noqa: E402
-from isosr_addon.volume import load_volume  # noqa: E402
 
 BASE = SRSettings(sr="ao")
 F = FilterSettings()
@@ -34,14 +33,10 @@ F = FilterSettings()
 def variants() -> dict:
     """name -> SRSettings: the default, then one change at a time."""
     v = {"default": BASE}
-    for h in (4.0, 16.0, 32.0):
-        v[f"history {h:g}"] = dataclasses.replace(BASE, ao_filter=dataclasses.replace(F, history=h))
-    for s in (0.25, 0.6):
-        v[f"sigma {s:g}"] = dataclasses.replace(BASE, ao_filter=dataclasses.replace(F, sigma=s))
-    for t in (1.0, 2.0):
-        v[f"truncate {t:g}"] = dataclasses.replace(BASE, ao_filter=dataclasses.replace(F, truncate=t))
-    v["plane_tol 1"] = dataclasses.replace(BASE, ao_filter=dataclasses.replace(F, plane_tol=1.0))
-    v["plane_tol 4"] = dataclasses.replace(BASE, ao_filter=dataclasses.replace(F, plane_tol=4.0))
+    for field, values in (("history", (4.0, 16.0, 32.0)), ("sigma", (0.25, 0.6)), ("truncate", (1.0, 2.0)),
+                          ("plane_tol", (1.0, 4.0))):
+        for x in values:
+            v[f"{field} {x:g}"] = dataclasses.replace(BASE, ao_filter=dataclasses.replace(F, **{field: x}))
     for k in (4, 16, 32):
         v[f"ao_rays {k}"] = dataclasses.replace(BASE, ao_rays=k)
     v["ao_rays 16, sigma 0.6"] = dataclasses.replace(v["ao_rays 16"], ao_filter=v["sigma 0.6"].ao_filter)
@@ -50,9 +45,7 @@ def variants() -> dict:
 
 
 def evaluate(name: str, size, frames: int, scored: list[int], chosen: dict, log) -> dict:
-    entry = {m["name"]: m for m in json.load(open(os.path.join(SHARED, "manifest.json")))}[name]
-    vol = load_volume(os.path.join(SHARED, entry["file"]))
-    iso = float(entry["otsu_isovalue"])
+    vol, iso = shared_volume(name)
     cams, enc = orbit(vol, size, frames, 1.0)
     ref = {i: reference(vol, name, iso, cams[i], i, enc) for i in scored}
     rends = {m: SRRenderer(vol, iso, cams, s) for m, s in chosen.items()}
