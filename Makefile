@@ -40,20 +40,25 @@ setup: $(STAMP)
 demo: $(TRAIN_STAMP)
 	$(PY) scripts/demo.py
 
-# Two matrices, both always run, then one summary line each (pytest's own):
+# Two matrices, both always run, side by side (most of a fresh clone's test time is numba compiling each
+# interpreter's kernels, one core each), then one summary line each (pytest's own):
 # - Blender 5.0 (.venv: bpy 5.0.1, Python 3.11, numpy 1.26), every test; it needs the training extra too
 #   (ONNX-vs-PyTorch parity, the torch twins of the pipeline's functions);
 # - Blender 5.3 (.venv313: bpy 5.3.1, Python 3.13, numpy 2), every test but the training ones (-m "not train": torch
-#   is Python 3.11 only). Both install the same extension zip, built once into out/test-dist by the first run.
+#   is Python 3.11 only). Both install the same extension zip, built once into out/test-dist before they start.
+# The 5.0 run prints as it goes; the 5.3 run's log is printed when it ends. Each has its own pytest temp folder.
 MATRIX = $(1) -c "import importlib.metadata as m, sys; print('Blender %s (bpy wheel), Python %d.%d, numpy %s' % (m.version('bpy'), *sys.version_info[:2], m.version('numpy')))"
 test: $(TRAIN_STAMP) $(STAMP313)
-	@rm -rf out/test-dist out/test-logs; mkdir -p out/test-logs; \
+	@rm -rf out/test-dist out/test-logs out/test-tmp; mkdir -p out/test-logs out/test-tmp; \
 	export ISOSR_TEST_DIST="$(CURDIR)/out/test-dist"; \
 	m1=$$($(call MATRIX,$(PY))); m2=$$($(call MATRIX,$(PY313))); \
+	$(PY) scripts/extension.py "$$ISOSR_TEST_DIST" > out/test-logs/extension.log 2>&1 || { cat out/test-logs/extension.log; exit 1; }; \
+	echo "== $$m2: all tests but the training ones (-m 'not train'), in the background"; \
+	$(PY313) -m pytest -q -m "not train" --basetemp=out/test-tmp/py313 tests > out/test-logs/py313.log 2>&1 & pid2=$$!; \
 	echo "== $$m1: all tests"; \
-	$(PY) -m pytest -q tests 2>&1 | tee out/test-logs/py311.log; rc1=$${PIPESTATUS[0]}; \
-	echo "== $$m2: all tests but the training ones (-m 'not train')"; \
-	$(PY313) -m pytest -q -m "not train" tests 2>&1 | tee out/test-logs/py313.log; rc2=$${PIPESTATUS[0]}; \
+	$(PY) -m pytest -q --basetemp=out/test-tmp/py311 tests 2>&1 | tee out/test-logs/py311.log; rc1=$${PIPESTATUS[0]}; \
+	wait $$pid2; rc2=$$?; \
+	echo "== $$m2: all tests but the training ones (-m 'not train')"; cat out/test-logs/py313.log; \
 	summary() { line=$$(grep -E '^=* ?[0-9]+ (passed|failed|errors?|skipped|deselected)|^=* ?no tests ran' $$1 | tail -n 1); \
 	  echo "$$2: $${line:-no pytest summary line}$$([ $$3 -eq 0 ] || echo " (pytest exit $$3)")"; }; \
 	echo "== test matrices"; summary out/test-logs/py311.log "$$m1" $$rc1; summary out/test-logs/py313.log "$$m2" $$rc2; \
