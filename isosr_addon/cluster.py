@@ -107,8 +107,10 @@ def _start(cluster: str, settings):
             raise IsoSRError(f"cannot reach the Dask scheduler at {arg} ({exc}); start one with "
                              f"`dask scheduler` and workers with `dask worker {arg}`") from None
     per = settings.threads or max(1, (os.cpu_count() or 1) // arg)
-    local = distributed.LocalCluster(n_workers=arg, threads_per_worker=1, processes=True, dashboard_address=None,
-                                     memory_limit=0, silence_logs=logging.ERROR, preload=[__name__],
+    # no dashboard; the scheduler's HTTP server (it always has one) on a free port: a cluster already on 8787
+    # (another render, a user's own) would make it warn
+    local = distributed.LocalCluster(n_workers=arg, threads_per_worker=1, processes=True, dashboard_address=":0",
+                                     scheduler_kwargs={"dashboard": False}, memory_limit=0, silence_logs=logging.ERROR, preload=[__name__],
                                      env={"NUMBA_NUM_THREADS": str(per), "OMP_NUM_THREADS": str(per)})
     return distributed.Client(local), local, replace(settings, threads=per)
 

@@ -388,3 +388,28 @@ def test_a_first_ctrl_c_asks_to_stop_between_frames_and_a_second_stops_at_once(p
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
     with GracefulStop() as stop:   # nothing asked: nothing raised
         stop.check()
+
+
+def test_a_local_cluster_beside_one_on_the_default_port_starts_without_a_warning(recwarn):
+    """Two renders with --cluster at once (or a user's own Dask on 8787): the scheduler's HTTP server takes a free
+    port instead of warning that 8787 is in use, and no dashboard is served."""
+    import socket
+
+    from isosr_addon.pipeline import SRSettings
+
+    taken = socket.socket()
+    try:
+        taken.bind(("", 8787))
+        taken.listen()
+    except OSError:
+        pass   # something holds 8787 already: the same condition
+    try:
+        client, local, _ = cluster._start("local:1", SRSettings())
+        try:
+            assert local.scheduler.http_server.port != 8787
+            assert not [w for w in recwarn if "8787" in str(w.message)]
+        finally:
+            client.close()
+            local.close()
+    finally:
+        taken.close()
