@@ -538,11 +538,11 @@ def _resolve_sr(args) -> None:
 
 
 def _uses_network(args) -> bool:
-    if args.command == "bench":
-        return True
     if args.command != "render":
-        return False
-    return args.ao_upscale == "network" if args.sr == "ao" else args.upscale is None
+        return args.command == "bench"
+    from .pipeline import SRSettings   # render imports it anyway
+
+    return SRSettings(sr=args.sr, upscale=args.upscale, ao_upscale=args.ao_upscale).runs_network
 
 
 def _load_libraries(args) -> None:

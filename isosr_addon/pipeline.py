@@ -74,6 +74,16 @@ class SRSettings:
     accumulate: int = 1
     ao_filter: aosr.FilterSettings = field(default_factory=aosr.FilterSettings)
 
+    @property
+    def geometry_network(self) -> bool:
+        """A geometry network upscales the LR passes (sr "geometry" with no classical upscaler named)."""
+        return self.sr == "geometry" and self.upscale is None
+
+    @property
+    def runs_network(self) -> bool:
+        """A render with these settings runs onnxruntime: the geometry network or the AO network."""
+        return self.geometry_network or (self.sr == "ao" and self.ao_upscale == "network")
+
 SR_MODES = ("geometry", "ao")
 
 
@@ -164,7 +174,7 @@ class SRRenderer:
                              "for scenes with several surfaces or cut-aways")
         self.model = None
         self._ao = AOStrategy(self) if settings.sr == "ao" else None
-        if settings.upscale is None and self._ao is None:
+        if settings.geometry_network:
             self.model = SRModel.shared(settings.model, threads=settings.threads)
             if self.model.factor != settings.factor:
                 raise IsoSRError(f"model {self.model.path} is for {self.model.factor}x, not {settings.factor}x; "

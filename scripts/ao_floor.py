@@ -2,8 +2,8 @@
 volumes, orbit, reference and encoding), per scored frame: the reference's own noise (a second reference with
 other seeds), the 1-spp floor (1-spp geometry with `--rays` AO rays a pixel: the AO an exact 1-spp upscaler
 would output, as the reference's 2x2 sub-pixels see more than one point of the pixel), and the AO PSNR of the
-temporal bilateral (`--sr ao`, 8 rays) and of ray-casting 64 rays, against the reference and against the floor
-frame. Writes JSON; with --readme the table goes into README.md's <!-- ao_floor --> block.
+temporal bilateral (`--sr ao`, at its default AO rays unless --bilateral-rays) and of ray-casting 64 rays,
+against the reference and against the floor frame. Writes JSON; with --readme the table goes into README.md's <!-- ao_floor --> block.
 
     python scripts/ao_floor.py --out bench/ao_floor_1080.json --readme README.md
     python scripts/ao_floor.py --table bench/ao_floor_1080.json --readme README.md   # the table only
@@ -33,10 +33,10 @@ def ao_psnr(pred, gt) -> float:
     return float(frame_metrics(pred, gt, ssim=False)["ao_psnr"])
 
 
-def evaluate(name: str, size, frames: int, scored: list[int], rays: int, log) -> dict:
+def evaluate(name: str, size, frames: int, scored: list[int], rays: int, bilateral_rays: int, log) -> dict:
     vol, iso = bench_ao.shared_volume(name)
     cams, enc = bench_ao.orbit(vol, size, frames, 1.0)
-    bilateral = SRRenderer(vol, iso, cams, SRSettings(sr="ao", ao_rays=8))
+    bilateral = SRRenderer(vol, iso, cams, SRSettings(sr="ao", ao_rays=bilateral_rays))
     per = []
     for i in range(max(scored) + 1):
         frame = bilateral.render(i)
@@ -70,7 +70,8 @@ def table(doc: dict) -> str:
              f"(mean); AO PSNR in dB over the covered pixels. Floor: 1-spp geometry with {doc['rays']} AO rays a "
              f"pixel, scored against the 2x2-spp reference. `to remove`: the share of the bilateral's own error "
              f"(its MSE above the floor's) that a method must remove to score +{TARGET_DB} dB over it.", "",
-             "| volume | reference vs a second seed | floor (1-spp, exact AO) | `--sr ao` (bilateral, 8 rays) | "
+             "| volume | reference vs a second seed | floor (1-spp, exact AO) | "
+             f"`--sr ao` (bilateral, {doc.get('bilateral_rays', 8)} rays) | "
              "64 rays | room above `--sr ao` | to remove for +1.5 dB |", "|---|---|---|---|---|---|---|"]
     for v in doc["volumes"]:
         m = v["mean"]
@@ -87,6 +88,8 @@ def main():
     ap.add_argument("--frames", type=int, default=32, help="bench_ao's orbit length (default 32)")
     ap.add_argument("--scored", default="21,29", help="frame numbers scored (1-based, default 21,29)")
     ap.add_argument("--rays", type=int, default=1024, help="AO rays a pixel of the floor frame (default 1024)")
+    ap.add_argument("--bilateral-rays", type=int, default=SRSettings().ao_rays,
+                    help=f"AO rays a sample of the bilateral (default {SRSettings().ao_rays}, --sr ao's)")
     ap.add_argument("--volumes", default=",".join(VALIDATION_VOLUMES))
     ap.add_argument("--out")
     ap.add_argument("--table", help="print the markdown table of a JSON this script wrote")
@@ -97,11 +100,11 @@ def main():
     else:
         size = tuple(int(x) for x in args.size.split("x"))
         scored = [int(x) - 1 for x in args.scored.split(",")]
-        doc = dict(size=list(size), frames=[i + 1 for i in scored], rays=args.rays, command=" ".join(sys.argv),
+        doc = dict(size=list(size), frames=[i + 1 for i in scored], rays=args.rays, bilateral_rays=args.bilateral_rays, command=" ".join(sys.argv),
                    machine=f"{platform.machine()}, {os.cpu_count()} cores", volumes=[])
         log = lambda m: print(m, file=sys.stderr, flush=True)
         for name in args.volumes.split(","):
-            doc["volumes"].append(evaluate(name, size, args.frames, scored, args.rays, log))
+            doc["volumes"].append(evaluate(name, size, args.frames, scored, args.rays, args.bilateral_rays, log))
             if args.out:
                 write_json_atomic(args.out, doc)
     if args.readme:
