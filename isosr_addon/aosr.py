@@ -94,8 +94,8 @@ class FilterSettings:
     # at an empty history (sparse samples need the width: 1.5 there lost up to 0.16 dB); bench/ao_sr_1080.json
     truncate: float = 1.5
     truncate_empty: float = 2.0
-    plane_tol: float = 2.0      # tangent-plane distance, in pixel footprints
-    normal_power: int = 8       # a power of 2
+    plane_tol: float = 2.0      # tangent-plane distance, in pixel footprints (the normal term is (n_p . n_q)^8,
+                                # fixed in bilateral_kernel)
     reproject_normal: float = 0.9
 
 
@@ -125,7 +125,7 @@ def bilateral(g: GBuffer, camera: Camera, value: np.ndarray, count: np.ndarray, 
     out = np.empty(g.shape, np.float32)
     bilateral_kernel(value, count, g.position, g.normal, g.coverage, g.depth, float(camera.focal_px),
                      int(factor), float(fs.sigma * factor), float(fs.sigma_min), float(fs.truncate),
-                     float(fs.truncate_empty), float(fs.plane_tol), int(fs.normal_power), AO_BACKGROUND, out)
+                     float(fs.truncate_empty), float(fs.plane_tol), AO_BACKGROUND, out)
     return out
 
 

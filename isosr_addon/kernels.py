@@ -783,17 +783,16 @@ def reproject_history_kernel(pos, nrm, cov, depth, focal, prev_pos, prev_nrm, pr
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
 def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, sigma_min, truncate,
-                     truncate_empty, plane_tol, normal_power, background, out):
-    """Joint bilateral filter of sparse, accumulated samples (value, count; count 0 off the surface, as
-    reproject and add_samples leave it) guided by the exact HR geometry (aosr.py): out[p] = sum_q w(p, q)
-    count_q value_q / sum_q w(p, q) count_q over q within min(radius, ceil(t sigma)) pixels (t = truncate, or
-    truncate_empty where p has no sample of its own: sparse samples need the wider window); w = spatial
-    Gaussian (sigma = sigma0 / sqrt(1 + count_p), at least sigma_min, pixels) x max(1 - x/4, 0)^4 for x =
-    (distance of q's point from p's tangent plane / (plane_tol pixel footprints))^2 (exp(-x) near 0, exactly 0
-    from x = 4: no exp per tap) x max(n_p . n_q, 0)^normal_power (normal_power a power of 2), plus 1e-6 of
-    the spatial weight so a pixel whose neighbours all differ still takes their mean; `background` at
-    uncovered pixels and where nothing is sampled nearby. float32 sums; the taps have no branch (a tap of count
-    0 weighs 0), which is what makes the inner loop fast."""
+                     truncate_empty, plane_tol, background, out):
+    """Joint bilateral filter of sparse, accumulated samples (value, count; count 0 off the surface, as reproject
+    and add_samples leave it) guided by the exact HR geometry (aosr.py): out[p] = sum_q w(p, q) count_q value_q /
+    sum_q w(p, q) count_q over q within min(radius, ceil(t sigma)) pixels (t = truncate, or truncate_empty where p
+    has no sample of its own: sparse samples need the wider window); w = spatial Gaussian (sigma = sigma0 / sqrt(1 +
+    count_p), at least sigma_min, pixels) x max(1 - x/4, 0)^4 for x = (distance of q's point from p's tangent plane
+    / (plane_tol pixel footprints))^2 (exp(-x) near 0, exactly 0 from x = 4: no exp per tap) x max(n_p . n_q, 0)^8,
+    plus 1e-6 of the spatial weight so a pixel whose neighbours all differ still takes their mean; `background` at
+    uncovered pixels and where nothing is sampled nearby. float32 sums; the taps have no branch (a tap of count 0
+    weighs 0), which is what makes the inner loop fast."""
     H, W = cov.shape
     one, zero = np.float32(1.0), np.float32(0.0)
     for r in nb.prange(H):
@@ -821,10 +820,12 @@ def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, 
                     t = max(one - d * d * quarter_inv_foot2, zero)
                     t *= t
                     wn = max(nx * nrm[rr, cc, 0] + ny * nrm[rr, cc, 1] + nz * nrm[rr, cc, 2], zero)
-                    p = normal_power
-                    while p > 1:
-                        wn *= wn
-                        p //= 2
+                    # ^8 as three squarings written out: a power given at run time (a loop of squarings) kept the
+                    # taps from vectorizing; the filter stage, median of 4 whole processes, 0.12 -> 0.11 s (nut)
+                    # and 0.11 -> 0.10 s (engine) at 1080p (bench/bilateral_power_ab_*.json)
+                    wn *= wn
+                    wn *= wn
+                    wn *= wn
                     w = ws * (t * t * wn + np.float32(1e-6))
                     num += w * value[rr, cc]
                     den += w

@@ -4,9 +4,12 @@ alternating (so the machine's drift falls on both), each run timed from start to
     python scripts/ab_processes.py --before /tmp/old --pairs 3 --out bench/X.json -- render VOL --iso V --sr ao ...
 
 Each run writes into a fresh temporary folder (`--out DIR` is appended to the command) that is removed after.
-One unrecorded run per checkout first, so numba's compile (once per checkout) is not timed.
+One unrecorded run per checkout first, so numba's compile (once per checkout) is not timed. Where the command
+writes timings.json (render), each run also keeps its in-process stage times: the median over frames 2 on of
+each stage (frame 1 has no history to carry).
 """
 import argparse
+import json
 import os
 import shutil
 import statistics
@@ -26,13 +29,24 @@ def commit(path: str) -> str:
                           text=True).stdout.strip()
 
 
-def run(checkout: str, args: list) -> float:
+def stage_medians(out: str) -> dict:
+    """{stage: median seconds over frames 2 on} of a render's timings.json, {} without one."""
+    path = os.path.join(out, "timings.json")
+    if not os.path.exists(path):
+        return {}
+    frames = json.load(open(path))["frames"][1:]
+    stages = sorted({k for f in frames for k, v in f.items() if isinstance(v, float)})
+    return {k: round(statistics.median(f.get(k, 0.0) for f in frames), 4) for k in stages}
+
+
+def run(checkout: str, args: list) -> tuple[float, dict]:
+    """(wall seconds, stage_medians) of one whole process."""
     out = tempfile.mkdtemp(prefix="isosr-ab-")
     try:
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-m", "isosr_addon", *args, "--out", out], cwd=checkout, check=True,
                        stdout=subprocess.DEVNULL)
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, stage_medians(out)
     finally:
         shutil.rmtree(out, ignore_errors=True)
 
@@ -52,13 +66,18 @@ def main():
     runs = []
     for i in range(a.pairs):
         for side in (("before", "after") if i % 2 == 0 else ("after", "before")):
-            runs.append(dict(side=side, wall_s=round(run(sides[side], args), 3)))
+            wall, stages = run(sides[side], args)
+            runs.append(dict(side=side, wall_s=round(wall, 3), stage_median_s=stages))
             print(runs[-1], flush=True)
     med = {s: statistics.median(r["wall_s"] for r in runs if r["side"] == s) for s in sides}
+    stage_med = {s: {k: round(statistics.median(r["stage_median_s"][k] for r in runs if r["side"] == s
+                                                 and k in r["stage_median_s"]), 4)
+                     for k in sorted({k for r in runs if r["side"] == s for k in r["stage_median_s"]})}
+                 for s in sides}
     write_json_atomic(a.out, dict(
         command=" ".join(["scripts/ab_processes.py", *sys.argv[1:]]), isosr_args=args,
         commits={s: commit(p) for s, p in sides.items()}, machine=f"{os.uname().machine}, {os.cpu_count()} cores",
-        runs=runs, median_wall_s=med, speedup=round(med["before"] / med["after"], 3)))
+        runs=runs, median_wall_s=med, speedup=round(med["before"] / med["after"], 3), median_stage_s=stage_med))
     print(f"median wall: before {med['before']:.2f} s, after {med['after']:.2f} s "
           f"({med['before'] / med['after']:.2f}x)")
 

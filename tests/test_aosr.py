@@ -116,6 +116,40 @@ def test_bilateral_window_is_wider_where_a_pixel_has_no_sample_of_its_own():
     assert 0.3 + 1e-3 < wide[8, 12] < 0.9       # 2 sigma reaches the sample 3 px away
 
 
+def bilateral_by_definition(g, focal, value, count, factor, fs):
+    """bilateral_kernel's documented formula, tap by tap in float64 numpy: the independent path it is checked
+    against."""
+    H, W = g.shape
+    out = np.ones((H, W))
+    sigma0 = fs.sigma * factor
+    for r, c in zip(*np.nonzero(g.coverage > 0)):
+        sigma = max(fs.sigma_min, sigma0 / np.sqrt(1.0 + count[r, c]))
+        rad = min(factor, int(np.ceil((fs.truncate if count[r, c] > 0 else fs.truncate_empty) * sigma)))
+        rr, cc = np.mgrid[max(r - rad, 0):min(r + rad + 1, H), max(c - rad, 0):min(c + rad + 1, W)]
+        spatial = np.exp(-0.5 * ((rr - r) ** 2 + (cc - c) ** 2) / sigma ** 2) * count[rr, cc]
+        n, p = g.normal[r, c].astype(np.float64), g.position[r, c].astype(np.float64)
+        x = (((g.position[rr, cc] - p) @ n) / (fs.plane_tol * g.depth[r, c] / focal)) ** 2
+        w = spatial * (np.maximum(1 - x / 4, 0) ** 4 * np.maximum(g.normal[rr, cc] @ n, 0) ** 8 + 1e-6)
+        if w.sum() > 0:
+            out[r, c] = (w * value[rr, cc]).sum() / w.sum()
+    return out
+
+
+def test_bilateral_filter_is_its_documented_formula_on_a_real_frame():
+    """The kernel against bilateral_by_definition on the demo volume's passes, with samples of 0-8 frames of
+    history (a zero count where a pixel has none): every weight term, the windows and the background."""
+    vol = load_volume(NUT)
+    cam = orbit_path(*vol.bounding_sphere(), 1, 64, 48, azimuth_start=20.0)[0]
+    g = render_gbuffer(vol, cam, NUT_ISO)
+    rng = np.random.default_rng(1)
+    count = np.where(g.coverage > 0, rng.integers(0, 9, g.shape) * (rng.random(g.shape) < 0.6), 0).astype(np.float32)
+    value = np.where(count > 0, rng.random(g.shape), 0).astype(np.float32)
+    assert (g.coverage > 0).mean() > 0.15 and ((count == 0) & (g.coverage > 0)).sum() > 100
+    fs = aosr.FilterSettings()
+    got = aosr.bilateral(g, cam, value, count, 4, fs)
+    np.testing.assert_allclose(got, bilateral_by_definition(g, cam.focal_px, value, count, 4, fs), atol=2e-5)
+
+
 def test_reproject_keeps_the_same_surface_and_drops_another():
     vol = load_volume(NUT)
     cams = orbit_path(*vol.bounding_sphere(), 2, 96, 64, azimuth_start=30, azimuth_end=33)
