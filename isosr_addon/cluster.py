@@ -110,7 +110,8 @@ def _start(cluster: str, settings):
     # no dashboard; the scheduler's HTTP server (it always has one) on a free port: a cluster already on 8787
     # (another render, a user's own) would make it warn
     local = distributed.LocalCluster(n_workers=arg, threads_per_worker=1, processes=True, dashboard_address=":0",
-                                     scheduler_kwargs={"dashboard": False}, memory_limit=0, silence_logs=logging.ERROR, preload=[__name__],
+                                     scheduler_kwargs={"dashboard": False}, memory_limit=0,
+                                     silence_logs=logging.ERROR, preload=[__name__],
                                      env={"NUMBA_NUM_THREADS": str(per), "OMP_NUM_THREADS": str(per)})
     return distributed.Client(local), local, replace(settings, threads=per)
 

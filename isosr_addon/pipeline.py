@@ -84,6 +84,7 @@ class SRSettings:
         """A render with these settings runs onnxruntime: the geometry network or the AO network."""
         return self.geometry_network or (self.sr == "ao" and self.ao_upscale == "network")
 
+
 SR_MODES = ("geometry", "ao")
 
 

@@ -3,7 +3,8 @@ volumes, orbit, reference and encoding), per scored frame: the reference's own n
 other seeds), the 1-spp floor (1-spp geometry with `--rays` AO rays a pixel: the AO an exact 1-spp upscaler
 would output, as the reference's 2x2 sub-pixels see more than one point of the pixel), and the AO PSNR of the
 temporal bilateral (`--sr ao`, at its default AO rays unless --bilateral-rays) and of ray-casting 64 rays,
-against the reference and against the floor frame. Writes JSON; with --readme the table goes into README.md's <!-- ao_floor --> block.
+against the reference and against the floor frame. Writes JSON; with --readme the table goes into README.md's
+<!-- ao_floor --> block.
 
     python scripts/ao_floor.py --out bench/ao_floor_1080.json --readme README.md
     python scripts/ao_floor.py --table bench/ao_floor_1080.json --readme README.md   # the table only
@@ -100,7 +101,8 @@ def main():
     else:
         size = tuple(int(x) for x in args.size.split("x"))
         scored = [int(x) - 1 for x in args.scored.split(",")]
-        doc = dict(size=list(size), frames=[i + 1 for i in scored], rays=args.rays, bilateral_rays=args.bilateral_rays, command=" ".join(sys.argv),
+        doc = dict(size=list(size), frames=[i + 1 for i in scored], rays=args.rays,
+                   bilateral_rays=args.bilateral_rays, command=" ".join(sys.argv),
                    machine=f"{platform.machine()}, {os.cpu_count()} cores", volumes=[])
         log = lambda m: print(m, file=sys.stderr, flush=True)
         for name in args.volumes.split(","):
