@@ -281,6 +281,29 @@ UPSCALER_MODES = {"FAST": dict(model="fast"), "FAST_INT8": dict(model="fast_int8
 # bench/ao_sr_1080.json), as the CLI's default --sr
 DEFAULT_UPSCALER = "AO_BILATERAL"
 
+# A file remembers the version of these defaults it was saved under (settings_version, stamped by
+# handlers.on_save_pre). An IsoSR scene of an older file whose property was left at its default meant that
+# version's default, and gets it on load (handlers.on_load_post), so the file renders as it did. Version 0: every
+# file saved before the defaults changed to the full-res geometry Upscaler and 16 AO rays.
+SETTINGS_VERSION = 1
+OLD_DEFAULTS = {0: {"model": "FAST", "ao_rays": 8}}
+
+
+def keep_old_defaults(scene) -> list[str]:
+    """On load: set what an IsoSR scene of an older settings_version left at that version's defaults to those
+    values (the oldest version's first), then stamp the current version. Returns `name = value` of each one set;
+    nothing for a current file or a scene of another render engine (it takes the new defaults)."""
+    s = scene.isosr
+    kept = []
+    if scene.render.engine == "ISOSR":
+        for version in range(s.settings_version, SETTINGS_VERSION):
+            for name, value in OLD_DEFAULTS.get(version, {}).items():
+                if not s.is_property_set(name):
+                    setattr(s, name, value)
+                    kept.append(f"{name} = {value!r}")
+    s.settings_version = SETTINGS_VERSION
+    return kept
+
 
 def sr_settings(settings, transparent: bool, frame_step: int = 1, lights: tuple = (), world=None):
     from ..isosr_addon.pipeline import SRSettings

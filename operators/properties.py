@@ -99,6 +99,8 @@ class IsoSRSettings(bpy.types.PropertyGroup):
     # changes the scene's range, and the recurrence's warm-up and depth range must still see the whole path.
     path_start: IntProperty(name="Path Start", default=1, options={"HIDDEN"})
     path_end: IntProperty(name="Path End", default=0, options={"HIDDEN"})
+    # the version of the defaults the file was saved under (bridge.SETTINGS_VERSION; 0: before it was stamped)
+    settings_version: IntProperty(name="Settings Version", default=0, options={"HIDDEN"})
     color: FloatVectorProperty(name="Color", subtype="COLOR", size=3, min=0, max=1, default=_S.color)
     light: FloatVectorProperty(name="Light", subtype="DIRECTION", size=3, default=_S.light_dir,
                                description="Light direction in camera space (0, 0, 1: a headlight)")

@@ -391,6 +391,50 @@ def test_a_new_scene_renders_full_res_geometry_with_upscaled_ao_by_default(addon
     assert addon.operators.bridge.scene_sr_settings(bpy.context.scene).sr == "geometry"
 
 
+def test_a_file_saved_before_the_defaults_changed_renders_as_it_did(addon, tmp_path, capsys):
+    """An IsoSR scene saved before the settings were versioned (settings_version 0: Upscaler default Fast network,
+    8 AO rays) keeps those where it left them at their defaults; what it set stays, and a file saved now (stamped)
+    or a scene of another engine takes the current defaults."""
+    bridge = addon.operators.bridge
+    blend, _ = build_scene(tmp_path, "BILINEAR", frames=1)
+    s = bpy.context.scene.isosr
+    assert s.settings_version == bridge.SETTINGS_VERSION         # stamped by the save
+
+    def reopen_as_old(**set_props):
+        s = bpy.context.scene.isosr
+        for name in ("model", "ao_rays"):
+            s.property_unset(name)
+        for name, value in set_props.items():
+            setattr(s, name, value)
+        s.property_unset("settings_version")
+        lst = bpy.app.handlers.save_pre   # an old IsoSR saved without the stamp
+        stamp = addon.operators.handlers.on_save_pre
+        lst.remove(stamp)
+        try:
+            bpy.ops.wm.save_as_mainfile(filepath=blend)
+        finally:
+            lst.append(stamp)
+        bpy.ops.wm.open_mainfile(filepath=blend)
+        return bpy.context.scene.isosr
+
+    old = reopen_as_old()
+    assert (old.model, old.ao_rays, old.settings_version) == ("FAST", 8, bridge.SETTINGS_VERSION)
+    assert "keeps its defaults of then: model = 'FAST', ao_rays = 8" in capsys.readouterr().out
+    assert bridge.scene_sr_settings(bpy.context.scene).sr == "geometry"
+    old = reopen_as_old(model="AO_BILATERAL")                    # set by the user: kept, its rays pinned
+    assert (old.model, old.ao_rays) == ("AO_BILATERAL", 8)
+    bpy.context.scene.render.engine = "CYCLES"                  # not an IsoSR scene: the current defaults
+    old = reopen_as_old()
+    assert (old.model, old.ao_rays) == (bridge.DEFAULT_UPSCALER, 16)
+    bpy.context.scene.render.engine = "ISOSR"
+    for name in ("model", "ao_rays"):                           # saved now: the current defaults
+        bpy.context.scene.isosr.property_unset(name)
+    bpy.ops.wm.save_as_mainfile(filepath=blend)
+    bpy.ops.wm.open_mainfile(filepath=blend)
+    now = bpy.context.scene.isosr
+    assert (now.model, now.ao_rays) == (bridge.DEFAULT_UPSCALER, 16)
+
+
 def test_panels_draw_existing_properties_and_operators(addon, tmp_path):
     build_scene(tmp_path, "BILINEAR", frames=1)
     panels = addon.operators.panels
