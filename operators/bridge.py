@@ -309,10 +309,11 @@ def sr_settings(settings, transparent: bool, frame_step: int = 1, lights: tuple 
     from ..isosr_addon.pipeline import SRSettings
 
     mode = UPSCALER_MODES[settings.model]
-    if mode.get("sr") == "ao" and settings.source != "RAYCAST":
-        raise IsoSRError("the full-res geometry modes ray-cast the volume: set G-buffer to IsoSR ray-caster")
+    # G-buffer picks the source of the low-res passes that a geometry upscaler reads: the full-res geometry modes
+    # ray-cast at full size whatever it says (the panel shows it inactive then)
+    source = "raycast" if mode.get("sr") == "ao" else settings.source.lower()
     return SRSettings(factor=int(settings.factor), ao=settings.ao, temporal=settings.temporal,
-                      warmup=settings.warmup, restart_every=settings.restart_every, source=settings.source.lower(),
+                      warmup=settings.warmup, restart_every=settings.restart_every, source=source,
                       max_gap=max(1, frame_step),
                       ao_rays=settings.ao_rays, accumulate=settings.accumulate,
                       shading=shading_for(settings, transparent, lights, world), **mode)

@@ -56,10 +56,13 @@ def draw_settings(layout, s, render_buttons=True):
         draw_volume(col, s.volume_object.data.isosr)
     col.prop(s, "use_scene_lights")
     col.separator()
-    col.prop(s, "source")
+    full_res = s.model.startswith("AO_")   # full-res geometry: no low-res G-buffer to pick a source for
+    sub = col.column()
+    sub.active = not full_res
+    sub.prop(s, "source")
     col.prop(s, "factor")
     col.prop(s, "model")
-    if s.model.startswith("AO_"):
+    if full_res:
         sub = col.column()
         sub.active = s.ao
         sub.prop(s, "ao_rays")

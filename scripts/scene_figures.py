@@ -123,7 +123,8 @@ class Recorder:
 
     def prop(self, data, name, text=None, **_):
         p = data.bl_rna.properties[name]
-        self.lines.append("  " * self.depth + (text if text is not None else p.name or name))
+        self.lines.append("  " * self.depth + (text if text is not None else p.name or name)
+                          + ("" if self.active else " (greyed out)"))
 
     def operator(self, idname, text=None, icon=None, **_):
         import bpy

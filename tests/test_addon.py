@@ -387,8 +387,12 @@ def test_a_new_scene_renders_full_res_geometry_with_upscaled_ao_by_default(addon
     assert (settings.sr, settings.ao_upscale) == ("ao", "bilateral")
     core = SRSettings()   # the panel's defaults are the core's
     assert (settings.ao_rays, settings.accumulate, settings.warmup) == (core.ao_rays, core.accumulate, core.warmup)
+    # G-buffer Cycles is for the geometry upscalers' low-res passes: the full-res modes ray-cast regardless
+    s.source = "CYCLES"
+    assert addon.operators.bridge.scene_sr_settings(bpy.context.scene).source == "raycast"
     s.model = "FAST"
-    assert addon.operators.bridge.scene_sr_settings(bpy.context.scene).sr == "geometry"
+    settings = addon.operators.bridge.scene_sr_settings(bpy.context.scene)
+    assert (settings.sr, settings.source) == ("geometry", "cycles")
 
 
 def test_a_file_saved_before_the_defaults_changed_renders_as_it_did(addon, tmp_path, capsys):
