@@ -322,3 +322,24 @@ def test_covered_box_is_aligned_and_holds_the_surface():
     cov[95:, 125:] = 1   # reaching the frame's corner: clipped to the frame
     rs, cs = aosr.covered_box(cov, 16, 8)
     assert rs.stop == 100 and cs.stop == 130
+
+
+def test_the_default_mode_stays_finite_inside_the_solid_and_on_an_empty_frame(sphere):
+    """`--sr ao` over 4 frames from inside the sphere (every pixel covered, the wall a radius away) and of an
+    isovalue above the data (nothing covered): finite passes, AO in [0, 1], the background's AO where nothing is."""
+    from isosr_addon.camera import Camera, look_at
+
+    from conftest import SPHERE_C
+
+    inside = [Camera(matrix_world=look_at(SPHERE_C, np.add(SPHERE_C, (1.0, 0.1 * i, 0.0))), width=37, height=23,
+                     clip_start=1e-3).with_fov(np.radians(70)) for i in range(4)]
+    for iso, full in ((0.0, True), (float(sphere.value_range()[1]) + 1.0, False)):
+        renderer = SRRenderer(sphere, iso, inside, SRSettings(sr="ao"))
+        for i in range(4):
+            f = renderer.render(i)
+            g = f.gbuffer
+            assert all(np.all(np.isfinite(x)) for x in (g.ao, g.depth, g.vector, f.combined))
+            assert np.all(g.coverage == (1.0 if full else 0.0))
+            assert 0.0 <= g.ao.min() and g.ao.max() <= 1.0
+            if not full:
+                assert np.all(g.ao == 1.0)

@@ -74,3 +74,32 @@ def test_extreme_voxel_sizes_give_same_normalised_passes(tmp_path, sphere, voxel
     assert np.abs(g2.depth[g1.hit] / scale - g1.depth[g1.hit]).max() < 0.01 * SPHERE_VOXEL
     assert np.abs(g2.normal - g1.normal).max() < 1e-4
     assert np.abs(g2.ao - g1.ao).max() < 1e-3
+
+
+@pytest.mark.parametrize("voxel", [1e-4, 1e4])
+def test_the_default_render_mode_is_the_same_at_extreme_voxel_sizes(voxel):
+    """`--sr ao` (the default: full-res geometry, jittered AO accumulated and bilateral-filtered through the
+    reprojection) over a 6-frame orbit of a tower on a slab (its foot a crease: real occlusion), at a size the
+    factor does not divide: the same voxels at voxel size 1e-4 and 1e4 give the AO and shaded frames of voxel
+    size 1, every value finite. The filter's and the reprojection's tolerances are in pixel footprints, so nothing
+    in them may depend on the world's scale."""
+    from conftest import block_volume
+    from isosr_addon.camera import orbit_path
+    from isosr_addon.pipeline import SRRenderer, SRSettings
+
+    frames = {}
+    for v in (1.0, voxel):
+        vol = block_volume((40, 40, 40), [((0, 0, 0), (40, 40, 10)), ((12, 12, 10), (28, 28, 30))], voxel=v)
+        c, r = vol.bounding_sphere()
+        cams = orbit_path(c, r, 6, 74, 58, azimuth_start=30, azimuth_end=40, elevation=35)
+        renderer = SRRenderer(vol, 0.5, cams, SRSettings(sr="ao"))
+        frames[v] = [renderer.render(i) for i in range(6)]
+    for a, b in zip(frames[1.0], frames[voxel]):
+        for f in (a, b):
+            assert all(np.all(np.isfinite(x)) for x in (f.gbuffer.ao, f.gbuffer.depth, f.gbuffer.vector, f.combined))
+            assert f.gbuffer.ao.min() >= 0 and f.gbuffer.ao.max() <= 1
+        hit = a.gbuffer.coverage > 0
+        assert hit.sum() > 500 and np.array_equal(hit, b.gbuffer.coverage > 0)
+        assert np.abs(a.gbuffer.ao - b.gbuffer.ao).max() < 1e-3
+        assert np.abs(a.combined - b.combined).max() < 2e-3
+    assert frames[1.0][-1].gbuffer.ao[hit].std() > 0.02   # real occlusion, not a constant that passes anyway
