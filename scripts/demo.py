@@ -1,6 +1,6 @@
 """`make demo`: the main job on the shipped sample volume (held out of training), as a newcomer should see it.
 
-Renders a 24-frame orbit of demo_data/vtk_nut.vdb at 640x360 three ways through the CLI: LR ray-cast + bilinear
+Renders a 24-frame orbit of demo_data/vtk_neghip.vdb at 640x360 three ways through the CLI: LR ray-cast + bilinear
 upscaling, LR ray-cast + the fast network (the geometry is super-resolved), and `--sr ao` (the geometry ray-cast
 at full size, AO sampled at 1/4 size, accumulated and joint-bilateral filtered: the mode this CPU favours); then
 the full-resolution reference (2x2 samples, 256 AO rays) of frame 20, the first after `--sr ao`'s 16-frame
@@ -31,8 +31,11 @@ from isosr_addon.pngio import write_png  # noqa: E402
 from isosr_addon.raycast import render_gbuffer  # noqa: E402
 from isosr_addon.volume import load_volume  # noqa: E402
 
-VDB = os.path.join(ROOT, "demo_data", "vtk_nut.vdb")
-ISO = 135.44
+# neghip, not the nut the tests use: its lobes occlude each other (at 64 rays a tenth of its pixels have AO < 0.8
+# on this orbit, none of the nut's), so the picture shows what the AO passes are for
+VDB = os.path.join(ROOT, "demo_data", "vtk_neghip.vdb")
+ISO = 100.71
+DISTANCE = 3.6  # bounding radii: the surface fills ~12% of the frame and stays inside it all the orbit
 SIZE = (640, 360)
 FRAMES = 24
 SHOWN = 20      # after --sr ao's jitter cycle (16 frames): what every later frame of an animation looks like
@@ -75,13 +78,14 @@ def main():
     from PIL import Image
 
     common = [VDB, "--iso", str(ISO), "--size", f"{SIZE[0]}x{SIZE[1]}", "--frames", str(FRAMES),
-              "--elevation", "30", "--overwrite"]
+              "--elevation", "30", "--distance", str(DISTANCE), "--overwrite"]
     for name, _, extra in METHODS:
         if cli(["render", *common, *extra, "--out", os.path.join(OUT, name)]) != 0:
             return 2
     vol = load_volume(VDB)
     c, r = vol.bounding_sphere()
-    cam = orbit_path(c, r, FRAMES, *SIZE, azimuth_start=30.0, azimuth_end=390.0, elevation=30.0)[SHOWN - 1]
+    cam = orbit_path(c, r, FRAMES, *SIZE, azimuth_start=30.0, azimuth_end=390.0, elevation=30.0,
+                     distance=DISTANCE)[SHOWN - 1]
     t0 = time.perf_counter()
     ref = render_gbuffer(vol, cam, ISO, ssaa=2, ao_samples=256, seed=SHOWN - 1)
     t_ref = time.perf_counter() - t0
