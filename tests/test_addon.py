@@ -486,8 +486,8 @@ def test_a_volume_without_a_file_is_rendered_from_its_evaluated_grids(addon, tmp
     assert abs(float(depth[14:18, 22:26].mean()) - 5.0) < 0.05   # one voxel
     import tempfile
 
-    def temporary_vdbs():
-        return [f for f in os.listdir(tempfile.gettempdir()) if f.startswith("isosr_gen") and f.endswith(".vdb")]
+    def temporary_vdbs():   # this process's (the other test matrix runs beside it, with its own)
+        return [f for f in os.listdir(tempfile.gettempdir()) if f == f"isosr_gen_{os.getpid()}.vdb"]
 
     assert not temporary_vdbs()   # the VDB written for the render is gone
     # an animation keeps one job (and the recurrent state) although the VDB is written again every frame
