@@ -281,6 +281,11 @@ UPSCALER_MODES = {"FAST": dict(model="fast"), "FAST_INT8": dict(model="fast_int8
 # bench/ao_sr_1080.json), as the CLI's default --sr
 DEFAULT_UPSCALER = "AO_BILATERAL"
 
+
+def full_res_geometry(upscaler: str) -> bool:
+    """The Upscaler item ray-casts the geometry at full size (sr "ao"): no low-res passes, so no G-buffer source."""
+    return UPSCALER_MODES[upscaler].get("sr") == "ao"
+
 # A file remembers the version of these defaults it was saved under (settings_version, stamped by
 # handlers.on_save_pre). An IsoSR scene of an older file whose property was left at its default meant that
 # version's default, and gets it on load (handlers.on_load_post), so the file renders as it did. Version 0: every
@@ -311,7 +316,7 @@ def sr_settings(settings, transparent: bool, frame_step: int = 1, lights: tuple 
     mode = UPSCALER_MODES[settings.model]
     # G-buffer picks the source of the low-res passes that a geometry upscaler reads: the full-res geometry modes
     # ray-cast at full size whatever it says (the panel shows it inactive then)
-    source = "raycast" if mode.get("sr") == "ao" else settings.source.lower()
+    source = "raycast" if full_res_geometry(settings.model) else settings.source.lower()
     return SRSettings(factor=int(settings.factor), ao=settings.ao, temporal=settings.temporal,
                       warmup=settings.warmup, restart_every=settings.restart_every, source=source,
                       max_gap=max(1, frame_step),

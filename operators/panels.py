@@ -1,7 +1,7 @@
 """Panels: Properties > Render (when the engine is IsoSR) and Properties > Volume data."""
 import bpy
 
-from . import warmup
+from . import bridge, warmup
 
 
 class ISOSR_UL_surfaces(bpy.types.UIList):
@@ -56,7 +56,7 @@ def draw_settings(layout, s, render_buttons=True):
         draw_volume(col, s.volume_object.data.isosr)
     col.prop(s, "use_scene_lights")
     col.separator()
-    full_res = s.model.startswith("AO_")   # full-res geometry: no low-res G-buffer to pick a source for
+    full_res = bridge.full_res_geometry(s.model)
     sub = col.column()
     sub.active = not full_res
     sub.prop(s, "source")

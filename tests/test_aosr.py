@@ -10,7 +10,7 @@ from isosr_addon.ao import ao_at_points
 from isosr_addon.camera import orbit_path
 from isosr_addon.errors import IsoSRError
 from isosr_addon.exr import read_exr
-from isosr_addon.passes import GBuffer
+from isosr_addon.passes import AO_BACKGROUND, GBuffer
 from isosr_addon.pipeline import SRRenderer, SRSettings
 from isosr_addon.raycast import render_gbuffer
 from isosr_addon.volume import load_volume
@@ -120,7 +120,7 @@ def bilateral_by_definition(g, focal, value, count, factor, fs):
     """bilateral_kernel's documented formula, tap by tap in float64 numpy: the independent path it is checked
     against."""
     H, W = g.shape
-    out = np.ones((H, W))
+    out = np.full((H, W), AO_BACKGROUND)
     sigma0 = fs.sigma * factor
     for r, c in zip(*np.nonzero(g.coverage > 0)):
         sigma = max(fs.sigma_min, sigma0 / np.sqrt(1.0 + count[r, c]))
@@ -136,7 +136,7 @@ def bilateral_by_definition(g, focal, value, count, factor, fs):
 
 
 def test_bilateral_filter_is_its_documented_formula_on_a_real_frame():
-    """The kernel against bilateral_by_definition on the demo volume's passes, with samples of 0-8 frames of
+    """The kernel against bilateral_by_definition on the nut's passes, with samples of 0-8 frames of
     history (a zero count where a pixel has none): every weight term, the windows and the background."""
     vol = load_volume(NUT)
     cam = orbit_path(*vol.bounding_sphere(), 1, 64, 48, azimuth_start=20.0)[0]
@@ -342,4 +342,4 @@ def test_the_default_mode_stays_finite_inside_the_solid_and_on_an_empty_frame(sp
             assert np.all(g.coverage == (1.0 if full else 0.0))
             assert 0.0 <= g.ao.min() and g.ao.max() <= 1.0
             if not full:
-                assert np.all(g.ao == 1.0)
+                assert np.all(g.ao == AO_BACKGROUND)
