@@ -246,12 +246,29 @@ def test_ctrl_c_of_a_gbuffer_render_keeps_whole_frames(tmp_path, path48):
     assert 2 <= len(done) < 48 and not leftovers(out) and all(batch.is_done(out, n) for n in done)
 
 
+def _wait_for_numpy(proc, timeout=120):
+    """Until the process maps numpy's core extension: it is then past the interpreter's own start-up (a Ctrl-C
+    there ends Python itself before any line of ours, "Could not import runpy module", exit 1) and inside the
+    CLI's imports. Polled at 2 ms; the start-up takes 25 ms on an idle machine and over 120 ms under CI load."""
+    t0 = time.time()
+    while time.time() - t0 < timeout and proc.poll() is None:
+        try:
+            if any("_multiarray_umath" in m.path for m in psutil.Process(proc.pid).memory_maps()):
+                return
+        except (psutil.NoSuchProcess, psutil.AccessDenied):
+            pass
+        time.sleep(0.002)
+    raise AssertionError("the CLI never loaded numpy")
+
+
 def test_ctrl_c_while_the_cli_starts_is_a_clean_cancel(tmp_path, path48):
     """Ctrl-C at moments of start-up (libraries loading, arguments, the first frames): every time exit 130 and
     the one-line cancel, never a traceback, an ImportError or a render that goes on (numpy and numba, imported
-    under a Ctrl-C, fail as an ImportError or swallow it). Delays past the interpreter's own ~25 ms start."""
-    for i, delay in enumerate((0.12, 0.2, 0.3, 0.45, 0.7)):
+    under a Ctrl-C, fail as an ImportError or swallow it). Delays count from numpy's load, not from the launch,
+    so a loaded machine moves no moment into the interpreter's own start."""
+    for i, delay in enumerate((0.0, 0.08, 0.2, 0.35, 0.6)):
         proc = _start_cli(str(tmp_path / f"start{i}"), path48)
+        _wait_for_numpy(proc)
         time.sleep(delay)
         os.killpg(proc.pid, signal.SIGINT)
         _, err = proc.communicate(timeout=300)
