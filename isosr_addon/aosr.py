@@ -11,16 +11,19 @@ factor x factor block per frame, then accumulated over frames and filtered to fu
   sampled instead, so silhouettes keep their samples (`sample_pixels`).
 - **Samples**: AO by ao.py's definition at the pixel's exact hit point and normal, `rays` rays, re-stratified
   every frame (the frame index is the seed).
-- **Accumulation** (`reproject`): the previous frame's (value, count) buffers are carried through the exact
-  geometry: each pixel's world point projected into the previous camera, taps of another surface rejected
-  (tangent-plane distance and normal tests), the count capped at `history` samples; then this frame's samples
-  are averaged in. AO is a property of the surface, not of the view, so history stays valid while the camera
-  moves; disocclusions start empty.
+- **Accumulation** (`SampleHistory`): the samples of the last `history` sub-frames are kept as points on the
+  surface (world point, normal, AO) and projected into each new frame as they are, each counted at the nearest
+  pixel where it shows that pixel's surface (tangent-plane distance and normal tests), else dropped. AO is a
+  property of the surface, not of the view, so a sample stays exact while the camera moves, and it is never
+  resampled: carrying a per-pixel buffer through a warp instead interpolates it at every frame, a blur that
+  grows with the history (1.1 dB AO lost on engine at 1080p, bench/ao_error_budget_1080.json's note).
+  Disocclusions start empty.
 - **Filter** (`bilateral`): joint bilateral upsampling (Kopf et al. 2007) of the accumulated samples, weighted
   by their counts, with the geometry's tangent planes and normals as the range terms; the spatial width
   shrinks as a pixel's own history grows, so a still camera converges to per-pixel samples.
 
-Arrays: HR passes as in passes.py; value, count (H, W) float32 (count in samples of `rays` rays each).
+Arrays: HR passes as in passes.py; value, count (H, W) float32 (the mean and number of the samples on a pixel,
+`rays` rays each).
 """
 from __future__ import annotations
 
@@ -31,7 +34,7 @@ import numpy as np
 from .ao import ao_at_points
 from .camera import Camera
 from .errors import IsoSRError
-from .kernels import bilateral_kernel, block_sample_kernel, net_features_kernel, reproject_history_kernel
+from .kernels import bilateral_kernel, block_sample_kernel, net_features_kernel, splat_samples_kernel
 from .passes import AO_BACKGROUND, GBuffer
 from .sr import OnnxNetwork
 
@@ -86,7 +89,7 @@ def sample_ao(scene, iso: float | None, g: GBuffer, rows: np.ndarray, cols: np.n
 class FilterSettings:
     """Weights of the reprojection and the bilateral filter (pixels; footprints = world size of one pixel)."""
 
-    history: float = 8.0        # most samples a pixel's history may count (limits blur of repeated warps)
+    history: int = 32           # sub-frames whose samples are kept (two jitter cycles: each pixel's own two)
     sigma: float = 0.4          # spatial width at an empty history, in units of the factor
     sigma_min: float = 0.5      # pixels
     # spatial taps out to this many sigmas at a pixel with samples of its own (2 took ~1.5x the time, for <= 0.006
@@ -99,24 +102,36 @@ class FilterSettings:
     reproject_normal: float = 0.9
 
 
-def reproject(g: GBuffer, camera: Camera, prev: GBuffer, prev_camera: Camera, value: np.ndarray,
-              count: np.ndarray, fs: FilterSettings = FilterSettings()) -> tuple[np.ndarray, np.ndarray]:
-    """(value, count) of the previous frame (passes prev, prev_camera) carried into this one (g, camera)."""
-    v = np.empty(g.shape, np.float32)
-    k = np.empty(g.shape, np.float32)
-    cx, cy = prev_camera.principal_point
-    reproject_history_kernel(g.position, g.normal, g.coverage, g.depth, float(camera.focal_px), prev.position,
-                             prev.normal, prev.coverage, value, count, prev_camera.rotation,
-                             prev_camera.position, float(prev_camera.focal_px), float(cx), float(cy),
-                             float(fs.plane_tol), float(fs.reproject_normal), float(fs.history), v, k)
-    return v, k
+@dataclass(frozen=True)
+class SampleHistory:
+    """The AO samples of the last sub-frames kept as points on the surface: `sets` (oldest first) of (points
+    (K, 3) world, normals (K, 3), values (K,)) float32. AO belongs to the surface point, so a sample stays exact
+    however the camera moves; it is projected into each new frame as it is, never resampled from a warped
+    buffer (which blurs the history a little at every frame). Immutable: a frame's history is a snapshot."""
 
+    sets: tuple = ()
 
-def add_samples(value: np.ndarray, count: np.ndarray, rows, cols, ao: np.ndarray) -> None:
-    """Average one new sample per (row, col) into the accumulation, in place."""
-    k = count[rows, cols]
-    value[rows, cols] = (value[rows, cols] * k + ao) / (k + 1.0)
-    count[rows, cols] = k + 1.0
+    def with_samples(self, g: GBuffer, rows: np.ndarray, cols: np.ndarray, ao: np.ndarray, keep: int
+                     ) -> "SampleHistory":
+        """This history with the samples ao (N,) at HR pixels (rows, cols) of g added, the oldest sets beyond
+        `keep` dropped."""
+        new = (np.ascontiguousarray(g.position[rows, cols], np.float32),
+               np.ascontiguousarray(g.normal[rows, cols], np.float32), np.ascontiguousarray(ao, np.float32))
+        return SampleHistory((self.sets + (new,))[-max(1, int(keep)):])
+
+    def splat(self, g: GBuffer, camera: Camera, fs: "FilterSettings") -> tuple[np.ndarray, np.ndarray]:
+        """(value, count) (H, W) float32 in frame g: the mean and number of the samples that land on each pixel
+        and show its surface (count 0, value 0 elsewhere)."""
+        vsum = np.zeros(g.shape, np.float64)
+        count = np.zeros(g.shape, np.float64)
+        cx, cy = camera.principal_point
+        rot, pos = np.ascontiguousarray(camera.rotation, np.float64), np.asarray(camera.position, np.float64)
+        for points, normals, values in self.sets:
+            splat_samples_kernel(points, normals, values, g.position, g.normal, g.coverage, g.depth,
+                                 float(camera.focal_px), rot, pos, float(cx), float(cy), float(fs.plane_tol),
+                                 float(fs.reproject_normal), vsum, count)
+        value = np.where(count > 0, vsum / np.maximum(count, 1.0), 0.0)
+        return value.astype(np.float32), count.astype(np.float32)
 
 
 def bilateral(g: GBuffer, camera: Camera, value: np.ndarray, count: np.ndarray, factor: int,

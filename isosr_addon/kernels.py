@@ -723,69 +723,45 @@ def warp_previous_kernel(prev, flow_lr, factor, row0, col0, out):
                 out[ch, rb, cb] = v   # the mask interpolates linearly: 2 * lerp(0.5 m + 0.5) - 1 = lerp(m)
 
 
-@nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
-def reproject_history_kernel(pos, nrm, cov, depth, focal, prev_pos, prev_nrm, prev_cov, prev_value, prev_count,
-                             rot_prev, cam_prev, f_prev, cx_prev, cy_prev, plane_tol, normal_tol, max_count,
-                             value, count):
-    """Carry a per-pixel accumulation (value, sample count) of the previous frame into this one through the
-    exact geometry (aosr.py): each covered pixel's world point projected into the previous camera, the previous
-    buffers sampled bilinearly there, a tap kept only where it shows the same surface (its point within
-    plane_tol pixel footprints of this pixel's tangent plane, normals' dot product above normal_tol). value is
-    the count-weighted mean of the kept taps, count their bilinear mean (rejected taps count 0) capped at
-    max_count; uncovered pixels get 0, 0."""
+@nb.njit(nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
+def splat_samples_kernel(points, normals, values, pos, nrm, cov, depth, focal, rot, cam, cx, cy, plane_tol,
+                         normal_tol, vsum, count):
+    """Add AO samples kept as surface points (aosr.SampleHistory: points, normals (K, 3), values (K,)) into this
+    frame's per-pixel sums vsum, count (H, W): each point projected into the camera (rot, cam, focal, cx, cy)
+    and counted at the nearest pixel where it shows the same surface (within plane_tol pixel footprints of the
+    pixel's tangent plane, normals' dot product at least normal_tol), else dropped. Serial: several samples may
+    land on one pixel."""
     H, W = cov.shape
-    Hp, Wp = prev_cov.shape
-    for r in nb.prange(H):
-        for c in range(W):
-            value[r, c] = 0.0
-            count[r, c] = 0.0
-            if cov[r, c] <= 0.0:
-                continue
-            px, py, pz = pos[r, c, 0], pos[r, c, 1], pos[r, c, 2]
-            nx, ny, nz = nrm[r, c, 0], nrm[r, c, 1], nrm[r, c, 2]
-            # camera space of the previous camera: R^T (p - o)
-            qx, qy, qz = px - cam_prev[0], py - cam_prev[1], pz - cam_prev[2]
-            xc = rot_prev[0, 0] * qx + rot_prev[1, 0] * qy + rot_prev[2, 0] * qz
-            yc = rot_prev[0, 1] * qx + rot_prev[1, 1] * qy + rot_prev[2, 1] * qz
-            zc = rot_prev[0, 2] * qx + rot_prev[1, 2] * qy + rot_prev[2, 2] * qz
-            if not -zc > 0.0:
-                continue
-            col = cx_prev + f_prev * xc / -zc - 0.5
-            row = Hp - (cy_prev + f_prev * yc / -zc) - 0.5
-            if not (col > -1.0 and col < Wp and row > -1.0 and row < Hp):
-                continue
-            foot = plane_tol * depth[r, c] / focal   # pixel footprint: world units per pixel at this depth
-            c0 = int(math.floor(col))
-            r0 = int(math.floor(row))
-            fc = col - c0
-            fr = row - r0
-            wsum = 0.0
-            vsum = 0.0
-            csum = 0.0
-            for t in range(4):
-                rr = r0 + t // 2
-                cc = c0 + t % 2
-                wb = (fr if t // 2 else 1.0 - fr) * (fc if t % 2 else 1.0 - fc)
-                wsum += wb
-                if rr < 0 or rr >= Hp or cc < 0 or cc >= Wp or prev_cov[rr, cc] <= 0.0 or wb <= 0.0:
-                    continue
-                dist = abs(nx * (prev_pos[rr, cc, 0] - px) + ny * (prev_pos[rr, cc, 1] - py)
-                           + nz * (prev_pos[rr, cc, 2] - pz))
-                ndot = nx * prev_nrm[rr, cc, 0] + ny * prev_nrm[rr, cc, 1] + nz * prev_nrm[rr, cc, 2]
-                if dist > foot or ndot < normal_tol:
-                    continue
-                vsum += wb * prev_count[rr, cc] * prev_value[rr, cc]
-                csum += wb * prev_count[rr, cc]
-            if csum > 0.0:
-                value[r, c] = vsum / csum   # count-weighted: a tap without samples adds nothing
-                count[r, c] = min(csum / wsum, max_count)
+    for k in range(points.shape[0]):
+        qx, qy, qz = points[k, 0] - cam[0], points[k, 1] - cam[1], points[k, 2] - cam[2]
+        xc = rot[0, 0] * qx + rot[1, 0] * qy + rot[2, 0] * qz
+        yc = rot[0, 1] * qx + rot[1, 1] * qy + rot[2, 1] * qz
+        zc = rot[0, 2] * qx + rot[1, 2] * qy + rot[2, 2] * qz
+        if not -zc > 0.0:
+            continue
+        col = cx + focal * xc / -zc - 0.5
+        row = H - (cy + focal * yc / -zc) - 0.5
+        if not (col > -0.5 and col < W - 0.5 and row > -0.5 and row < H - 0.5):
+            continue
+        c = int(math.floor(col + 0.5))
+        r = int(math.floor(row + 0.5))
+        if cov[r, c] <= 0.0:
+            continue
+        nx, ny, nz = nrm[r, c, 0], nrm[r, c, 1], nrm[r, c, 2]
+        dist = abs(nx * (points[k, 0] - pos[r, c, 0]) + ny * (points[k, 1] - pos[r, c, 1])
+                   + nz * (points[k, 2] - pos[r, c, 2]))
+        ndot = nx * normals[k, 0] + ny * normals[k, 1] + nz * normals[k, 2]
+        if dist > plane_tol * depth[r, c] / focal or ndot < normal_tol:
+            continue
+        vsum[r, c] += values[k]
+        count[r, c] += 1.0
 
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
 def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, sigma_min, truncate,
                      truncate_empty, plane_tol, background, out):
-    """Joint bilateral filter of sparse, accumulated samples (value, count; count 0 off the surface, as reproject
-    and add_samples leave it) guided by the exact HR geometry (aosr.py): out[p] = sum_q w(p, q) count_q value_q /
+    """Joint bilateral filter of sparse, accumulated samples (value, count; count 0 off the surface, as
+    aosr.SampleHistory.splat leaves it) guided by the exact HR geometry (aosr.py): out[p] = sum_q w(p, q) count_q value_q /
     sum_q w(p, q) count_q over q within min(radius, ceil(t sigma)) pixels (t = truncate, or truncate_empty where p
     has no sample of its own: sparse samples need the wider window); w = spatial Gaussian (sigma = sigma0 / sqrt(1 +
     count_p), at least sigma_min, pixels) x max(1 - x/4, 0)^4 for x = (distance of q's point from p's tangent plane

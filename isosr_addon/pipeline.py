@@ -441,7 +441,7 @@ class AOStrategy:
                 raise IsoSRError(f"AO model {s.ao_model} is for factor {self.net.factor}, not {s.factor}")
         self.r = renderer
         self.last = None
-        self._prev = None   # (GBuffer, value, count) of frame `last`
+        self._prev = None   # (GBuffer, value, count, SampleHistory) of frame `last`
 
     def reset(self) -> None:
         self.last, self._prev = None, None
@@ -465,22 +465,22 @@ class AOStrategy:
             t["ao_upscale"] = time.perf_counter() - t2
             self.last = i
             return g, t, cut
-        value = np.zeros(g.shape, np.float32)
-        count = np.zeros(g.shape, np.float32)
+        history = aosr.SampleHistory()
         if s.temporal and self._prev is not None and r._continues(i):
             pcam = r.cameras[self.last]
             cut = camera_jump(cam, pcam, r.scene.bounding_sphere()[0])
             if not cut:
-                value, count = aosr.reproject(g, cam, self._prev[0], pcam, self._prev[1], self._prev[2],
-                                              s.ao_filter)
-            t["reproject"] = time.perf_counter() - t1
+                history = self._prev[3]
         t2 = time.perf_counter()
         for a in range(s.accumulate):
             sub = i * s.accumulate + a   # jitter phase and AO seed: distinct per sub-frame, fixed per frame index
             rows, cols = aosr.sample_pixels(g.coverage, f, sub)
-            aosr.add_samples(value, count, rows, cols, aosr.sample_ao(r.scene, None, g, rows, cols, s.ao_rays,
-                                                                      seed=sub))
+            history = history.with_samples(g, rows, cols, aosr.sample_ao(r.scene, None, g, rows, cols, s.ao_rays,
+                                                                         seed=sub), s.ao_filter.history)
         t["ao_samples"] = time.perf_counter() - t2
+        t1 = time.perf_counter()
+        value, count = history.splat(g, cam, s.ao_filter)   # every kept sample into this frame's pixels
+        t["reproject"] = time.perf_counter() - t1
         t3 = time.perf_counter()
         g.ao = aosr.bilateral(g, cam, value, count, f, s.ao_filter)
         t["ao_upscale"] = time.perf_counter() - t3
@@ -492,7 +492,7 @@ class AOStrategy:
             residual = self.net.run(aosr.net_features(sub, cam, g.ao[box], count[box], f, value[box]))
             g.ao[box] = aosr.apply_residual(g.ao[box], residual, sub.coverage, f)
             t["inference"] = time.perf_counter() - t4
-        self.last, self._prev = i, (g, value, count)
+        self.last, self._prev = i, (g, value, count, history)
         return g, t, cut
 
 

@@ -14,7 +14,6 @@ import json
 import os
 import platform
 import sys
-import time
 
 import numpy as np
 
@@ -44,18 +43,15 @@ def evaluate(name: str, size, frames: int, scored: list[int], rays: int, bilater
         if i not in scored:
             continue
         ref = bench_ao.reference(vol, name, iso, cams[i], i, enc)
-        t0 = time.perf_counter()
-        floor = enc(render_gbuffer(vol, cams[i], iso, ao_samples=rays, seed=2000 + i))
-        floor_s = time.perf_counter() - t0
+        floor = bench_ao.floor(vol, name, iso, cams[i], i, rays, enc)
         second = enc(render_gbuffer(vol, cams[i], iso, ssaa=2, ao_samples=256, seed=1000 + i))
         ray64 = enc(render_gbuffer(vol, cams[i], iso, ao_samples=64, seed=i))
         bil = enc(frame.gbuffer)
         per.append(dict(frame=i + 1, reference_vs_second_seed=ao_psnr(second, ref), floor=ao_psnr(floor, ref),
                         bilateral=ao_psnr(bil, ref), raycast_64=ao_psnr(ray64, ref),
-                        bilateral_vs_floor=ao_psnr(bil, floor), raycast_64_vs_floor=ao_psnr(ray64, floor),
-                        floor_seconds=round(floor_s, 1)))
+                        bilateral_vs_floor=ao_psnr(bil, floor), raycast_64_vs_floor=ao_psnr(ray64, floor)))
         log(f"{name} frame {i + 1}: " + ", ".join(f"{k} {v:.2f}" for k, v in per[-1].items() if k != "frame"))
-    mean = {k: round(float(np.mean([p[k] for p in per])), 2) for k in per[0] if k not in ("frame", "floor_seconds")}
+    mean = {k: round(float(np.mean([p[k] for p in per])), 2) for k in per[0] if k != "frame"}
     # MSE against the reference = the method's own error + the floor's (independent): the share of its own error
     # that a method must remove to gain TARGET_DB over the bilateral
     mse = lambda db: 10.0 ** (-db / 10.0)

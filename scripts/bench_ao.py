@@ -56,21 +56,34 @@ def shared_volume(name: str):
     return load_volume(os.path.join(SHARED, entry["file"])), float(entry["otsu_isovalue"])
 
 
-def reference(vol, name: str, iso: float, cam, i: int, enc) -> np.ndarray:
-    """The reference frame (2x2 spp, 256 AO rays) in the network encoding, cached outside the work tree (it
-    is deterministic: same volume, camera and seed give the same frame)."""
+def cached_frame(key: list, render) -> np.ndarray:
+    """render() (a deterministic encoded frame), cached outside the work tree under a hash of the JSON key."""
     import hashlib
 
-    key = hashlib.sha256(json.dumps([name, iso, cam.to_dict(), i]).encode()).hexdigest()[:20]
+    digest = hashlib.sha256(json.dumps(key).encode()).hexdigest()[:20]
     path = os.path.join(os.environ.get("ISOSR_CACHE", os.path.expanduser("~/.cache/isosr")), "bench-ref",
-                        f"{key}.npy")
+                        f"{digest}.npy")
     if os.path.exists(path):
         return np.load(path)
-    frame = enc(render_gbuffer(vol, cam, iso, ssaa=2, ao_samples=256, seed=i))
+    frame = render()
     os.makedirs(os.path.dirname(path), exist_ok=True)
     with atomic_write(path, ".npy") as tmp:
         np.save(tmp, frame)
     return frame
+
+
+def reference(vol, name: str, iso: float, cam, i: int, enc) -> np.ndarray:
+    """The reference frame (2x2 spp, 256 AO rays) in the network encoding, cached (same volume, camera and seed
+    give the same frame)."""
+    return cached_frame([name, iso, cam.to_dict(), i],
+                        lambda: enc(render_gbuffer(vol, cam, iso, ssaa=2, ao_samples=256, seed=i)))
+
+
+def floor(vol, name: str, iso: float, cam, i: int, rays: int, enc) -> np.ndarray:
+    """The 1-spp floor frame (1-spp geometry, `rays` AO rays a pixel: the exact AO of the pixels an upscaler of
+    1-spp geometry fills), encoded, cached."""
+    return cached_frame(["floor", name, iso, cam.to_dict(), i, rays],
+                        lambda: enc(render_gbuffer(vol, cam, iso, ao_samples=rays, seed=2000 + i)))
 
 
 def orbit(vol, size, frames: int, degrees: float):

@@ -150,23 +150,34 @@ def test_bilateral_filter_is_its_documented_formula_on_a_real_frame():
     np.testing.assert_allclose(got, bilateral_by_definition(g, cam.focal_px, value, count, 4, fs), atol=2e-5)
 
 
-def test_reproject_keeps_the_same_surface_and_drops_another():
+def test_sample_history_lands_each_sample_on_its_surface_point_and_drops_another_surface():
+    """AO samples kept as surface points: on a still camera each lands on its own pixel; 3 degrees on, nearly
+    all land again, each on a pixel whose world point lies within a pixel footprint of the sample's (checked
+    with a value that is a linear function of the point); on another surface behind, none lands; and only the
+    last `keep` sets are kept."""
     vol = load_volume(NUT)
     cams = orbit_path(*vol.bounding_sphere(), 2, 96, 64, azimuth_start=30, azimuth_end=33)
     g0, g1 = (render_gbuffer(vol, c, NUT_ISO) for c in cams)
-    hit0 = g0.coverage > 0
-    value = np.where(hit0, 0.25, 0.0).astype(np.float32)
-    count = hit0.astype(np.float32) * 3
-    v, k = aosr.reproject(g0, cams[0], g0, cams[0], value, count)    # a still camera: the identity
-    np.testing.assert_allclose(v[hit0], 0.25, atol=1e-6)
-    np.testing.assert_allclose(k[hit0], 3.0, atol=1e-4)
-    v, k = aosr.reproject(g1, cams[1], g0, cams[0], value, count)    # 3 degrees on: almost all carried over
-    hit1 = g1.coverage > 0
-    assert (k[hit1] > 0).mean() > 0.9 and np.allclose(v[k > 0], 0.25, atol=1e-5)
-    assert np.all(k <= aosr.FilterSettings().history)
-    moved = GBuffer(**{**g0.__dict__, "position": g0.position - 50.0 * g0.normal})   # another surface behind
-    v, k = aosr.reproject(g0, cams[0], moved, cams[0], value, count)
+    rows, cols = np.nonzero(g0.coverage > 0)
+    scale = 1.0 / (2.0 * vol.bounding_sphere()[1])
+    linear = lambda p: 0.5 + scale * (p[..., 0] + 0.5 * p[..., 1])     # AO-like values in about [0, 1]
+    h = aosr.SampleHistory().with_samples(g0, rows, cols, linear(g0.position[rows, cols]), keep=4)
+    fs = aosr.FilterSettings()
+    v, k = h.splat(g0, cams[0], fs)                                   # a still camera: each on its own pixel
+    assert np.array_equal(k > 0, g0.coverage > 0) and np.all(k[rows, cols] == 1.0)
+    np.testing.assert_allclose(v[rows, cols], linear(g0.position[rows, cols]), atol=1e-6)
+    v, k = h.splat(g1, cams[1], fs)                                   # 3 degrees on
+    assert k.sum() > 0.9 * len(rows)
+    on = k > 0
+    foot = g1.depth[on] / cams[1].focal_px                            # world size of a pixel there
+    assert np.all(np.abs(v[on] - linear(g1.position[on])) <= scale * 1.5 * foot * 1.5 + 1e-6)
+    behind = GBuffer(**{**g0.__dict__, "position": g0.position - 50.0 * g0.normal})
+    h_behind = aosr.SampleHistory().with_samples(behind, rows, cols, np.full(len(rows), 0.3), keep=4)
+    v, k = h_behind.splat(g0, cams[0], fs)
     assert np.all(k == 0) and np.all(v == 0)
+    for _ in range(5):
+        h = h.with_samples(g0, rows[:3], cols[:3], np.zeros(3), keep=4)
+    assert len(h.sets) == 4 and all(len(s[2]) == 3 for s in h.sets)
 
 
 def corner_scene():
@@ -300,7 +311,7 @@ def test_net_features_kernel_equals_the_numpy_twin():
     rend = SRRenderer(vol, 0.5, cams, SRSettings(sr="ao", ssaa=2))
     for i in range(2):
         g = rend.render(i, vector=False).gbuffer
-    _, value, count = rend._ao._prev
+    _, value, count, _ = rend._ao._prev
     assert 0 < g.coverage[g.coverage < 1].max() and count.max() > 1.5
     got = aosr.net_features(g, cams[1], g.ao, count, 4, value)
     np.testing.assert_allclose(got, _net_features_numpy(g, cams[1], g.ao, count, 4, value), atol=2e-6)
