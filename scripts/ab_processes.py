@@ -6,7 +6,7 @@ alternating (so the machine's drift falls on both), each run timed from start to
 Each run writes into a fresh temporary folder (`--out DIR` is appended to the command) that is removed after.
 One unrecorded run per checkout first, so numba's compile (once per checkout) is not timed. Where the command
 writes timings.json (render), each run also keeps its in-process stage times: the median over frames 2 on of
-each stage (frame 1 has no history to carry).
+each stage (frame 1 has no history to carry). Each run's peak resident memory is its own (wait4's rusage).
 """
 import argparse
 import json
@@ -39,14 +39,19 @@ def stage_medians(out: str) -> dict:
     return {k: round(statistics.median(f.get(k, 0.0) for f in frames), 4) for k in stages}
 
 
-def run(checkout: str, args: list) -> tuple[float, dict]:
-    """(wall seconds, stage_medians) of one whole process."""
+def run(checkout: str, args: list) -> tuple[float, dict, float]:
+    """(wall seconds, stage_medians, peak resident MiB) of one whole process."""
     out = tempfile.mkdtemp(prefix="isosr-ab-")
     try:
         t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "isosr_addon", *args, "--out", out], cwd=checkout, check=True,
-                       stdout=subprocess.DEVNULL)
-        return time.perf_counter() - t0, stage_medians(out)
+        proc = subprocess.Popen([sys.executable, "-m", "isosr_addon", *args, "--out", out], cwd=checkout,
+                                stdout=subprocess.DEVNULL)
+        _, status, usage = os.wait4(proc.pid, 0)   # this child's own rusage (ru_maxrss: KiB on Linux)
+        wall = time.perf_counter() - t0
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        if proc.returncode:
+            raise subprocess.CalledProcessError(proc.returncode, proc.args)
+        return wall, stage_medians(out), usage.ru_maxrss / 1024
     finally:
         shutil.rmtree(out, ignore_errors=True)
 
@@ -66,8 +71,8 @@ def main():
     runs = []
     for i in range(a.pairs):
         for side in (("before", "after") if i % 2 == 0 else ("after", "before")):
-            wall, stages = run(sides[side], args)
-            runs.append(dict(side=side, wall_s=round(wall, 3), stage_median_s=stages))
+            wall, stages, rss = run(sides[side], args)
+            runs.append(dict(side=side, wall_s=round(wall, 3), peak_rss_mib=round(rss, 1), stage_median_s=stages))
             print(runs[-1], flush=True)
     med = {s: statistics.median(r["wall_s"] for r in runs if r["side"] == s) for s in sides}
     stage_med = {s: {k: round(statistics.median(r["stage_median_s"][k] for r in runs if r["side"] == s
@@ -77,7 +82,8 @@ def main():
     write_json_atomic(a.out, dict(
         command=" ".join(["scripts/ab_processes.py", *sys.argv[1:]]), isosr_args=args,
         commits={s: commit(p) for s, p in sides.items()}, machine=f"{os.uname().machine}, {os.cpu_count()} cores",
-        runs=runs, median_wall_s=med, speedup=round(med["before"] / med["after"], 3), median_stage_s=stage_med))
+        runs=runs, median_wall_s=med, speedup=round(med["before"] / med["after"], 3), median_stage_s=stage_med,
+        median_peak_rss_mib={s: statistics.median(r["peak_rss_mib"] for r in runs if r["side"] == s) for s in sides}))
     print(f"median wall: before {med['before']:.2f} s, after {med['after']:.2f} s "
           f"({med['before'] / med['after']:.2f}x)")
 

@@ -97,7 +97,8 @@ def test_bilateral_keeps_constants_and_does_not_bleed_across_depth_edges():
 
 def test_bilateral_window_is_wider_where_a_pixel_has_no_sample_of_its_own():
     """Taps reach ceil(truncate sigma) pixels; truncate_empty where the pixel has no sample (count 0), so sparse
-    samples 4 pixels away still reach it at an empty history (sigma 1.6 px: 2 sigma reaches 4, 1.5 sigma 3)."""
+    samples 4 pixels away still reach it at an empty history (at sigma 0.4 of the factor, 1.6 px: 2 sigma reaches 4,
+    1.5 sigma 3)."""
     import dataclasses
 
     g = plane_gbuffer(1.0, 1.0)
@@ -106,7 +107,7 @@ def test_bilateral_window_is_wider_where_a_pixel_has_no_sample_of_its_own():
     count = np.zeros((16, 32), np.float32)
     value[8, 12], count[8, 12] = 0.3, 1.0
     value[8, 15], count[8, 15] = 0.9, 1.0
-    fs = aosr.FilterSettings()
+    fs = aosr.FilterSettings(sigma=0.4)
     out = aosr.bilateral(g, cam, value, count, 4, fs)
     assert abs(out[8, 8] - 0.3) < 1e-6          # empty pixel: the sample 4 px away is inside 2 sigma
     assert abs(out[8, 12] - 0.3) < 1e-6         # own sample (sigma 1.13): 1.5 sigma stops short of 3 px
