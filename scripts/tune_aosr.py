@@ -37,9 +37,8 @@ def variants() -> dict:
                           ("plane_tol", (1.0, 4.0))):
         for x in values:
             v[f"{field} {x:g}"] = dataclasses.replace(BASE, ao_filter=dataclasses.replace(F, **{field: x}))
-    for k in (4, 16, 32):
+    for k in (4, 8, 32):
         v[f"ao_rays {k}"] = dataclasses.replace(BASE, ao_rays=k)
-    v["ao_rays 16, sigma 0.6"] = dataclasses.replace(v["ao_rays 16"], ao_filter=v["sigma 0.6"].ao_filter)
     v["1/2 size"] = dataclasses.replace(BASE, factor=2)
     return v
 
@@ -115,6 +114,9 @@ def main() -> int:
     scored = [int(x) - 1 for x in a.scored.split(",")]
     chosen = variants()
     if a.variants:
+        unknown = [k for k in a.variants.split(";") if k not in chosen]
+        if unknown:
+            ap.error(f"unknown variant(s) {', '.join(map(repr, unknown))}; the variants are: {'; '.join(chosen)}")
         chosen = {k: chosen[k] for k in ["default", *a.variants.split(";")]}
     doc = dict(command="python scripts/tune_aosr.py " + " ".join(sys.argv[1:]), size=list(size), frames=a.frames,
                default=f"{BASE.ao_rays} rays, {F}",

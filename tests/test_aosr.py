@@ -1,5 +1,5 @@
-"""AO super-resolution (`--sr ao`, aosr.py): jitter, sample placement, reprojection, the joint bilateral filter,
-and the accumulation converging on a still camera, against per-pixel ray-cast AO."""
+"""AO super-resolution (`--sr ao`, aosr.py): jitter, sample placement, the sample history, the joint bilateral
+filter, and the accumulation converging on a still and a moving camera, against per-pixel ray-cast AO."""
 import os
 
 import numpy as np
@@ -210,6 +210,25 @@ def test_accumulation_on_a_still_converges_towards_per_pixel_ao():
     g = SRRenderer(vol, 0.5, [cam], SRSettings(sr="ao")).render(0).gbuffer
     np.testing.assert_array_equal(g.depth, ref.depth)
     np.testing.assert_array_equal(g.view_normal, ref.view_normal)
+
+
+def test_accumulation_under_a_moving_camera_converges_as_on_a_still_one():
+    """AO belongs to the surface, so samples kept as surface points stay exact while the camera pans (0.4 px a
+    frame here): after 24 frames the error against per-pixel AO is within 1.5x that of a still camera at the
+    last frame's view. (A per-pixel buffer warped from frame to frame blurred the history: 2.7x here.)"""
+    vol, _ = corner_scene()
+    cams = [camera_towards((20 + 0.2 * k, 20, 8), (1.0, 0.7, 0.9), 60.0, width=96, height=72, fov_deg=45.0)
+            for k in range(24)]
+    ref = render_gbuffer(vol, cams[-1], 0.5, ao_samples=512)
+    hit = ref.coverage > 0
+    err = lambda ao: float(np.mean((ao[hit] - ref.ao[hit]) ** 2))
+    pan = SRRenderer(vol, 0.5, cams, SRSettings(sr="ao"))
+    errs = [err(pan.render(i, vector=False).gbuffer.ao) for i in range(24)]
+    still = SRRenderer(vol, 0.5, [cams[-1]] * 24, SRSettings(sr="ao"))
+    for i in range(24):
+        still_err = err(still.render(i, vector=False).gbuffer.ao)
+    assert errs[-1] < 0.25 * errs[0], errs
+    assert errs[-1] < 1.5 * still_err, (errs[-1], still_err)
 
 
 def test_ao_mode_rejects_bad_settings():
