@@ -68,8 +68,8 @@ class SRSettings:
     # sub-frame (ao_rays rays each), `accumulate` jittered sub-frames per frame
     ao_upscale: str = "bilateral"
     ao_model: str = "ao"       # ao_upscale "network": a shipped AO model's name or an .onnx path
-    ao_rays: int = 16          # 8 -> 16: +0.92 dB AO, +0.13 dB colour for 1.06x the time on training volumes
-                               # (bench/aosr_tuning_1080_rays.json)
+    ao_rays: int = 16          # 8 instead: -0.99 dB AO, -0.12 dB colour for 0.93x the time on training volumes
+                               # (bench/aosr_tuning_1080.json)
     ssaa: int = 1
     accumulate: int = 1
     ao_filter: aosr.FilterSettings = field(default_factory=aosr.FilterSettings)
