@@ -761,14 +761,14 @@ def splat_samples_kernel(points, normals, values, pos, nrm, cov, depth, focal, r
 def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, sigma_min, truncate,
                      truncate_empty, plane_tol, background, out):
     """Joint bilateral filter of sparse, accumulated samples (value, count; count 0 off the surface, as
-    aosr.SampleHistory.splat leaves it) guided by the exact HR geometry (aosr.py): out[p] = sum_q w(p, q) count_q value_q /
-    sum_q w(p, q) count_q over q within min(radius, ceil(t sigma)) pixels (t = truncate, or truncate_empty where p
-    has no sample of its own: sparse samples need the wider window); w = spatial Gaussian (sigma = sigma0 / sqrt(1 +
-    count_p), at least sigma_min, pixels) x max(1 - x/4, 0)^4 for x = (distance of q's point from p's tangent plane
-    / (plane_tol pixel footprints))^2 (exp(-x) near 0, exactly 0 from x = 4: no exp per tap) x max(n_p . n_q, 0)^8,
-    plus 1e-6 of the spatial weight so a pixel whose neighbours all differ still takes their mean; `background` at
-    uncovered pixels and where nothing is sampled nearby. float32 sums; the taps have no branch (a tap of count 0
-    weighs 0), which is what makes the inner loop fast."""
+    aosr.SampleHistory.splat leaves it) guided by the exact HR geometry (aosr.py): out[p] = sum_q w(p, q) count_q
+    value_q / sum_q w(p, q) count_q over q within min(radius, ceil(t sigma)) pixels (t = truncate, or truncate_empty
+    where p has no sample of its own: sparse samples need the wider window); w = spatial Gaussian (sigma = sigma0 /
+    sqrt(1 + count_p), at least sigma_min, pixels) x max(1 - x/4, 0)^4 for x = (distance of q's point from p's tangent
+    plane / (plane_tol pixel footprints))^2 (exp(-x) near 0, exactly 0 from x = 4: no exp per tap) x max(n_p . n_q,
+    0)^8, plus 1e-6 of the spatial weight so a pixel whose neighbours all differ still takes their mean; `background` at
+    uncovered pixels and where nothing is sampled nearby. float32 sums; the taps have no branch (a tap of count 0 weighs
+    0), which is what makes the inner loop fast."""
     H, W = cov.shape
     one, zero = np.float32(1.0), np.float32(0.0)
     for r in nb.prange(H):

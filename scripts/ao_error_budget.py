@@ -9,9 +9,10 @@ stratifications (the samples' seed offset; geometry and jitter unchanged) and sc
 
 MSE = bias^2 + variance, each split by pixel class: silhouette (a covered pixel with an uncovered 4-neighbour),
 crease (the tangent planes of a 4-neighbour disagree by more than 1% of the depth: contacts and folds), and
-the rest, and by the samples accumulated in the pixel's 4x4 block (one a frame, capped by the history). A denoiser can cut the variance only as far as the samples'
-information allows; bias (blur across creases, ghosting after motion) is what guidance by the HR geometry and
-history could remove. Writes JSON; prints a table.
+the rest, and by the samples accumulated in the pixel's 4x4 block (one a frame, as far back as the history
+keeps). A denoiser can cut the variance only as far as the samples' information allows; bias (the filter's blur,
+the history's, resolution lost between the sampled pixels) is what the HR geometry could guide away. Writes
+JSON; prints a table.
 
     python scripts/ao_error_budget.py --out bench/ao_error_budget_1080.json
     python scripts/ao_error_budget.py --table bench/ao_error_budget_1080.json
