@@ -34,7 +34,8 @@ import numpy as np
 from .ao import ao_at_points
 from .camera import Camera
 from .errors import IsoSRError
-from .kernels import bilateral_kernel, block_sample_kernel, net_features_kernel, splat_samples_kernel
+from .kernels import (bilateral_kernel, block_sample_kernel, net_features_kernel, splat_add_kernel,
+                      splat_targets_kernel)
 from .passes import AO_BACKGROUND, GBuffer
 from .sr import OnnxNetwork
 
@@ -123,16 +124,17 @@ class SampleHistory:
     def splat(self, g: GBuffer, camera: Camera, fs: "FilterSettings") -> tuple[np.ndarray, np.ndarray]:
         """(value, count) (H, W) float32 in frame g: the mean and number of the samples that land on each pixel
         and show its surface (count 0, value 0 elsewhere)."""
-        vsum = np.zeros(g.shape, np.float64)
-        count = np.zeros(g.shape, np.float64)
+        vsum = np.zeros(g.shape, np.float32)
+        count = np.zeros(g.shape, np.float32)
         cx, cy = camera.principal_point
         rot, pos = np.ascontiguousarray(camera.rotation, np.float64), np.asarray(camera.position, np.float64)
         for points, normals, values in self.sets:
-            splat_samples_kernel(points, normals, values, g.position, g.normal, g.coverage, g.depth,
-                                 float(camera.focal_px), rot, pos, float(cx), float(cy), float(fs.plane_tol),
-                                 float(fs.reproject_normal), vsum, count)
-        value = np.where(count > 0, vsum / np.maximum(count, 1.0), 0.0)
-        return value.astype(np.float32), count.astype(np.float32)
+            target = np.empty(len(values), np.int64)
+            splat_targets_kernel(points, normals, g.position, g.normal, g.coverage, g.depth, float(camera.focal_px),
+                                 rot, pos, float(cx), float(cy), float(fs.plane_tol), float(fs.reproject_normal),
+                                 target)
+            splat_add_kernel(target, values, vsum, count)
+        return np.divide(vsum, count, out=np.zeros_like(vsum), where=count > 0), count
 
 
 def bilateral(g: GBuffer, camera: Camera, value: np.ndarray, count: np.ndarray, factor: int,

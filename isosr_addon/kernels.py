@@ -723,16 +723,16 @@ def warp_previous_kernel(prev, flow_lr, factor, row0, col0, out):
                 out[ch, rb, cb] = v   # the mask interpolates linearly: 2 * lerp(0.5 m + 0.5) - 1 = lerp(m)
 
 
-@nb.njit(nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
-def splat_samples_kernel(points, normals, values, pos, nrm, cov, depth, focal, rot, cam, cx, cy, plane_tol,
-                         normal_tol, vsum, count):
-    """Add AO samples kept as surface points (aosr.SampleHistory: points, normals (K, 3), values (K,)) into this
-    frame's per-pixel sums vsum, count (H, W): each point projected into the camera (rot, cam, focal, cx, cy)
-    and counted at the nearest pixel where it shows the same surface (within plane_tol pixel footprints of the
-    pixel's tangent plane, normals' dot product at least normal_tol), else dropped. Serial: several samples may
-    land on one pixel."""
+@nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
+def splat_targets_kernel(points, normals, pos, nrm, cov, depth, focal, rot, cam, cx, cy, plane_tol, normal_tol,
+                         target):
+    """Where AO samples kept as surface points (aosr.SampleHistory: points, normals (K, 3)) land in this frame:
+    target (K,) int64 = the flat index r * W + c of the nearest pixel after projection into the camera (rot, cam,
+    focal, cx, cy), if that pixel shows the sample's surface (the point within plane_tol pixel footprints of the
+    pixel's tangent plane, normals' dot product at least normal_tol), else -1."""
     H, W = cov.shape
-    for k in range(points.shape[0]):
+    for k in nb.prange(points.shape[0]):
+        target[k] = -1
         qx, qy, qz = points[k, 0] - cam[0], points[k, 1] - cam[1], points[k, 2] - cam[2]
         xc = rot[0, 0] * qx + rot[1, 0] * qy + rot[2, 0] * qz
         yc = rot[0, 1] * qx + rot[1, 1] * qy + rot[2, 1] * qz
@@ -751,10 +751,21 @@ def splat_samples_kernel(points, normals, values, pos, nrm, cov, depth, focal, r
         dist = abs(nx * (points[k, 0] - pos[r, c, 0]) + ny * (points[k, 1] - pos[r, c, 1])
                    + nz * (points[k, 2] - pos[r, c, 2]))
         ndot = nx * normals[k, 0] + ny * normals[k, 1] + nz * normals[k, 2]
-        if dist > plane_tol * depth[r, c] / focal or ndot < normal_tol:
-            continue
-        vsum[r, c] += values[k]
-        count[r, c] += 1.0
+        if dist <= plane_tol * depth[r, c] / focal and ndot >= normal_tol:
+            target[k] = r * W + c
+
+
+@nb.njit(nogil=NOGIL, cache=True, error_model="numpy")
+def splat_add_kernel(target, values, vsum, count):
+    """vsum.flat[t] += value, count.flat[t] += 1 for each sample's target t >= 0 (splat_targets_kernel), in order
+    (serial: several samples may land on one pixel)."""
+    vs = vsum.reshape(-1)
+    cs = count.reshape(-1)
+    for k in range(target.shape[0]):
+        t = target[k]
+        if t >= 0:
+            vs[t] += values[k]
+            cs[t] += 1.0
 
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")

@@ -151,6 +151,25 @@ def test_bilateral_filter_is_its_documented_formula_on_a_real_frame():
     np.testing.assert_allclose(got, bilateral_by_definition(g, cam.focal_px, value, count, 4, fs), atol=2e-5)
 
 
+def splat_by_definition(history, g, camera, fs):
+    """SampleHistory.splat computed sample by sample in numpy through Camera.project (the independent path it is
+    checked against): nearest pixel of the raster position, the tangent-plane and normal tests there."""
+    vsum, count = np.zeros(g.shape), np.zeros(g.shape)
+    H, W = g.shape
+    for points, normals, values in history.sets:
+        xy, depth = camera.project(points)
+        for (x, y), d, p, n, val in zip(xy, depth, points, normals, values):
+            c, r = int(np.floor(x)), int(np.floor(H - y))     # raster (x right, y up) -> the pixel holding it
+            if d <= 0 or not (0 <= r < H and 0 <= c < W) or g.coverage[r, c] <= 0:
+                continue
+            m = g.normal[r, c].astype(np.float64)
+            if abs(m @ (p - g.position[r, c])) <= fs.plane_tol * g.depth[r, c] / camera.focal_px and m @ n >= \
+                    fs.reproject_normal:
+                vsum[r, c] += val
+                count[r, c] += 1
+    return np.where(count > 0, vsum / np.maximum(count, 1), 0.0), count
+
+
 def test_sample_history_lands_each_sample_on_its_surface_point_and_drops_another_surface():
     """AO samples kept as surface points: on a still camera each lands on its own pixel; 3 degrees on, nearly
     all land again, each on a pixel whose world point lies within a pixel footprint of the sample's (checked
@@ -169,6 +188,9 @@ def test_sample_history_lands_each_sample_on_its_surface_point_and_drops_another
     np.testing.assert_allclose(v[rows, cols], linear(g0.position[rows, cols]), atol=1e-6)
     v, k = h.splat(g1, cams[1], fs)                                   # 3 degrees on
     assert k.sum() > 0.9 * len(rows)
+    rv, rk = splat_by_definition(h, g1, cams[1], fs)
+    np.testing.assert_array_equal(k, rk)
+    np.testing.assert_allclose(v, rv, atol=1e-6)
     on = k > 0
     foot = g1.depth[on] / cams[1].focal_px                            # world size of a pixel there
     assert np.all(np.abs(v[on] - linear(g1.position[on])) <= scale * 1.5 * foot * 1.5 + 1e-6)
