@@ -15,7 +15,7 @@ the history's, resolution lost between the sampled pixels) is what the HR geomet
 JSON; prints a table.
 
     python scripts/ao_error_budget.py --out bench/ao_error_budget_1080.json
-    python scripts/ao_error_budget.py --table bench/ao_error_budget_1080.json
+    python scripts/ao_error_budget.py --table bench/ao_error_budget_1080.json --readme README.md [--tag TAG]
 """
 import argparse
 import json
@@ -163,7 +163,9 @@ def main():
     ap.add_argument("--ao-rays", type=int, default=SRSettings().ao_rays)
     ap.add_argument("--volumes", default=",".join(VALIDATION_VOLUMES))
     ap.add_argument("--out")
-    ap.add_argument("--table")
+    ap.add_argument("--table", help="print the markdown table of a JSON this script wrote")
+    ap.add_argument("--readme", help="write the table into this file's <!-- TAG:begin/end --> block")
+    ap.add_argument("--tag", default="ao_error_budget")
     args = ap.parse_args()
     if args.table:
         doc = json.load(open(args.table))
@@ -179,6 +181,9 @@ def main():
                                            log))
             if args.out:
                 write_json_atomic(args.out, doc)
+    if args.readme:
+        from readme_block import replace_block
+        replace_block(args.readme, args.tag, table(doc))
     print(table(doc))
     return 0
 
