@@ -28,6 +28,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import bench_ao  # noqa: E402
+from readme_block import add_table_args, emit_table  # noqa: E402
 from isosr_addon import aosr  # noqa: E402
 from isosr_addon.atomic import write_json_atomic  # noqa: E402
 from isosr_addon.pipeline import SRRenderer, SRSettings  # noqa: E402
@@ -163,9 +164,7 @@ def main():
     ap.add_argument("--ao-rays", type=int, default=SRSettings().ao_rays)
     ap.add_argument("--volumes", default=",".join(VALIDATION_VOLUMES))
     ap.add_argument("--out")
-    ap.add_argument("--table", help="print the markdown table of a JSON this script wrote")
-    ap.add_argument("--readme", help="write the table into this file's <!-- TAG:begin/end --> block")
-    ap.add_argument("--tag", default="ao_error_budget")
+    add_table_args(ap, "ao_error_budget")
     args = ap.parse_args()
     if args.table:
         doc = json.load(open(args.table))
@@ -181,10 +180,7 @@ def main():
                                            log))
             if args.out:
                 write_json_atomic(args.out, doc)
-    if args.readme:
-        from readme_block import replace_block
-        replace_block(args.readme, args.tag, table(doc))
-    print(table(doc))
+    emit_table(args, table(doc))
     return 0
 
 

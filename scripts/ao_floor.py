@@ -20,6 +20,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import bench_ao  # noqa: E402
+from readme_block import add_table_args, emit_table  # noqa: E402
 from isosr_addon.atomic import write_json_atomic  # noqa: E402
 from isosr_addon.metrics import frame_metrics  # noqa: E402
 from isosr_addon.pipeline import SRRenderer, SRSettings  # noqa: E402
@@ -89,8 +90,7 @@ def main():
                     help=f"AO rays a sample of the bilateral (default {SRSettings().ao_rays}, --sr ao's)")
     ap.add_argument("--volumes", default=",".join(VALIDATION_VOLUMES))
     ap.add_argument("--out")
-    ap.add_argument("--table", help="print the markdown table of a JSON this script wrote")
-    ap.add_argument("--readme", help="write the table into this file's <!-- ao_floor:begin/end --> block")
+    add_table_args(ap, "ao_floor")
     args = ap.parse_args()
     if args.table:
         doc = json.load(open(args.table))
@@ -105,10 +105,7 @@ def main():
             doc["volumes"].append(evaluate(name, size, args.frames, scored, args.rays, args.bilateral_rays, log))
             if args.out:
                 write_json_atomic(args.out, doc)
-    if args.readme:
-        from readme_block import replace_block
-        replace_block(args.readme, "ao_floor", table(doc))
-    print(table(doc))
+    emit_table(args, table(doc))
     return 0
 
 
