@@ -16,8 +16,8 @@ factor x factor block per frame, then accumulated over frames and filtered to fu
   pixel where it shows that pixel's surface (tangent-plane distance and normal tests), else dropped. AO is a
   property of the surface, not of the view, so a sample stays exact while the camera moves, and it is never
   resampled: carrying a per-pixel buffer through a warp instead interpolates it at every frame, a blur that
-  grows with the history (1.1 dB AO lost on engine at 1080p, bench/ao_error_budget_1080.json's note).
-  Disocclusions start empty.
+  grows with the history (against the 1-spp floor it cost engine 2.1 dB AO at 1080p: scripts/ao_error_budget.py,
+  bench/ao_error_budget_1080*.json). Disocclusions start empty.
 - **Filter** (`bilateral`): joint bilateral upsampling (Kopf et al. 2007) of the accumulated samples, weighted
   by their counts, with the geometry's tangent planes and normals as the range terms; the spatial width
   shrinks as a pixel's own history grows, so a still camera converges to per-pixel samples.
