@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from typing import NamedTuple
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -411,6 +412,15 @@ class SRRenderer:
         return s.upscale or self.model.path
 
 
+class AOState(NamedTuple):
+    """What an AO frame leaves the next: the samples that landed on its pixels (aosr.SampleHistory.splat's mean
+    and count, which the AO network also reads) and the history itself."""
+
+    value: np.ndarray
+    count: np.ndarray
+    history: aosr.SampleHistory
+
+
 class AOStrategy:
     """`sr="ao"`: mask, normals and depth ray-cast at full size; AO either sampled at one jittered HR pixel per
     block and accumulated + joint-bilateral filtered (ao_upscale "bilateral", aosr.py; "network" adds the AO
@@ -441,7 +451,7 @@ class AOStrategy:
                 raise IsoSRError(f"AO model {s.ao_model} is for factor {self.net.factor}, not {s.factor}")
         self.r = renderer
         self.last = None
-        self._prev = None   # (GBuffer, value, count, SampleHistory) of frame `last`
+        self._prev = None   # AOState of frame `last`
 
     def reset(self) -> None:
         self.last, self._prev = None, None
@@ -470,7 +480,7 @@ class AOStrategy:
             pcam = r.cameras[self.last]
             cut = camera_jump(cam, pcam, r.scene.bounding_sphere()[0])
             if not cut:
-                history = self._prev[3]
+                history = self._prev.history
         t2 = time.perf_counter()
         for a in range(s.accumulate):
             sub = i * s.accumulate + a   # jitter phase and AO seed: distinct per sub-frame, fixed per frame index
@@ -492,7 +502,7 @@ class AOStrategy:
             residual = self.net.run(aosr.net_features(sub, cam, g.ao[box], count[box], f, value[box]))
             g.ao[box] = aosr.apply_residual(g.ao[box], residual, sub.coverage, f)
             t["inference"] = time.perf_counter() - t4
-        self.last, self._prev = i, (g, value, count, history)
+        self.last, self._prev = i, AOState(value, count, history)
         return g, t, cut
 
 

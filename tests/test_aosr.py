@@ -222,7 +222,7 @@ def test_accumulation_on_a_still_converges_towards_per_pixel_ao():
         errs = [err(rend.render(i, vector=False).gbuffer.ao) for i in range(16)]
         if expect == "better":   # at least 3 dB better, with every covered pixel sampled once
             assert errs[-1] < 0.5 * errs[0], errs
-            assert np.all(rend._ao._prev[2][hit] >= 1.0 - 1e-4)
+            assert np.all(rend._ao._prev.count[hit] >= 1.0 - 1e-4)
         else:
             assert 0.5 * errs[0] < errs[-1] < 2.0 * errs[0], errs
     # --accumulate 16 on one frame does what 16 frames of a still camera do
@@ -310,7 +310,7 @@ def test_net_features_pad_and_encode_the_passes():
     cam = cam.with_size(70, 50)   # not a multiple of 16: padded
     rend = SRRenderer(vol, 0.5, [cam], SRSettings(sr="ao"))
     g = rend.render(0, vector=False).gbuffer
-    feats = aosr.net_features(g, cam, g.ao, rend._ao._prev[2], 4)
+    feats = aosr.net_features(g, cam, g.ao, rend._ao._prev.count, 4)
     assert feats.shape == (len(aosr.NET_PLANES) * 16, 16, 20) and np.all(np.isfinite(feats))   # HR 64x80
     planes = aosr.depth_to_space(feats, 4)
     np.testing.assert_array_equal(planes[0, :50, :70], g.coverage)
@@ -353,7 +353,7 @@ def test_net_features_kernel_equals_the_numpy_twin():
     rend = SRRenderer(vol, 0.5, cams, SRSettings(sr="ao", ssaa=2))
     for i in range(2):
         g = rend.render(i, vector=False).gbuffer
-    _, value, count, _ = rend._ao._prev
+    value, count = rend._ao._prev.value, rend._ao._prev.count
     assert 0 < g.coverage[g.coverage < 1].max() and count.max() > 1.5
     got = aosr.net_features(g, cams[1], g.ao, count, 4, value)
     np.testing.assert_allclose(got, _net_features_numpy(g, cams[1], g.ao, count, 4, value), atol=2e-6)

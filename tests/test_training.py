@@ -174,7 +174,7 @@ def test_ao_network_mirror_and_zero_start():
     cam = cam.with_size(64, 48)
     rend = SRRenderer(vol, 0.5, [cam], SRSettings(sr="ao"))
     g = rend.render(0, vector=False).gbuffer
-    count = rend._ao._prev[2]
+    count = rend._ao._prev.count
     flip = np.array([-1, 1, 1], np.float32)
     m = GBuffer(coverage=g.coverage[:, ::-1], position=g.position[:, ::-1], normal=g.normal[:, ::-1],
                 view_normal=g.view_normal[:, ::-1] * flip, depth=g.depth[:, ::-1])

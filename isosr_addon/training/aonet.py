@@ -85,7 +85,7 @@ def render_ao_sequence(volume, cfg: AODataConfig, rng: np.random.Generator, trie
             frame = rend.render(i, vector=False)
             if i in cfg.sample_frames:
                 g = frame.gbuffer
-                value, count = rend._ao._prev[1], rend._ao._prev[2]
+                value, count = rend._ao._prev.value, rend._ao._prev.count
                 feats.append(aosr.net_features(g, crops[i], g.ao, count, FACTOR, value).astype(np.float16))
                 gt = render_gbuffer(volume, crops[i], iso, ao_samples=cfg.gt_rays, seed=1000 + i)
                 gts.append(gt.ao.astype(np.float16))
