@@ -20,7 +20,6 @@ JSON; prints a table.
 import argparse
 import json
 import os
-import platform
 import sys
 
 import numpy as np
@@ -28,13 +27,12 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import bench_ao  # noqa: E402
+from ao_floor import add_frame_args, run_volumes  # noqa: E402
 from readme_block import add_table_args, emit_table  # noqa: E402
 from isosr_addon import aosr  # noqa: E402
-from isosr_addon.atomic import write_json_atomic  # noqa: E402
 from isosr_addon.pipeline import SRRenderer, SRSettings  # noqa: E402
 from isosr_addon.training.export import git_commit  # noqa: E402
 from isosr_addon.raycast import render_gbuffer  # noqa: E402
-from isosr_addon.training.dataset import VALIDATION_VOLUMES  # noqa: E402
 
 SEED_STRIDE = 100003   # seed offset between the runs: far from every frame index's own seed
 COUNT_BINS = ((0, 4), (4, 16), (16, 1e9))   # accumulated samples in a pixel's factor x factor block
@@ -92,7 +90,7 @@ def evaluate(name, size, frames, scored, rays, seeds, ao_rays, log) -> dict:
                 frame = ren.render(i)
                 if i in scored:
                     outs.append(enc(frame.gbuffer)[5].astype(np.float64))
-                    counts.append(ren._ao._prev[2])
+                    counts.append(ren._ao._prev.count)
             if i not in scored:
                 continue
             floor = bench_ao.floor(vol, name, iso, cams[i], i, rays, enc)[5].astype(np.float64)
@@ -156,30 +154,17 @@ def table(doc: dict) -> str:
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--size", default="1920x1080")
-    ap.add_argument("--frames", type=int, default=32)
-    ap.add_argument("--scored", default="21,29", help="frame numbers scored (1-based, default 21,29)")
-    ap.add_argument("--rays", type=int, default=1024, help="AO rays a pixel of the floor frame (default 1024)")
+    add_frame_args(ap)
     ap.add_argument("--seeds", type=int, default=4)
     ap.add_argument("--ao-rays", type=int, default=SRSettings().ao_rays)
-    ap.add_argument("--volumes", default=",".join(VALIDATION_VOLUMES))
-    ap.add_argument("--out")
     add_table_args(ap, "ao_error_budget")
     args = ap.parse_args()
     if args.table:
         doc = json.load(open(args.table))
     else:
-        size = tuple(int(x) for x in args.size.split("x"))
-        scored = [int(x) - 1 for x in args.scored.split(",")]
-        doc = dict(size=list(size), frames=[i + 1 for i in scored], rays=args.rays, seeds=args.seeds,
-                   ao_rays=args.ao_rays, command=" ".join(["python"] + sys.argv), commit=git_commit(),
-                   machine=f"{platform.machine()}, {os.cpu_count()} cores", volumes=[])
-        log = lambda m: print(m, file=sys.stderr, flush=True)
-        for name in args.volumes.split(","):
-            doc["volumes"].append(evaluate(name, size, args.frames, scored, args.rays, args.seeds, args.ao_rays,
-                                           log))
-            if args.out:
-                write_json_atomic(args.out, doc)
+        doc = run_volumes(args, lambda name, size, frames, scored, log: evaluate(
+            name, size, frames, scored, args.rays, args.seeds, args.ao_rays, log),
+            seeds=args.seeds, ao_rays=args.ao_rays, command=" ".join(["python"] + sys.argv), commit=git_commit())
     emit_table(args, table(doc))
     return 0
 

@@ -80,31 +80,45 @@ def table(doc: dict) -> str:
     return "\n".join(lines)
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def add_frame_args(ap) -> None:
+    """The frames a floor script scores (bench_ao's orbit, the scored frames, the floor's rays, the volumes) and
+    --out; ao_error_budget.py takes the same."""
     ap.add_argument("--size", default="1920x1080")
     ap.add_argument("--frames", type=int, default=32, help="bench_ao's orbit length (default 32)")
     ap.add_argument("--scored", default="21,29", help="frame numbers scored (1-based, default 21,29)")
     ap.add_argument("--rays", type=int, default=1024, help="AO rays a pixel of the floor frame (default 1024)")
-    ap.add_argument("--bilateral-rays", type=int, default=SRSettings().ao_rays,
-                    help=f"AO rays a sample of the bilateral (default {SRSettings().ao_rays}, --sr ao's)")
     ap.add_argument("--volumes", default=",".join(VALIDATION_VOLUMES))
     ap.add_argument("--out")
+
+
+def run_volumes(args, evaluate, **fields) -> dict:
+    """The JSON of a run: its frames, the floor's rays, `fields`, the machine, and per volume
+    evaluate(name, size, frames, scored, log), written to --out after each volume."""
+    size = tuple(int(x) for x in args.size.split("x"))
+    scored = [int(x) - 1 for x in args.scored.split(",")]
+    doc = dict(size=list(size), frames=[i + 1 for i in scored], rays=args.rays, **fields,
+               machine=f"{platform.machine()}, {os.cpu_count()} cores", volumes=[])
+    log = lambda m: print(m, file=sys.stderr, flush=True)
+    for name in args.volumes.split(","):
+        doc["volumes"].append(evaluate(name, size, args.frames, scored, log))
+        if args.out:
+            write_json_atomic(args.out, doc)
+    return doc
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    add_frame_args(ap)
+    ap.add_argument("--bilateral-rays", type=int, default=SRSettings().ao_rays,
+                    help=f"AO rays a sample of the bilateral (default {SRSettings().ao_rays}, --sr ao's)")
     add_table_args(ap, "ao_floor")
     args = ap.parse_args()
     if args.table:
         doc = json.load(open(args.table))
     else:
-        size = tuple(int(x) for x in args.size.split("x"))
-        scored = [int(x) - 1 for x in args.scored.split(",")]
-        doc = dict(size=list(size), frames=[i + 1 for i in scored], rays=args.rays,
-                   bilateral_rays=args.bilateral_rays, command=" ".join(sys.argv),
-                   machine=f"{platform.machine()}, {os.cpu_count()} cores", volumes=[])
-        log = lambda m: print(m, file=sys.stderr, flush=True)
-        for name in args.volumes.split(","):
-            doc["volumes"].append(evaluate(name, size, args.frames, scored, args.rays, args.bilateral_rays, log))
-            if args.out:
-                write_json_atomic(args.out, doc)
+        doc = run_volumes(args, lambda name, size, frames, scored, log: evaluate(
+            name, size, frames, scored, args.rays, args.bilateral_rays, log),
+            bilateral_rays=args.bilateral_rays, command=" ".join(sys.argv))
     emit_table(args, table(doc))
     return 0
 
