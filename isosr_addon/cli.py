@@ -175,6 +175,9 @@ def build_parser() -> argparse.ArgumentParser:
     q = g.add_argument_group("quality")
     q.add_argument("--step", type=float, default=S.step, help=f"march step in voxels (default {S.step})")
     q.add_argument("--ssaa", type=int, default=1, help="k: k x k sub-samples per pixel (default 1)")
+    q.add_argument("--edge-ssaa", type=int, default=0, metavar="K",
+                   help="K x K sub-samples at the pixels of silhouettes, depth steps and creases, where one sample "
+                        "aliases (default 0: off; only above --ssaa)")
     q.add_argument("--ao-samples", type=int, default=DEFAULT_AO_SAMPLES,
                    help=f"AO rays per pixel (default {DEFAULT_AO_SAMPLES}; 0 leaves the AO pass out)")
     q.add_argument("--ao-radius", type=float,
@@ -211,6 +214,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"--sr ao: AO rays per sample (default {S.ao_rays})")
     m.add_argument("--ssaa", type=int, default=S.ssaa, help="--sr ao: k x k sub-samples per pixel of the geometry "
                                                        f"(default {S.ssaa})")
+    m.add_argument("--edge-ssaa", type=int, default=S.edge_ssaa, metavar="K",
+                   help=f"--sr ao: K x K sub-samples at the pixels of silhouettes, depth steps and creases, where one "
+                        f"sample aliases (default {S.edge_ssaa}; 0: off)")
     m.add_argument("--accumulate", type=int, default=S.accumulate,
                    help=f"--sr ao: jittered AO sub-frames per frame (default {S.accumulate}; 16 samples every pixel "
                         f"of a still)")
@@ -344,6 +350,7 @@ def cmd_gbuffer(args, stop) -> int:
             if stop.requested:
                 break
             writer.submit(frame, render_frame(scene, cameras, i, None, step=args.step, ssaa=args.ssaa,
+                                              edge_ssaa=args.edge_ssaa,
                                               ao_samples=args.ao_samples, ao_radius=args.ao_radius,
                                               ao_falloff=not args.no_ao_falloff, seed=args.seed))
     finally:
@@ -397,7 +404,8 @@ def cmd_render(args, stop) -> int:
     else:
         _check_out(args.out, [frame_name(n, e) for n in todo for e in FRAME_FILES], args.overwrite)
     if args.sr == "geometry":
-        given = [f"--{o}" for o, v, d in (("ssaa", args.ssaa, 1), ("accumulate", args.accumulate, 1)) if v != d]
+        given = [f"--{o}" for o, v, d in (("ssaa", args.ssaa, 1), ("accumulate", args.accumulate, 1),
+                                          ("edge-ssaa", args.edge_ssaa, SRSettings.edge_ssaa)) if v != d]
         if given:
             raise IsoSRError(f"{', '.join(given)}: only with --sr ao (the geometry networks run one LR frame "
                              f"per frame)")
@@ -410,7 +418,7 @@ def cmd_render(args, stop) -> int:
                           ao=not args.no_ao, temporal=not args.no_temporal, warmup=args.warmup,
                           restart_every=args.restart_every,
                           tile=args.tile, step=args.step, threads=args.threads, source=args.source, sr=args.sr,
-                          ao_upscale=args.ao_upscale, ao_rays=args.ao_rays, ssaa=args.ssaa,
+                          ao_upscale=args.ao_upscale, ao_rays=args.ao_rays, ssaa=args.ssaa, edge_ssaa=args.edge_ssaa,
                           accumulate=args.accumulate, ao_model=args.ao_model,
                           shading=Shading(color=args.color, ambient=args.ambient, diffuse=args.diffuse,
                                           specular=args.specular, shininess=args.shininess,

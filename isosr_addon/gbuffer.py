@@ -34,11 +34,11 @@ def centre_depth(volume: Volume, camera: Camera) -> float:
 
 def render_frame(volume: Volume, cameras: list[Camera], index: int, iso: float, step: float = DEFAULT_STEP,
                  ssaa: int = 1, ao_samples: int = 0, ao_radius: float | None = None, ao_falloff: bool = True,
-                 seed: int = 0, ao_step: float = AO_STEP, flow: bool | None = None) -> GBuffer:
+                 seed: int = 0, ao_step: float = AO_STEP, flow: bool | None = None, edge_ssaa: int = 0) -> GBuffer:
     """Passes of cameras[index]; the Vector pass from its neighbours when flow (default: more than one camera)."""
     cam = cameras[index]
     g = render_gbuffer(volume, cam, iso, step=step, ssaa=ssaa, ao_samples=ao_samples, ao_radius=ao_radius,
-                       ao_falloff=ao_falloff, seed=seed, ao_step=ao_step)
+                       ao_falloff=ao_falloff, seed=seed, ao_step=ao_step, edge_ssaa=edge_ssaa)
     if flow is None:
         flow = len(cameras) > 1
     if flow:

@@ -548,21 +548,29 @@ def ao_points_kernel(vols, bricks, cells, sp, clips, points, normals, surface, n
 
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
-def cast_kernel(vols, bricks, cells, sp, clips, lut, cam_pos, rot, f, cx, cy, k, step, clip_start, clip_end,
-                ao_samples, ao_radius, ao_step, ao_falloff, seed, depth_background, ao_background, with_color,
-                cov, pos, nrm, vnrm, depth, ao, color, surf, count):
-    """raycast.render_gbuffer's passes, k x k sub-rays per pixel. cov, pos, nrm, vnrm and color arrive zeroed
-    and only covered pixels are written: a miss leaves them untouched, and untouched pages of np.zeros cost
-    neither a write nor a page fault (most of a frame misses). ao is written only when ao_samples > 0, color
-    only when with_color (either may then be a dummy)."""
+def cast_kernel(vols, bricks, cells, sp, clips, lut, cam_pos, rot, f, cx, cy, k, kmap, step, clip_start,
+                clip_end, ao_samples, ao_radius, ao_step, ao_falloff, seed, depth_background, ao_background,
+                with_color, cov, pos, nrm, vnrm, depth, ao, color, surf, count):
+    """raycast.render_gbuffer's passes, k x k sub-rays per pixel, or where kmap is (H, W) uint8, kmap[r, c] x
+    kmap[r, c] at the pixels where it is > 0 and none elsewhere (those are left as they are: the edge pass of
+    raycast.antialias_edges). cov, pos, nrm, vnrm and color arrive zeroed and only covered pixels are written: a
+    miss leaves them untouched, and untouched pages of np.zeros cost neither a write nor a page fault (most of a
+    frame misses); a kmap pixel that misses is zeroed, as it held the first pass's values. ao is written only when
+    ao_samples > 0, color only when with_color (either may then be a dummy)."""
     H, W = cov.shape
     campos_x, campos_y, campos_z = cam_pos[0], cam_pos[1], cam_pos[2]
-    kk = k * k
-    ao_per_sub = max(1, ao_samples // kk) if ao_samples > 0 else 0
-    ao_total = ao_per_sub * kk
+    use_map = kmap.shape[0] == H and kmap.shape[1] == W
     for r in nb.prange(H):
         samples = 0
         for c in range(W):
+            kp = k
+            if use_map:
+                kp = np.int64(kmap[r, c])
+                if kp == 0:
+                    continue
+            kk = kp * kp
+            ao_per_sub = max(1, ao_samples // kk) if ao_samples > 0 else 0
+            ao_total = ao_per_sub * kk
             hits = 0
             apx = apy = apz = 0.0
             anx = any_ = anz = 0.0
@@ -573,10 +581,10 @@ def cast_kernel(vols, bricks, cells, sp, clips, lut, cam_pos, rot, f, cx, cy, k,
             nearest = np.inf
             nsurf = -1
             for sub in range(kk):
-                sy = sub // k
-                sx = sub - sy * k
-                x = c + (sx + 0.5) / k
-                yup = H - (r + (sy + 0.5) / k)
+                sy = sub // kp
+                sx = sub - sy * kp
+                x = c + (sx + 0.5) / kp
+                yup = H - (r + (sy + 0.5) / kp)
                 dcx = (x - cx) / f
                 dcy = (yup - cy) / f
                 # world direction per unit depth (camera looks down -Z): s is the view depth
@@ -620,6 +628,12 @@ def cast_kernel(vols, bricks, cells, sp, clips, lut, cam_pos, rot, f, cx, cy, k,
                 depth[r, c] = depth_background
                 if ao_per_sub > 0:
                     ao[r, c] = ao_background
+                if use_map:
+                    cov[r, c] = 0.0
+                    for q in range(3):
+                        pos[r, c, q] = nrm[r, c, q] = vnrm[r, c, q] = 0.0
+                        if with_color:
+                            color[r, c, q] = 0.0
                 continue
             inv = 1.0 / hits
             cov[r, c] = hits / kk
@@ -642,7 +656,46 @@ def cast_kernel(vols, bricks, cells, sp, clips, lut, cam_pos, rot, f, cx, cy, k,
                 vnrm[r, c, 0] = avx / lv
                 vnrm[r, c, 1] = avy / lv
                 vnrm[r, c, 2] = avz / lv
+            elif use_map:
+                for q in range(3):
+                    nrm[r, c, q] = vnrm[r, c, q] = 0.0
         count[r] = samples
+
+
+@nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")
+def edge_kernel(cov, surf, pos, nrm, depth, focal, plane_tol, crease_cos, k, out):
+    """raycast.edge_map: out (H, W) uint8 = k at the pixels where the 1-sample geometry is discontinuous within
+    the 8 neighbours (one of the two misses the surface or shows another one; the neighbour's point lies more
+    than plane_tol pixel footprints off this pixel's tangent plane; or their normals differ, n_p . n_q <
+    crease_cos), 0 elsewhere. Returns nothing; out.sum() / k counts them."""
+    H, W = cov.shape
+    for r in nb.prange(H):
+        for c in range(W):
+            hit = cov[r, c] > 0.0
+            edge = False
+            for dr in range(-1, 2):
+                rr = r + dr
+                if rr < 0 or rr >= H or edge:
+                    continue
+                for dc in range(-1, 2):
+                    cc = c + dc
+                    if cc < 0 or cc >= W or (dr == 0 and dc == 0):
+                        continue
+                    if (cov[rr, cc] > 0.0) != hit:
+                        edge = True
+                        break
+                    if not hit:
+                        continue
+                    if surf[rr, cc] != surf[r, c]:
+                        edge = True
+                        break
+                    d = (nrm[r, c, 0] * (pos[rr, cc, 0] - pos[r, c, 0]) + nrm[r, c, 1] * (pos[rr, cc, 1] - pos[r, c, 1])
+                         + nrm[r, c, 2] * (pos[rr, cc, 2] - pos[r, c, 2]))
+                    dot = nrm[r, c, 0] * nrm[rr, cc, 0] + nrm[r, c, 1] * nrm[rr, cc, 1] + nrm[r, c, 2] * nrm[rr, cc, 2]
+                    if abs(d) > plane_tol * depth[r, c] / focal or dot < crease_cos:
+                        edge = True
+                        break
+            out[r, c] = k if edge else 0
 
 
 @nb.njit(cache=True)

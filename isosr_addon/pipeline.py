@@ -72,6 +72,10 @@ class SRSettings:
     ao_rays: int = 16          # 8 instead: -0.99 dB AO, -0.12 dB colour for 0.93x the time on training volumes
                                # (bench/aosr_tuning_1080.json)
     ssaa: int = 1
+    edge_ssaa: int = 2         # > ssaa: the pixels at silhouettes, depth steps and creases cast again with
+                               # edge_ssaa x edge_ssaa samples (raycast.edge_map); against 0 on the training
+                               # volumes: colour +10.55 dB, AO +0.89 dB for 1.34x the time
+                               # (bench/aosr_tuning_1080_edge.json)
     accumulate: int = 1
     ao_filter: aosr.FilterSettings = field(default_factory=aosr.FilterSettings)
 
@@ -436,6 +440,8 @@ class AOStrategy:
             v = getattr(s, name)
             if int(v) != v or not 1 <= v <= 256:
                 raise IsoSRError(f"{what} must be an integer from 1 to 256, got {v}")
+        if int(s.edge_ssaa) != s.edge_ssaa or not 0 <= s.edge_ssaa <= 16:
+            raise IsoSRError(f"edge supersampling must be an integer from 0 (off) to 16, got {s.edge_ssaa}")
         self.net = None
         if s.ao_upscale == "network":
             from .sr import model_path
@@ -461,7 +467,7 @@ class AOStrategy:
         cam = r.cameras[i]
         t = {}
         t0 = time.perf_counter()
-        g = render_gbuffer(r.scene, cam, step=s.step, ssaa=s.ssaa)
+        g = render_gbuffer(r.scene, cam, step=s.step, ssaa=s.ssaa, edge_ssaa=s.edge_ssaa)
         t["hr_passes"] = time.perf_counter() - t0
         cut = False
         if not s.ao:
@@ -529,6 +535,6 @@ def warm_up(settings: SRSettings = SRSettings(), size: int = 16, surfaces: int =
     ren = SRRenderer(scene, None, cams, settings)
     for i in range(len(cams)):
         ren.render(i)
-    render_gbuffer(scene, cams[0], ao_samples=2, ssaa=2)   # the LR-AO and reference paths
+    render_gbuffer(scene, cams[0], ao_samples=2, ssaa=2, edge_ssaa=3)   # the LR-AO, reference and edge paths
     ren.close()
     return time.perf_counter() - t0

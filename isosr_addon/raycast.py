@@ -21,12 +21,20 @@ import numpy as np
 from .ao import AO_STEP, default_radius
 from .camera import Camera
 from .errors import IsoSRError
-from .kernels import cast_kernel
+from .kernels import cast_kernel, edge_kernel
 from .passes import AO_BACKGROUND, DEPTH_BACKGROUND, GBuffer
 from .scene import Scene, as_scene
 from .volume import Volume
 
 DEFAULT_STEP = 0.25
+# edge pixels (edge_map): a neighbour's point more than EDGE_PLANE_TOL pixel footprints off the pixel's tangent
+# plane, or normals apart by more than acos(EDGE_CREASE_COS) = 18 degrees. On frame 21 of bench_ao's 1080p orbit
+# of the training volumes vtk_bolt, niivue_ct_head and aneurism these are 0.6%, 0.9% and 3.3% of the frame and
+# hold 99% of 1-sample geometry's colour error: 2x2 samples there alone lift colour (with the reference's AO)
+# from 48.4 / 43.6 / 37.5 dB to 71.3 / 65.3 / 57.8 against 2x2 everywhere (a plane tolerance of 2 footprints
+# and no crease test: 67.8 / 55.1 / 51.4)
+EDGE_PLANE_TOL = 1.0
+EDGE_CREASE_COS = 0.95
 
 
 def check_iso(iso) -> float:
@@ -41,9 +49,11 @@ def check_iso(iso) -> float:
 
 def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = None, step: float = DEFAULT_STEP,
                    ssaa: int = 1, ao_samples: int = 0, ao_radius: float | None = None, ao_falloff: bool = True,
-                   seed: int = 0, ao_step: float = AO_STEP, skip_empty: bool = True) -> GBuffer:
+                   seed: int = 0, ao_step: float = AO_STEP, skip_empty: bool = True, edge_ssaa: int = 0) -> GBuffer:
     """Passes of the scene (or of the isosurface `iso` of a volume) seen by `camera` (see passes.py); AO only
-    when ao_samples > 0; DiffCol and IndexOB when the scene has colours (scene.Scene.has_colors).
+    when ao_samples > 0; DiffCol and IndexOB when the scene has colours (scene.Scene.has_colors). With edge_ssaa
+    larger than ssaa, the pixels where the geometry is discontinuous are cast again with edge_ssaa x edge_ssaa
+    sub-samples (edge_map): each equals that pixel of a frame cast with ssaa=edge_ssaa.
 
     step and ao_step are in voxels; ao_radius in world units (default: ao.default_radius of the scene);
     skip_empty=False marches every sample (the baseline that skipping is measured and tested against)."""
@@ -52,6 +62,8 @@ def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = No
         raise IsoSRError(f"step must be a positive number of voxels, got {step}")
     if int(ssaa) != ssaa or ssaa < 1 or ssaa > 16:
         raise IsoSRError(f"supersampling must be an integer from 1 to 16, got {ssaa}")
+    if int(edge_ssaa) != edge_ssaa or edge_ssaa < 0 or edge_ssaa > 16:
+        raise IsoSRError(f"edge supersampling must be an integer from 0 (off) to 16, got {edge_ssaa}")
     if int(ao_samples) != ao_samples or ao_samples < 0:
         raise IsoSRError(f"AO samples must be a non-negative integer, got {ao_samples}")
     radius = default_radius(scene) if ao_radius is None else float(ao_radius)
@@ -73,14 +85,24 @@ def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = No
     surface = np.empty((H, W), np.int32)
     count = np.zeros(H, np.int64)
     t0 = time.perf_counter()
-    cast_kernel(vols, bricks, cells, sp, clips, lut, camera.position, camera.rotation, camera.focal_px, cx, cy,
-                int(ssaa), float(step), float(camera.clip_start), float(camera.clip_end), int(ao_samples), radius,
-                float(ao_step), bool(ao_falloff), int(seed), DEPTH_BACKGROUND, AO_BACKGROUND, bool(scene.has_colors),
-                cov, pos, nrm, vnrm, depth, ao, color, surface, count)
-    seconds = time.perf_counter() - t0
+
+    def cast(kmap):
+        cast_kernel(vols, bricks, cells, sp, clips, lut, camera.position, camera.rotation, camera.focal_px, cx, cy,
+                    int(ssaa), kmap, float(step), float(camera.clip_start), float(camera.clip_end), int(ao_samples),
+                    radius, float(ao_step), bool(ao_falloff), int(seed), DEPTH_BACKGROUND, AO_BACKGROUND,
+                    bool(scene.has_colors), cov, pos, nrm, vnrm, depth, ao, color, surface, count)
+        return int(count.sum())
+
+    rays = cast(np.zeros((1, 1), np.uint8))
     first = scene.surfaces[0]
     meta = {"iso": first.iso, "step_voxels": float(step), "ssaa": int(ssaa), "inside": first.volume.inside,
-            "grid": first.volume.grid_name, "seconds": seconds, "primary_rays": int(count.sum())}
+            "grid": first.volume.grid_name}
+    if edge_ssaa > ssaa:   # the second pass: only the edge pixels, each cast again as a whole
+        kmap = edge_map(cov, surface, pos, nrm, depth, camera, int(edge_ssaa))
+        count[:] = 0
+        rays += cast(kmap)
+        meta.update(edge_ssaa=int(edge_ssaa), edge_pixels=int(np.count_nonzero(kmap)))
+    meta.update(seconds=time.perf_counter() - t0, primary_rays=rays)
     meta.update(scene.meta())
     if ao_samples:
         meta.update(ao_samples=int(ao_samples), ao_radius=radius, ao_falloff=bool(ao_falloff), ao_seed=int(seed),
@@ -90,3 +112,14 @@ def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = No
     if scene.has_colors:
         g.diffuse_color, g.object_index = color, scene.object_index(surface)
     return g
+
+
+def edge_map(coverage: np.ndarray, surface: np.ndarray, position: np.ndarray, normal: np.ndarray,
+             depth: np.ndarray, camera: Camera, k: int, plane_tol: float = EDGE_PLANE_TOL,
+             crease_cos: float = EDGE_CREASE_COS) -> np.ndarray:
+    """(H, W) uint8: k at the pixels of a G-buffer's passes where the geometry is discontinuous within their 8
+    neighbours (silhouettes, another surface, depth steps, creases: kernels.edge_kernel), 0 elsewhere."""
+    out = np.empty(coverage.shape, np.uint8)
+    edge_kernel(coverage, surface, position, normal, depth, float(camera.focal_px), float(plane_tol),
+                float(crease_cos), int(k), out)
+    return out

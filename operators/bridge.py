@@ -289,9 +289,10 @@ def full_res_geometry(upscaler: str) -> bool:
 # A file remembers the version of these defaults it was saved under (settings_version, stamped by
 # handlers.on_save_pre). An IsoSR scene of an older file whose property was left at its default meant that
 # version's default, and gets it on load (handlers.on_load_post), so the file renders as it did. Version 0: every
-# file saved before the defaults changed to the full-res geometry Upscaler and 16 AO rays.
-SETTINGS_VERSION = 1
-OLD_DEFAULTS = {0: {"model": "FAST", "ao_rays": 8}}
+# file saved before the defaults changed to the full-res geometry Upscaler and 16 AO rays; 1: before edge
+# supersampling (2x2 at the aliasing pixels) was on by default.
+SETTINGS_VERSION = 2
+OLD_DEFAULTS = {0: {"model": "FAST", "ao_rays": 8}, 1: {"edge_ssaa": 0}}
 
 
 def keep_old_defaults(scene) -> list[str]:
@@ -320,7 +321,7 @@ def sr_settings(settings, transparent: bool, frame_step: int = 1, lights: tuple 
     return SRSettings(factor=int(settings.factor), ao=settings.ao, temporal=settings.temporal,
                       warmup=settings.warmup, restart_every=settings.restart_every, source=source,
                       max_gap=max(1, frame_step),
-                      ao_rays=settings.ao_rays, accumulate=settings.accumulate,
+                      ao_rays=settings.ao_rays, accumulate=settings.accumulate, edge_ssaa=settings.edge_ssaa,
                       shading=shading_for(settings, transparent, lights, world), **mode)
 
 

@@ -67,6 +67,7 @@ def draw_settings(layout, s, render_buttons=True):
         sub.active = s.ao
         sub.prop(s, "ao_rays")
         sub.prop(s, "accumulate")
+        col.prop(s, "edge_ssaa")
     col.prop(s, "ao")
     sub = col.column()
     sub.active = s.ao

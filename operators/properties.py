@@ -81,6 +81,9 @@ class IsoSRSettings(bpy.types.PropertyGroup):
          "frames and upscaled by a joint bilateral filter")])
     ao_rays: IntProperty(name="AO Rays", default=16, min=1, max=256,
                          description="Full-res geometry modes: AO rays per sample (one sample per 4x4 pixels)")
+    edge_ssaa: IntProperty(name="Edge Supersampling", default=2, min=0, max=4,
+                           description="Full-res geometry modes: k x k samples at silhouettes, depth steps and "
+                                       "creases, where one sample per pixel aliases (0: off)")
     accumulate: IntProperty(name="Accumulate", default=1, min=1, max=64,
                             description="Full-res geometry modes: jittered AO sub-frames per frame (16 samples "
                                         "every pixel of a still)")

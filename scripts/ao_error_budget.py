@@ -81,7 +81,8 @@ def evaluate(name, size, frames, scored, rays, seeds, ao_rays, log) -> dict:
     patch = SeedOffset()
     aosr.sample_ao = patch
     try:
-        runs = [SRRenderer(vol, iso, cams, SRSettings(sr="ao", ao_rays=ao_rays)) for _ in range(seeds)]
+        # 1-spp geometry, as the floor's: no edge supersampling
+        runs = [SRRenderer(vol, iso, cams, SRSettings(sr="ao", ao_rays=ao_rays, edge_ssaa=0)) for _ in range(seeds)]
         per = []
         for i in range(max(scored) + 1):
             outs, counts = [], []

@@ -3,7 +3,8 @@ volumes, orbit, reference and encoding), per scored frame: the reference's own n
 other seeds), the 1-spp floor (1-spp geometry with `--rays` AO rays a pixel: the AO an exact 1-spp upscaler
 would output, as the reference's 2x2 sub-pixels see more than one point of the pixel), and the AO PSNR of the
 temporal bilateral (`--sr ao`, at its default AO rays unless --bilateral-rays) and of ray-casting 64 rays,
-against the reference and against the floor frame. Writes JSON; with --readme the table goes into README.md's
+against the reference and against the floor frame, and the colour (shaded frame) PSNR of each against the
+reference: how much colour exact AO could still add. Writes JSON; with --readme the table goes into README.md's
 <!-- ao_floor --> block.
 
     python scripts/ao_floor.py --out bench/ao_floor_1080.json --readme README.md
@@ -27,17 +28,21 @@ from isosr_addon.pipeline import SRRenderer, SRSettings  # noqa: E402
 from isosr_addon.raycast import render_gbuffer  # noqa: E402
 from isosr_addon.training.dataset import VALIDATION_VOLUMES  # noqa: E402
 
-TARGET_DB = 1.5   # issue 10: the AO network over the bilateral
+TARGET_DB = 1.5          # issue 10: the AO network over the bilateral, AO
+TARGET_COLOUR_DB = 1.0   # and colour
 
 
-def ao_psnr(pred, gt) -> float:
-    return float(frame_metrics(pred, gt, ssim=False)["ao_psnr"])
+def psnrs(pred, gt) -> tuple[float, float]:
+    """(AO PSNR over the covered pixels, colour PSNR over the frame) of pred against gt."""
+    m = frame_metrics(pred, gt, ssim=False)
+    return float(m["ao_psnr"]), float(m["colour_psnr"])
 
 
 def evaluate(name: str, size, frames: int, scored: list[int], rays: int, bilateral_rays: int, log) -> dict:
     vol, iso = bench_ao.shared_volume(name)
     cams, enc = bench_ao.orbit(vol, size, frames, 1.0)
-    bilateral = SRRenderer(vol, iso, cams, SRSettings(sr="ao", ao_rays=bilateral_rays))
+    # on the floor's 1-spp geometry: no edge supersampling (the bench's `bound:` rows score that)
+    bilateral = SRRenderer(vol, iso, cams, SRSettings(sr="ao", ao_rays=bilateral_rays, edge_ssaa=0))
     per = []
     for i in range(max(scored) + 1):
         frame = bilateral.render(i)
@@ -45,12 +50,18 @@ def evaluate(name: str, size, frames: int, scored: list[int], rays: int, bilater
             continue
         ref = bench_ao.reference(vol, name, iso, cams[i], i, enc)
         floor = bench_ao.floor(vol, name, iso, cams[i], i, rays, enc)
-        second = enc(render_gbuffer(vol, cams[i], iso, ssaa=2, ao_samples=256, seed=1000 + i))
+        second = bench_ao.cached_frame(["second", name, iso, cams[i].to_dict(), i], lambda: enc(
+            render_gbuffer(vol, cams[i], iso, ssaa=2, ao_samples=256, seed=1000 + i)))
         ray64 = enc(render_gbuffer(vol, cams[i], iso, ao_samples=64, seed=i))
         bil = enc(frame.gbuffer)
-        per.append(dict(frame=i + 1, reference_vs_second_seed=ao_psnr(second, ref), floor=ao_psnr(floor, ref),
-                        bilateral=ao_psnr(bil, ref), raycast_64=ao_psnr(ray64, ref),
-                        bilateral_vs_floor=ao_psnr(bil, floor), raycast_64_vs_floor=ao_psnr(ray64, floor)))
+        row = dict(frame=i + 1)
+        for key, pred, gt in (("reference_vs_second_seed", second, ref), ("floor", floor, ref),
+                              ("bilateral", bil, ref), ("raycast_64", ray64, ref),
+                              ("bilateral_vs_floor", bil, floor), ("raycast_64_vs_floor", ray64, floor)):
+            row[key], colour = psnrs(pred, gt)
+            if gt is ref and key != "reference_vs_second_seed":
+                row[f"colour_{key}"] = colour   # the shaded frame: what a better AO could still change
+        per.append(row)
         log(f"{name} frame {i + 1}: " + ", ".join(f"{k} {v:.2f}" for k, v in per[-1].items() if k != "frame"))
     mean = {k: round(float(np.mean([p[k] for p in per])), 2) for k in per[0] if k != "frame"}
     # MSE against the reference = the method's own error + the floor's (independent): the share of its own error
@@ -60,6 +71,7 @@ def evaluate(name: str, size, frames: int, scored: list[int], rays: int, bilater
     need = mse(mean["bilateral"] + TARGET_DB) - mse(mean["floor"])
     return dict(volume=name, iso=iso, frames=[p["frame"] for p in per], per_frame=per, mean=mean,
                 room_db=round(mean["floor"] - mean["bilateral"], 2),
+                colour_room_db=round(mean["colour_floor"] - mean["colour_bilateral"], 2),
                 own_error_to_remove_for_target=round(1.0 - need / own, 3) if own > 0 and need > 0 else None)
 
 
@@ -67,16 +79,20 @@ def table(doc: dict) -> str:
     lines = [f"{doc['size'][0]}x{doc['size'][1]}, bench_ao's orbit, frames {', '.join(map(str, doc['frames']))} "
              f"(mean); AO PSNR in dB over the covered pixels. Floor: 1-spp geometry with {doc['rays']} AO rays a "
              f"pixel, scored against the 2x2-spp reference. `to remove`: the share of the bilateral's own error "
-             f"(its MSE above the floor's) that a method must remove to score +{TARGET_DB} dB over it.", "",
+             f"(its MSE above the floor's) that a method must remove to score +{TARGET_DB} dB over it. Colour: "
+             f"PSNR of the shaded frame over the whole window; its room is what exact AO would add to `--sr ao`'s "
+             f"colour (issue 10 asks +{TARGET_COLOUR_DB:g} dB).", "",
              "| volume | reference vs a second seed | floor (1-spp, exact AO) | "
              f"`--sr ao` (bilateral, {doc.get('bilateral_rays', 8)} rays) | "
-             "64 rays | room above `--sr ao` | to remove for +1.5 dB |", "|---|---|---|---|---|---|---|"]
+             f"64 rays | room above `--sr ao` | to remove for +{TARGET_DB} dB | colour: floor | colour: `--sr ao` | "
+             "colour room |", "|---|---|---|---|---|---|---|---|---|---|"]
     for v in doc["volumes"]:
         m = v["mean"]
         share = "unreachable" if v["own_error_to_remove_for_target"] is None else \
             f"{100 * v['own_error_to_remove_for_target']:.0f}%"
         lines.append(f"| {v['volume']} | {m['reference_vs_second_seed']:.2f} | {m['floor']:.2f} | "
-                     f"{m['bilateral']:.2f} | {m['raycast_64']:.2f} | {v['room_db']:+.2f} | {share} |")
+                     f"{m['bilateral']:.2f} | {m['raycast_64']:.2f} | {v['room_db']:+.2f} | {share} | "
+                     f"{m['colour_floor']:.2f} | {m['colour_bilateral']:.2f} | {v['colour_room_db']:+.2f} |")
     return "\n".join(lines)
 
 

@@ -39,6 +39,7 @@ PIPELINE = {
     "HR + AO bilinear (LR AO 16)": SRSettings(sr="ao", ao_upscale="bilinear", ao_rays=16),
     "HR + AO bilateral, one frame (16 rays)": SRSettings(sr="ao", ao_rays=16, temporal=False),
     "HR + AO bilateral, temporal (16 rays)": SRSettings(sr="ao", ao_rays=16),   # the default of --sr ao
+    "HR + AO bilateral, temporal (16 rays), no edge AA": SRSettings(sr="ao", ao_rays=16, edge_ssaa=0),
     "HR + AO bilateral, temporal (8 rays)": SRSettings(sr="ao", ao_rays=8),
     "HR + AO network, temporal (8 rays)": SRSettings(sr="ao", ao_rays=8, ao_upscale="network"),
     "HR + AO bilateral, temporal (1/2 size, 8 rays)": SRSettings(sr="ao", ao_rays=8, factor=2),
@@ -46,6 +47,7 @@ PIPELINE = {
     "LR + fast network": SRSettings(model="fast"),
 }
 RAYCAST_AO = (8, 16, 64)
+EDGE_SSAA = SRSettings().edge_ssaa   # the ray-cast rows with and without it: the AO modes' geometry has it
 SHADING = SRSettings().shading
 KEYS = ("normal_psnr", "ao_psnr", "colour_psnr", "colour_ssim")
 
@@ -134,7 +136,12 @@ def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], lo
             f"colour {rows[-1]['metrics']['colour_psnr']:.2f} dB")
 
     spp = f"{ssaa}x{ssaa}-spp" if ssaa > 1 else "1-spp"
-    raycasts = {f"raycast AO {k}" if k else "raycast no AO": k for k in (0,) + tuple(raycast_ao)}
+    raycasts = {}   # method -> (AO rays, edge_ssaa)
+    for k in (0,) + tuple(raycast_ao):
+        label = f"raycast AO {k}" if k else "raycast no AO"
+        raycasts[label] = (k, 0)
+        if EDGE_SSAA > ssaa:
+            raycasts[f"{label}, edge AA"] = (k, EDGE_SSAA)
     pipelines = {}
     for method, settings in PIPELINE.items():
         if settings.sr == "ao" and ssaa > 1:   # the AO modes on the same supersampled geometry as the bound
@@ -146,9 +153,9 @@ def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], lo
     # machine's speed (up to 1.5x within a run here) reaches every row alike and the ratios hold.
     for i in range(frames):
         if i in ref:
-            for method, k in raycasts.items():
+            for method, (k, edge) in raycasts.items():
                 t0 = time.perf_counter()
-                g = render_gbuffer(vol, cams[i], iso, ssaa=ssaa, ao_samples=k, seed=i)
+                g = render_gbuffer(vol, cams[i], iso, ssaa=ssaa, ao_samples=k, seed=i, edge_ssaa=edge)
                 SHADING.frame(g, cams[i])   # timed as the pipeline's frames are: passes and the shaded Combined
                 ts[method].append(time.perf_counter() - t0)
                 outs[method][i] = enc(g)
@@ -160,9 +167,10 @@ def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], lo
                 outs[method][i] = enc(g)
     for method in raycasts:
         add(method, "raycast", float(np.median(ts[method])), outs[method])
-        if method == "raycast no AO":   # the bound of any AO upscaler on 1-spp geometry: its geometry, ref AO
+        if raycasts[method][0] == 0:   # the bound of any AO upscaler on this geometry: its passes, ref AO
             oracle = {i: np.concatenate([o[:5], ref[i][5:6]]) for i, o in outs[method].items()}
-            add(f"bound: {spp} geometry + reference AO", "bound", float(np.median(ts[method])), oracle)
+            geometry = f"{spp}, edge AA" if raycasts[method][1] else spp
+            add(f"bound: {geometry} geometry + reference AO", "bound", float(np.median(ts[method])), oracle)
     for method, rend in pipelines.items():
         add(method, "ao-sr" if rend.settings.sr == "ao" else "geometry-sr", float(np.median(ts[method])),
             outs[method])
@@ -187,7 +195,9 @@ def table(doc: dict) -> str:
              f"apart, scored frames {', '.join(str(i + 1) for i in doc['scored_frames'])} (17+: "
              f"{', '.join(str(i + 1) for i in doc['scored_frames'] if i >= 16)}); {doc['machine']}. "
              "`*`: on the time-vs-colour front of its volume. `still:` rows render frame 1 alone (scored on it). "
-             "`bound:` no method, the best any AO upscaler can do on 1-spp geometry (its time is the geometry's).",
+             "`bound:` no method, the best any AO upscaler can do on that geometry (its time is the geometry's). "
+             "`edge AA`: the pixels at silhouettes, depth steps and creases cast again with 2x2 samples "
+             "(`--edge-ssaa 2`); the `HR + AO` rows have it unless they say `no edge AA`.",
              "",
              "| volume | method | s/frame | normal PSNR | AO PSNR (17+) | colour PSNR (17+) | colour SSIM (17+) | "
              "AO PSNR (1-16) |", "|---" * 8 + "|"]
@@ -216,23 +226,25 @@ def choice(doc: dict) -> str:
 
 
 def against_64(doc: dict) -> str:
-    """Markdown: each AO-upscaling row against ray-casting 64 AO rays per pixel (colour, frames 17+; time), the
-    `--sr ao` issue's target being within 1 dB at <= 1/8 of its time."""
-    lines = ["| volume | method | colour vs raycast AO 64 (17+) | time vs raycast AO 64 | within 1 dB at <= 1/8 |",
-             "|---|---|---|---|---|"]
+    """Markdown: each AO-upscaling row against ray-casting 64 AO rays per pixel on the same geometry (with edge
+    supersampling unless the row says `no edge AA`; colour, frames 17+; time), the `--sr ao` issue's target being
+    within 1 dB at <= 1/8 of its time."""
+    lines = ["| volume | method | against | colour vs it (17+) | time vs it | within 1 dB at <= 1/8 |",
+             "|---|---|---|---|---|---|"]
     per_method = {}
     for v in doc["volumes"]:
-        ref = next((r for r in v["rows"] if r["method"] == "raycast AO 64"), None)
-        if ref is None:
-            continue
+        rows = {r["method"]: r for r in v["rows"]}
         for r in v["rows"]:
-            if r["kind"] != "ao-sr":
+            name = "raycast AO 64" if "no edge AA" in r["method"] else "raycast AO 64, edge AA"
+            ref = rows.get(name) or rows.get("raycast AO 64")
+            if r["kind"] != "ao-sr" or ref is None:
                 continue
             dc = r["metrics_17_on"]["colour_psnr"] - ref["metrics_17_on"]["colour_psnr"]
             ratio = r["seconds_per_frame"] / ref["seconds_per_frame"]
             ok = dc >= -1 and ratio <= 1 / 8
             per_method.setdefault(r["method"], []).append((dc, ratio, ok))
-            lines.append(f"| {v['volume']} | {r['method']} | {dc:+.2f} dB | {ratio:.2f}x | {'yes' if ok else 'no'} |")
+            lines.append(f"| {v['volume']} | {r['method']} | {ref['method']} | {dc:+.2f} dB | {ratio:.2f}x | "
+                         f"{'yes' if ok else 'no'} |")
     lines.append("")
     for method, got in per_method.items():   # the summary the README's prose refers to
         dcs, ratios = [g[0] for g in got], [g[1] for g in got]

@@ -40,6 +40,8 @@ def variants() -> dict:
     for k in (4, 8, 32):
         v[f"ao_rays {k}"] = dataclasses.replace(BASE, ao_rays=k)
     v["1/2 size"] = dataclasses.replace(BASE, factor=2)
+    for k in (0, 2):
+        v[f"edge_ssaa {k}"] = dataclasses.replace(BASE, edge_ssaa=k)
     return v
 
 
@@ -119,7 +121,7 @@ def main() -> int:
             ap.error(f"unknown variant(s) {', '.join(map(repr, unknown))}; the variants are: {'; '.join(chosen)}")
         chosen = {k: chosen[k] for k in ["default", *a.variants.split(";")]}
     doc = dict(command="python scripts/tune_aosr.py " + " ".join(sys.argv[1:]), size=list(size), frames=a.frames,
-               default=f"{BASE.ao_rays} rays, {F}",
+               default=f"{BASE.ao_rays} rays, edge_ssaa {BASE.edge_ssaa}, {F}",
                scored_frames=scored, machine=f"{platform.machine()}, {os.cpu_count()} cores", volumes=[])
     for n in names:
         doc["volumes"].append(evaluate(n, size, a.frames, scored, chosen, lambda s: print(s, flush=True)))

@@ -386,7 +386,8 @@ def test_a_new_scene_renders_full_res_geometry_with_upscaled_ao_by_default(addon
     settings = addon.operators.bridge.scene_sr_settings(bpy.context.scene)
     assert (settings.sr, settings.ao_upscale) == ("ao", "bilateral")
     core = SRSettings()   # the panel's defaults are the core's
-    assert (settings.ao_rays, settings.accumulate, settings.warmup) == (core.ao_rays, core.accumulate, core.warmup)
+    assert (settings.ao_rays, settings.accumulate, settings.warmup, settings.edge_ssaa) == (
+        core.ao_rays, core.accumulate, core.warmup, core.edge_ssaa)
     # G-buffer Cycles is for the geometry upscalers' low-res passes: the full-res modes ray-cast regardless
     s.source = "CYCLES"
     assert addon.operators.bridge.scene_sr_settings(bpy.context.scene).source == "raycast"
@@ -404,13 +405,15 @@ def test_a_file_saved_before_the_defaults_changed_renders_as_it_did(addon, tmp_p
     s = bpy.context.scene.isosr
     assert s.settings_version == bridge.SETTINGS_VERSION         # stamped by the save
 
-    def reopen_as_old(**set_props):
+    def reopen_as_old(version=0, **set_props):
         s = bpy.context.scene.isosr
-        for name in ("model", "ao_rays"):
+        for name in ("model", "ao_rays", "edge_ssaa"):
             s.property_unset(name)
         for name, value in set_props.items():
             setattr(s, name, value)
         s.property_unset("settings_version")
+        if version:
+            s.settings_version = version
         lst = bpy.app.handlers.save_pre   # an old IsoSR saved without the stamp
         stamp = addon.operators.handlers.on_save_pre
         lst.remove(stamp)
@@ -422,21 +425,23 @@ def test_a_file_saved_before_the_defaults_changed_renders_as_it_did(addon, tmp_p
         return bpy.context.scene.isosr
 
     old = reopen_as_old()
-    assert (old.model, old.ao_rays, old.settings_version) == ("FAST", 8, bridge.SETTINGS_VERSION)
-    assert "keeps its defaults of then: model = 'FAST', ao_rays = 8" in capsys.readouterr().out
+    assert (old.model, old.ao_rays, old.edge_ssaa, old.settings_version) == ("FAST", 8, 0, bridge.SETTINGS_VERSION)
+    assert "keeps its defaults of then: model = 'FAST', ao_rays = 8, edge_ssaa = 0" in capsys.readouterr().out
     assert bridge.scene_sr_settings(bpy.context.scene).sr == "geometry"
+    old = reopen_as_old(version=1)                               # saved before edge supersampling was on
+    assert (old.model, old.ao_rays, old.edge_ssaa) == (bridge.DEFAULT_UPSCALER, 16, 0)
     old = reopen_as_old(model="AO_BILATERAL")                    # set by the user: kept, its rays pinned
     assert (old.model, old.ao_rays) == ("AO_BILATERAL", 8)
     bpy.context.scene.render.engine = "CYCLES"                  # not an IsoSR scene: the current defaults
     old = reopen_as_old()
     assert (old.model, old.ao_rays) == (bridge.DEFAULT_UPSCALER, 16)
     bpy.context.scene.render.engine = "ISOSR"
-    for name in ("model", "ao_rays"):                           # saved now: the current defaults
+    for name in ("model", "ao_rays", "edge_ssaa"):              # saved now: the current defaults
         bpy.context.scene.isosr.property_unset(name)
     bpy.ops.wm.save_as_mainfile(filepath=blend)
     bpy.ops.wm.open_mainfile(filepath=blend)
     now = bpy.context.scene.isosr
-    assert (now.model, now.ao_rays) == (bridge.DEFAULT_UPSCALER, 16)
+    assert (now.model, now.ao_rays, now.edge_ssaa) == (bridge.DEFAULT_UPSCALER, 16, 2)
 
 
 def test_panels_draw_existing_properties_and_operators(addon, tmp_path):

@@ -228,10 +228,12 @@ def test_accumulation_on_a_still_converges_towards_per_pixel_ao():
     # --accumulate 16 on one frame does what 16 frames of a still camera do
     acc = SRRenderer(vol, 0.5, [cam], SRSettings(sr="ao", accumulate=16)).render(0).gbuffer.ao
     assert err(acc) < 0.5 * errs[0]
-    # the geometry is the full-resolution ray-cast's, exactly
+    # the geometry is the full-resolution ray-cast's, exactly, with the same edge supersampling
     g = SRRenderer(vol, 0.5, [cam], SRSettings(sr="ao")).render(0).gbuffer
-    np.testing.assert_array_equal(g.depth, ref.depth)
-    np.testing.assert_array_equal(g.view_normal, ref.view_normal)
+    exact = render_gbuffer(vol, cam, 0.5, edge_ssaa=SRSettings().edge_ssaa)
+    assert exact.meta["edge_pixels"] > 0
+    np.testing.assert_array_equal(g.depth, exact.depth)
+    np.testing.assert_array_equal(g.view_normal, exact.view_normal)
 
 
 def test_accumulation_under_a_moving_camera_converges_as_on_a_still_one():
@@ -286,7 +288,9 @@ def test_render_cli_ao_mode_writes_exact_geometry(tmp_path):
     out, ref = tmp_path / "ao", tmp_path / "gb"
     args = [NUT, "--iso", str(NUT_ISO), "--size", "90x50", "--frames", "3"]
     assert main(["render", *args, "--sr", "ao", "--out", str(out)]) == 0
-    assert main(["gbuffer", *args, "--ao-samples", "0", "--out", str(ref)]) == 0
+    # the same edge supersampling through gbuffer's flag (render's default)
+    assert main(["gbuffer", *args, "--ao-samples", "0", "--edge-ssaa", str(SRSettings().edge_ssaa),
+                 "--out", str(ref)]) == 0
     for n in (1, 2, 3):
         a, _ = read_exr(str(out / f"{n:04d}.exr"))
         b, _ = read_exr(str(ref / f"{n:04d}.exr"))

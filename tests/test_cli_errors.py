@@ -71,6 +71,10 @@ def test_anisotropic_rotated_transform_is_kept(tmp_path):
     (["gbuffer", NUT, "--iso", "1"], "--size"),
     (["gbuffer", NUT, "--iso", "1", "--size", "8x8", "--frames", "0"], "--frames must be at least 1"),
     (["gbuffer", NUT, "--iso", "1", "--size", "8x8", "--ssaa", "0"], "supersampling"),
+    (["gbuffer", NUT, "--iso", "1", "--size", "8x8", "--edge-ssaa", "17"], "edge supersampling must be an integer"),
+    (["render", NUT, "--iso", "1", "--size", "8x8", "--edge-ssaa", "-1"], "edge supersampling must be an integer"),
+    (["render", NUT, "--iso", "1", "--size", "8x8", "--upscale", "bilinear", "--edge-ssaa", "3"],
+     "--edge-ssaa: only with --sr ao"),
     (["gbuffer", NUT, "--iso", "1", "--size", "8x8", "--camera", "missing.json"], "camera file not found"),
 ])
 def test_cli_errors_are_one_line(tmp_path, capsys, args, msg):

@@ -4,8 +4,10 @@ import math
 import numpy as np
 import pytest
 
-from conftest import SPHERE_C, SPHERE_R, SPHERE_VOXEL, camera_towards
-from isosr_addon.raycast import render_gbuffer
+from conftest import ROOT, SPHERE_C, SPHERE_R, SPHERE_VOXEL, block_volume, camera_towards
+from isosr_addon.metrics import colour
+from isosr_addon.passes import depth_range, network_channels
+from isosr_addon.raycast import edge_map, render_gbuffer
 from isosr_addon.volume import load_volume, save_vdb
 
 DIST = 10.0
@@ -52,6 +54,71 @@ def test_coverage_area_matches_disc(sphere):
     assert partial.any(), "antialiased edge expected"
 
 
+PASSES = ("coverage", "position", "normal", "view_normal", "depth", "ao", "surface")
+
+
+def edges_of(g, cam, k=2):
+    return edge_map(g.coverage, g.surface, g.position, g.normal, g.depth, cam, k) > 0
+
+
+def test_edge_supersampling_casts_again_exactly_the_pixels_at_the_silhouette(sphere):
+    cam = camera_towards(SPHERE_C, (0.3, -1, 0.2), DIST, width=160, height=120, fov_deg=50)
+    one = render_gbuffer(sphere, cam, 0.0, ao_samples=4, seed=2)
+    four = render_gbuffer(sphere, cam, 0.0, ssaa=2, ao_samples=4, seed=2)
+    edge = render_gbuffer(sphere, cam, 0.0, ao_samples=4, seed=2, edge_ssaa=2)
+    m = edges_of(one, cam)
+    # an edge pixel is that pixel of the 2x2 frame, every other one of the 1-sample frame: every pass, AO too
+    for name in PASSES:
+        got = getattr(edge, name)
+        assert np.array_equal(got[m], getattr(four, name)[m]), name
+        assert np.array_equal(got[~m], getattr(one, name)[~m]), name
+    assert edge.meta["edge_pixels"] == m.sum() and edge.meta["primary_rays"] == one.meta["primary_rays"] + 4 * m.sum()
+    # a sphere's only edge is its silhouette: every pixel it crosses is cast again, and none farther than 2 px
+    partial = (four.coverage > 0) & (four.coverage < 1)
+    assert partial.sum() > 150 and m[partial].all()
+    r_px = cam.focal_px * math.tan(math.asin(SPHERE_R / DIST))
+    rows, cols = np.nonzero(m)
+    off = np.hypot(cols + 0.5 - cam.principal_point[0], cam.height - (rows + 0.5) - cam.principal_point[1]) - r_px
+    assert np.abs(off).max() < 2.0 and m.sum() < 5 * partial.sum()
+
+
+def test_edge_pixels_find_depth_steps_and_creases_inside_the_covered_area():
+    # two boxes, the near one (8 voxels wide) in front of the far one's face: the near box's outline over the far
+    # box is a depth step with the surface on both sides, and its own edges are 90-degree creases
+    vol = block_volume((40, 40, 40), [((4, 4, 4), (36, 36, 10)), ((16, 16, 10), (24, 24, 30))])
+    cam = camera_towards((20.0, 20.0, 20.0), (0.35, 0.25, 1.0), 60.0, width=120, height=120, fov_deg=35)
+    one = render_gbuffer(vol, cam, 0.5)
+    m = edges_of(one, cam)
+    inner = one.coverage > 0
+    for dr in (-1, 0, 1):   # pixels whose 8 neighbours are all covered: not the outer silhouette
+        for dc in (-1, 0, 1):
+            inner &= np.roll(np.roll(one.coverage > 0, dr, 0), dc, 1)
+    # the pixels where one sample differs from 2x2 by more than a hundredth of the depth range or 0.05 in the
+    # normal are the ones that alias: all of them marked, while flat faces are not
+    four = render_gbuffer(vol, cam, 0.5, ssaa=2)
+    near, far = depth_range(*vol.bounding_sphere(), [cam])
+    a, b = network_channels(one, near, far), network_channels(four, near, far)
+    aliased = inner & ((np.abs(a[4] - b[4]) > 0.01) | (np.abs(a[1:4] - b[1:4]).max(0) > 0.05))
+    assert aliased.sum() > 40 and m[aliased].mean() > 0.97
+    assert m[inner].mean() < 0.25
+
+
+def test_edge_supersampling_gives_most_of_2x2_colour_at_a_fraction_of_its_rays():
+    from isosr_addon.volume import load_volume
+
+    nut = load_volume(f"{ROOT}/demo_data/vtk_nut.vdb")
+    c, r = nut.bounding_sphere()
+    cam = camera_towards(c, (0.6, 0.5, 0.7), 2.6 * r, width=192, height=108, fov_deg=40)
+    near, far = depth_range(c, r, [cam])
+    shade = lambda g: colour(network_channels(g, near, far, with_ao=True))
+    four = render_gbuffer(nut, cam, 135.44, ssaa=2)
+    mse = {k: float(((shade(render_gbuffer(nut, cam, 135.44, edge_ssaa=k)) - shade(four)) ** 2).mean())
+           for k in (0, 2)}
+    edge = render_gbuffer(nut, cam, 135.44, edge_ssaa=2)
+    assert mse[2] < 0.05 * mse[0]   # > 13 dB closer to the 2x2 frame (ad hoc: 0.8% of mse[0])
+    assert edge.meta["primary_rays"] < 0.4 * four.meta["primary_rays"]
+
+
 @pytest.mark.parametrize("voxel", [1e-4, 1e4])
 def test_extreme_voxel_sizes_give_same_normalised_passes(tmp_path, sphere, voxel):
     """The same voxels stored with voxel size 1e-4 and 1e4 (camera scaled with them) render the same."""
@@ -74,6 +141,71 @@ def test_extreme_voxel_sizes_give_same_normalised_passes(tmp_path, sphere, voxel
     assert np.abs(g2.depth[g1.hit] / scale - g1.depth[g1.hit]).max() < 0.01 * SPHERE_VOXEL
     assert np.abs(g2.normal - g1.normal).max() < 1e-4
     assert np.abs(g2.ao - g1.ao).max() < 1e-3
+
+
+PASSES = ("coverage", "position", "normal", "view_normal", "depth", "ao", "surface")
+
+
+def edges_of(g, cam, k=2):
+    return edge_map(g.coverage, g.surface, g.position, g.normal, g.depth, cam, k) > 0
+
+
+def test_edge_supersampling_casts_again_exactly_the_pixels_at_the_silhouette(sphere):
+    cam = camera_towards(SPHERE_C, (0.3, -1, 0.2), DIST, width=160, height=120, fov_deg=50)
+    one = render_gbuffer(sphere, cam, 0.0, ao_samples=4, seed=2)
+    four = render_gbuffer(sphere, cam, 0.0, ssaa=2, ao_samples=4, seed=2)
+    edge = render_gbuffer(sphere, cam, 0.0, ao_samples=4, seed=2, edge_ssaa=2)
+    m = edges_of(one, cam)
+    # an edge pixel is that pixel of the 2x2 frame, every other one of the 1-sample frame: every pass, AO too
+    for name in PASSES:
+        got = getattr(edge, name)
+        assert np.array_equal(got[m], getattr(four, name)[m]), name
+        assert np.array_equal(got[~m], getattr(one, name)[~m]), name
+    assert edge.meta["edge_pixels"] == m.sum() and edge.meta["primary_rays"] == one.meta["primary_rays"] + 4 * m.sum()
+    # a sphere's only edge is its silhouette: every pixel it crosses is cast again, and none farther than 2 px
+    partial = (four.coverage > 0) & (four.coverage < 1)
+    assert partial.sum() > 150 and m[partial].all()
+    r_px = cam.focal_px * math.tan(math.asin(SPHERE_R / DIST))
+    rows, cols = np.nonzero(m)
+    off = np.hypot(cols + 0.5 - cam.principal_point[0], cam.height - (rows + 0.5) - cam.principal_point[1]) - r_px
+    assert np.abs(off).max() < 2.0 and m.sum() < 5 * partial.sum()
+
+
+def test_edge_pixels_find_depth_steps_and_creases_inside_the_covered_area():
+    # two boxes, the near one (8 voxels wide) in front of the far one's face: the near box's outline over the far
+    # box is a depth step with the surface on both sides, and its own edges are 90-degree creases
+    vol = block_volume((40, 40, 40), [((4, 4, 4), (36, 36, 10)), ((16, 16, 10), (24, 24, 30))])
+    cam = camera_towards((20.0, 20.0, 20.0), (0.35, 0.25, 1.0), 60.0, width=120, height=120, fov_deg=35)
+    one = render_gbuffer(vol, cam, 0.5)
+    m = edges_of(one, cam)
+    inner = one.coverage > 0
+    for dr in (-1, 0, 1):   # pixels whose 8 neighbours are all covered: not the outer silhouette
+        for dc in (-1, 0, 1):
+            inner &= np.roll(np.roll(one.coverage > 0, dr, 0), dc, 1)
+    # the pixels where one sample differs from 2x2 by more than a hundredth of the depth range or 0.05 in the
+    # normal are the ones that alias: all of them marked, while flat faces are not
+    four = render_gbuffer(vol, cam, 0.5, ssaa=2)
+    near, far = depth_range(*vol.bounding_sphere(), [cam])
+    a, b = network_channels(one, near, far), network_channels(four, near, far)
+    aliased = inner & ((np.abs(a[4] - b[4]) > 0.01) | (np.abs(a[1:4] - b[1:4]).max(0) > 0.05))
+    assert aliased.sum() > 40 and m[aliased].mean() > 0.97
+    assert m[inner].mean() < 0.25
+
+
+def test_edge_supersampling_gives_most_of_2x2_colour_at_a_fraction_of_its_rays():
+    from isosr_addon.volume import load_volume
+
+    nut = load_volume(f"{ROOT}/demo_data/vtk_nut.vdb")
+    c, r = nut.bounding_sphere()
+    cam = camera_towards(c, (0.6, 0.5, 0.7), 2.6 * r, width=192, height=108, fov_deg=40)
+    near, far = depth_range(c, r, [cam])
+    shade = lambda g: colour(network_channels(g, near, far, with_ao=True))
+    four = render_gbuffer(nut, cam, 135.44, ssaa=2)
+    mse = {k: float(((shade(render_gbuffer(nut, cam, 135.44, edge_ssaa=k)) - shade(four)) ** 2).mean())
+           for k in (0, 2)}
+    edge = render_gbuffer(nut, cam, 135.44, edge_ssaa=2)
+    assert mse[2] < 0.05 * mse[0]   # > 13 dB closer to the 2x2 frame (ad hoc: 0.8% of mse[0])
+    assert edge.meta["primary_rays"] < 0.4 * four.meta["primary_rays"]
 
 
 @pytest.mark.parametrize("voxel", [1e-4, 1e4])
