@@ -31,8 +31,8 @@ DEFAULT_STEP = 0.25
 # plane, or normals apart by more than acos(EDGE_CREASE_COS) = 18 degrees. On frame 21 of bench_ao's 1080p orbit
 # of the training volumes vtk_bolt, niivue_ct_head and aneurism these are 0.6%, 0.9% and 3.3% of the frame and
 # hold 99% of 1-sample geometry's colour error: 2x2 samples there alone lift colour (with the reference's AO)
-# from 48.4 / 43.6 / 37.5 dB to 71.3 / 65.3 / 57.8 against 2x2 everywhere (a plane tolerance of 2 footprints
-# and no crease test: 67.8 / 55.1 / 51.4)
+# from 48.4 / 43.6 / 37.5 dB to 68.5 / 64.8 / 57.8 against 2x2 everywhere (bench/edge_pixels_1080.json; in a
+# numpy prototype a plane tolerance of 2 footprints and no crease test gave about 4 / 10 / 6 dB less)
 EDGE_PLANE_TOL = 1.0
 EDGE_CREASE_COS = 0.95
 

@@ -83,7 +83,7 @@ def table(doc: dict) -> str:
              f"PSNR of the shaded frame over the whole window; its room is what exact AO would add to `--sr ao`'s "
              f"colour (issue 10 asks +{TARGET_COLOUR_DB:g} dB).", "",
              "| volume | reference vs a second seed | floor (1-spp, exact AO) | "
-             f"`--sr ao` (bilateral, {doc.get('bilateral_rays', 8)} rays) | "
+             f"`--sr ao --edge-ssaa 0` (bilateral, {doc.get('bilateral_rays', 8)} rays) | "
              f"64 rays | room above `--sr ao` | to remove for +{TARGET_DB} dB | colour: floor | colour: `--sr ao` | "
              "colour room |", "|---|---|---|---|---|---|---|---|---|---|"]
     for v in doc["volumes"]:

@@ -83,6 +83,12 @@ def test_grazing_rays_along_a_face_stay_finite():
     g = render_gbuffer(vol, cam, 0.5, ao_samples=8, ssaa=2)
     finite(g)
     assert g.coverage[20:].min() == 1 and g.coverage[:14].max() == 0
+    # the grazing rows are edges (depth steps along the face): cast again 3x3, still finite and as 3x3 gives
+    e, three = (render_gbuffer(vol, cam, 0.5, ao_samples=9, **kw) for kw in (dict(edge_ssaa=3), dict(ssaa=3)))
+    finite(e)
+    assert e.meta["edge_pixels"] > 0
+    again = e.depth != render_gbuffer(vol, cam, 0.5, ao_samples=9).depth
+    assert np.array_equal(e.depth[again], three.depth[again])
 
 
 def test_nan_voxels_are_background():
@@ -92,9 +98,10 @@ def test_nan_voxels_are_background():
     v[5, 5, 5] = np.inf
     vol = volume_from_array(v)
     assert vol.nonfinite_count == 2 and np.all(np.isfinite(vol.values))
-    g = render_gbuffer(vol, cam_for(vol), 0.5, ao_samples=8)
-    finite(g)
-    assert g.coverage.sum() > 10
+    for edge in (0, 2):
+        g = render_gbuffer(vol, cam_for(vol), 0.5, ao_samples=8, edge_ssaa=edge)
+        finite(g)
+        assert g.coverage.sum() > 10
 
 
 def test_a_volume_past_the_dense_limit_is_refused_with_the_memory_it_would_take(tmp_path):
