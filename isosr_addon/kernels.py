@@ -553,7 +553,7 @@ def cast_kernel(vols, bricks, cells, sp, clips, lut, cam_pos, rot, f, cx, cy, k,
                 with_color, cov, pos, nrm, vnrm, depth, ao, color, surf, count):
     """raycast.render_gbuffer's passes, k x k sub-rays per pixel, or where kmap is (H, W) uint8, kmap[r, c] x
     kmap[r, c] at the pixels where it is > 0 and none elsewhere (those are left as they are: the edge pass of
-    raycast.antialias_edges). cov, pos, nrm, vnrm and color arrive zeroed and only covered pixels are written: a
+    raycast.render_gbuffer). cov, pos, nrm, vnrm and color arrive zeroed and only covered pixels are written: a
     miss leaves them untouched, and untouched pages of np.zeros cost neither a write nor a page fault (most of a
     frame misses); a kmap pixel that misses is zeroed, as it held the first pass's values. ao is written only when
     ao_samples > 0, color only when with_color (either may then be a dummy)."""
