@@ -3,7 +3,8 @@ highest-quality reference (`python -m isosr_addon bench`, see cli.py).
 
 Methods, each rendering all frames of the path in order (networks carry their recurrence):
 - `reference`: ray-caster at full size, 2x2 samples per pixel, the largest AO ray count (scored: itself);
-- `raycast AO k`: ray-caster at full size, 1 sample per pixel, k AO rays; `raycast no AO`: without AO;
+- `raycast AO k`: ray-caster at full size, 1 sample per pixel, k AO rays; `raycast no AO`: without AO; `..., edge
+  AA`: the same with 2x2 samples at the edge pixels (`--edge-ssaa`, the geometry of the `HR + AO` rows);
 - `LR + nearest|bilinear|bicubic`: pipeline with classical upscaling (AO rendered at LR with 64 rays);
 - `LR + fast|quality`: pipeline with the network (LR passes + flow + warp + inference + shading);
 - `HR + AO ...` (`--sr ao`): geometry ray-cast at full size, AO at 1/4 size upscaled (bilinear, or jittered,
@@ -108,12 +109,11 @@ def run_bench(volume, iso: float, cameras, ao_counts=(16, 64, 256), networks=("f
     secs, ref, n = _median_time(lambda i: render_gbuffer(volume, cameras[i], iso, ssaa=2, ao_samples=top, seed=i),
                                 N, runs, slow_seconds)
     add(f"reference (2x2 spp, AO {top})", "reference", secs, [enc(g) for g in ref], n)
-    for k in sorted(ao_counts):
-        secs, outs, n = _median_time(lambda i: render_gbuffer(volume, cameras[i], iso, ao_samples=k, seed=i),
-                                     N, runs, slow_seconds)
-        add(f"raycast AO {k}", "raycast", secs, [enc(g) for g in outs], n)
-    secs, outs, n = _median_time(lambda i: render_gbuffer(volume, cameras[i], iso), N, runs, slow_seconds)
-    add("raycast no AO", "raycast", secs, [enc(g) for g in outs], n)
+    for edge, tag in ((0, ""), (SRSettings().edge_ssaa, ", edge AA")):
+        for k in sorted(ao_counts) + [0]:
+            secs, outs, n = _median_time(lambda i: render_gbuffer(volume, cameras[i], iso, ao_samples=k, seed=i,
+                                                                  edge_ssaa=edge), N, runs, slow_seconds)
+            add(f"raycast AO {k}{tag}" if k else f"raycast no AO{tag}", "raycast", secs, [enc(g) for g in outs], n)
 
     flops = {}
     for label, kind, settings in pipeline_methods(classical, networks, ao_sr):

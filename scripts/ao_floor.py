@@ -4,11 +4,13 @@ other seeds), the 1-spp floor (1-spp geometry with `--rays` AO rays a pixel: the
 would output, as the reference's 2x2 sub-pixels see more than one point of the pixel), and the AO PSNR of the
 temporal bilateral (`--sr ao`, at its default AO rays unless --bilateral-rays) and of ray-casting 64 rays,
 against the reference and against the floor frame, and the colour (shaded frame) PSNR of each against the
-reference: how much colour exact AO could still add. Writes JSON; with --readme the table goes into README.md's
+reference: how much colour exact AO could still add. With --edge-ssaa K the geometry of all three is the
+edge-supersampled one (`--sr ao`'s default is 2). Writes JSON; with --readme the table goes into README.md's
 <!-- ao_floor --> block.
 
     python scripts/ao_floor.py --out bench/ao_floor_1080.json --readme README.md
     python scripts/ao_floor.py --table bench/ao_floor_1080.json --readme README.md   # the table only
+    python scripts/ao_floor.py --edge-ssaa 2 --out bench/ao_floor_1080_edge.json --readme README.md --tag ao_floor_edge
 """
 import argparse
 import json
@@ -38,21 +40,22 @@ def psnrs(pred, gt) -> tuple[float, float]:
     return float(m["ao_psnr"]), float(m["colour_psnr"])
 
 
-def evaluate(name: str, size, frames: int, scored: list[int], rays: int, bilateral_rays: int, log) -> dict:
+def evaluate(name: str, size, frames: int, scored: list[int], rays: int, bilateral_rays: int, log,
+             edge_ssaa: int = 0) -> dict:
     vol, iso = bench_ao.shared_volume(name)
     cams, enc = bench_ao.orbit(vol, size, frames, 1.0)
-    # on the floor's 1-spp geometry: no edge supersampling (the bench's `bound:` rows score that)
-    bilateral = SRRenderer(vol, iso, cams, SRSettings(sr="ao", ao_rays=bilateral_rays, edge_ssaa=0))
+    # the floor, the bilateral and the 64-ray ray-cast on one geometry: 1-spp, edge-supersampled if asked
+    bilateral = SRRenderer(vol, iso, cams, SRSettings(sr="ao", ao_rays=bilateral_rays, edge_ssaa=edge_ssaa))
     per = []
     for i in range(max(scored) + 1):
         frame = bilateral.render(i)
         if i not in scored:
             continue
         ref = bench_ao.reference(vol, name, iso, cams[i], i, enc)
-        floor = bench_ao.floor(vol, name, iso, cams[i], i, rays, enc)
+        floor = bench_ao.floor(vol, name, iso, cams[i], i, rays, enc, edge_ssaa)
         second = bench_ao.cached_frame(["second", name, iso, cams[i].to_dict(), i], lambda: enc(
             render_gbuffer(vol, cams[i], iso, ssaa=2, ao_samples=256, seed=1000 + i)))
-        ray64 = enc(render_gbuffer(vol, cams[i], iso, ao_samples=64, seed=i))
+        ray64 = enc(render_gbuffer(vol, cams[i], iso, ao_samples=64, seed=i, edge_ssaa=edge_ssaa))
         bil = enc(frame.gbuffer)
         row = dict(frame=i + 1)
         for key, pred, gt in (("reference_vs_second_seed", second, ref), ("floor", floor, ref),
@@ -76,14 +79,17 @@ def evaluate(name: str, size, frames: int, scored: list[int], rays: int, bilater
 
 
 def table(doc: dict) -> str:
+    edge = doc.get("edge_ssaa", 0)
+    geometry = f"1-spp geometry with {edge}x{edge} at its edge pixels (`--edge-ssaa {edge}`)" if edge > 1 else \
+        "1-spp geometry"
     lines = [f"{doc['size'][0]}x{doc['size'][1]}, bench_ao's orbit, frames {', '.join(map(str, doc['frames']))} "
-             f"(mean); AO PSNR in dB over the covered pixels. Floor: 1-spp geometry with {doc['rays']} AO rays a "
-             f"pixel, scored against the 2x2-spp reference. `to remove`: the share of the bilateral's own error "
+             f"(mean); AO PSNR in dB over the covered pixels. Floor: {geometry} with {doc['rays']} AO rays a "
+             f"pixel, scored against the 2x2-spp reference; `--sr ao` and the 64 rays on the same geometry. `to remove`: the share of the bilateral's own error "
              f"(its MSE above the floor's) that a method must remove to score +{TARGET_DB} dB over it. Colour: "
              f"PSNR of the shaded frame over the whole window; its room is what exact AO would add to `--sr ao`'s "
              f"colour (issue 10 asks +{TARGET_COLOUR_DB:g} dB).", "",
-             "| volume | reference vs a second seed | floor (1-spp, exact AO) | "
-             f"`--sr ao --edge-ssaa 0` (bilateral, {doc.get('bilateral_rays', 8)} rays) | "
+             "| volume | reference vs a second seed | floor (exact AO) | "
+             f"`--sr ao --edge-ssaa {edge}` (bilateral, {doc.get('bilateral_rays', 8)} rays) | "
              f"64 rays | room above `--sr ao` | to remove for +{TARGET_DB} dB | colour: floor | colour: `--sr ao` | "
              "colour room |", "|---|---|---|---|---|---|---|---|---|---|"]
     for v in doc["volumes"]:
@@ -125,6 +131,9 @@ def run_volumes(args, evaluate, **fields) -> dict:
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     add_frame_args(ap)
+    ap.add_argument("--edge-ssaa", type=int, default=0,
+                    help="the geometry of the floor, the bilateral and the ray-cast: 1-spp (default 0) or with "
+                         "K x K samples at its edge pixels")
     ap.add_argument("--bilateral-rays", type=int, default=SRSettings().ao_rays,
                     help=f"AO rays a sample of the bilateral (default {SRSettings().ao_rays}, --sr ao's)")
     add_table_args(ap, "ao_floor")
@@ -133,8 +142,8 @@ def main():
         doc = json.load(open(args.table))
     else:
         doc = run_volumes(args, lambda name, size, frames, scored, log: evaluate(
-            name, size, frames, scored, args.rays, args.bilateral_rays, log),
-            bilateral_rays=args.bilateral_rays, command=" ".join(sys.argv))
+            name, size, frames, scored, args.rays, args.bilateral_rays, log, args.edge_ssaa),
+            bilateral_rays=args.bilateral_rays, edge_ssaa=args.edge_ssaa, command=" ".join(sys.argv))
     emit_table(args, table(doc))
     return 0
 

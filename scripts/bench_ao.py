@@ -81,11 +81,12 @@ def reference(vol, name: str, iso: float, cam, i: int, enc) -> np.ndarray:
                         lambda: enc(render_gbuffer(vol, cam, iso, ssaa=2, ao_samples=256, seed=i)))
 
 
-def floor(vol, name: str, iso: float, cam, i: int, rays: int, enc) -> np.ndarray:
-    """The 1-spp floor frame (1-spp geometry, `rays` AO rays a pixel: the exact AO of the pixels an upscaler of
-    1-spp geometry fills), encoded, cached."""
-    return cached_frame(["floor", name, iso, cam.to_dict(), i, rays],
-                        lambda: enc(render_gbuffer(vol, cam, iso, ao_samples=rays, seed=2000 + i)))
+def floor(vol, name: str, iso: float, cam, i: int, rays: int, enc, edge_ssaa: int = 0) -> np.ndarray:
+    """The floor frame of 1-spp geometry (edge-supersampled with edge_ssaa > 1), `rays` AO rays a pixel: the exact
+    AO of the pixels an upscaler of that geometry fills; encoded, cached."""
+    key = ["floor", name, iso, cam.to_dict(), i, rays] + ([edge_ssaa] if edge_ssaa > 1 else [])
+    return cached_frame(key, lambda: enc(render_gbuffer(vol, cam, iso, ao_samples=rays, seed=2000 + i,
+                                                        edge_ssaa=edge_ssaa)))
 
 
 def orbit(vol, size, frames: int, degrees: float):

@@ -29,18 +29,21 @@ def test_tiny_bench_end_to_end(tmp_path):
                     cycles_samples=(1, 2), runs=1, log=lambda m: None)
     names = [r["method"] for r in res["rows"]]
     assert names == ["reference (2x2 spp, AO 16)", "raycast AO 4", "raycast AO 16", "raycast no AO",
-                     "LR + nearest", "LR + bilinear", "HR + AO bilinear (LR AO 8)",
+                     "raycast AO 4, edge AA", "raycast AO 16, edge AA", "raycast no AO, edge AA", "LR + nearest", "LR + bilinear", "HR + AO bilinear (LR AO 8)",
                      "HR + AO bilateral (8 rays, temporal)", "Cycles 1 spp", "Cycles 2 spp"]
     m = {r["method"]: r["metrics"] for r in res["rows"]}
     assert m[names[0]]["normal_psnr"] >= 100          # the reference against itself
     assert m["LR + bilinear"]["normal_psnr"] > m["LR + nearest"]["normal_psnr"]
-    # --sr ao ray-casts the geometry at full size: its normals are the full-size ray-cast's, exactly
+    # --sr ao ray-casts the geometry at full size: its normals are the full-size ray-cast's with edge
+    # supersampling, exactly, and that is closer to the reference than one sample a pixel
     for name in ("HR + AO bilinear (LR AO 8)", "HR + AO bilateral (8 rays, temporal)"):
-        assert m[name]["normal_psnr"] == m["raycast no AO"]["normal_psnr"]
+        assert m[name]["normal_psnr"] == m["raycast no AO, edge AA"]["normal_psnr"]
+    assert m["raycast no AO, edge AA"]["normal_psnr"] > m["raycast no AO"]["normal_psnr"] + 3
     # AO rays never move the surface: every ray-cast row has the no-AO row's geometry, exactly
     for k in (4, 16):
-        for p in ("normal_psnr", "depth_psnr", "mask_psnr"):
-            assert m[f"raycast AO {k}"][p] == m["raycast no AO"][p]
+        for tag in ("", ", edge AA"):
+            for p in ("normal_psnr", "depth_psnr", "mask_psnr"):
+                assert m[f"raycast AO {k}{tag}"][p] == m[f"raycast no AO{tag}"][p]
     # Cycles (a mesh of the isosurface, another renderer) scores like our 1-spp ray-cast against the 2x2-spp
     # reference, within what sampling changes (measured: 1-3 dB apart at this 48x32 size)
     for p in ("mask_psnr", "normal_psnr"):

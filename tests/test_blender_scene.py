@@ -68,11 +68,12 @@ def render_saved(tmp_path, scene):
     return read_exr(str(tmp_path / "frames" / "f_0001.exr"))[0]
 
 
-def core_frame(scene_core, cam, **kw):
+def core_frame(scene_core, cam, edge_ssaa=None, **kw):
     from isosr_addon.pipeline import SRRenderer, SRSettings
     from isosr_addon.shading import Shading
 
-    return SRRenderer(scene_core, None, [cam], SRSettings(sr="ao", shading=Shading(**kw))).render(0)
+    edge = SRSettings().edge_ssaa if edge_ssaa is None else edge_ssaa
+    return SRRenderer(scene_core, None, [cam], SRSettings(sr="ao", edge_ssaa=edge, shading=Shading(**kw))).render(0)
 
 
 def placed(volume, matrix):
@@ -89,13 +90,16 @@ def test_two_volume_objects_with_their_transforms_overlap_by_depth(addon, tmp_pa
     m[:3, 3] = C - 1.5 * C + [0.0, 2.0, -2.0]   # 1.5x larger, beside and behind the first as the camera sees it
     cam = camera_towards(C, (1, 0, 0.2), 14.0, width=W, height=H, fov_deg=50)
     scene = new_scene(tmp_path, cam)
+    # one sample a pixel: Blender's float32 matrices move a surface by ~1e-6, which can flip the discrete edge
+    # test at a pixel on its threshold (edge supersampling is tested in the core, test_sphere.py)
+    scene.isosr.edge_ssaa = 0
     add_volume(scene, "a", path, pass_index=1, surfaces=[(0.0, (0.9, 0.2, 0.2))])
     add_volume(scene, "b", path, m, pass_index=2, surfaces=[(0.0, (0.2, 0.2, 0.9))])
     ch = render_saved(tmp_path, scene)
     m = np.array(bpy.data.objects["b"].matrix_world, np.float64)   # as Blender stores it (float32)
     v = load_volume(path)
     want = core_frame(Scene([Surface(v, 0.0, (0.9, 0.2, 0.2), 1), Surface(placed(v, m), 0.0, (0.2, 0.2, 0.9), 2)]),
-                      cam).gbuffer
+                      cam, edge_ssaa=0).gbuffer
     hit = want.coverage > 0
     np.testing.assert_allclose(ch["ViewLayer.Coverage.X"], want.coverage, atol=1e-5)
     np.testing.assert_allclose(ch["ViewLayer.Depth.Z"][hit], want.depth[hit], atol=1e-3)   # Blender: float32 matrices
@@ -196,7 +200,10 @@ def test_sun_at_90_degrees_darkens_the_side_facing_away_and_f12_renders_the_sugg
     ch = render_saved(tmp_path, scene)
     from isosr_addon.raycast import render_gbuffer
 
-    g = render_gbuffer(vol, cam, suggest_isovalue(vol))   # what F12 renders with nothing set
+    from isosr_addon.pipeline import SRSettings
+
+    # what F12 renders with nothing set
+    g = render_gbuffer(vol, cam, suggest_isovalue(vol), edge_ssaa=SRSettings().edge_ssaa)
     np.testing.assert_allclose(ch["ViewLayer.Coverage.X"], g.coverage, atol=1e-5)
     full = g.coverage == 1
     n = np.stack([ch[f"ViewLayer.Normal.{a}"] for a in "XYZ"], -1)

@@ -269,12 +269,13 @@ def test_viewport_preview_is_fast_while_moving_and_refines_at_rest(sphere):
     fast = SRRenderer(scene, None, [a], SRSettings(model="fast", temporal=False)).render(0).combined
     np.testing.assert_array_equal(first, fast)
     assert not p.refined
-    ref = Shading().frame(render_gbuffer(scene, a, ao_samples=256), a)   # full size, converged AO
+    # full size, converged AO, on the resting view's geometry (edge-supersampled)
+    ref = Shading().frame(render_gbuffer(scene, a, ao_samples=256, edge_ssaa=SRSettings().edge_ssaa), a)
     errs = []
     for _ in range(p.phases):
         errs.append(np.abs(p.image(a) - ref).mean())
     assert ref[..., 0][ref[..., 3] == 1].min() < 0.5   # AO shows
-    # the error falls 1.8x over the redraws here (2.7x with the narrower filter of 2583054): at 64x48 the AO
+    # the error falls 1.9x over the redraws here (2.7x with the narrower filter of 2583054): at 64x48 the AO
     # varies within the filter's 1.7 px, so a small resting view keeps some of its blur
     assert p.refined and errs[-1] < 0.6 * errs[0] and errs[-1] < 0.05 * np.abs(first - ref).mean()
     again = p.image(a)   # refined: no more work, the same image
