@@ -84,8 +84,9 @@ def table(doc: dict) -> str:
         "1-spp geometry"
     lines = [f"{doc['size'][0]}x{doc['size'][1]}, bench_ao's orbit, frames {', '.join(map(str, doc['frames']))} "
              f"(mean); AO PSNR in dB over the covered pixels. Floor: {geometry} with {doc['rays']} AO rays a "
-             f"pixel, scored against the 2x2-spp reference; `--sr ao` and the 64 rays on the same geometry. `to remove`: the share of the bilateral's own error "
-             f"(its MSE above the floor's) that a method must remove to score +{TARGET_DB} dB over it. Colour: "
+             f"pixel, scored against the 2x2-spp reference; `--sr ao` and the 64 rays on the same geometry. "
+             f"`to remove`: the share of the bilateral's own error (its MSE above the floor's) that a method must "
+             f"remove to score +{TARGET_DB} dB over it. Colour: "
              f"PSNR of the shaded frame over the whole window; its room is what exact AO would add to `--sr ao`'s "
              f"colour (issue 10 asks +{TARGET_COLOUR_DB:g} dB).", "",
              "| volume | reference vs a second seed | floor (exact AO) | "
