@@ -104,8 +104,6 @@ def test_edge_pixels_find_depth_steps_and_creases_inside_the_covered_area():
 
 
 def test_edge_supersampling_gives_most_of_2x2_colour_at_a_fraction_of_its_rays():
-    from isosr_addon.volume import load_volume
-
     nut = load_volume(f"{ROOT}/demo_data/vtk_nut.vdb")
     c, r = nut.bounding_sphere()
     cam = camera_towards(c, (0.6, 0.5, 0.7), 2.6 * r, width=192, height=108, fov_deg=40)
