@@ -560,16 +560,18 @@ def cast_kernel(vols, bricks, cells, sp, clips, lut, cam_pos, rot, f, cx, cy, k,
     H, W = cov.shape
     campos_x, campos_y, campos_z = cam_pos[0], cam_pos[1], cam_pos[2]
     use_map = kmap.shape[0] == H and kmap.shape[1] == W
+    kk0 = k * k   # the uniform pass's counts, outside the loop (no integer division per pixel there)
+    ao_per_sub0 = max(1, ao_samples // kk0) if ao_samples > 0 else 0
     for r in nb.prange(H):
         samples = 0
         for c in range(W):
-            kp = k
+            kp, kk, ao_per_sub = k, kk0, ao_per_sub0
             if use_map:
                 kp = np.int64(kmap[r, c])
                 if kp == 0:
                     continue
-            kk = kp * kp
-            ao_per_sub = max(1, ao_samples // kk) if ao_samples > 0 else 0
+                kk = kp * kp
+                ao_per_sub = max(1, ao_samples // kk) if ao_samples > 0 else 0
             ao_total = ao_per_sub * kk
             hits = 0
             apx = apy = apz = 0.0
@@ -673,6 +675,9 @@ def edge_kernel(cov, surf, pos, nrm, depth, focal, plane_tol, crease_cos, k, out
         for c in range(W):
             hit = cov[r, c] > 0.0
             edge = False
+            px, py, pz = pos[r, c, 0], pos[r, c, 1], pos[r, c, 2]
+            nx, ny, nz = nrm[r, c, 0], nrm[r, c, 1], nrm[r, c, 2]
+            tol = plane_tol * depth[r, c] / focal
             for dr in range(-1, 2):
                 rr = r + dr
                 if rr < 0 or rr >= H or edge:
@@ -689,10 +694,9 @@ def edge_kernel(cov, surf, pos, nrm, depth, focal, plane_tol, crease_cos, k, out
                     if surf[rr, cc] != surf[r, c]:
                         edge = True
                         break
-                    d = (nrm[r, c, 0] * (pos[rr, cc, 0] - pos[r, c, 0]) + nrm[r, c, 1] * (pos[rr, cc, 1] - pos[r, c, 1])
-                         + nrm[r, c, 2] * (pos[rr, cc, 2] - pos[r, c, 2]))
-                    dot = nrm[r, c, 0] * nrm[rr, cc, 0] + nrm[r, c, 1] * nrm[rr, cc, 1] + nrm[r, c, 2] * nrm[rr, cc, 2]
-                    if abs(d) > plane_tol * depth[r, c] / focal or dot < crease_cos:
+                    d = nx * (pos[rr, cc, 0] - px) + ny * (pos[rr, cc, 1] - py) + nz * (pos[rr, cc, 2] - pz)
+                    dot = nx * nrm[rr, cc, 0] + ny * nrm[rr, cc, 1] + nz * nrm[rr, cc, 2]
+                    if abs(d) > tol or dot < crease_cos:
                         edge = True
                         break
             out[r, c] = k if edge else 0

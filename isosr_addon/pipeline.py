@@ -34,7 +34,7 @@ from .flow import flow_targets, screen_flow, vector_pass
 from .gbuffer import centre_depth
 from .passes import (HR_BACKGROUND, GBuffer, coverage_from_mask, denormalize_depth, depth_range,
                      network_channels)
-from .raycast import DEFAULT_STEP, render_gbuffer
+from .raycast import DEFAULT_STEP, check_edge_ssaa, render_gbuffer
 from .shading import Shading
 from .scene import Scene, Surface, as_scene
 from .sr import UPSCALE_METHODS, SRModel, upscale_passes, upscale_surface_attributes, warp_previous_lr
@@ -440,8 +440,7 @@ class AOStrategy:
             v = getattr(s, name)
             if int(v) != v or not 1 <= v <= 256:
                 raise IsoSRError(f"{what} must be an integer from 1 to 256, got {v}")
-        if int(s.edge_ssaa) != s.edge_ssaa or not 0 <= s.edge_ssaa <= 16:
-            raise IsoSRError(f"edge supersampling must be an integer from 0 (off) to 16, got {s.edge_ssaa}")
+        check_edge_ssaa(s.edge_ssaa)   # here too: a bad setting fails before a render (or a worker) starts
         self.net = None
         if s.ao_upscale == "network":
             from .sr import model_path

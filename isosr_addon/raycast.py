@@ -47,6 +47,13 @@ def check_iso(iso) -> float:
     return iso
 
 
+def check_edge_ssaa(edge_ssaa) -> int:
+    """edge_ssaa as an int, or a one-line IsoSRError unless it is an integer from 0 (off) to 16."""
+    if int(edge_ssaa) != edge_ssaa or not 0 <= edge_ssaa <= 16:
+        raise IsoSRError(f"edge supersampling must be an integer from 0 (off) to 16, got {edge_ssaa}")
+    return int(edge_ssaa)
+
+
 def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = None, step: float = DEFAULT_STEP,
                    ssaa: int = 1, ao_samples: int = 0, ao_radius: float | None = None, ao_falloff: bool = True,
                    seed: int = 0, ao_step: float = AO_STEP, skip_empty: bool = True, edge_ssaa: int = 0) -> GBuffer:
@@ -62,8 +69,7 @@ def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = No
         raise IsoSRError(f"step must be a positive number of voxels, got {step}")
     if int(ssaa) != ssaa or ssaa < 1 or ssaa > 16:
         raise IsoSRError(f"supersampling must be an integer from 1 to 16, got {ssaa}")
-    if int(edge_ssaa) != edge_ssaa or edge_ssaa < 0 or edge_ssaa > 16:
-        raise IsoSRError(f"edge supersampling must be an integer from 0 (off) to 16, got {edge_ssaa}")
+    edge_ssaa = check_edge_ssaa(edge_ssaa)
     if int(ao_samples) != ao_samples or ao_samples < 0:
         raise IsoSRError(f"AO samples must be a non-negative integer, got {ao_samples}")
     radius = default_radius(scene) if ao_radius is None else float(ao_radius)
@@ -98,10 +104,10 @@ def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = No
     meta = {"iso": first.iso, "step_voxels": float(step), "ssaa": int(ssaa), "inside": first.volume.inside,
             "grid": first.volume.grid_name}
     if edge_ssaa > ssaa:   # the second pass: only the edge pixels, each cast again as a whole
-        kmap = edge_map(cov, surface, pos, nrm, depth, camera, int(edge_ssaa))
+        kmap = edge_map(cov, surface, pos, nrm, depth, camera, edge_ssaa)
         count[:] = 0
         rays += cast(kmap)
-        meta.update(edge_ssaa=int(edge_ssaa), edge_pixels=int(np.count_nonzero(kmap)))
+        meta.update(edge_ssaa=edge_ssaa, edge_pixels=int(np.count_nonzero(kmap)))
     meta.update(seconds=time.perf_counter() - t0, primary_rays=rays)
     meta.update(scene.meta())
     if ao_samples:
