@@ -10,7 +10,8 @@ factor x factor block per frame, then accumulated over frames and filtered to fu
   misses cells). Where that pixel misses the surface, the block's next covered pixel in the same order is
   sampled instead, so silhouettes keep their samples (`sample_pixels`).
 - **Samples**: AO by ao.py's definition at the pixel's exact hit point and normal, `rays` rays, re-stratified
-  every frame (the frame index is the seed).
+  every frame (the frame index is the seed); at an edge-supersampled pixel, at one of its sub-samples in turn
+  (`sample_points`), as its mean point may lie between two surfaces.
 - **Accumulation** (`SampleHistory`): the samples of the last `history` sub-frames are kept as points on the
   surface (world point, normal, AO) and projected into each new frame as they are, each counted at the nearest
   pixel where it shows that pixel's surface (tangent-plane distance and normal tests), else dropped. AO is a
@@ -20,7 +21,8 @@ factor x factor block per frame, then accumulated over frames and filtered to fu
   bench/ao_error_budget_1080*.json). Disocclusions start empty.
 - **Filter** (`bilateral`): joint bilateral upsampling (Kopf et al. 2007) of the accumulated samples, weighted
   by their counts, with the geometry's tangent planes and normals as the range terms; the spatial width
-  shrinks as a pixel's own history grows, so a still camera converges to per-pixel samples.
+  shrinks as a pixel's own history grows, so a still camera converges to per-pixel samples. At an edge pixel it
+  is evaluated at each of its sub-samples and averaged, as the reference averages its sub-samples' AO.
 
 Arrays: HR passes as in passes.py; value, count (H, W) float32 (the mean and number of the samples on a pixel,
 `rays` rays each).
@@ -28,15 +30,16 @@ Arrays: HR passes as in passes.py; value, count (H, W) float32 (the mean and num
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from .ao import ao_at_points
 from .camera import Camera
 from .errors import IsoSRError
-from .kernels import (bilateral_kernel, block_sample_kernel, net_features_kernel, splat_add_kernel,
-                      splat_targets_kernel)
-from .passes import AO_BACKGROUND, GBuffer
+from .kernels import (bilateral_edges_kernel, bilateral_kernel, block_sample_kernel, net_features_kernel,
+                      splat_add_kernel, splat_targets_kernel)
+from .passes import AO_BACKGROUND, EdgeSamples, GBuffer
 from .sr import OnnxNetwork
 
 AO_UPSCALERS = ("bilateral", "network", "bilinear")
@@ -72,17 +75,64 @@ def sample_pixels(coverage: np.ndarray, factor: int, phase: int) -> tuple[np.nda
     return br * factor + cell // factor, bc * factor + cell % factor
 
 
-def sample_ao(scene, iso: float | None, g: GBuffer, rows: np.ndarray, cols: np.ndarray, rays: int, seed: int,
+class SurfacePoints(NamedTuple):
+    """Where AO samples are taken: position, normal (N, 3) float32 world; surface (N,) int32 scene surface."""
+
+    position: np.ndarray
+    normal: np.ndarray
+    surface: np.ndarray
+
+
+EDGE_SLOT_ORDER = (0, 3, 1, 2)   # an edge pixel's sub-samples in turn, diagonal ones first
+
+
+def split_edges(g: GBuffer, camera: Camera, plane_tol: float) -> EdgeSamples | None:
+    """g.edges at the pixels whose mean point lies off the surface: a sub-sample that hit lies more than plane_tol
+    pixel footprints off the pixel's tangent plane, or on another surface (a depth step, or a silhouette over
+    another part). At a crease the mean point lies on both faces within a footprint, and filtering there at the
+    pixel's mean (its normal between the faces' picks the crease's own samples) was better than at its
+    sub-samples (tests/test_aosr.py); None without edges."""
+    e = g.edges
+    if e is None or not len(e.pixels):
+        return None
+    r, c = np.divmod(e.pixels, g.shape[1])
+    hit = e.surface >= 0
+    off = np.abs(np.einsum("esk,ek->es", e.position - g.position[r, c][:, None], g.normal[r, c]))
+    far = off > plane_tol * g.depth[r, c][:, None] / camera.focal_px
+    other = e.surface != g.surface[r, c][:, None]
+    return e.subset(np.any(hit & (far | other), 1))
+
+
+def sample_points(g: GBuffer, rows: np.ndarray, cols: np.ndarray, phase: int, factor: int) -> SurfacePoints:
+    """The surface points of the HR pixels (rows, cols) of g: the pixel's own, and at an edge pixel (g.edges) one
+    of its sub-samples that hit, the next in EDGE_SLOT_ORDER every jitter cycle (a still camera samples each of
+    them in turn): the pixel's mean point there may lie between two surfaces, off both."""
+    pts = SurfacePoints(g.position[rows, cols], g.normal[rows, cols],
+                        np.zeros(len(rows), np.int32) if g.surface is None else g.surface[rows, cols])
+    if g.edges is None or not len(g.edges.pixels):
+        return pts
+    e = g.edges.index[rows, cols]
+    at, e = np.flatnonzero(e >= 0), e[e >= 0]
+    slot = np.full(len(e), -1, np.int64)
+    first = (phase // (factor * factor)) % 4
+    for k in range(4):   # the first sub-sample that hit, from this cycle's slot on
+        s = EDGE_SLOT_ORDER[(first + k) % 4]
+        slot = np.where((slot < 0) & (g.edges.surface[e, s] >= 0), s, slot)
+    at, e, slot = at[slot >= 0], e[slot >= 0], slot[slot >= 0]
+    pts.position[at], pts.normal[at] = g.edges.position[e, slot], g.edges.normal[e, slot]
+    pts.surface[at] = g.edges.surface[e, slot]
+    return pts
+
+
+def sample_ao(scene, iso: float | None, points: SurfacePoints, rays: int, seed: int,
               radius: float | None = None) -> np.ndarray:
-    """AO (N,) float32 at the HR pixels (rows, cols) of the passes g, `rays` rays each (ao.py's definition);
-    pixels whose supersampled normals cancel out (no direction) count as open."""
-    n = g.normal[rows, cols]
-    ok = np.linalg.norm(n, axis=1) > 0.5
-    out = np.full(len(rows), AO_BACKGROUND, np.float32)
+    """AO (N,) float32 at the surface points (sample_points), `rays` rays each (ao.py's definition); points whose
+    supersampled normals cancel out (no direction) count as open."""
+    ok = np.linalg.norm(points.normal, axis=1) > 0.5
+    out = np.full(len(ok), AO_BACKGROUND, np.float32)
     if ok.any():
-        surface = None if g.surface is None else g.surface[rows, cols][ok]
-        out[ok] = ao_at_points(scene, iso, g.position[rows, cols][ok], n[ok], samples=rays, radius=radius,
-                               seed=seed, surface=surface)
+        out[ok] = ao_at_points(scene, iso, points.position[ok], points.normal[ok], samples=rays, radius=radius,
+                               seed=seed, surface=points.surface[ok])
     return out
 
 
@@ -102,6 +152,9 @@ class FilterSettings:
     plane_tol: float = 2.0      # tangent-plane distance, in pixel footprints (the normal term is (n_p . n_q)^8,
                                 # fixed in bilateral_kernel)
     reproject_normal: float = 0.9
+    # AO sampled and filtered at the sub-samples of the edge pixels whose mean point lies off their surfaces
+    # (split_edges); False: at the pixels' mean points, as before
+    edge_points: bool = True
 
 
 @dataclass(frozen=True)
@@ -113,37 +166,42 @@ class SampleHistory:
 
     sets: tuple = ()
 
-    def with_samples(self, g: GBuffer, rows: np.ndarray, cols: np.ndarray, ao: np.ndarray, keep: int
-                     ) -> "SampleHistory":
-        """This history with the samples ao (N,) at HR pixels (rows, cols) of g added, the oldest sets beyond
-        `keep` dropped."""
-        new = (np.ascontiguousarray(g.position[rows, cols], np.float32),
-               np.ascontiguousarray(g.normal[rows, cols], np.float32), np.ascontiguousarray(ao, np.float32))
+    def with_samples(self, points: SurfacePoints, ao: np.ndarray, keep: int) -> "SampleHistory":
+        """This history with the samples ao (N,) at `points` (sample_points) added, the oldest sets beyond `keep`
+        dropped."""
+        new = (np.ascontiguousarray(points.position, np.float32), np.ascontiguousarray(points.normal, np.float32),
+               np.ascontiguousarray(ao, np.float32))
         return SampleHistory((self.sets + (new,))[-max(1, int(keep)):])
 
     def splat(self, g: GBuffer, camera: Camera, fs: "FilterSettings") -> tuple[np.ndarray, np.ndarray]:
         """(value, count) (H, W) float32 in frame g: the mean and number of the samples that land on each pixel
-        and show its surface (count 0, value 0 elsewhere)."""
+        and show its surface, at an edge pixel that of one of its sub-samples (count 0, value 0 elsewhere)."""
         vsum = np.zeros(g.shape, np.float32)
         count = np.zeros(g.shape, np.float32)
         cx, cy = camera.principal_point
         rot, pos = np.ascontiguousarray(camera.rotation, np.float64), np.asarray(camera.position, np.float64)
+        e = EdgeSamples.empty((0, 0)) if g.edges is None else g.edges
         for points, normals, values in self.sets:
             target = np.empty(len(values), np.int64)
             splat_targets_kernel(points, normals, g.position, g.normal, g.coverage, g.depth, float(camera.focal_px),
                                  rot, pos, float(cx), float(cy), float(fs.plane_tol), float(fs.reproject_normal),
-                                 target)
+                                 e.index, e.position, e.normal, e.depth, e.surface, target)
             splat_add_kernel(target, values, vsum, count)
         return np.divide(vsum, count, out=np.zeros_like(vsum), where=count > 0), count
 
 
 def bilateral(g: GBuffer, camera: Camera, value: np.ndarray, count: np.ndarray, factor: int,
               fs: FilterSettings = FilterSettings()) -> np.ndarray:
-    """(H, W) float32 HR AO: the accumulated samples filtered by the joint bilateral kernel (AO 1 off the surface)."""
+    """(H, W) float32 HR AO: the accumulated samples filtered by the joint bilateral kernel (AO 1 off the surface);
+    at edge pixels (g.edges) the mean of the filter at each sub-sample that hit."""
     out = np.empty(g.shape, np.float32)
-    bilateral_kernel(value, count, g.position, g.normal, g.coverage, g.depth, float(camera.focal_px),
-                     int(factor), float(fs.sigma * factor), float(fs.sigma_min), float(fs.truncate),
-                     float(fs.truncate_empty), float(fs.plane_tol), AO_BACKGROUND, out)
+    args = (float(camera.focal_px), int(factor), float(fs.sigma * factor), float(fs.sigma_min), float(fs.truncate),
+            float(fs.truncate_empty), float(fs.plane_tol), AO_BACKGROUND, out)
+    bilateral_kernel(value, count, g.position, g.normal, g.coverage, g.depth, *args)
+    if g.edges is not None and len(g.edges.pixels):
+        e = g.edges
+        bilateral_edges_kernel(e.pixels, e.position, e.normal, e.depth, e.surface, value, count, g.position,
+                               g.normal, g.coverage, *args)
     return out
 
 

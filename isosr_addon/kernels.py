@@ -550,13 +550,15 @@ def ao_points_kernel(vols, bricks, cells, sp, clips, points, normals, surface, n
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
 def cast_kernel(vols, bricks, cells, sp, clips, lut, cam_pos, rot, f, cx, cy, k, kmap, step, clip_start,
                 clip_end, ao_samples, ao_radius, ao_step, ao_falloff, seed, depth_background, ao_background,
-                with_color, cov, pos, nrm, vnrm, depth, ao, color, surf, count):
+                with_color, cov, pos, nrm, vnrm, depth, ao, color, surf, count, eidx, epos, enrm, edep, esurf):
     """raycast.render_gbuffer's passes, k x k sub-rays per pixel, or where kmap is (H, W) uint8, kmap[r, c] x
     kmap[r, c] at the pixels where it is > 0 and none elsewhere (those are left as they are: the edge pass of
     raycast.render_gbuffer). cov, pos, nrm, vnrm and color arrive zeroed and only covered pixels are written: a
     miss leaves them untouched, and untouched pages of np.zeros cost neither a write nor a page fault (most of a
     frame misses); a kmap pixel that misses is zeroed, as it held the first pass's values. ao is written only when
-    ao_samples > 0, color only when with_color (either may then be a dummy)."""
+    ao_samples > 0, color only when with_color (either may then be a dummy). With kmap, the 2 x 2 sub-samples
+    nearest the quadrant centres (passes.EdgeSamples) of pixel (r, c) go to row e = eidx[r, c] of epos, enrm (E,
+    4, 3), edep (E, 4) and esurf (E, 4) (arriving -1: a miss stays -1)."""
     H, W = cov.shape
     campos_x, campos_y, campos_z = cam_pos[0], cam_pos[1], cam_pos[2]
     use_map = kmap.shape[0] == H and kmap.shape[1] == W
@@ -566,12 +568,15 @@ def cast_kernel(vols, bricks, cells, sp, clips, lut, cam_pos, rot, f, cx, cy, k,
         samples = 0
         for c in range(W):
             kp, kk, ao_per_sub = k, kk0, ao_per_sub0
+            e, q0, q1 = 0, -1, -1
             if use_map:
                 kp = np.int64(kmap[r, c])
                 if kp == 0:
                     continue
                 kk = kp * kp
                 ao_per_sub = max(1, ao_samples // kk) if ao_samples > 0 else 0
+                e = eidx[r, c]
+                q0, q1 = kp // 4, (3 * kp) // 4   # the sub-rows (and -columns) nearest 1/4 and 3/4 of the pixel
             ao_total = ao_per_sub * kk
             hits = 0
             apx = apy = apz = 0.0
@@ -621,6 +626,12 @@ def cast_kernel(vols, bricks, cells, sp, clips, lut, cam_pos, rot, f, cx, cy, k,
                 if s_hit < nearest:
                     nearest = s_hit
                     nsurf = j
+                if use_map and (sy == q0 or sy == q1) and (sx == q0 or sx == q1):
+                    slot = 2 * (sy == q1) + (sx == q1)
+                    epos[e, slot, 0], epos[e, slot, 1], epos[e, slot, 2] = wx, wy, wz
+                    enrm[e, slot, 0], enrm[e, slot, 1], enrm[e, slot, 2] = nx, ny, nz
+                    edep[e, slot] = s_hit
+                    esurf[e, slot] = j
                 if ao_per_sub > 0:
                     occ = ao_point(vols, bricks, cells, sp, clips, j, wx, wy, wz, nx, ny, nz, ao_per_sub,
                                    sub * ao_per_sub, ao_total, ao_radius, ao_step, ao_falloff, seed, r * W + c)
@@ -782,12 +793,14 @@ def warp_previous_kernel(prev, flow_lr, factor, row0, col0, out):
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
 def splat_targets_kernel(points, normals, pos, nrm, cov, depth, focal, rot, cam, cx, cy, plane_tol, normal_tol,
-                         target):
+                         eidx, epos, enrm, edep, esurf, target):
     """Where AO samples kept as surface points (aosr.SampleHistory: points, normals (K, 3)) land in this frame:
     target (K,) int64 = the flat index r * W + c of the nearest pixel after projection into the camera (rot, cam,
     focal, cx, cy), if that pixel shows the sample's surface (the point within plane_tol pixel footprints of the
-    pixel's tangent plane, normals' dot product at least normal_tol), else -1."""
+    pixel's tangent plane, normals' dot product at least normal_tol; at an edge pixel, passes.EdgeSamples eidx
+    (H, W) ... esurf, of any of its sub-samples that hit), else -1. eidx of another shape than cov: no edges."""
     H, W = cov.shape
+    use_edges = eidx.shape[0] == H and eidx.shape[1] == W
     for k in nb.prange(points.shape[0]):
         target[k] = -1
         qx, qy, qz = points[k, 0] - cam[0], points[k, 1] - cam[1], points[k, 2] - cam[2]
@@ -804,12 +817,21 @@ def splat_targets_kernel(points, normals, pos, nrm, cov, depth, focal, rot, cam,
         r = int(math.floor(row + 0.5))
         if cov[r, c] <= 0.0:
             continue
-        nx, ny, nz = nrm[r, c, 0], nrm[r, c, 1], nrm[r, c, 2]
-        dist = abs(nx * (points[k, 0] - pos[r, c, 0]) + ny * (points[k, 1] - pos[r, c, 1])
-                   + nz * (points[k, 2] - pos[r, c, 2]))
-        ndot = nx * normals[k, 0] + ny * normals[k, 1] + nz * normals[k, 2]
-        if dist <= plane_tol * depth[r, c] / focal and ndot >= normal_tol:
-            target[k] = r * W + c
+        e = eidx[r, c] if use_edges else -1
+        for s in range(4 if e >= 0 else 1):
+            if e >= 0:
+                if esurf[e, s] < 0:
+                    continue
+                px, py, pz, foot = epos[e, s, 0], epos[e, s, 1], epos[e, s, 2], edep[e, s]
+                nx, ny, nz = enrm[e, s, 0], enrm[e, s, 1], enrm[e, s, 2]
+            else:
+                px, py, pz, foot = pos[r, c, 0], pos[r, c, 1], pos[r, c, 2], depth[r, c]
+                nx, ny, nz = nrm[r, c, 0], nrm[r, c, 1], nrm[r, c, 2]
+            dist = abs(nx * (points[k, 0] - px) + ny * (points[k, 1] - py) + nz * (points[k, 2] - pz))
+            ndot = nx * normals[k, 0] + ny * normals[k, 1] + nz * normals[k, 2]
+            if dist <= plane_tol * foot / focal and ndot >= normal_tol:
+                target[k] = r * W + c
+                break
 
 
 @nb.njit(nogil=NOGIL, cache=True, error_model="numpy")
@@ -825,6 +847,47 @@ def splat_add_kernel(target, values, vsum, count):
             cs[t] += 1.0
 
 
+@jit
+def bilateral_window(count_p, radius, sigma0, sigma_min, truncate, truncate_empty, gauss):
+    """bilateral_kernel's spatial term at a pixel with count_p samples of its own: the window's half-width, and
+    gauss[k + half-width] = the Gaussian at offset k (separable: one exp per offset, not per tap)."""
+    sigma = max(sigma_min, sigma0 / math.sqrt(1.0 + count_p))
+    rad = min(radius, int(math.ceil((truncate if count_p > 0.0 else truncate_empty) * sigma)))
+    for k in range(-rad, rad + 1):
+        gauss[k + rad] = math.exp(-0.5 * k * k / (sigma * sigma))
+    return rad
+
+
+@jit
+def bilateral_sums(r, c, rad, gauss, px, py, pz, nx, ny, nz, foot, value, count, pos, nrm):
+    """bilateral_kernel's sums (num, den) over the taps within rad of pixel (r, c) for the surface point p (px,
+    py, pz) with unit normal n and pixel footprint foot (world units, plane_tol included)."""
+    H, W = count.shape
+    one, zero = np.float32(1.0), np.float32(0.0)
+    quarter_inv_foot2 = np.float32(0.25 / max(foot * foot, 1e-30))
+    num = zero
+    den = zero
+    c0, c1 = max(c - rad, 0), min(c + rad + 1, W)
+    for rr in range(max(r - rad, 0), min(r + rad + 1, H)):
+        gy = gauss[rr - r + rad]
+        for cc in range(c0, c1):
+            ws = gy * gauss[cc - c + rad] * count[rr, cc]
+            d = nx * (pos[rr, cc, 0] - px) + ny * (pos[rr, cc, 1] - py) + nz * (pos[rr, cc, 2] - pz)
+            t = max(one - d * d * quarter_inv_foot2, zero)
+            t *= t
+            wn = max(nx * nrm[rr, cc, 0] + ny * nrm[rr, cc, 1] + nz * nrm[rr, cc, 2], zero)
+            # ^8 as three squarings written out: a power given at run time (a loop of squarings) kept the
+            # taps from vectorizing; the filter stage, median of 4 whole processes, 0.12 -> 0.11 s (nut)
+            # and 0.11 -> 0.10 s (engine) at 1080p (bench/bilateral_power_ab_*.json)
+            wn *= wn
+            wn *= wn
+            wn *= wn
+            w = ws * (t * t * wn + np.float32(1e-6))
+            num += w * value[rr, cc]
+            den += w
+    return num, den
+
+
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
 def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, sigma_min, truncate,
                      truncate_empty, plane_tol, background, out):
@@ -838,42 +901,45 @@ def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, 
     uncovered pixels and where nothing is sampled nearby. float32 sums; the taps have no branch (a tap of count 0 weighs
     0), which is what makes the inner loop fast."""
     H, W = cov.shape
-    one, zero = np.float32(1.0), np.float32(0.0)
     for r in nb.prange(H):
         gauss = np.empty(2 * radius + 1, np.float32)
         for c in range(W):
             if cov[r, c] <= 0.0:
                 out[r, c] = background
                 continue
-            px, py, pz = pos[r, c, 0], pos[r, c, 1], pos[r, c, 2]
-            nx, ny, nz = nrm[r, c, 0], nrm[r, c, 1], nrm[r, c, 2]
-            foot = plane_tol * depth[r, c] / focal
-            quarter_inv_foot2 = np.float32(0.25 / max(foot * foot, 1e-30))
-            sigma = max(sigma_min, sigma0 / math.sqrt(1.0 + count[r, c]))
-            rad = min(radius, int(math.ceil((truncate if count[r, c] > 0.0 else truncate_empty) * sigma)))
-            for k in range(-rad, rad + 1):   # separable spatial weights: one exp per offset, not per tap
-                gauss[k + rad] = math.exp(-0.5 * k * k / (sigma * sigma))
-            num = zero
-            den = zero
-            c0, c1 = max(c - rad, 0), min(c + rad + 1, W)
-            for rr in range(max(r - rad, 0), min(r + rad + 1, H)):
-                gy = gauss[rr - r + rad]
-                for cc in range(c0, c1):
-                    ws = gy * gauss[cc - c + rad] * count[rr, cc]
-                    d = nx * (pos[rr, cc, 0] - px) + ny * (pos[rr, cc, 1] - py) + nz * (pos[rr, cc, 2] - pz)
-                    t = max(one - d * d * quarter_inv_foot2, zero)
-                    t *= t
-                    wn = max(nx * nrm[rr, cc, 0] + ny * nrm[rr, cc, 1] + nz * nrm[rr, cc, 2], zero)
-                    # ^8 as three squarings written out: a power given at run time (a loop of squarings) kept the
-                    # taps from vectorizing; the filter stage, median of 4 whole processes, 0.12 -> 0.11 s (nut)
-                    # and 0.11 -> 0.10 s (engine) at 1080p (bench/bilateral_power_ab_*.json)
-                    wn *= wn
-                    wn *= wn
-                    wn *= wn
-                    w = ws * (t * t * wn + np.float32(1e-6))
-                    num += w * value[rr, cc]
-                    den += w
+            rad = bilateral_window(count[r, c], radius, sigma0, sigma_min, truncate, truncate_empty, gauss)
+            num, den = bilateral_sums(r, c, rad, gauss, pos[r, c, 0], pos[r, c, 1], pos[r, c, 2], nrm[r, c, 0],
+                                      nrm[r, c, 1], nrm[r, c, 2], plane_tol * depth[r, c] / focal, value, count,
+                                      pos, nrm)
             out[r, c] = num / den if den > 0.0 else background
+
+
+@nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
+def bilateral_edges_kernel(pixels, epos, enrm, edep, esurf, value, count, pos, nrm, cov, focal, radius, sigma0,
+                           sigma_min, truncate, truncate_empty, plane_tol, background, out):
+    """bilateral_kernel again at the edge pixels (passes.EdgeSamples: pixels (E,), epos, enrm (E, 4, 3), edep,
+    esurf (E, 4)): out[p] = the mean over p's sub-samples that hit of the filter evaluated at each sub-sample's
+    own point, normal and footprint (the reference's AO there is the mean over its sub-samples' AO, and the
+    pixel's mean point may lie between two surfaces); pixels without coverage are left as they are."""
+    H, W = cov.shape
+    for e in nb.prange(pixels.shape[0]):
+        r, c = pixels[e] // W, pixels[e] % W
+        if cov[r, c] <= 0.0:
+            continue
+        gauss = np.empty(2 * radius + 1, np.float32)
+        rad = bilateral_window(count[r, c], radius, sigma0, sigma_min, truncate, truncate_empty, gauss)
+        total = 0.0
+        hits = 0
+        for s in range(4):
+            if esurf[e, s] < 0:
+                continue
+            num, den = bilateral_sums(r, c, rad, gauss, epos[e, s, 0], epos[e, s, 1], epos[e, s, 2], enrm[e, s, 0],
+                                      enrm[e, s, 1], enrm[e, s, 2], plane_tol * edep[e, s] / focal, value, count,
+                                      pos, nrm)
+            total += num / den if den > 0.0 else background
+            hits += 1
+        if hits > 0:
+            out[r, c] = total / hits
 
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")

@@ -69,6 +69,40 @@ def coverage_from_mask(mask: np.ndarray) -> np.ndarray:
     return np.clip(0.5 * np.asarray(mask, np.float32) + 0.5, 0.0, 1.0)
 
 
+@dataclass(frozen=True)
+class EdgeSamples:
+    """The sub-samples of the edge-supersampled pixels (raycast.render_gbuffer's edge pass), kept so that AO there
+    is sampled and filtered at real surface points, not at the pixel's mean point, which may lie between two
+    surfaces. Per edge pixel, the k x k sub-samples nearest the centres of its four quadrants (all four at k = 2;
+    slot = 2 * lower + right): pixels (E,) int64 flat indices r * W + c in raster order; position, normal (E, 4,
+    3) float32 world (normal unit); depth (E, 4) float32 along the view axis; surface (E, 4) int32 (-1: that
+    sub-sample missed); index (H, W) int32: the row of each pixel, -1 off the edges."""
+
+    pixels: np.ndarray
+    position: np.ndarray
+    normal: np.ndarray
+    depth: np.ndarray
+    surface: np.ndarray
+    index: np.ndarray
+
+    @classmethod
+    def empty(cls, shape: tuple[int, int], pixels: np.ndarray = np.zeros(0, np.int64)) -> "EdgeSamples":
+        """Buffers for the edge pixels `pixels` of an (H, W) frame, every sub-sample a miss until cast."""
+        n = len(pixels)
+        index = np.full(shape, -1, np.int32)
+        index.flat[pixels] = np.arange(n, dtype=np.int32)
+        return cls(pixels=np.asarray(pixels, np.int64), position=np.zeros((n, 4, 3), np.float32),
+                   normal=np.zeros((n, 4, 3), np.float32), depth=np.zeros((n, 4), np.float32),
+                   surface=np.full((n, 4), -1, np.int32), index=index)
+
+    def subset(self, keep: np.ndarray) -> "EdgeSamples":
+        """These edge samples at the pixels where keep (E,) bool is set."""
+        out = EdgeSamples.empty(self.index.shape, self.pixels[keep])
+        for name in ("position", "normal", "depth", "surface"):
+            getattr(out, name)[:] = getattr(self, name)[keep]
+        return out
+
+
 @dataclass
 class GBuffer:
     """One frame's passes (see the table above) and what produced them."""
@@ -84,6 +118,7 @@ class GBuffer:
     diffuse_color: np.ndarray | None = None
     object_index: np.ndarray | None = None
     surface: np.ndarray | None = None   # (H, W) int32: the scene surface of the nearest sub-sample, -1 none
+    edges: EdgeSamples | None = None    # the edge pass's sub-samples (in memory only; not an EXR pass)
 
     @classmethod
     def background(cls, shape: tuple[int, int], position: bool = True, ao: bool = True) -> "GBuffer":

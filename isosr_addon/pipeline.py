@@ -18,6 +18,8 @@ the Vector pass and the shading of `SRRenderer.render`.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import math
 import os
 import time
@@ -487,17 +489,20 @@ class AOStrategy:
             if not cut:
                 history = self._prev.history
         t2 = time.perf_counter()
+        # the AO stages see only the edge pixels whose mean point lies off their surfaces (aosr.split_edges)
+        ag = dataclasses.replace(g, edges=aosr.split_edges(g, cam, s.ao_filter.plane_tol)
+                                 if s.ao_filter.edge_points else None)
         for a in range(s.accumulate):
             sub = i * s.accumulate + a   # jitter phase and AO seed: distinct per sub-frame, fixed per frame index
-            rows, cols = aosr.sample_pixels(g.coverage, f, sub)
-            history = history.with_samples(g, rows, cols, aosr.sample_ao(r.scene, None, g, rows, cols, s.ao_rays,
-                                                                         seed=sub), s.ao_filter.history)
+            points = aosr.sample_points(ag, *aosr.sample_pixels(g.coverage, f, sub), sub, f)
+            history = history.with_samples(points, aosr.sample_ao(r.scene, None, points, s.ao_rays, seed=sub),
+                                           s.ao_filter.history)
         t["ao_samples"] = time.perf_counter() - t2
         t1 = time.perf_counter()
-        value, count = history.splat(g, cam, s.ao_filter)   # every kept sample into this frame's pixels
+        value, count = history.splat(ag, cam, s.ao_filter)   # every kept sample into this frame's pixels
         t["reproject"] = time.perf_counter() - t1
         t3 = time.perf_counter()
-        g.ao = aosr.bilateral(g, cam, value, count, f, s.ao_filter)
+        g.ao = aosr.bilateral(ag, cam, value, count, f, s.ao_filter)
         t["ao_upscale"] = time.perf_counter() - t3
         box = aosr.covered_box(g.coverage, 4 * f, aosr.NET_MARGIN * f) if self.net is not None else None
         if box is not None:   # a residual over the bilateral result, read from the HR geometry around the surface

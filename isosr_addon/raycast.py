@@ -22,7 +22,7 @@ from .ao import AO_STEP, default_radius
 from .camera import Camera
 from .errors import IsoSRError
 from .kernels import cast_kernel, edge_kernel
-from .passes import AO_BACKGROUND, DEPTH_BACKGROUND, GBuffer
+from .passes import AO_BACKGROUND, DEPTH_BACKGROUND, EdgeSamples, GBuffer
 from .scene import Scene, as_scene
 from .volume import Volume
 
@@ -92,29 +92,33 @@ def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = No
     count = np.zeros(H, np.int64)
     t0 = time.perf_counter()
 
-    def cast(kmap):
+    def cast(kmap, es):
         cast_kernel(vols, bricks, cells, sp, clips, lut, camera.position, camera.rotation, camera.focal_px, cx, cy,
                     int(ssaa), kmap, float(step), float(camera.clip_start), float(camera.clip_end), int(ao_samples),
                     radius, float(ao_step), bool(ao_falloff), int(seed), DEPTH_BACKGROUND, AO_BACKGROUND,
-                    bool(scene.has_colors), cov, pos, nrm, vnrm, depth, ao, color, surface, count)
+                    bool(scene.has_colors), cov, pos, nrm, vnrm, depth, ao, color, surface, count, es.index,
+                    es.position, es.normal, es.depth, es.surface)
         return int(count.sum())
 
-    rays = cast(np.zeros((1, 1), np.uint8))
+    # no map: of shape (0, 0), so that a 1 x 1 frame is not taken for one with a map of zeros (nothing cast)
+    rays = cast(np.zeros((0, 0), np.uint8), EdgeSamples.empty((0, 0)))
     first = scene.surfaces[0]
     meta = {"iso": first.iso, "step_voxels": float(step), "ssaa": int(ssaa), "inside": first.volume.inside,
             "grid": first.volume.grid_name}
+    edges = None
     if edge_ssaa > ssaa:   # the second pass: only the edge pixels, each cast again as a whole
         kmap = edge_map(cov, surface, pos, nrm, depth, camera, edge_ssaa)
+        edges = EdgeSamples.empty((H, W), np.flatnonzero(kmap))
         count[:] = 0
-        rays += cast(kmap)
-        meta.update(edge_ssaa=edge_ssaa, edge_pixels=int(np.count_nonzero(kmap)))
+        rays += cast(kmap, edges)
+        meta.update(edge_ssaa=edge_ssaa, edge_pixels=len(edges.pixels))
     meta.update(seconds=time.perf_counter() - t0, primary_rays=rays)
     meta.update(scene.meta())
     if ao_samples:
         meta.update(ao_samples=int(ao_samples), ao_radius=radius, ao_falloff=bool(ao_falloff), ao_seed=int(seed),
                     ao_step_voxels=float(ao_step))
     g = GBuffer(coverage=cov, position=pos, normal=nrm, view_normal=vnrm, depth=depth,
-                ao=ao if ao_samples else None, meta=meta, surface=surface)
+                ao=ao if ao_samples else None, meta=meta, surface=surface, edges=edges)
     if scene.has_colors:
         g.diffuse_color, g.object_index = color, scene.object_index(surface)
     return g

@@ -24,6 +24,7 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
+from isosr_addon import aosr  # noqa: E402
 from isosr_addon.atomic import atomic_write, write_json_atomic  # noqa: E402
 from isosr_addon.bench import pareto  # noqa: E402
 from isosr_addon.camera import orbit_path  # noqa: E402
@@ -40,6 +41,8 @@ PIPELINE = {
     "HR + AO bilateral, one frame (16 rays)": SRSettings(sr="ao", ao_rays=16, temporal=False),
     "HR + AO bilateral, temporal (16 rays)": SRSettings(sr="ao", ao_rays=16),   # the default of --sr ao
     "HR + AO bilateral, temporal (16 rays), no edge AA": SRSettings(sr="ao", ao_rays=16, edge_ssaa=0),
+    "HR + AO bilateral, temporal (16 rays), AO at edge pixels' means": SRSettings(
+        sr="ao", ao_rays=16, ao_filter=aosr.FilterSettings(edge_points=False)),
     "HR + AO bilateral, temporal (8 rays)": SRSettings(sr="ao", ao_rays=8),
     "HR + AO network, temporal (8 rays)": SRSettings(sr="ao", ao_rays=8, ao_upscale="network"),
     "HR + AO bilateral, temporal (1/2 size, 8 rays)": SRSettings(sr="ao", ao_rays=8, factor=2),

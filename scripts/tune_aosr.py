@@ -42,6 +42,7 @@ def variants() -> dict:
     v["1/2 size"] = dataclasses.replace(BASE, factor=2)
     for k in (0, 2):
         v[f"edge_ssaa {k}"] = dataclasses.replace(BASE, edge_ssaa=k)
+    v["edge_points off"] = dataclasses.replace(BASE, ao_filter=dataclasses.replace(F, edge_points=False))
     return v
 
 

@@ -60,9 +60,64 @@ def test_sample_ao_is_ao_at_the_pixels_hit_point():
     cam = orbit_path(*vol.bounding_sphere(), 1, 64, 48)[0]
     g = render_gbuffer(vol, cam, NUT_ISO)
     rows, cols = aosr.sample_pixels(g.coverage, 4, 5)
-    got = aosr.sample_ao(vol, NUT_ISO, g, rows, cols, 16, seed=3)
+    got = aosr.sample_ao(vol, NUT_ISO, aosr.sample_points(g, rows, cols, 5, 4), 16, seed=3)
     want = ao_at_points(vol, NUT_ISO, g.position[rows, cols], g.normal[rows, cols], samples=16, seed=3)
     np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("k", [2, 3])
+def test_edge_samples_are_the_sub_samples_of_a_finer_frame(k):
+    """The edge pass keeps, per edge pixel, the k x k sub-samples nearest its quadrant centres: each is pixel
+    (k r + i, k c + j) of a frame cast at k times the size (i, j in (k // 4, 3k // 4)), a camera computed
+    independently; at k = 2 they are all four, and their mean is the 2 x 2 frame's pixel."""
+    vol = load_volume(NUT)
+    cam = orbit_path(*vol.bounding_sphere(), 1, 64, 48)[0]
+    g = render_gbuffer(vol, cam, NUT_ISO, edge_ssaa=k)
+    e = g.edges
+    assert len(e.pixels) == g.meta["edge_pixels"] > 50
+    assert np.array_equal(np.flatnonzero(e.index >= 0), e.pixels)
+    fine = render_gbuffer(vol, cam.with_size(k * cam.width, k * cam.height), NUT_ISO)
+    r, c = np.divmod(e.pixels, cam.width)
+    extent = 2 * vol.bounding_sphere()[1]
+    for slot, (i, j) in enumerate([(a, b) for a in (k // 4, 3 * k // 4) for b in (k // 4, 3 * k // 4)]):
+        fr, fc = k * r + i, k * c + j
+        hit = fine.coverage[fr, fc] > 0
+        assert np.array_equal(e.surface[:, slot] >= 0, hit)
+        np.testing.assert_allclose(e.position[hit, slot], fine.position[fr[hit], fc[hit]], atol=1e-4 * extent)
+        assert np.mean(np.sum(e.normal[hit, slot] * fine.normal[fr[hit], fc[hit]], -1) > 0.999) > 0.98
+        np.testing.assert_allclose(e.depth[hit, slot], fine.depth[fr[hit], fc[hit]], rtol=1e-4)
+    if k == 2:
+        full = render_gbuffer(vol, cam, NUT_ISO, ssaa=2)
+        hits = e.surface >= 0
+        np.testing.assert_array_equal(hits.sum(1) / 4, full.coverage[r, c])
+        on = hits.any(1)
+        mean = (e.position * hits[..., None]).sum(1)[on] / hits.sum(1)[on, None]
+        np.testing.assert_allclose(mean, full.position[r[on], c[on]], atol=1e-5 * extent)
+
+
+def test_samples_at_edge_pixels_take_each_sub_sample_in_turn():
+    """At an edge pixel the AO sample is one of its sub-samples that hit (a real surface point, not the pixel's
+    mean), the next every jitter cycle; elsewhere the pixel's own point."""
+    vol = load_volume(NUT)
+    cam = orbit_path(*vol.bounding_sphere(), 1, 64, 48)[0]
+    g = render_gbuffer(vol, cam, NUT_ISO, edge_ssaa=2)
+    rows, cols = np.nonzero(g.coverage > 0)
+    e = g.edges.index[rows, cols]
+    seen = []
+    for cycle in range(4):
+        pts = aosr.sample_points(g, rows, cols, 16 * cycle + 3, 4)
+        off = e < 0
+        np.testing.assert_array_equal(pts.position[off], g.position[rows[off], cols[off]])
+        np.testing.assert_array_equal(pts.surface[off], g.surface[rows[off], cols[off]])
+        on = np.flatnonzero(e >= 0)
+        slot = np.argmax(np.all(g.edges.position[e[on]] == pts.position[on, None], -1), 1)
+        np.testing.assert_array_equal(g.edges.position[e[on], slot], pts.position[on])
+        np.testing.assert_array_equal(g.edges.normal[e[on], slot], pts.normal[on])
+        assert np.all(g.edges.surface[e[on], slot] >= 0)
+        seen.append(slot)
+    full = np.all(g.edges.surface[e[on]] >= 0, 1)   # all four hit: each cycle takes another
+    assert full.sum() > 20
+    assert np.all(np.sort(np.stack(seen)[:, full], 0) == np.arange(4)[:, None])
 
 
 def plane_gbuffer(z_left=1.0, z_right=2.0, h=16, w=32):
@@ -119,20 +174,29 @@ def test_bilateral_window_is_wider_where_a_pixel_has_no_sample_of_its_own():
 
 def bilateral_by_definition(g, focal, value, count, factor, fs):
     """bilateral_kernel's documented formula, tap by tap in float64 numpy: the independent path it is checked
-    against."""
+    against; at edge pixels (g.edges) the mean of the formula at each sub-sample that hit."""
     H, W = g.shape
     out = np.full((H, W), AO_BACKGROUND)
     sigma0 = fs.sigma * factor
-    for r, c in zip(*np.nonzero(g.coverage > 0)):
+
+    def at(r, c, p, n, depth):
         sigma = max(fs.sigma_min, sigma0 / np.sqrt(1.0 + count[r, c]))
         rad = min(factor, int(np.ceil((fs.truncate if count[r, c] > 0 else fs.truncate_empty) * sigma)))
         rr, cc = np.mgrid[max(r - rad, 0):min(r + rad + 1, H), max(c - rad, 0):min(c + rad + 1, W)]
         spatial = np.exp(-0.5 * ((rr - r) ** 2 + (cc - c) ** 2) / sigma ** 2) * count[rr, cc]
-        n, p = g.normal[r, c].astype(np.float64), g.position[r, c].astype(np.float64)
-        x = (((g.position[rr, cc] - p) @ n) / (fs.plane_tol * g.depth[r, c] / focal)) ** 2
+        n, p = n.astype(np.float64), p.astype(np.float64)
+        x = (((g.position[rr, cc] - p) @ n) / (fs.plane_tol * depth / focal)) ** 2
         w = spatial * (np.maximum(1 - x / 4, 0) ** 4 * np.maximum(g.normal[rr, cc] @ n, 0) ** 8 + 1e-6)
-        if w.sum() > 0:
-            out[r, c] = (w * value[rr, cc]).sum() / w.sum()
+        return (w * value[rr, cc]).sum() / w.sum() if w.sum() > 0 else AO_BACKGROUND
+
+    for r, c in zip(*np.nonzero(g.coverage > 0)):
+        e = -1 if g.edges is None else g.edges.index[r, c]
+        subs = [] if e < 0 else [s for s in range(4) if g.edges.surface[e, s] >= 0]
+        if subs:
+            out[r, c] = np.mean([at(r, c, g.edges.position[e, s], g.edges.normal[e, s], g.edges.depth[e, s])
+                                 for s in subs])
+        else:
+            out[r, c] = at(r, c, g.position[r, c], g.normal[r, c], g.depth[r, c])
     return out
 
 
@@ -141,7 +205,8 @@ def test_bilateral_filter_is_its_documented_formula_on_a_real_frame():
     history (a zero count where a pixel has none): every weight term, the windows and the background."""
     vol = load_volume(NUT)
     cam = orbit_path(*vol.bounding_sphere(), 1, 64, 48, azimuth_start=20.0)[0]
-    g = render_gbuffer(vol, cam, NUT_ISO)
+    g = render_gbuffer(vol, cam, NUT_ISO, edge_ssaa=2)
+    assert len(g.edges.pixels) > 50
     rng = np.random.default_rng(1)
     count = np.where(g.coverage > 0, rng.integers(0, 9, g.shape) * (rng.random(g.shape) < 0.6), 0).astype(np.float32)
     value = np.where(count > 0, rng.random(g.shape), 0).astype(np.float32)
@@ -149,6 +214,10 @@ def test_bilateral_filter_is_its_documented_formula_on_a_real_frame():
     fs = aosr.FilterSettings()
     got = aosr.bilateral(g, cam, value, count, 4, fs)
     np.testing.assert_allclose(got, bilateral_by_definition(g, cam.focal_px, value, count, 4, fs), atol=2e-5)
+    flat = aosr.bilateral(GBuffer(**{**g.__dict__, "edges": None}), cam, value, count, 4, fs)
+    edge = g.edges.index >= 0
+    np.testing.assert_array_equal(flat[~edge], got[~edge])     # only the edge pixels are filtered again
+    assert np.mean(np.abs(flat[edge] - got[edge]) > 1e-3) > 0.3
 
 
 def splat_by_definition(history, g, camera, fs):
@@ -162,9 +231,12 @@ def splat_by_definition(history, g, camera, fs):
             c, r = int(np.floor(x)), int(np.floor(H - y))     # raster (x right, y up) -> the pixel holding it
             if d <= 0 or not (0 <= r < H and 0 <= c < W) or g.coverage[r, c] <= 0:
                 continue
-            m = g.normal[r, c].astype(np.float64)
-            if abs(m @ (p - g.position[r, c])) <= fs.plane_tol * g.depth[r, c] / camera.focal_px and m @ n >= \
-                    fs.reproject_normal:
+            e = -1 if g.edges is None else g.edges.index[r, c]
+            planes = [(g.position[r, c], g.normal[r, c], g.depth[r, c])] if e < 0 else \
+                [(g.edges.position[e, s], g.edges.normal[e, s], g.edges.depth[e, s]) for s in range(4)
+                 if g.edges.surface[e, s] >= 0]    # an edge pixel: any of its sub-samples
+            if any(abs(m @ (p - q)) <= fs.plane_tol * z / camera.focal_px and m @ n >= fs.reproject_normal
+                   for q, m, z in ((q, m.astype(np.float64), z) for q, m, z in planes)):
                 vsum[r, c] += val
                 count[r, c] += 1
     return np.where(count > 0, vsum / np.maximum(count, 1), 0.0), count
@@ -177,29 +249,32 @@ def test_sample_history_lands_each_sample_on_its_surface_point_and_drops_another
     last `keep` sets are kept."""
     vol = load_volume(NUT)
     cams = orbit_path(*vol.bounding_sphere(), 2, 96, 64, azimuth_start=30, azimuth_end=33)
-    g0, g1 = (render_gbuffer(vol, c, NUT_ISO) for c in cams)
+    g0, g1 = (render_gbuffer(vol, c, NUT_ISO, edge_ssaa=2) for c in cams)
+    assert len(g1.edges.pixels) > 100
     rows, cols = np.nonzero(g0.coverage > 0)
     scale = 1.0 / (2.0 * vol.bounding_sphere()[1])
     linear = lambda p: 0.5 + scale * (p[..., 0] + 0.5 * p[..., 1])     # AO-like values in about [0, 1]
-    h = aosr.SampleHistory().with_samples(g0, rows, cols, linear(g0.position[rows, cols]), keep=4)
+    pts = aosr.sample_points(g0, rows, cols, 0, 4)                   # sub-samples at the edge pixels
+    h = aosr.SampleHistory().with_samples(pts, linear(pts.position), keep=4)
     fs = aosr.FilterSettings()
     v, k = h.splat(g0, cams[0], fs)                                   # a still camera: each on its own pixel
     assert np.array_equal(k > 0, g0.coverage > 0) and np.all(k[rows, cols] == 1.0)
-    np.testing.assert_allclose(v[rows, cols], linear(g0.position[rows, cols]), atol=1e-6)
+    np.testing.assert_allclose(v[rows, cols], linear(pts.position), atol=1e-6)
     v, k = h.splat(g1, cams[1], fs)                                   # 3 degrees on
     assert k.sum() > 0.9 * len(rows)
     rv, rk = splat_by_definition(h, g1, cams[1], fs)
     np.testing.assert_array_equal(k, rk)
     np.testing.assert_allclose(v, rv, atol=1e-6)
-    on = k > 0
+    on = (k > 0) & (g1.edges.index < 0)   # (an edge pixel's mean point may lie between its surfaces)
     foot = g1.depth[on] / cams[1].focal_px                            # world size of a pixel there
     assert np.all(np.abs(v[on] - linear(g1.position[on])) <= scale * 1.5 * foot * 1.5 + 1e-6)
-    behind = GBuffer(**{**g0.__dict__, "position": g0.position - 50.0 * g0.normal})
-    h_behind = aosr.SampleHistory().with_samples(behind, rows, cols, np.full(len(rows), 0.3), keep=4)
+    behind = GBuffer(**{**g0.__dict__, "position": g0.position - 50.0 * g0.normal, "edges": None})
+    h_behind = aosr.SampleHistory().with_samples(aosr.sample_points(behind, rows, cols, 0, 4),
+                                                 np.full(len(rows), 0.3), keep=4)
     v, k = h_behind.splat(g0, cams[0], fs)
     assert np.all(k == 0) and np.all(v == 0)
     for _ in range(5):
-        h = h.with_samples(g0, rows[:3], cols[:3], np.zeros(3), keep=4)
+        h = h.with_samples(aosr.sample_points(g0, rows[:3], cols[:3], 0, 4), np.zeros(3), keep=4)
     assert len(h.sets) == 4 and all(len(s[2]) == 3 for s in h.sets)
 
 
@@ -234,6 +309,37 @@ def test_accumulation_on_a_still_converges_towards_per_pixel_ao():
     assert exact.meta["edge_pixels"] > 0
     np.testing.assert_array_equal(g.depth, exact.depth)
     np.testing.assert_array_equal(g.view_normal, exact.view_normal)
+
+
+def test_edge_pixels_over_a_depth_step_take_their_ao_at_their_sub_samples():
+    """Two pillars on a slab seen from above: where a pillar's silhouette lies over the slab, an edge pixel's mean
+    point floats between the two (aosr.split_edges). 16 jittered sub-frames sampled and filtered there at the
+    sub-samples come at least 3 dB closer to the reference (2 x 2 samples, 256 AO rays) than the same sampled
+    and filtered at the pixels' mean points, and no worse at the other edge pixels (creases, silhouettes over the
+    background: those keep their means) and elsewhere."""
+    vol = block_volume((48, 48, 40), [((2, 2, 2), (46, 46, 8)), ((10, 18, 8), (16, 30, 36)),
+                                      ((26, 14, 8), (32, 24, 28))])
+    cam = camera_towards((24, 24, 16), (1.0, 0.6, 1.2), 70.0, width=96, height=72, fov_deg=45.0)
+    ref = render_gbuffer(vol, cam, 0.5, ssaa=2, ao_samples=256)
+    g = render_gbuffer(vol, cam, 0.5, edge_ssaa=2)
+    fs = aosr.FilterSettings()
+    split = GBuffer(**{**g.__dict__, "edges": aosr.split_edges(g, cam, fs.plane_tol)})
+    at_step = split.edges.index >= 0
+    edge = (g.edges.index >= 0) & (g.coverage > 0)
+    assert at_step.sum() > 30 and edge.sum() > 10 * at_step.sum()
+    assert np.all(edge[at_step])
+    errs = {}
+    for name, gv in (("sub-samples", split), ("pixel means", GBuffer(**{**g.__dict__, "edges": None}))):
+        h = aosr.SampleHistory()
+        for ph in range(16):
+            pts = aosr.sample_points(gv, *aosr.sample_pixels(gv.coverage, 4, ph), ph, 4)
+            h = h.with_samples(pts, aosr.sample_ao(vol, 0.5, pts, 64, seed=ph), fs.history)
+        ao = aosr.bilateral(gv, cam, *h.splat(gv, cam, fs), 4, fs)
+        errs[name] = [float(np.mean((ao[m] - ref.ao[m]) ** 2))
+                      for m in (at_step, edge & ~at_step, (g.coverage > 0) & ~edge)]
+    new, old = errs["sub-samples"], errs["pixel means"]
+    assert new[0] < 0.5 * old[0], errs
+    assert new[1] < 1.05 * old[1] and new[2] < 1.05 * old[2], errs
 
 
 def test_accumulation_under_a_moving_camera_converges_as_on_a_still_one():

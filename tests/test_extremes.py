@@ -52,6 +52,7 @@ def test_odd_sizes(blob, w, h):
     g = render_gbuffer(blob, cam, 0.5)
     finite(g)
     assert g.coverage.shape == (h, w)
+    assert g.meta["primary_rays"] == w * h   # every pixel cast (a 1 x 1 frame once took no-map for a map of 0s)
     if w * h > 1:
         assert g.coverage.sum() > 0
 
