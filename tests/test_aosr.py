@@ -311,15 +311,38 @@ def test_accumulation_on_a_still_converges_towards_per_pixel_ao():
     np.testing.assert_array_equal(g.view_normal, exact.view_normal)
 
 
+def pillars_scene():
+    """Two pillars on a slab seen from above: their silhouettes lie over the slab, a depth step."""
+    vol = block_volume((48, 48, 40), [((2, 2, 2), (46, 46, 8)), ((10, 18, 8), (16, 30, 36)),
+                                      ((26, 14, 8), (32, 24, 28))])
+    return vol, camera_towards((24, 24, 16), (1.0, 0.6, 1.2), 70.0, width=96, height=72, fov_deg=45.0)
+
+
+def test_split_edges_are_depth_steps_not_creases():
+    """aosr.split_edges: a block on a slab seen from above has creases and silhouettes over the background but no
+    surface behind another, so almost no edge pixel's mean point lies off its surfaces; where one does, its
+    sub-samples that hit span a depth step (more than plane_tol footprints between nearest and farthest)."""
+    vol, cam = corner_scene()
+    g = render_gbuffer(vol, cam, 0.5, edge_ssaa=2)
+    split = aosr.split_edges(g, cam, aosr.FilterSettings().plane_tol)
+    assert len(g.edges.pixels) > 500 and len(split.pixels) < 0.03 * len(g.edges.pixels)
+    vol, cam = pillars_scene()
+    g = render_gbuffer(vol, cam, 0.5, edge_ssaa=2)
+    split = aosr.split_edges(g, cam, 2.0)
+    assert len(split.pixels) > 30
+    z = np.where(split.surface >= 0, split.depth, np.nan)
+    foot = g.depth.flat[split.pixels] / cam.focal_px
+    assert np.all(np.nanmax(z, 1) - np.nanmin(z, 1) > 2.0 * foot)
+    assert aosr.split_edges(render_gbuffer(vol, cam, 0.5), cam, 2.0) is None   # no edge pass, no edges
+
+
 def test_edge_pixels_over_a_depth_step_take_their_ao_at_their_sub_samples():
     """Two pillars on a slab seen from above: where a pillar's silhouette lies over the slab, an edge pixel's mean
     point floats between the two (aosr.split_edges). 16 jittered sub-frames sampled and filtered there at the
     sub-samples come at least 3 dB closer to the reference (2 x 2 samples, 256 AO rays) than the same sampled
     and filtered at the pixels' mean points, and no worse at the other edge pixels (creases, silhouettes over the
     background: those keep their means) and elsewhere."""
-    vol = block_volume((48, 48, 40), [((2, 2, 2), (46, 46, 8)), ((10, 18, 8), (16, 30, 36)),
-                                      ((26, 14, 8), (32, 24, 28))])
-    cam = camera_towards((24, 24, 16), (1.0, 0.6, 1.2), 70.0, width=96, height=72, fov_deg=45.0)
+    vol, cam = pillars_scene()
     ref = render_gbuffer(vol, cam, 0.5, ssaa=2, ao_samples=256)
     g = render_gbuffer(vol, cam, 0.5, edge_ssaa=2)
     fs = aosr.FilterSettings()
