@@ -513,6 +513,7 @@ class AOStrategy:
             g.ao[box] = aosr.apply_residual(g.ao[box], residual, sub.coverage, f)
             t["inference"] = time.perf_counter() - t4
         self.last, self._prev = i, AOState(value, count, history)
+        g.edges = None   # used: a frame queued for writing need not hold them
         return g, t, cut
 
 
