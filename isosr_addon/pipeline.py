@@ -335,7 +335,9 @@ class SRRenderer:
     def _frame(self, i: int, with_position: bool) -> tuple[GBuffer, dict, bool]:
         """Frame i's HR passes (the recurrence advanced to i), timings and whether it was a camera cut."""
         if self._ao is not None:
-            return self._ao.step(i)
+            g, t, cut = self._ao.step(i)
+            g.edges = None   # the AO stages' alone: a frame queued for writing need not hold them
+            return g, t, cut
         hr, lr_g, t, cut = self._step(i)
         t5 = time.perf_counter()
         g = self.hr_gbuffer(hr, i, with_position=with_position)
@@ -513,7 +515,6 @@ class AOStrategy:
             g.ao[box] = aosr.apply_residual(g.ao[box], residual, sub.coverage, f)
             t["inference"] = time.perf_counter() - t4
         self.last, self._prev = i, AOState(value, count, history)
-        g.edges = None   # used: a frame queued for writing need not hold them
         return g, t, cut
 
 
