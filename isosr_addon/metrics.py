@@ -29,13 +29,17 @@ def ssim_map(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return ((2 * ma * mb + c1) * (2 * cab + c2)) / ((ma * ma + mb * mb + c1) * (va + vb + c2))
 
 
+def psnr(mse: float) -> float:
+    """PSNR in dB (peak 1) of a mean squared error (floored at 1e-12: 120 dB for an exact match)."""
+    return float(10 * np.log10(1.0 / max(mse, 1e-12)))
+
+
 def masked_psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
     """PSNR (peak 1) of the squared error averaged over `mask` (and over channels for (C, H, W))."""
     err = (a - b) ** 2
     if err.ndim == 3:
         err = err.mean(0)
-    mse = float(err[mask].mean()) if mask.any() else 0.0
-    return 10 * np.log10(1.0 / max(mse, 1e-12))
+    return psnr(float(err[mask].mean()) if mask.any() else 0.0)
 
 
 def masked_ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:

@@ -19,7 +19,6 @@ the Vector pass and the shading of `SRRenderer.render`.
 from __future__ import annotations
 
 import dataclasses
-
 import math
 import os
 import time

@@ -19,12 +19,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import bench_ao  # noqa: E402
 from isosr_addon.atomic import write_json_atomic  # noqa: E402
-from isosr_addon.metrics import colour  # noqa: E402
+from isosr_addon.metrics import colour, psnr  # noqa: E402
 from isosr_addon.raycast import EDGE_CREASE_COS, EDGE_PLANE_TOL, edge_map, render_gbuffer  # noqa: E402
-
-
-def psnr(mse: float) -> float:
-    return float(10 * np.log10(1.0 / max(mse, 1e-12)))
 
 
 def evaluate(name: str, size, frame: int, k: int) -> dict:
