@@ -90,8 +90,8 @@ def split_edges(g: GBuffer, camera: Camera, plane_tol: float) -> EdgeSamples | N
     """g.edges at the pixels whose mean point lies off the surface: a sub-sample that hit lies more than plane_tol
     pixel footprints off the pixel's tangent plane, or on another surface (a depth step, or a silhouette over
     another part). At a crease the mean point lies on both faces within a footprint, and filtering there at the
-    pixel's mean (its normal, between the faces', gathers the crease's own samples) was better than at its
-    sub-samples (a block on a slab, its crease pixels: AO MSE 4.46e-4 against 4.95e-4); None without edges."""
+    pixel's mean (its normal, between the faces', gathers the crease's own samples) is better than at its
+    sub-samples (tests/test_aosr.py, a block on a slab); None without edges."""
     e = g.edges
     if e is None or not len(e.pixels):
         return None

@@ -318,6 +318,31 @@ def pillars_scene():
     return vol, camera_towards((24, 24, 16), (1.0, 0.6, 1.2), 70.0, width=96, height=72, fov_deg=45.0)
 
 
+def still_ao(vol, cam, g, fs):
+    """AO of 16 jittered sub-frames of a still camera (64 rays a sample), sampled and filtered as --sr ao does on
+    the passes g (edge samples as g.edges has them)."""
+    h = aosr.SampleHistory()
+    for ph in range(16):
+        pts = aosr.sample_points(g, *aosr.sample_pixels(g.coverage, 4, ph), ph, 4)
+        h = h.with_samples(pts, aosr.sample_ao(vol, 0.5, pts, 64, seed=ph), fs.history)
+    return aosr.bilateral(g, cam, *h.splat(g, cam, fs), 4, fs)
+
+
+def test_creases_are_filtered_better_at_the_pixel_mean_than_at_sub_samples():
+    """Why split_edges leaves creases out: at the block-on-slab's edge pixels that are not split (creases and
+    silhouettes over the background), AO taken and filtered at every edge pixel's sub-samples is at least 5%
+    further (in MSE) from the reference (2 x 2 samples, 256 AO rays) than at the pixels' mean points, whose normal, between the faces',
+    gathers the crease's own samples."""
+    vol, cam = corner_scene()
+    ref = render_gbuffer(vol, cam, 0.5, ssaa=2, ao_samples=256)
+    g = render_gbuffer(vol, cam, 0.5, edge_ssaa=2)
+    fs = aosr.FilterSettings()
+    split = aosr.split_edges(g, cam, fs.plane_tol)
+    crease = (g.edges.index >= 0) & (split.index < 0) & (g.coverage > 0)
+    err = lambda gv: float(np.mean((still_ao(vol, cam, gv, fs)[crease] - ref.ao[crease]) ** 2))
+    assert err(GBuffer(**{**g.__dict__, "edges": None})) < 0.95 * err(g)
+
+
 def test_split_edges_are_depth_steps_not_creases():
     """aosr.split_edges: a block on a slab seen from above has creases and silhouettes over the background but no
     surface behind another, so almost no edge pixel's mean point lies off its surfaces; where one does, its
@@ -353,11 +378,7 @@ def test_edge_pixels_over_a_depth_step_take_their_ao_at_their_sub_samples():
     assert np.all(edge[at_step])
     errs = {}
     for name, gv in (("sub-samples", split), ("pixel means", GBuffer(**{**g.__dict__, "edges": None}))):
-        h = aosr.SampleHistory()
-        for ph in range(16):
-            pts = aosr.sample_points(gv, *aosr.sample_pixels(gv.coverage, 4, ph), ph, 4)
-            h = h.with_samples(pts, aosr.sample_ao(vol, 0.5, pts, 64, seed=ph), fs.history)
-        ao = aosr.bilateral(gv, cam, *h.splat(gv, cam, fs), 4, fs)
+        ao = still_ao(vol, cam, gv, fs)
         errs[name] = [float(np.mean((ao[m] - ref.ao[m]) ** 2))
                       for m in (at_step, edge & ~at_step, (g.coverage > 0) & ~edge)]
     new, old = errs["sub-samples"], errs["pixel means"]
