@@ -23,6 +23,11 @@ factor x factor block per frame, then accumulated over frames and filtered to fu
   by their counts, with the geometry's tangent planes and normals as the range terms; the spatial width
   shrinks as a pixel's own history grows, so a still camera converges to per-pixel samples. At an edge pixel it
   is evaluated at each of its sub-samples and averaged, as the reference averages its sub-samples' AO.
+- **Refinement** (`filter_frame`): the filter also measures how far the samples it gathers spread about its
+  result; where that exceeds `refine_spread` at a pixel without a sample of its own, AO varies within the
+  window (a crevice, a contact shadow, a rim) and the filter would blur it, so that pixel gets a sample this
+  frame and its neighbourhood is filtered again. A few percent of the regular samples, bounded by
+  `refine_budget`; they join the frame's samples in the history.
 
 Arrays: HR passes as in passes.py; value, count (H, W) float32 (the mean and number of the samples on a pixel,
 `rays` rays each).
@@ -37,8 +42,8 @@ import numpy as np
 from .ao import ao_at_points
 from .camera import Camera
 from .errors import IsoSRError
-from .kernels import (bilateral_edges_kernel, bilateral_kernel, block_sample_kernel, net_features_kernel,
-                      splat_add_kernel, splat_targets_kernel)
+from .kernels import (bilateral_edges_kernel, bilateral_kernel, block_sample_kernel, mark_around_kernel,
+                      net_features_kernel, splat_add_kernel, splat_targets_kernel)
 from .passes import AO_BACKGROUND, EdgeSamples, GBuffer
 from .sr import OnnxNetwork
 
@@ -83,6 +88,7 @@ class SurfacePoints(NamedTuple):
     surface: np.ndarray
 
 
+REFINE_SEED = 1 << 24            # filter_frame's extra samples take AO seeds sub-frame + this
 EDGE_SLOT_ORDER = (0, 3, 1, 2)   # an edge pixel's sub-samples in turn, diagonal ones first
 
 
@@ -155,6 +161,10 @@ class FilterSettings:
     # AO sampled and filtered at the sub-samples of the edge pixels whose mean point lies off their surfaces
     # (split_edges); False: at the pixels' mean points, as before
     edge_points: bool = True
+    # a pixel without a sample of its own gets one this frame where the samples the filter gathers spread (weighted
+    # standard deviation, AO units) by more than this: detail finer than the window (filter_frame); 0: never
+    refine_spread: float = 0.02
+    refine_budget: float = 0.25   # at most this many such samples per regular sample, the widest spread first
 
 
 @dataclass(frozen=True)
@@ -191,18 +201,56 @@ class SampleHistory:
 
 
 def bilateral(g: GBuffer, camera: Camera, value: np.ndarray, count: np.ndarray, factor: int,
-              fs: FilterSettings = FilterSettings()) -> np.ndarray:
+              fs: FilterSettings = FilterSettings(), spread: np.ndarray | None = None, only: np.ndarray | None = None,
+              out: np.ndarray | None = None) -> np.ndarray:
     """(H, W) float32 HR AO: the accumulated samples filtered by the joint bilateral kernel (AO 1 off the surface);
-    at edge pixels (g.edges) the mean of the filter at each sub-sample that hit."""
-    out = np.empty(g.shape, np.float32)
+    at edge pixels (g.edges) the mean of the filter at each sub-sample that hit. spread (H, W) float32, if given,
+    gets the weighted standard deviation of the samples about the result (at edge pixels, about the mean point's);
+    only (H, W) bool, if given, limits the filter to its pixels, writing into out (the rest left as it is)."""
+    out = np.empty(g.shape, np.float32) if out is None else out
+    none = np.zeros((0, 0), np.float32)
     args = (float(camera.focal_px), int(factor), float(fs.sigma * factor), float(fs.sigma_min), float(fs.truncate),
-            float(fs.truncate_empty), float(fs.plane_tol), AO_BACKGROUND, out)
-    bilateral_kernel(value, count, g.position, g.normal, g.coverage, g.depth, *args)
+            float(fs.truncate_empty), float(fs.plane_tol), AO_BACKGROUND)
+    bilateral_kernel(value, count, g.position, g.normal, g.coverage, g.depth, *args,
+                     none.astype(bool) if only is None else only, out, none if spread is None else spread)
     if g.edges is not None and len(g.edges.pixels):
-        e = g.edges
+        e = g.edges if only is None else g.edges.subset(only.flat[g.edges.pixels])
         bilateral_edges_kernel(e.pixels, e.position, e.normal, e.depth, e.surface, value, count, g.position,
-                               g.normal, g.coverage, *args)
+                               g.normal, g.coverage, *args, out)
     return out
+
+
+def unresolved_pixels(count: np.ndarray, spread: np.ndarray, threshold: float, budget: int) -> tuple[np.ndarray,
+                                                                                                  np.ndarray]:
+    """HR (rows, cols) int64 of the pixels without a sample of their own (count 0) whose filter spread (bilateral's)
+    exceeds threshold, at most `budget` of them, the widest spread first; raster order."""
+    flat = np.flatnonzero((spread > threshold) & (count == 0))
+    if len(flat) > budget:
+        flat = np.sort(flat[np.argpartition(-spread.flat[flat], budget)[:budget]]) if budget > 0 else flat[:0]
+    return np.divmod(flat, count.shape[1])
+
+
+def filter_frame(g: GBuffer, camera: Camera, history: SampleHistory, points: SurfacePoints, ao: np.ndarray,
+                 factor: int, fs: FilterSettings, sample) -> tuple[np.ndarray, SampleHistory, np.ndarray, np.ndarray]:
+    """One frame's HR AO (H, W) float32 from the kept samples (history) and this frame's (points, ao), refined
+    where fs.refine_spread > 0: the unresolved_pixels get a sample each, sample(rows, cols) -> (SurfacePoints,
+    ao), and the filter is run again within its radius of them. Returns (AO, the history with all of this frame's
+    samples as one sub-frame, and the (value, count) the filter read: SampleHistory.splat's)."""
+    value, count = history.with_samples(points, ao, fs.history).splat(g, camera, fs)
+    spread = np.empty(g.shape, np.float32) if fs.refine_spread > 0 else None
+    out = bilateral(g, camera, value, count, factor, fs, spread=spread)
+    if spread is not None:
+        rows, cols = unresolved_pixels(count, spread, fs.refine_spread, int(fs.refine_budget * len(ao)))
+        if len(rows):
+            more, more_ao = sample(rows, cols)
+            # each lands on its own pixel (its point, or an edge pixel's sub-sample), which had no sample
+            value[rows, cols], count[rows, cols] = more_ao, 1.0
+            near = np.zeros(g.shape, bool)
+            mark_around_kernel(rows, cols, int(factor), near)   # the filter's radius (bilateral: factor)
+            bilateral(g, camera, value, count, factor, fs, only=near, out=out)
+            points = SurfacePoints(*(np.concatenate(pair) for pair in zip(points, more)))
+            ao = np.concatenate([ao, more_ao])
+    return out, history.with_samples(points, ao, fs.history), value, count
 
 
 def bilinear_ao(lr_ao: np.ndarray, lr_coverage: np.ndarray, coverage: np.ndarray, factor: int) -> np.ndarray:

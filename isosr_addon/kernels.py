@@ -860,12 +860,14 @@ def bilateral_window(count_p, radius, sigma0, sigma_min, truncate, truncate_empt
 
 @jit
 def bilateral_sums(r, c, rad, gauss, px, py, pz, nx, ny, nz, foot, value, count, pos, nrm):
-    """bilateral_kernel's sums (num, den) over the taps within rad of pixel (r, c) for the surface point p (px,
-    py, pz) with unit normal n and pixel footprint foot (world units, plane_tol included)."""
+    """bilateral_kernel's sums (num, num2, den) over the taps within rad of pixel (r, c) for the surface point p
+    (px, py, pz) with unit normal n and pixel footprint foot (world units, plane_tol included): the weighted sums
+    of the values, of their squares and of the weights."""
     H, W = count.shape
     one, zero = np.float32(1.0), np.float32(0.0)
     quarter_inv_foot2 = np.float32(0.25 / max(foot * foot, 1e-30))
     num = zero
+    num2 = zero
     den = zero
     c0, c1 = max(c - rad, 0), min(c + rad + 1, W)
     for rr in range(max(r - rad, 0), min(r + rad + 1, H)):
@@ -883,14 +885,16 @@ def bilateral_sums(r, c, rad, gauss, px, py, pz, nx, ny, nz, foot, value, count,
             wn *= wn
             wn *= wn
             w = ws * (t * t * wn + np.float32(1e-6))
-            num += w * value[rr, cc]
+            v = value[rr, cc]
+            num += w * v
+            num2 += w * v * v
             den += w
-    return num, den
+    return num, num2, den
 
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
 def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, sigma_min, truncate,
-                     truncate_empty, plane_tol, background, out):
+                     truncate_empty, plane_tol, background, only, out, spread):
     """Joint bilateral filter of sparse, accumulated samples (value, count; count 0 off the surface, as
     aosr.SampleHistory.splat leaves it) guided by the exact HR geometry (aosr.py): out[p] = sum_q w(p, q) count_q
     value_q / sum_q w(p, q) count_q over q within min(radius, ceil(t sigma)) pixels (t = truncate, or truncate_empty
@@ -899,19 +903,40 @@ def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, 
     plane / (plane_tol pixel footprints))^2 (exp(-x) near 0, exactly 0 from x = 4: no exp per tap) x max(n_p . n_q,
     0)^8, plus 1e-6 of the spatial weight so a pixel whose neighbours all differ still takes their mean; `background` at
     uncovered pixels and where nothing is sampled nearby. float32 sums; the taps have no branch (a tap of count 0 weighs
-    0), which is what makes the inner loop fast."""
+    0), which is what makes the inner loop fast. Where only is (H, W) bool, just its pixels are filtered (the rest
+    of out is left as it is); where spread is (H, W) float32, it gets the weighted standard deviation of the values
+    about out (0 off the surface). Either may be a (0, 0) dummy."""
     H, W = cov.shape
+    use_only = only.shape[0] == H and only.shape[1] == W
+    use_spread = spread.shape[0] == H and spread.shape[1] == W
     for r in nb.prange(H):
         gauss = np.empty(2 * radius + 1, np.float32)
         for c in range(W):
+            if use_only and not only[r, c]:
+                continue
             if cov[r, c] <= 0.0:
                 out[r, c] = background
+                if use_spread:
+                    spread[r, c] = 0.0
                 continue
             rad = bilateral_window(count[r, c], radius, sigma0, sigma_min, truncate, truncate_empty, gauss)
-            num, den = bilateral_sums(r, c, rad, gauss, pos[r, c, 0], pos[r, c, 1], pos[r, c, 2], nrm[r, c, 0],
-                                      nrm[r, c, 1], nrm[r, c, 2], plane_tol * depth[r, c] / focal, value, count,
-                                      pos, nrm)
-            out[r, c] = num / den if den > 0.0 else background
+            num, num2, den = bilateral_sums(r, c, rad, gauss, pos[r, c, 0], pos[r, c, 1], pos[r, c, 2],
+                                            nrm[r, c, 0], nrm[r, c, 1], nrm[r, c, 2], plane_tol * depth[r, c] / focal,
+                                            value, count, pos, nrm)
+            m = num / den if den > 0.0 else background
+            out[r, c] = m
+            if use_spread:
+                spread[r, c] = math.sqrt(max(num2 / den - m * m, 0.0)) if den > 0.0 else 0.0
+
+
+@nb.njit(nogil=NOGIL, cache=True, error_model="numpy")
+def mark_around_kernel(rows, cols, radius, out):
+    """out (H, W) bool set within `radius` pixels (a square) of each pixel (rows[k], cols[k])."""
+    H, W = out.shape
+    for k in range(rows.shape[0]):
+        for r in range(max(rows[k] - radius, 0), min(rows[k] + radius + 1, H)):
+            for c in range(max(cols[k] - radius, 0), min(cols[k] + radius + 1, W)):
+                out[r, c] = True
 
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
@@ -933,9 +958,9 @@ def bilateral_edges_kernel(pixels, epos, enrm, edep, esurf, value, count, pos, n
         for s in range(4):
             if esurf[e, s] < 0:
                 continue
-            num, den = bilateral_sums(r, c, rad, gauss, epos[e, s, 0], epos[e, s, 1], epos[e, s, 2], enrm[e, s, 0],
-                                      enrm[e, s, 1], enrm[e, s, 2], plane_tol * edep[e, s] / focal, value, count,
-                                      pos, nrm)
+            num, _, den = bilateral_sums(r, c, rad, gauss, epos[e, s, 0], epos[e, s, 1], epos[e, s, 2],
+                                         enrm[e, s, 0], enrm[e, s, 1], enrm[e, s, 2], plane_tol * edep[e, s] / focal,
+                                         value, count, pos, nrm)
             total += num / den if den > 0.0 else background
             hits += 1
         if hits > 0:

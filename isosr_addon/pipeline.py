@@ -496,14 +496,17 @@ class AOStrategy:
         for a in range(s.accumulate):
             sub = i * s.accumulate + a   # jitter phase and AO seed: distinct per sub-frame, fixed per frame index
             points = aosr.sample_points(ag, *aosr.sample_pixels(g.coverage, f, sub), sub, f)
-            history = history.with_samples(points, aosr.sample_ao(r.scene, None, points, s.ao_rays, seed=sub),
-                                           s.ao_filter.history)
+            ao = aosr.sample_ao(r.scene, None, points, s.ao_rays, seed=sub)
+            if a < s.accumulate - 1:
+                history = history.with_samples(points, ao, s.ao_filter.history)
         t["ao_samples"] = time.perf_counter() - t2
-        t1 = time.perf_counter()
-        value, count = history.splat(ag, cam, s.ao_filter)   # every kept sample into this frame's pixels
-        t["reproject"] = time.perf_counter() - t1
+
+        def refine(rows, cols):   # the filter's extra samples, seeded apart from the regular ones
+            more = aosr.sample_points(ag, rows, cols, sub, f)
+            return more, aosr.sample_ao(r.scene, None, more, s.ao_rays, seed=aosr.REFINE_SEED + sub)
+
         t3 = time.perf_counter()
-        g.ao = aosr.bilateral(ag, cam, value, count, f, s.ao_filter)
+        g.ao, history, value, count = aosr.filter_frame(ag, cam, history, points, ao, f, s.ao_filter, refine)
         t["ao_upscale"] = time.perf_counter() - t3
         box = aosr.covered_box(g.coverage, 4 * f, aosr.NET_MARGIN * f) if self.net is not None else None
         if box is not None:   # a residual over the bilateral result, read from the HR geometry around the surface
