@@ -34,7 +34,7 @@ Arrays: HR passes as in passes.py; value, count (H, W) float32 (the mean and num
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import NamedTuple
 
 import numpy as np
@@ -42,8 +42,8 @@ import numpy as np
 from .ao import ao_at_points
 from .camera import Camera
 from .errors import IsoSRError
-from .kernels import (bilateral_edges_kernel, bilateral_kernel, block_sample_kernel, mark_around_kernel,
-                      net_features_kernel, splat_add_kernel, splat_targets_kernel)
+from .kernels import (bilateral_edges_kernel, bilateral_kernel, bilateral_scatter_kernel, block_sample_kernel,
+                      mark_around_kernel, net_features_kernel, splat_add_kernel, splat_targets_kernel)
 from .passes import AO_BACKGROUND, EdgeSamples, GBuffer
 from .sr import OnnxNetwork
 
@@ -163,8 +163,8 @@ class FilterSettings:
     edge_points: bool = True
     # a pixel without a sample of its own gets one this frame where the samples the filter gathers spread (weighted
     # standard deviation, AO units) by more than this: detail finer than the window (filter_frame); 0: never
-    refine_spread: float = 0.02
-    refine_budget: float = 0.25   # at most this many such samples per regular sample, the widest spread first
+    refine_spread: float = 0.01
+    refine_budget: float = 0.5    # at most this many such samples per regular sample, the widest spread first
 
 
 @dataclass(frozen=True)
@@ -201,23 +201,29 @@ class SampleHistory:
 
 
 def bilateral(g: GBuffer, camera: Camera, value: np.ndarray, count: np.ndarray, factor: int,
-              fs: FilterSettings = FilterSettings(), spread: np.ndarray | None = None, only: np.ndarray | None = None,
-              out: np.ndarray | None = None) -> np.ndarray:
+              fs: FilterSettings = FilterSettings(), spread: np.ndarray | None = None, weight: np.ndarray | None = None,
+              only: np.ndarray | None = None, out: np.ndarray | None = None) -> np.ndarray:
     """(H, W) float32 HR AO: the accumulated samples filtered by the joint bilateral kernel (AO 1 off the surface);
-    at edge pixels (g.edges) the mean of the filter at each sub-sample that hit. spread (H, W) float32, if given,
-    gets the weighted standard deviation of the samples about the result (at edge pixels, about the mean point's);
-    only (H, W) bool, if given, limits the filter to its pixels, writing into out (the rest left as it is)."""
+    at edge pixels (g.edges) the mean of the filter at each sub-sample that hit. spread and weight (H, W) float32,
+    if given, get the weighted standard deviation of the samples about the result and the sum of the weights (at
+    edge pixels, of the filter at the mean point); only (H, W) bool, if given, limits the filter to its pixels and
+    g.edges', writing into out (the rest left as it is)."""
     out = np.empty(g.shape, np.float32) if out is None else out
     none = np.zeros((0, 0), np.float32)
-    args = (float(camera.focal_px), int(factor), float(fs.sigma * factor), float(fs.sigma_min), float(fs.truncate),
-            float(fs.truncate_empty), float(fs.plane_tol), AO_BACKGROUND)
-    bilateral_kernel(value, count, g.position, g.normal, g.coverage, g.depth, *args,
-                     none.astype(bool) if only is None else only, out, none if spread is None else spread)
+    bilateral_kernel(value, count, g.position, g.normal, g.coverage, g.depth, *_filter_args(camera, factor, fs),
+                     AO_BACKGROUND, none.astype(bool) if only is None else only, out,
+                     none if spread is None else spread, none if weight is None else weight)
     if g.edges is not None and len(g.edges.pixels):
-        e = g.edges if only is None else g.edges.subset(only.flat[g.edges.pixels])
+        e = g.edges
         bilateral_edges_kernel(e.pixels, e.position, e.normal, e.depth, e.surface, value, count, g.position,
-                               g.normal, g.coverage, *args, out)
+                               g.normal, g.coverage, *_filter_args(camera, factor, fs), AO_BACKGROUND, out)
     return out
+
+
+def _filter_args(camera: Camera, factor: int, fs: FilterSettings) -> tuple:
+    """The bilateral kernels' focal length and filter settings, in their order."""
+    return (float(camera.focal_px), int(factor), float(fs.sigma * factor), float(fs.sigma_min), float(fs.truncate),
+            float(fs.truncate_empty), float(fs.plane_tol))
 
 
 def unresolved_pixels(count: np.ndarray, spread: np.ndarray, threshold: float, budget: int) -> tuple[np.ndarray,
@@ -234,23 +240,34 @@ def filter_frame(g: GBuffer, camera: Camera, history: SampleHistory, points: Sur
                  factor: int, fs: FilterSettings, sample) -> tuple[np.ndarray, SampleHistory, np.ndarray, np.ndarray]:
     """One frame's HR AO (H, W) float32 from the kept samples (history) and this frame's (points, ao), refined
     where fs.refine_spread > 0: the unresolved_pixels get a sample each, sample(rows, cols) -> (SurfacePoints,
-    ao), and the filter is run again within its radius of them. Returns (AO, the history with all of this frame's
-    samples as one sub-frame, and the (value, count) the filter read: SampleHistory.splat's)."""
+    ao), added to the filter around them. Returns (AO, the history with all of this frame's samples as one
+    sub-frame, and the (value, count) the filter read: SampleHistory.splat's)."""
     value, count = history.with_samples(points, ao, fs.history).splat(g, camera, fs)
-    spread = np.empty(g.shape, np.float32) if fs.refine_spread > 0 else None
-    out = bilateral(g, camera, value, count, factor, fs, spread=spread)
-    if spread is not None:
-        rows, cols = unresolved_pixels(count, spread, fs.refine_spread, int(fs.refine_budget * len(ao)))
-        if len(rows):
-            more, more_ao = sample(rows, cols)
-            # each lands on its own pixel (its point, or an edge pixel's sub-sample), which had no sample
-            value[rows, cols], count[rows, cols] = more_ao, 1.0
-            near = np.zeros(g.shape, bool)
-            mark_around_kernel(rows, cols, int(factor), near)   # the filter's radius (bilateral: factor)
-            bilateral(g, camera, value, count, factor, fs, only=near, out=out)
-            points = SurfacePoints(*(np.concatenate(pair) for pair in zip(points, more)))
-            ao = np.concatenate([ao, more_ao])
-    return out, history.with_samples(points, ao, fs.history), value, count
+    refine = fs.refine_spread > 0
+    spread, weight = (np.empty(g.shape, np.float32), np.empty(g.shape, np.float32)) if refine else (None, None)
+    out = bilateral(g, camera, value, count, factor, fs, spread=spread, weight=weight)
+    rows, cols = unresolved_pixels(count, spread, fs.refine_spread, int(fs.refine_budget * len(ao))) if refine \
+        else (np.zeros(0, np.int64),) * 2
+    if not len(rows):
+        return out, history.with_samples(points, ao, fs.history), value, count
+    more, more_ao = sample(rows, cols)
+    # each lands on its own pixel (its point, or an edge pixel's sub-sample), which had no sample
+    value[rows, cols], count[rows, cols] = more_ao, 1.0
+    own = np.zeros(g.shape, bool)
+    own[rows, cols] = True
+    skip = own if g.edges is None else own | (g.edges.index >= 0)
+    # the new samples as taps of their neighbours' sums; their own pixels (a new window) and the edge pixels
+    # near them (filtered at their sub-samples) again in full
+    bilateral_scatter_kernel(rows, cols, value, count, g.position, g.normal, g.coverage, g.depth,
+                             *_filter_args(camera, factor, fs), skip, out, weight)
+    edges = None
+    if g.edges is not None:
+        near = np.zeros(g.shape, bool)
+        mark_around_kernel(rows, cols, int(factor), near)   # the filter's largest window (bilateral: factor)
+        edges = g.edges.subset(near.flat[g.edges.pixels])
+    bilateral(replace(g, edges=edges), camera, value, count, factor, fs, only=own, out=out)
+    points = SurfacePoints(*(np.concatenate(pair) for pair in zip(points, more)))
+    return out, history.with_samples(points, np.concatenate([ao, more_ao]), fs.history), value, count
 
 
 def bilinear_ao(lr_ao: np.ndarray, lr_coverage: np.ndarray, coverage: np.ndarray, factor: int) -> np.ndarray:

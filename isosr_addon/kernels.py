@@ -859,12 +859,30 @@ def bilateral_window(count_p, radius, sigma0, sigma_min, truncate, truncate_empt
 
 
 @jit
+def bilateral_tap(ws, px, py, pz, nx, ny, nz, quarter_inv_foot2, qx, qy, qz, mx, my, mz):
+    """bilateral_kernel's weight of a tap at surface point q (normal m) for the pixel of point p (unit normal n),
+    given the tap's spatial weight ws (the Gaussians times its count) and 1 / (4 footprint^2)."""
+    one, zero = np.float32(1.0), np.float32(0.0)
+    d = nx * (qx - px) + ny * (qy - py) + nz * (qz - pz)
+    t = max(one - d * d * quarter_inv_foot2, zero)
+    t *= t
+    wn = max(nx * mx + ny * my + nz * mz, zero)
+    # ^8 as three squarings written out: a power given at run time (a loop of squarings) kept the taps from
+    # vectorizing; the filter stage, median of 4 whole processes, 0.12 -> 0.11 s (nut) and 0.11 -> 0.10 s
+    # (engine) at 1080p (bench/bilateral_power_ab_*.json)
+    wn *= wn
+    wn *= wn
+    wn *= wn
+    return ws * (t * t * wn + np.float32(1e-6))
+
+
+@jit
 def bilateral_sums(r, c, rad, gauss, px, py, pz, nx, ny, nz, foot, value, count, pos, nrm):
     """bilateral_kernel's sums (num, num2, den) over the taps within rad of pixel (r, c) for the surface point p
     (px, py, pz) with unit normal n and pixel footprint foot (world units, plane_tol included): the weighted sums
     of the values, of their squares and of the weights."""
     H, W = count.shape
-    one, zero = np.float32(1.0), np.float32(0.0)
+    zero = np.float32(0.0)
     quarter_inv_foot2 = np.float32(0.25 / max(foot * foot, 1e-30))
     num = zero
     num2 = zero
@@ -873,18 +891,9 @@ def bilateral_sums(r, c, rad, gauss, px, py, pz, nx, ny, nz, foot, value, count,
     for rr in range(max(r - rad, 0), min(r + rad + 1, H)):
         gy = gauss[rr - r + rad]
         for cc in range(c0, c1):
-            ws = gy * gauss[cc - c + rad] * count[rr, cc]
-            d = nx * (pos[rr, cc, 0] - px) + ny * (pos[rr, cc, 1] - py) + nz * (pos[rr, cc, 2] - pz)
-            t = max(one - d * d * quarter_inv_foot2, zero)
-            t *= t
-            wn = max(nx * nrm[rr, cc, 0] + ny * nrm[rr, cc, 1] + nz * nrm[rr, cc, 2], zero)
-            # ^8 as three squarings written out: a power given at run time (a loop of squarings) kept the
-            # taps from vectorizing; the filter stage, median of 4 whole processes, 0.12 -> 0.11 s (nut)
-            # and 0.11 -> 0.10 s (engine) at 1080p (bench/bilateral_power_ab_*.json)
-            wn *= wn
-            wn *= wn
-            wn *= wn
-            w = ws * (t * t * wn + np.float32(1e-6))
+            w = bilateral_tap(gy * gauss[cc - c + rad] * count[rr, cc], px, py, pz, nx, ny, nz, quarter_inv_foot2,
+                              pos[rr, cc, 0], pos[rr, cc, 1], pos[rr, cc, 2], nrm[rr, cc, 0], nrm[rr, cc, 1],
+                              nrm[rr, cc, 2])
             v = value[rr, cc]
             num += w * v
             num2 += w * v * v
@@ -894,7 +903,7 @@ def bilateral_sums(r, c, rad, gauss, px, py, pz, nx, ny, nz, foot, value, count,
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
 def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, sigma_min, truncate,
-                     truncate_empty, plane_tol, background, only, out, spread):
+                     truncate_empty, plane_tol, background, only, out, spread, weight):
     """Joint bilateral filter of sparse, accumulated samples (value, count; count 0 off the surface, as
     aosr.SampleHistory.splat leaves it) guided by the exact HR geometry (aosr.py): out[p] = sum_q w(p, q) count_q
     value_q / sum_q w(p, q) count_q over q within min(radius, ceil(t sigma)) pixels (t = truncate, or truncate_empty
@@ -905,10 +914,12 @@ def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, 
     uncovered pixels and where nothing is sampled nearby. float32 sums; the taps have no branch (a tap of count 0 weighs
     0), which is what makes the inner loop fast. Where only is (H, W) bool, just its pixels are filtered (the rest
     of out is left as it is); where spread is (H, W) float32, it gets the weighted standard deviation of the values
-    about out (0 off the surface). Either may be a (0, 0) dummy."""
+    about out (0 off the surface), and where weight is, the sum of the weights (bilateral_scatter_kernel's). Any of
+    the three may be a (0, 0) dummy."""
     H, W = cov.shape
     use_only = only.shape[0] == H and only.shape[1] == W
     use_spread = spread.shape[0] == H and spread.shape[1] == W
+    use_weight = weight.shape[0] == H and weight.shape[1] == W
     for r in nb.prange(H):
         gauss = np.empty(2 * radius + 1, np.float32)
         for c in range(W):
@@ -918,6 +929,8 @@ def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, 
                 out[r, c] = background
                 if use_spread:
                     spread[r, c] = 0.0
+                if use_weight:
+                    weight[r, c] = 0.0
                 continue
             rad = bilateral_window(count[r, c], radius, sigma0, sigma_min, truncate, truncate_empty, gauss)
             num, num2, den = bilateral_sums(r, c, rad, gauss, pos[r, c, 0], pos[r, c, 1], pos[r, c, 2],
@@ -927,6 +940,63 @@ def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, 
             out[r, c] = m
             if use_spread:
                 spread[r, c] = math.sqrt(max(num2 / den - m * m, 0.0)) if den > 0.0 else 0.0
+            if use_weight:
+                weight[r, c] = den
+
+
+@nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
+def bilateral_scatter_kernel(rows, cols, value, count, pos, nrm, cov, depth, focal, radius, sigma0, sigma_min,
+                             truncate, truncate_empty, plane_tol, skip, out, weight):
+    """bilateral_kernel's result updated for new samples at the pixels (rows[k], cols[k]) (value, count there now;
+    count 0 when out and weight, bilateral_kernel's, were computed, so those taps weighed 0): each is added as a
+    tap to every covered pixel within its window, out and weight updated in place (out = sum / weight). Pixels
+    where skip (H, W) bool is set are left for the caller to filter again in full (the new samples' own pixels,
+    whose count and so window changed; edge pixels filtered at their sub-samples). rows ascending (raster order):
+    the samples go in bands of 2 radius + 1 rows, every other band at once, so no two threads touch one pixel."""
+    H, W = cov.shape
+    # the windows of the counts 0..n_tab - 1 (counts are whole numbers), as bilateral_window has them
+    n_tab = 64
+    rad_tab = np.empty(n_tab, np.int64)
+    gauss_tab = np.empty((n_tab, 2 * radius + 1), np.float32)
+    for n in range(n_tab):
+        rad_tab[n] = bilateral_window(float(n), radius, sigma0, sigma_min, truncate, truncate_empty, gauss_tab[n])
+    band = 2 * radius + 1
+    n_bands = H // band + 1
+    starts = np.searchsorted(rows, np.arange(n_bands + 1) * band)
+    for parity in range(2):
+        for b in nb.prange((n_bands - parity + 1) // 2):
+            for k in range(starts[2 * b + parity], starts[2 * b + parity + 1]):
+                _scatter_one(rows[k], cols[k], value, count, pos, nrm, cov, depth, focal, radius, sigma0, sigma_min,
+                             truncate, truncate_empty, plane_tol, skip, out, weight, n_tab, rad_tab, gauss_tab)
+
+
+@jit
+def _scatter_one(qr, qc, value, count, pos, nrm, cov, depth, focal, radius, sigma0, sigma_min, truncate,
+                 truncate_empty, plane_tol, skip, out, weight, n_tab, rad_tab, gauss_tab):
+    """bilateral_scatter_kernel's update for the sample at pixel (qr, qc)."""
+    H, W = cov.shape
+    for r in range(max(qr - radius, 0), min(qr + radius + 1, H)):
+        for c in range(max(qc - radius, 0), min(qc + radius + 1, W)):
+            if skip[r, c] or cov[r, c] <= 0.0:
+                continue
+            n = int(count[r, c])
+            if n < n_tab and n == count[r, c]:
+                rad, gauss = rad_tab[n], gauss_tab[n]
+            else:
+                gauss = np.empty(2 * radius + 1, np.float32)   # (counts past the table: rare)
+                rad = bilateral_window(count[r, c], radius, sigma0, sigma_min, truncate, truncate_empty, gauss)
+            if abs(qr - r) > rad or abs(qc - c) > rad:
+                continue
+            gr, gc = gauss[qr - r + rad], gauss[qc - c + rad]
+            foot = plane_tol * depth[r, c] / focal
+            w = bilateral_tap(gr * gc * count[qr, qc], pos[r, c, 0], pos[r, c, 1], pos[r, c, 2], nrm[r, c, 0],
+                              nrm[r, c, 1], nrm[r, c, 2], np.float32(0.25 / max(foot * foot, 1e-30)),
+                              pos[qr, qc, 0], pos[qr, qc, 1], pos[qr, qc, 2], nrm[qr, qc, 0], nrm[qr, qc, 1],
+                              nrm[qr, qc, 2])
+            den = weight[r, c] + w
+            if den > 0.0:
+                out[r, c] = (out[r, c] * weight[r, c] + w * value[qr, qc]) / den
+                weight[r, c] = den
 
 
 @nb.njit(nogil=NOGIL, cache=True, error_model="numpy")

@@ -1,5 +1,6 @@
 """AO super-resolution (`--sr ao`, aosr.py): jitter, sample placement, the sample history, the joint bilateral
 filter, and the accumulation converging on a still and a moving camera, against per-pixel ray-cast AO."""
+import dataclasses
 import os
 
 import numpy as np
@@ -154,7 +155,6 @@ def test_bilateral_window_is_wider_where_a_pixel_has_no_sample_of_its_own():
     """Taps reach ceil(truncate sigma) pixels; truncate_empty where the pixel has no sample (count 0), so sparse
     samples 4 pixels away still reach it at an empty history (at sigma 0.4 of the factor, 1.6 px: 2 sigma reaches 4,
     1.5 sigma 3)."""
-    import dataclasses
 
     g = plane_gbuffer(1.0, 1.0)
     cam = camera_towards((0, 0, 0), (0, 0, 1), 5.0, width=32, height=16)
@@ -174,9 +174,11 @@ def test_bilateral_window_is_wider_where_a_pixel_has_no_sample_of_its_own():
 
 def bilateral_by_definition(g, focal, value, count, factor, fs):
     """bilateral_kernel's documented formula, tap by tap in float64 numpy: the independent path it is checked
-    against; at edge pixels (g.edges) the mean of the formula at each sub-sample that hit."""
+    against; at edge pixels (g.edges) the mean of the formula at each sub-sample that hit. Returns (out, spread:
+    the weighted standard deviation of the values about the formula at the pixel's mean point)."""
     H, W = g.shape
     out = np.full((H, W), AO_BACKGROUND)
+    spread = np.zeros((H, W))
     sigma0 = fs.sigma * factor
 
     def at(r, c, p, n, depth):
@@ -187,17 +189,19 @@ def bilateral_by_definition(g, focal, value, count, factor, fs):
         n, p = n.astype(np.float64), p.astype(np.float64)
         x = (((g.position[rr, cc] - p) @ n) / (fs.plane_tol * depth / focal)) ** 2
         w = spatial * (np.maximum(1 - x / 4, 0) ** 4 * np.maximum(g.normal[rr, cc] @ n, 0) ** 8 + 1e-6)
-        return (w * value[rr, cc]).sum() / w.sum() if w.sum() > 0 else AO_BACKGROUND
+        if not w.sum() > 0:
+            return AO_BACKGROUND, 0.0
+        m = (w * value[rr, cc]).sum() / w.sum()
+        return m, np.sqrt(max((w * value[rr, cc] ** 2).sum() / w.sum() - m * m, 0.0))
 
     for r, c in zip(*np.nonzero(g.coverage > 0)):
+        out[r, c], spread[r, c] = at(r, c, g.position[r, c], g.normal[r, c], g.depth[r, c])
         e = -1 if g.edges is None else g.edges.index[r, c]
         subs = [] if e < 0 else [s for s in range(4) if g.edges.surface[e, s] >= 0]
         if subs:
-            out[r, c] = np.mean([at(r, c, g.edges.position[e, s], g.edges.normal[e, s], g.edges.depth[e, s])
+            out[r, c] = np.mean([at(r, c, g.edges.position[e, s], g.edges.normal[e, s], g.edges.depth[e, s])[0]
                                  for s in subs])
-        else:
-            out[r, c] = at(r, c, g.position[r, c], g.normal[r, c], g.depth[r, c])
-    return out
+    return out, spread
 
 
 def test_bilateral_filter_is_its_documented_formula_on_a_real_frame():
@@ -212,12 +216,23 @@ def test_bilateral_filter_is_its_documented_formula_on_a_real_frame():
     value = np.where(count > 0, rng.random(g.shape), 0).astype(np.float32)
     assert (g.coverage > 0).mean() > 0.15 and ((count == 0) & (g.coverage > 0)).sum() > 100
     fs = aosr.FilterSettings()
-    got = aosr.bilateral(g, cam, value, count, 4, fs)
-    np.testing.assert_allclose(got, bilateral_by_definition(g, cam.focal_px, value, count, 4, fs), atol=2e-5)
+    spread = np.full(g.shape, np.nan, np.float32)
+    got = aosr.bilateral(g, cam, value, count, 4, fs, spread=spread)
+    want, want_spread = bilateral_by_definition(g, cam.focal_px, value, count, 4, fs)
+    np.testing.assert_allclose(got, want, atol=2e-5)
+    np.testing.assert_allclose(spread, want_spread, atol=2e-3)   # float32 sums of squares: sqrt of a difference
+    assert np.median(spread[g.coverage > 0]) > 0.05                # random values: a real spread to get right
     flat = aosr.bilateral(GBuffer(**{**g.__dict__, "edges": None}), cam, value, count, 4, fs)
     edge = g.edges.index >= 0
     np.testing.assert_array_equal(flat[~edge], got[~edge])     # only the edge pixels are filtered again
     assert np.mean(np.abs(flat[edge] - got[edge]) > 1e-3) > 0.3
+    # `only` (and the edge pixels among them): those pixels as the whole filter has them, the rest of out untouched
+    only = np.zeros(g.shape, bool)
+    only[10:30, 5:40] = True
+    inside = GBuffer(**{**g.__dict__, "edges": g.edges.subset(only.flat[g.edges.pixels])})
+    part = aosr.bilateral(inside, cam, value, count, 4, fs, only=only, out=np.full(g.shape, -7.0, np.float32))
+    np.testing.assert_array_equal(part[only], got[only])
+    assert np.all(part[~only] == -7.0) and (edge & only).sum() > 5
 
 
 def splat_by_definition(history, g, camera, fs):
@@ -403,6 +418,64 @@ def test_accumulation_under_a_moving_camera_converges_as_on_a_still_one():
         still_err = err(still.render(i, vector=False).gbuffer.ao)
     assert errs[-1] < 0.25 * errs[0], errs
     assert errs[-1] < 1.5 * still_err, (errs[-1], still_err)
+
+
+def test_unresolved_pixels_are_those_without_samples_whose_spread_exceeds_the_threshold():
+    count = np.array([[0, 1, 0, 0], [0, 0, 2, 0]], np.float32)
+    spread = np.array([[0.5, 0.9, 0.01, 0.3], [0.2, 0.0, 0.8, 0.03]], np.float32)
+    rows, cols = aosr.unresolved_pixels(count, spread, 0.02, 10)
+    assert list(zip(rows.tolist(), cols.tolist())) == [(0, 0), (0, 3), (1, 0), (1, 3)]
+    rows, cols = aosr.unresolved_pixels(count, spread, 0.02, 2)   # over budget: the widest spreads, raster order
+    assert list(zip(rows.tolist(), cols.tolist())) == [(0, 0), (0, 3)]
+    assert len(aosr.unresolved_pixels(count, spread, 0.02, 0)[0]) == 0
+
+
+def test_refinement_samples_where_the_filter_blurs_and_brings_ao_closer():
+    """filter_frame on the block on a slab, the camera panning: the pixels it refines had no sample of their own
+    and a spread above the threshold, within the budget; the (value, count) it returns are the splat of the
+    history it returns (its extra samples land on their own pixels); over 12 frames the refined AO is at least
+    10% closer (MSE) to per-pixel AO (512 rays) than the unrefined."""
+    vol, _ = corner_scene()
+    cams = [camera_towards((20 + 0.2 * k, 20, 8), (1.0, 0.7, 0.9), 60.0, width=96, height=72, fov_deg=45.0)
+            for k in range(12)]
+    fs = aosr.FilterSettings()
+    assert fs.refine_spread > 0
+    g = render_gbuffer(vol, cams[0], 0.5, edge_ssaa=2)
+    pts = aosr.sample_points(g, *aosr.sample_pixels(g.coverage, 4, 0), 0, 4)
+    ao = aosr.sample_ao(vol, 0.5, pts, 16, seed=0)
+    asked = []
+
+    def sample(rows, cols):
+        asked.append((rows, cols))
+        more = aosr.sample_points(g, rows, cols, 0, 4)
+        return more, aosr.sample_ao(vol, 0.5, more, 16, seed=99)
+
+    out, hist, value, count = aosr.filter_frame(g, cams[0], aosr.SampleHistory(), pts, ao, 4, fs, sample)
+    rows, cols = asked[0]
+    spread = np.empty(g.shape, np.float32)
+    first = aosr.bilateral(g, cams[0], *aosr.SampleHistory().with_samples(pts, ao, 8).splat(g, cams[0], fs), 4, fs,
+                           spread=spread)
+    base_count = aosr.SampleHistory().with_samples(pts, ao, 8).splat(g, cams[0], fs)[1]
+    assert 0 < len(rows) <= fs.refine_budget * len(ao)
+    assert np.all(base_count[rows, cols] == 0) and np.all(spread[rows, cols] > fs.refine_spread)
+    assert len(hist.sets) == 1 and len(hist.sets[0][2]) == len(ao) + len(rows)   # one sub-frame, all its samples
+    v2, c2 = hist.splat(g, cams[0], fs)
+    np.testing.assert_array_equal(c2, count)
+    np.testing.assert_allclose(v2, value, atol=1e-6)
+    # added as taps to their neighbours' sums (bilateral_scatter_kernel), the result is the filter's in full
+    np.testing.assert_allclose(out, aosr.bilateral(g, cams[0], value, count, 4, fs), atol=1e-5)
+    assert not np.array_equal(out, first)
+
+    ref = render_gbuffer(vol, cams[-1], 0.5, ao_samples=512)
+    hit = ref.coverage > 0
+    errs = {}
+    for x in (0.0, fs.refine_spread):
+        s = SRSettings(sr="ao", ao_filter=dataclasses.replace(fs, refine_spread=x))
+        rend = SRRenderer(vol, 0.5, cams, s)
+        for i in range(12):
+            got = rend.render(i, vector=False).gbuffer.ao
+        errs[x] = float(np.mean((got[hit] - ref.ao[hit]) ** 2))
+    assert errs[fs.refine_spread] < 0.9 * errs[0.0], errs
 
 
 def test_ao_mode_rejects_bad_settings():
