@@ -41,8 +41,8 @@ PIPELINE = {
     "HR + AO bilateral, one frame (16 rays)": SRSettings(sr="ao", ao_rays=16, temporal=False),
     "HR + AO bilateral, temporal (16 rays)": SRSettings(sr="ao", ao_rays=16),   # the default of --sr ao
     "HR + AO bilateral, temporal (16 rays), no edge AA": SRSettings(sr="ao", ao_rays=16, edge_ssaa=0),
-    "HR + AO bilateral, temporal (16 rays), AO at edge pixels' means": SRSettings(
-        sr="ao", ao_rays=16, ao_filter=aosr.FilterSettings(edge_points=False)),
+    "HR + AO bilateral, temporal (16 rays), no refinement": SRSettings(
+        sr="ao", ao_rays=16, ao_filter=aosr.FilterSettings(refine_spread=0.0)),
     "HR + AO bilateral, temporal (8 rays)": SRSettings(sr="ao", ao_rays=8),
     "HR + AO network, temporal (8 rays)": SRSettings(sr="ao", ao_rays=8, ao_upscale="network"),
     "HR + AO bilateral, temporal (1/2 size, 8 rays)": SRSettings(sr="ao", ao_rays=8, factor=2),

@@ -34,8 +34,8 @@ def variants() -> dict:
     """name -> SRSettings: the default, then one change at a time."""
     v = {"default": BASE}
     for field, values in (("history", (8, 16, 64)), ("sigma", (0.25, 0.5, 0.6, 0.8, 1.0)), ("truncate", (1.0, 2.0)),
-                          ("plane_tol", (1.0, 4.0)), ("refine_spread", (0.0, 0.01, 0.04)),
-                          ("refine_budget", (0.1, 0.5, 1.0))):
+                          ("plane_tol", (1.0, 4.0)), ("refine_spread", (0.0, 0.005, 0.02, 0.04)),
+                          ("refine_budget", (0.25, 1.0))):
         for x in values:
             v[f"{field} {x:g}"] = dataclasses.replace(BASE, ao_filter=dataclasses.replace(F, **{field: x}))
     for k in (4, 8, 32):
@@ -44,8 +44,6 @@ def variants() -> dict:
     for k in (0, 2):
         v[f"edge_ssaa {k}"] = dataclasses.replace(BASE, edge_ssaa=k)
     v["edge_points off"] = dataclasses.replace(BASE, ao_filter=dataclasses.replace(F, edge_points=False))
-    v["refine_spread 0.01, refine_budget 0.5"] = dataclasses.replace(
-        BASE, ao_filter=dataclasses.replace(F, refine_spread=0.01, refine_budget=0.5))
     return v
 
 
