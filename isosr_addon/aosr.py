@@ -26,8 +26,8 @@ factor x factor block per frame, then accumulated over frames and filtered to fu
 - **Refinement** (`filter_frame`): the filter also measures how far the samples it gathers spread about its
   result; where that exceeds `refine_spread` at a pixel without a sample of its own, AO varies within the
   window (a crevice, a contact shadow, a rim) and the filter would blur it, so that pixel gets a sample this
-  frame and its neighbourhood is filtered again. A few percent of the regular samples, bounded by
-  `refine_budget`; they join the frame's samples in the history.
+  frame, added to its neighbours' filter sums as a tap. At most `refine_budget` per regular sample; they join
+  the frame's samples in the history.
 
 Arrays: HR passes as in passes.py; value, count (H, W) float32 (the mean and number of the samples on a pixel,
 `rays` rays each).
@@ -226,8 +226,8 @@ def _filter_args(camera: Camera, factor: int, fs: FilterSettings) -> tuple:
             float(fs.truncate_empty), float(fs.plane_tol))
 
 
-def unresolved_pixels(count: np.ndarray, spread: np.ndarray, threshold: float, budget: int) -> tuple[np.ndarray,
-                                                                                                  np.ndarray]:
+def unresolved_pixels(count: np.ndarray, spread: np.ndarray, threshold: float,
+                      budget: int) -> tuple[np.ndarray, np.ndarray]:
     """HR (rows, cols) int64 of the pixels without a sample of their own (count 0) whose filter spread (bilateral's)
     exceeds threshold, at most `budget` of them, the widest spread first; raster order."""
     flat = np.flatnonzero((spread > threshold) & (count == 0))

@@ -543,6 +543,13 @@ def warm_up(settings: SRSettings = SRSettings(), size: int = 16, surfaces: int =
     ren = SRRenderer(scene, None, cams, settings)
     for i in range(len(cams)):
         ren.render(i)
-    render_gbuffer(scene, cams[0], ao_samples=2, ssaa=2, edge_ssaa=3)   # the LR-AO, reference and edge paths
+    g = render_gbuffer(scene, cams[0], ao_samples=2, ssaa=2, edge_ssaa=3)   # the LR-AO, reference and edge paths
+    if settings.sr == "ao" and settings.ao_filter.refine_spread > 0:
+        # the refinement's kernels run only where AO varies, not on a ball: samples of alternating AO there
+        f = settings.factor
+        pts = aosr.sample_points(g, *aosr.sample_pixels(g.coverage, f, 0), 0, f)
+        aosr.filter_frame(g, cams[0], aosr.SampleHistory(), pts, (np.arange(len(pts.surface)) % 2).astype(np.float32),
+                          f, settings.ao_filter, lambda r, c: (aosr.sample_points(g, r, c, 0, f),
+                                                               np.zeros(len(r), np.float32)))
     ren.close()
     return time.perf_counter() - t0

@@ -346,8 +346,8 @@ def still_ao(vol, cam, g, fs):
 def test_creases_are_filtered_better_at_the_pixel_mean_than_at_sub_samples():
     """Why split_edges leaves creases out: at the block-on-slab's edge pixels that are not split (creases and
     silhouettes over the background), AO taken and filtered at every edge pixel's sub-samples is at least 5%
-    further (in MSE) from the reference (2 x 2 samples, 256 AO rays) than at the pixels' mean points, whose normal, between the faces',
-    gathers the crease's own samples."""
+    further (in MSE) from the reference (2 x 2 samples, 256 AO rays) than at the pixels' mean points, whose
+    normal, between the faces', gathers the crease's own samples."""
     vol, cam = corner_scene()
     ref = render_gbuffer(vol, cam, 0.5, ssaa=2, ao_samples=256)
     g = render_gbuffer(vol, cam, 0.5, edge_ssaa=2)
