@@ -505,7 +505,7 @@ class AOStrategy:
             more = aosr.sample_points(ag, rows, cols, sub, f)
             return more, aosr.sample_ao(r.scene, None, more, s.ao_rays, seed=aosr.REFINE_SEED + sub)
 
-        t3 = time.perf_counter()
+        t3 = time.perf_counter()   # the splat, the filter and its extra samples
         g.ao, history, value, count = aosr.filter_frame(ag, cam, history, points, ao, f, s.ao_filter, refine)
         t["ao_upscale"] = time.perf_counter() - t3
         box = aosr.covered_box(g.coverage, 4 * f, aosr.NET_MARGIN * f) if self.net is not None else None

@@ -155,7 +155,6 @@ def test_bilateral_window_is_wider_where_a_pixel_has_no_sample_of_its_own():
     """Taps reach ceil(truncate sigma) pixels; truncate_empty where the pixel has no sample (count 0), so sparse
     samples 4 pixels away still reach it at an empty history (at sigma 0.4 of the factor, 1.6 px: 2 sigma reaches 4,
     1.5 sigma 3)."""
-
     g = plane_gbuffer(1.0, 1.0)
     cam = camera_towards((0, 0, 0), (0, 0, 1), 5.0, width=32, height=16)
     value = np.zeros((16, 32), np.float32)
@@ -453,9 +452,8 @@ def test_refinement_samples_where_the_filter_blurs_and_brings_ao_closer():
     out, hist, value, count = aosr.filter_frame(g, cams[0], aosr.SampleHistory(), pts, ao, 4, fs, sample)
     rows, cols = asked[0]
     spread = np.empty(g.shape, np.float32)
-    first = aosr.bilateral(g, cams[0], *aosr.SampleHistory().with_samples(pts, ao, 8).splat(g, cams[0], fs), 4, fs,
-                           spread=spread)
-    base_count = aosr.SampleHistory().with_samples(pts, ao, 8).splat(g, cams[0], fs)[1]
+    base_value, base_count = aosr.SampleHistory().with_samples(pts, ao, 8).splat(g, cams[0], fs)
+    first = aosr.bilateral(g, cams[0], base_value, base_count, 4, fs, spread=spread)
     assert 0 < len(rows) <= fs.refine_budget * len(ao)
     assert np.all(base_count[rows, cols] == 0) and np.all(spread[rows, cols] > fs.refine_spread)
     assert len(hist.sets) == 1 and len(hist.sets[0][2]) == len(ao) + len(rows)   # one sub-frame, all its samples
