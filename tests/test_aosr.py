@@ -476,6 +476,24 @@ def test_refinement_samples_where_the_filter_blurs_and_brings_ao_closer():
     assert errs[fs.refine_spread] < 0.9 * errs[0.0], errs
 
 
+@pytest.mark.parametrize("w,h", [(1, 1), (3, 61), (97, 5), (203, 117)])
+def test_refinement_at_odd_sizes_stays_finite_and_in_range(w, h):
+    """The block on a slab through the default mode (refinement on) at frame sizes the factor and the scatter's
+    row bands do not divide, down to one pixel: AO finite and in [0, 1], coverage exact; where the frame is big
+    enough to hold a contact, refinement ran (the history holds more samples than the regular ones)."""
+    vol, _ = corner_scene()
+    cams = [camera_towards((20 + 0.3 * k, 20, 8), (1.0, 0.7, 0.9), 60.0, width=w, height=h, fov_deg=45.0)
+            for k in range(4)]
+    rend = SRRenderer(vol, 0.5, cams, SRSettings(sr="ao"))
+    for i in range(4):
+        g = rend.render(i, vector=False).gbuffer
+        assert g.ao.shape == (h, w) and np.all(np.isfinite(g.ao)) and g.ao.min() >= 0 and g.ao.max() <= 1
+        np.testing.assert_array_equal(g.coverage, render_gbuffer(vol, cams[i], 0.5, edge_ssaa=2).coverage)
+    if w * h > 10000:
+        regular = len(aosr.sample_pixels(g.coverage, 4, 3)[0])
+        assert len(rend._ao._prev.history.sets[-1][2]) > regular
+
+
 def test_ao_mode_rejects_bad_settings():
     vol, cam = corner_scene()
     for kw in ({"ao_upscale": "nearest"}, {"ao_rays": 0}, {"accumulate": 0}, {"factor": 0}, {"ssaa": 1.5},
