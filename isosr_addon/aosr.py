@@ -210,13 +210,14 @@ def bilateral(g: GBuffer, camera: Camera, value: np.ndarray, count: np.ndarray, 
     g.edges', writing into out (the rest left as it is)."""
     out = np.empty(g.shape, np.float32) if out is None else out
     none = np.zeros((0, 0), np.float32)
-    bilateral_kernel(value, count, g.position, g.normal, g.coverage, g.depth, *_filter_args(camera, factor, fs),
-                     AO_BACKGROUND, none.astype(bool) if only is None else only, out,
-                     none if spread is None else spread, none if weight is None else weight)
+    args = _filter_args(camera, factor, fs)
+    bilateral_kernel(value, count, g.position, g.normal, g.coverage, g.depth, *args, AO_BACKGROUND,
+                     none.astype(bool) if only is None else only, out, none if spread is None else spread,
+                     none if weight is None else weight)
     if g.edges is not None and len(g.edges.pixels):
         e = g.edges
         bilateral_edges_kernel(e.pixels, e.position, e.normal, e.depth, e.surface, value, count, g.position,
-                               g.normal, g.coverage, *_filter_args(camera, factor, fs), AO_BACKGROUND, out)
+                               g.normal, g.coverage, *args, AO_BACKGROUND, out)
     return out
 
 
@@ -253,9 +254,12 @@ def filter_frame(g: GBuffer, camera: Camera, history: SampleHistory, points: Sur
     more, more_ao = sample(rows, cols)
     # each lands on its own pixel (its point, or an edge pixel's sub-sample), which had no sample
     value[rows, cols], count[rows, cols] = more_ao, 1.0
-    own = np.zeros(g.shape, bool)
+    own = np.zeros(g.shape, bool)   # (untouched pages of np.zeros cost nothing: only these pixels are written)
     own[rows, cols] = True
-    skip = own if g.edges is None else own | (g.edges.index >= 0)
+    skip = np.zeros(g.shape, bool)
+    skip[rows, cols] = True
+    if g.edges is not None:
+        skip.flat[g.edges.pixels] = True
     # the new samples as taps of their neighbours' sums; their own pixels (a new window) and the edge pixels
     # near them (filtered at their sub-samples) again in full
     bilateral_scatter_kernel(rows, cols, value, count, g.position, g.normal, g.coverage, g.depth,

@@ -859,6 +859,12 @@ def bilateral_window(count_p, radius, sigma0, sigma_min, truncate, truncate_empt
 
 
 @jit
+def quarter_inv_square(foot):
+    """1 / (4 foot^2) in float32, the plane term's scale in bilateral_tap (foot > 0; tiny feet stay finite)."""
+    return np.float32(0.25 / max(foot * foot, 1e-30))
+
+
+@jit
 def bilateral_tap(ws, px, py, pz, nx, ny, nz, quarter_inv_foot2, qx, qy, qz, mx, my, mz):
     """bilateral_kernel's weight of a tap at surface point q (normal m) for the pixel of point p (unit normal n),
     given the tap's spatial weight ws (the Gaussians times its count) and 1 / (4 footprint^2)."""
@@ -883,7 +889,7 @@ def bilateral_sums(r, c, rad, gauss, px, py, pz, nx, ny, nz, foot, value, count,
     of the values, of their squares and of the weights."""
     H, W = count.shape
     zero = np.float32(0.0)
-    quarter_inv_foot2 = np.float32(0.25 / max(foot * foot, 1e-30))
+    quarter_inv_foot2 = quarter_inv_square(foot)
     num = zero
     num2 = zero
     den = zero
@@ -988,9 +994,8 @@ def _scatter_one(qr, qc, value, count, pos, nrm, cov, depth, focal, radius, sigm
             if abs(qr - r) > rad or abs(qc - c) > rad:
                 continue
             gr, gc = gauss[qr - r + rad], gauss[qc - c + rad]
-            foot = plane_tol * depth[r, c] / focal
             w = bilateral_tap(gr * gc * count[qr, qc], pos[r, c, 0], pos[r, c, 1], pos[r, c, 2], nrm[r, c, 0],
-                              nrm[r, c, 1], nrm[r, c, 2], np.float32(0.25 / max(foot * foot, 1e-30)),
+                              nrm[r, c, 1], nrm[r, c, 2], quarter_inv_square(plane_tol * depth[r, c] / focal),
                               pos[qr, qc, 0], pos[qr, qc, 1], pos[qr, qc, 2], nrm[qr, qc, 0], nrm[qr, qc, 1],
                               nrm[qr, qc, 2])
             den = weight[r, c] + w
