@@ -180,13 +180,16 @@ def skippable_run(bstate, cells, want, px, py, pz, ix, iy, iz, i, j, k, size, s_
 
 
 @jit
-def march(vol, bstate, cells, bsize, sign, iso, ox, oy, oz, dx, dy, dz, s0, s1, ds, start_outside, nbisect):
+def march(vol, bstate, cells, bsize, sign, iso, ox, oy, oz, dx, dy, dz, s0, s1, ds, start_outside, nbisect,
+          s_from):
     """First crossing of the isovalue along o + s*d for s in [s0, s1], either direction.
 
     The ray's starting side is `outside` if start_outside (it comes from outside the box), else the side of
     the field at s0. Bricks whose whole range lies on the current side are skipped (bstate: volume.Volume.
     brick_state), and inside a brick the surface may cross, the cells whose 8 corners all lie on it (cells:
-    Volume.uniform_cells). Returns (s_hit, kind).
+    Volume.uniform_cells). s_from: the caller knows that the ray lies outside up to there (cast_kernel's proxy
+    tiles); sampling starts at the last sample before it, on the same grid, so that the hit is the one the whole
+    march finds. Returns (s_hit, kind).
     """
     g0 = sign * (trilinear(vol, ox + s0 * dx, oy + s0 * dy, oz + s0 * dz) - iso)
     if start_outside:
@@ -203,9 +206,11 @@ def march(vol, bstate, cells, bsize, sign, iso, ox, oy, oz, dx, dy, dz, s0, s1, 
     ix = 1.0 / dx if dx != 0.0 else 0.0
     iy = 1.0 / dy if dy != 0.0 else 0.0
     iz = 1.0 / dz if dz != 0.0 else 0.0
-    s_prev = s0
     n = 1  # samples sit at s0 + n * ds
-    s = s0 + ds
+    if s_from > s0 + ds:   # outside up to s_from (out0 above is True there: see proxy_tiles_kernel)
+        n = int((s_from - s0) / ds)
+    s_prev = s0 + (n - 1) * ds
+    s = s0 + n * ds
     while s_prev < s1:
         if s > s1:
             s = s1
@@ -375,13 +380,14 @@ def clip_interval(clips, k, ox, oy, oz, dx, dy, dz):
     return a, b, nx, ny, nz
 
 
-def _trace(vols, bricks, cells, sp, clips, ox, oy, oz, dx, dy, dz, s_lo, s_hi, step, nbisect, normal):
+def _trace(vols, bricks, cells, sp, clips, ox, oy, oz, dx, dy, dz, s_lo, s_hi, s_from, step, nbisect, normal):
     """Nearest hit of the world ray o + s d for s in [s_lo, s_hi] over every surface, outside the cut-aways.
 
-    step: march step in voxels of each surface's volume. Returns (s, j, kind, nx, ny, nz): j the surface (-1:
-    none), kind HIT_SURFACE / HIT_BOX (the solid cut by its box or by a cut-away: the face is the surface),
-    n the outward world normal (unit) there, or 0 where `normal` is False (AO rays need only s and j). A ray
-    that starts inside a solid finds where it leaves it (a camera inside the volume sees the inner wall)."""
+    step: march step in voxels of each surface's volume; s_from: see march (0: none). Returns (s, j, kind, nx,
+    ny, nz): j the surface (-1: none), kind HIT_SURFACE / HIT_BOX (the solid cut by its box or by a cut-away:
+    the face is the surface), n the outward world normal (unit) there, or 0 where `normal` is False (AO rays
+    need only s and j). A ray that starts inside a solid finds where it leaves it (a camera inside the volume
+    sees the inner wall)."""
     best = s_hi
     bj = -1
     bkind = HIT_NONE
@@ -424,7 +430,7 @@ def _trace(vols, bricks, cells, sp, clips, ox, oy, oz, dx, dy, dz, s_lo, s_hi, s
             sign = sp[j, SP_SIGN]
             qlen = math.sqrt(qx * qx + qy * qy + qz * qz)
             s_hit, kind = march(vol, bricks[j], cells[j], 8, sign, sp[j, SP_ISO], px, py, pz, qx, qy, qz, v0,
-                                v1, step / qlen, at_box or from_cut, nbisect)
+                                v1, step / qlen, at_box or from_cut, nbisect, s_from)
             if kind == HIT_NONE or s_hit > best:
                 continue
             # Faces on one cut tie: the nested solid shows (of one volume's isosurfaces, the one whose inside is
@@ -524,8 +530,8 @@ def ao_point(vols, bricks, cells, sp, clips, j, px, py, pz, nx, ny, nz, n_rays, 
         wx = lx * tx + ly * bx + lz * nx
         wy = lx * ty + ly * by + lz * ny
         wz = lx * tz + ly * bz + lz * nz
-        d, hit, _, _, _, _ = trace(vols, bricks, cells, sp, clips, ox, oy, oz, wx, wy, wz, 0.0, radius, ao_step, 8,
-                                     False)
+        d, hit, _, _, _, _ = trace(vols, bricks, cells, sp, clips, ox, oy, oz, wx, wy, wz, 0.0, radius, 0.0,
+                                     ao_step, 8, False)
         if hit < 0:
             continue
         if falloff:
@@ -547,10 +553,68 @@ def ao_points_kernel(vols, bricks, cells, sp, clips, points, normals, surface, n
         out[q] = 1.0 - occ / n_rays
 
 
+PROXY_TILE = 8   # pixels per side of the cast's proxy tiles (proxy_tiles_kernel)
+PROXY_MARGIN = 1e-5   # relative depth margin of a tile's interval, beyond float rounding of the corners' depths
+
+
+@nb.njit(cache=True, error_model="numpy")
+def proxy_tiles_kernel(bstate, m, t, h, rot, cam, f, cx, cy, height, near, tile, lo, hi):
+    """Where in the frame one surface may lie, per tile x tile pixels: lo / hi (TH, TW) float64 lowered / raised
+    to the min / max view depth of the corners of every brick not wholly outside (bstate != 1; brick b spans
+    array index [8 b, min(8 b + 8, h)] per axis, world = m idx + t) whose projected corners' bounding rectangle,
+    grown by a pixel, overlaps the tile. A camera ray from outside the solid hits the surface (or a face of the
+    box or of a cut-away, where the solid is cut) only in such a brick, and a brick's corners bound the view
+    depth of its every point (depth is linear, the brick convex), so marching each ray between its tile's lo and
+    hi finds what marching it from the camera does. Returns False, with lo / hi partly written, where a corner
+    lies less than `near` in front of the camera (the rectangle would not bound the projection there)."""
+    nbx, nby, nbz = bstate.shape
+    th, tw = lo.shape
+    for bi in range(nbx):
+        for bj in range(nby):
+            for bk in range(nbz):
+                if bstate[bi, bj, bk] == 1:
+                    continue
+                smin, smax = np.inf, -np.inf
+                xmin, xmax, ymin, ymax = np.inf, -np.inf, np.inf, -np.inf
+                for q in range(8):
+                    ix = min(8.0 * (bi + (q & 1)), h[0])
+                    iy = min(8.0 * (bj + ((q >> 1) & 1)), h[1])
+                    iz = min(8.0 * (bk + (q >> 2)), h[2])
+                    dx = m[0, 0] * ix + m[0, 1] * iy + m[0, 2] * iz + t[0] - cam[0]
+                    dy = m[1, 0] * ix + m[1, 1] * iy + m[1, 2] * iz + t[1] - cam[1]
+                    dz = m[2, 0] * ix + m[2, 1] * iy + m[2, 2] * iz + t[2] - cam[2]
+                    # view coordinates (rot: camera -> world, orthonormal; the camera looks down -Z)
+                    vx = rot[0, 0] * dx + rot[1, 0] * dy + rot[2, 0] * dz
+                    vy = rot[0, 1] * dx + rot[1, 1] * dy + rot[2, 1] * dz
+                    s = -(rot[0, 2] * dx + rot[1, 2] * dy + rot[2, 2] * dz)
+                    if not s >= near:
+                        return False
+                    x = cx + f * vx / s
+                    y = height - (cy + f * vy / s)   # rows run down
+                    smin = min(smin, s)
+                    smax = max(smax, s)
+                    xmin = min(xmin, x)
+                    xmax = max(xmax, x)
+                    ymin = min(ymin, y)
+                    ymax = max(ymax, y)
+                c0 = max(int(math.floor((xmin - 1.0) / tile)), 0)
+                c1 = min(int(math.floor((xmax + 1.0) / tile)), tw - 1)
+                r0 = max(int(math.floor((ymin - 1.0) / tile)), 0)
+                r1 = min(int(math.floor((ymax + 1.0) / tile)), th - 1)
+                smin *= 1.0 - PROXY_MARGIN
+                smax *= 1.0 + PROXY_MARGIN
+                for tr in range(r0, r1 + 1):
+                    for tc in range(c0, c1 + 1):
+                        lo[tr, tc] = min(lo[tr, tc], smin)
+                        hi[tr, tc] = max(hi[tr, tc], smax)
+    return True
+
+
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
 def cast_kernel(vols, bricks, cells, sp, clips, lut, cam_pos, rot, f, cx, cy, k, kmap, step, clip_start,
                 clip_end, ao_samples, ao_radius, ao_step, ao_falloff, seed, depth_background, ao_background,
-                with_color, cov, pos, nrm, vnrm, depth, ao, color, surf, count, eidx, epos, enrm, edep, esurf):
+                with_color, cov, pos, nrm, vnrm, depth, ao, color, surf, count, eidx, epos, enrm, edep, esurf,
+                tile, tlo, thi):
     """raycast.render_gbuffer's passes, k x k sub-rays per pixel, or where kmap is (H, W) uint8, kmap[r, c] x
     kmap[r, c] at the pixels where it is > 0 and none elsewhere (those are left as they are: the edge pass of
     raycast.render_gbuffer). cov, pos, nrm, vnrm and color arrive zeroed and only covered pixels are written: a
@@ -558,8 +622,11 @@ def cast_kernel(vols, bricks, cells, sp, clips, lut, cam_pos, rot, f, cx, cy, k,
     frame misses); a kmap pixel that misses is zeroed, as it held the first pass's values. ao is written only when
     ao_samples > 0, color only when with_color (either may then be a dummy). With kmap, the 2 x 2 sub-samples
     nearest the quadrant centres (passes.EdgeSamples) of pixel (r, c) go to row e = eidx[r, c] of epos, enrm (E,
-    4, 3), edep (E, 4) and esurf (E, 4) (arriving -1: a miss stays -1)."""
+    4, 3), edep (E, 4) and esurf (E, 4) (arriving -1: a miss stays -1). tlo, thi (TH, TW): the view depths within
+    which the rays of each tile x tile block may hit (proxy_tiles_kernel; none cast where tlo > thi), or (0, 0):
+    every ray marched from clip_start to clip_end."""
     H, W = cov.shape
+    use_proxy = tlo.shape[0] > 0
     campos_x, campos_y, campos_z = cam_pos[0], cam_pos[1], cam_pos[2]
     use_map = kmap.shape[0] == H and kmap.shape[1] == W
     kk0 = k * k   # the uniform pass's counts, outside the loop (no integer division per pixel there)
@@ -578,6 +645,10 @@ def cast_kernel(vols, bricks, cells, sp, clips, lut, cam_pos, rot, f, cx, cy, k,
                 e = eidx[r, c]
                 q0, q1 = kp // 4, (3 * kp) // 4   # the sub-rows (and -columns) nearest 1/4 and 3/4 of the pixel
             ao_total = ao_per_sub * kk
+            s_from, s_hi = 0.0, clip_end
+            if use_proxy:
+                s_from = tlo[r // tile, c // tile]
+                s_hi = min(s_hi, thi[r // tile, c // tile])
             hits = 0
             apx = apy = apz = 0.0
             anx = any_ = anz = 0.0
@@ -598,10 +669,12 @@ def cast_kernel(vols, bricks, cells, sp, clips, lut, cam_pos, rot, f, cx, cy, k,
                 dwx = rot[0, 0] * dcx + rot[0, 1] * dcy - rot[0, 2]
                 dwy = rot[1, 0] * dcx + rot[1, 1] * dcy - rot[1, 2]
                 dwz = rot[2, 0] * dcx + rot[2, 1] * dcy - rot[2, 2]
-                s_hit, j, kind, nx, ny, nz = trace_inlined(vols, bricks, cells, sp, clips, campos_x, campos_y,
-                                                           campos_z, dwx, dwy, dwz, clip_start, clip_end, step,
-                                                           BISECTION_STEPS, True)
                 samples += 1
+                if not (s_from < s_hi and clip_start < s_hi):   # no brick that may hold a surface projects here
+                    continue
+                s_hit, j, kind, nx, ny, nz = trace_inlined(vols, bricks, cells, sp, clips, campos_x, campos_y,
+                                                           campos_z, dwx, dwy, dwz, clip_start, s_hi, s_from, step,
+                                                           BISECTION_STEPS, True)
                 if j < 0:
                     continue
                 hits += 1

@@ -1,10 +1,11 @@
 """The isosurface ray-caster: one parallel numba kernel from camera and scene (scene.py) to G-buffer passes.
 
 Per pixel, k x k sub-samples at the centres of a regular sub-pixel grid; each ray is clipped to the near/far
-planes and the scene's cut-aways (kernels.trace), and for every surface to its volume's box (the nearest hit
-over surfaces wins, and marching stops at the nearest so far), marched in array-index space with a step of
-`step` voxels (skipping bricks, and inside the others trilinear cells, that lie wholly on the ray's side of the
-isovalue), and the first crossing of the isovalue in either direction (outside -> inside, or inside -> outside
+planes and the scene's cut-aways (kernels.trace), to the depths of its tile of the frame where bricks that may
+hold a surface project (proxy_tiles: a tile none reaches casts nothing), and for every surface to its volume's
+box (the nearest hit over surfaces wins, and marching stops at the nearest so far), marched in array-index
+space with a step of `step` voxels (skipping bricks, and inside the others trilinear cells, that lie wholly on
+the ray's side of the isovalue), and the first crossing of the isovalue in either direction (outside -> inside, or inside -> outside
 for a camera inside the solid) is refined by bisection. Normals are the outward gradient of the trilinear field
 by central differences at +-0.5 voxel; where the ray enters the box already inside the solid (the solid is cut
 by the box), the box face is the surface and its normal is the face's; where a cut-away opens the solid, the
@@ -21,7 +22,7 @@ import numpy as np
 from .ao import AO_STEP, default_radius
 from .camera import Camera
 from .errors import IsoSRError
-from .kernels import cast_kernel, edge_kernel
+from .kernels import PROXY_TILE, SP_H, SP_M, SP_T, cast_kernel, edge_kernel, proxy_tiles_kernel
 from .passes import AO_BACKGROUND, DEPTH_BACKGROUND, EdgeSamples, GBuffer
 from .scene import Scene, as_scene
 from .volume import Volume
@@ -91,13 +92,14 @@ def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = No
     surface = np.empty((H, W), np.int32)
     count = np.zeros(H, np.int64)
     t0 = time.perf_counter()
+    tlo, thi = proxy_tiles(bricks, sp, camera) if skip_empty else (np.zeros((0, 0)),) * 2
 
     def cast(kmap, es):
         cast_kernel(vols, bricks, cells, sp, clips, lut, camera.position, camera.rotation, camera.focal_px, cx, cy,
                     int(ssaa), kmap, float(step), float(camera.clip_start), float(camera.clip_end), int(ao_samples),
                     radius, float(ao_step), bool(ao_falloff), int(seed), DEPTH_BACKGROUND, AO_BACKGROUND,
                     bool(scene.has_colors), cov, pos, nrm, vnrm, depth, ao, color, surface, count, es.index,
-                    es.position, es.normal, es.depth, es.surface)
+                    es.position, es.normal, es.depth, es.surface, PROXY_TILE, tlo, thi)
         return int(count.sum())
 
     # no map: of shape (0, 0), so that a 1 x 1 frame is not taken for one with a map of zeros (nothing cast)
@@ -122,6 +124,25 @@ def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = No
     if scene.has_colors:
         g.diffuse_color, g.object_index = color, scene.object_index(surface)
     return g
+
+
+def proxy_tiles(bricks, sp: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) (ceil(H / PROXY_TILE), ceil(W / PROXY_TILE)) float64: per tile of the frame, the view depths
+    between which its camera rays may meet a surface of the packed scene (kernels.proxy_tiles_kernel; lo > hi:
+    none), so that the cast marches only there; both (0, 0) (march every ray in full) where a brick that may hold
+    a surface reaches the camera's plane."""
+    H, W = camera.height, camera.width
+    lo = np.full((-(-H // PROXY_TILE), -(-W // PROXY_TILE)), np.inf)
+    hi = np.full(lo.shape, -np.inf)
+    cx, cy = camera.principal_point
+    rot, pos = np.ascontiguousarray(camera.rotation, np.float64), np.asarray(camera.position, np.float64)
+    near = 1e-6 * float(camera.clip_start)
+    for j in range(sp.shape[0]):
+        m, t, h = sp[j, SP_M:SP_M + 9].reshape(3, 3), sp[j, SP_T:SP_T + 3], sp[j, SP_H:SP_H + 3]
+        if not proxy_tiles_kernel(bricks[j], m, t, h, rot, pos, float(camera.focal_px), float(cx), float(cy),
+                                  float(H), near, PROXY_TILE, lo, hi):
+            return np.zeros((0, 0)), np.zeros((0, 0))
+    return lo, hi
 
 
 def edge_map(coverage: np.ndarray, surface: np.ndarray, position: np.ndarray, normal: np.ndarray,

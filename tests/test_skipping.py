@@ -103,3 +103,85 @@ def test_cell_skipping_alone_matches_plain_march(monkeypatch, iso, elev):
     monkeypatch.setattr(Volume, "uniform_cells", lambda self, iso: np.full_like(real(self, iso), 255))
     wrong = render_gbuffer(vol, cam, iso, step=0.5)
     assert wrong.hit.sum() < 0.5 * plain.hit.sum()
+
+
+def no_proxy(monkeypatch):
+    """Every camera ray marched from the camera, as before the proxy tiles (raycast.proxy_tiles)."""
+    import isosr_addon.raycast as rc
+
+    monkeypatch.setattr(rc, "proxy_tiles", lambda bricks, sp, camera: (np.zeros((0, 0)),) * 2)
+
+
+def proxy_cases(sphere):
+    """(name, scene, camera): a real volume framed, close up and from below, a moved pair of spheres with a box
+    cut-away through them, and nested isosurfaces cut by a plane."""
+    from conftest import SPHERE_C, camera_towards
+    from isosr_addon.scene import Clip, Scene, Surface
+    from test_scene import moved, radial_density
+
+    nut = load_volume(os.path.join(ROOT, "demo_data", "vtk_nut.vdb"))
+    c, r = nut.bounding_sphere()
+    for elev, dist in ((25.0, 3.0), (-40.0, 3.0), (60.0, 0.9)):
+        yield (f"nut {elev} {dist}", Scene([Surface(nut, 135.44)]),
+               orbit_path(c, r, 1, 160, 90, azimuth_start=20.0, elevation=elev, distance=dist)[0])
+    C = np.asarray(SPHERE_C)
+    pair = Scene([Surface(sphere, 0.0), Surface(moved(sphere, (2.0, 1.0, 0.0), 0.6), 0.0)],
+                 [Clip.box(C + [6.0, 0, 0], (4.5, 6.0, 6.0))])
+    yield "pair, box cut", pair, camera_towards(C, (1, 0.4, 0.2), 12.0, width=97, height=75, fov_deg=50)
+    vol = radial_density()
+    nested = Scene([Surface(vol, 0.0), Surface(vol, 1.0)], [Clip.plane(C, (0, 0.3, 1))])
+    yield "nested, plane cut", nested, camera_towards(C, (0, 0.2, 1), 10.0, width=81, height=64, fov_deg=50)
+
+
+@pytest.mark.parametrize("edge_ssaa", [0, 2])
+def test_proxy_tiles_change_the_cost_never_the_result(monkeypatch, sphere, edge_ssaa):
+    """The proxy tiles start each camera ray's march on its own sample grid where a brick that may hold a surface
+    begins and stop it where the last ends: the passes are bit for bit those of marching from the camera, while
+    most of a framed volume's tiles cast nothing."""
+    from isosr_addon.kernels import PROXY_TILE
+    from isosr_addon.raycast import proxy_tiles
+
+    cases = list(proxy_cases(sphere))
+    fast = {}
+    for name, scene, cam in cases:
+        fast[name] = render_gbuffer(scene, cam, edge_ssaa=edge_ssaa)
+        lo, hi = proxy_tiles(scene.pack()[1], scene.pack()[3], cam)
+        assert lo.shape == (-(-cam.height // PROXY_TILE), -(-cam.width // PROXY_TILE)), name
+        used = lo <= hi
+        # every covered pixel lies in a used tile, within its depths; and the tiles cull
+        g = fast[name]
+        tile = used.repeat(PROXY_TILE, 0).repeat(PROXY_TILE, 1)[:cam.height, :cam.width]
+        lo_px = lo.repeat(PROXY_TILE, 0).repeat(PROXY_TILE, 1)[:cam.height, :cam.width]
+        hi_px = hi.repeat(PROXY_TILE, 0).repeat(PROXY_TILE, 1)[:cam.height, :cam.width]
+        hit = g.coverage > 0
+        assert hit.sum() > 200 and tile[hit].all(), name
+        assert (lo_px[hit] <= g.depth[hit]).all() and (g.depth[hit] <= hi_px[hit]).all(), name
+    # framed (a third of the frame covered), the used tiles are not much more than the surface's
+    for name, scene, cam in cases[:2]:
+        lo, hi = proxy_tiles(scene.pack()[1], scene.pack()[3], cam)
+        assert fast[name].coverage.mean() > 0.5 * (lo <= hi).mean(), name
+    no_proxy(monkeypatch)
+    for name, scene, cam in cases:
+        want, got = render_gbuffer(scene, cam, edge_ssaa=edge_ssaa), fast[name]
+        for p in ("coverage", "depth", "position", "normal", "view_normal", "surface"):
+            np.testing.assert_array_equal(getattr(got, p), getattr(want, p), err_msg=f"{name}: {p}")
+        assert got.meta["primary_rays"] == want.meta["primary_rays"]
+
+
+def test_proxy_tiles_give_way_where_a_brick_reaches_the_camera(sphere):
+    """A camera inside the volume (bricks behind it project nowhere sensible): no proxy, every ray marched in full,
+    and the passes are those of the plain march; a frame the volume misses casts nothing."""
+    from conftest import SPHERE_C, camera_towards
+    from isosr_addon.raycast import proxy_tiles
+    from isosr_addon.scene import Scene, Surface
+
+    scene = Scene([Surface(sphere, 0.0)])
+    inside = camera_towards(np.asarray(SPHERE_C), (1, 0, 0), 0.5, width=64, height=48, fov_deg=60)
+    lo, hi = proxy_tiles(scene.pack()[1], scene.pack()[3], inside)
+    assert lo.shape == hi.shape == (0, 0)
+    g, plain = render_gbuffer(scene, inside), render_gbuffer(scene, inside, skip_empty=False)
+    assert g.coverage.mean() == 1.0 and np.abs(g.depth - plain.depth).max() < 0.25 / 1024 * 2
+    away = camera_towards(np.asarray(SPHERE_C) + [0, 30.0, 0], (1, 0, 0), 10.0, width=64, height=48, fov_deg=40)
+    lo, hi = proxy_tiles(scene.pack()[1], scene.pack()[3], away)
+    assert lo.shape == (6, 8) and not (lo <= hi).any()
+    assert render_gbuffer(scene, away).coverage.max() == 0
