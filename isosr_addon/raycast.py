@@ -5,8 +5,8 @@ planes and the scene's cut-aways (kernels.trace), to the depths of its tile of t
 hold a surface project (proxy_tiles: a tile none reaches casts nothing), and for every surface to its volume's
 box (the nearest hit over surfaces wins, and marching stops at the nearest so far), marched in array-index
 space with a step of `step` voxels (skipping bricks, and inside the others trilinear cells, that lie wholly on
-the ray's side of the isovalue), and the first crossing of the isovalue in either direction (outside -> inside, or inside -> outside
-for a camera inside the solid) is refined by bisection. Normals are the outward gradient of the trilinear field
+the ray's side of the isovalue), and the first crossing of the isovalue in either direction (outside -> inside,
+or inside -> outside for a camera inside the solid) is refined by bisection. Normals are the outward gradient of the trilinear field
 by central differences at +-0.5 voxel; where the ray enters the box already inside the solid (the solid is cut
 by the box), the box face is the surface and its normal is the face's; where a cut-away opens the solid, the
 cut face is the surface, with the cut's normal. Ambient occlusion (ao.py) is computed in the same pass when
