@@ -143,23 +143,16 @@ def test_proxy_tiles_change_the_cost_never_the_result(monkeypatch, sphere, edge_
 
     cases = list(proxy_cases(sphere))
     fast = {}
-    for name, scene, cam in cases:
-        fast[name] = render_gbuffer(scene, cam, edge_ssaa=edge_ssaa)
+    for k, (name, scene, cam) in enumerate(cases):
+        g = fast[name] = render_gbuffer(scene, cam, edge_ssaa=edge_ssaa)
         lo, hi = proxy_tiles(scene.pack()[1], scene.pack()[3], cam)
         assert lo.shape == (-(-cam.height // PROXY_TILE), -(-cam.width // PROXY_TILE)), name
-        used = lo <= hi
-        # every covered pixel lies in a used tile, within its depths; and the tiles cull
-        g = fast[name]
-        tile = used.repeat(PROXY_TILE, 0).repeat(PROXY_TILE, 1)[:cam.height, :cam.width]
-        lo_px = lo.repeat(PROXY_TILE, 0).repeat(PROXY_TILE, 1)[:cam.height, :cam.width]
-        hi_px = hi.repeat(PROXY_TILE, 0).repeat(PROXY_TILE, 1)[:cam.height, :cam.width]
+        # every covered pixel lies in a used tile, within its depths
+        lo_px, hi_px = (a.repeat(PROXY_TILE, 0).repeat(PROXY_TILE, 1)[:cam.height, :cam.width] for a in (lo, hi))
         hit = g.coverage > 0
-        assert hit.sum() > 200 and tile[hit].all(), name
-        assert (lo_px[hit] <= g.depth[hit]).all() and (g.depth[hit] <= hi_px[hit]).all(), name
-    # framed (a third of the frame covered), the used tiles are not much more than the surface's
-    for name, scene, cam in cases[:2]:
-        lo, hi = proxy_tiles(scene.pack()[1], scene.pack()[3], cam)
-        assert fast[name].coverage.mean() > 0.5 * (lo <= hi).mean(), name
+        assert hit.sum() > 200 and (lo_px[hit] <= g.depth[hit]).all() and (g.depth[hit] <= hi_px[hit]).all(), name
+        if k < 2:   # framed (a third of the frame covered), the used tiles are not much more than the surface's
+            assert g.coverage.mean() > 0.5 * (lo <= hi).mean(), name
     no_proxy(monkeypatch)
     for name, scene, cam in cases:
         want, got = render_gbuffer(scene, cam, edge_ssaa=edge_ssaa), fast[name]
@@ -171,7 +164,7 @@ def test_proxy_tiles_change_the_cost_never_the_result(monkeypatch, sphere, edge_
 def test_proxy_tiles_give_way_where_a_brick_reaches_the_camera(sphere):
     """A camera inside the volume (bricks behind it project nowhere sensible): no proxy, every ray marched in full,
     and the passes are those of the plain march; a frame the volume misses casts nothing."""
-    from conftest import SPHERE_C, camera_towards
+    from conftest import SPHERE_C, SPHERE_VOXEL, camera_towards
     from isosr_addon.raycast import proxy_tiles
     from isosr_addon.scene import Scene, Surface
 
@@ -180,7 +173,7 @@ def test_proxy_tiles_give_way_where_a_brick_reaches_the_camera(sphere):
     lo, hi = proxy_tiles(scene.pack()[1], scene.pack()[3], inside)
     assert lo.shape == hi.shape == (0, 0)
     g, plain = render_gbuffer(scene, inside), render_gbuffer(scene, inside, skip_empty=False)
-    assert g.coverage.mean() == 1.0 and np.abs(g.depth - plain.depth).max() < 0.25 / 1024 * 2
+    assert g.coverage.mean() == 1.0 and np.abs(g.depth - plain.depth).max() < 0.25 / 1024 * SPHERE_VOXEL
     away = camera_towards(np.asarray(SPHERE_C) + [0, 30.0, 0], (1, 0, 0), 10.0, width=64, height=48, fov_deg=40)
     lo, hi = proxy_tiles(scene.pack()[1], scene.pack()[3], away)
     assert lo.shape == (6, 8) and not (lo <= hi).any()
