@@ -557,57 +557,61 @@ PROXY_TILE = 8   # pixels per side of the cast's proxy tiles (proxy_tiles_kernel
 PROXY_MARGIN = 1e-5   # relative depth margin of a tile's interval, beyond float rounding of the corners' depths
 
 
-@nb.njit(cache=True, error_model="numpy")
-def proxy_tiles_kernel(bstate, m, t, h, rot, cam, f, cx, cy, height, near, tile, lo, hi):
-    """Where in the frame one surface may lie, per tile x tile pixels: lo / hi (TH, TW) float64 lowered / raised
-    to the min / max view depth of the corners of every brick not wholly outside (bstate != 1; brick b spans
+@nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")
+def proxy_tiles_kernel(bstate, m, t, h, rot, cam, f, cx, cy, height, near, tile, lo, hi, ok):
+    """Where in the frame one surface may lie, per tile x tile pixels: lo / hi float64 lowered / raised to the
+    min / max view depth of the corners of every brick not wholly outside (bstate != 1; brick b spans
     array index [8 b, min(8 b + 8, h)] per axis, world = m idx + t) whose projected corners' bounding rectangle,
     grown by a pixel, overlaps the tile. A camera ray from outside the solid hits the surface (or a face of the
     box or of a cut-away, where the solid is cut) only in such a brick, and a brick's corners bound the view
     depth of its every point (depth is linear, the brick convex), so marching each ray between its tile's lo and
-    hi finds what marching it from the camera does. Returns False, with lo / hi partly written, where a corner
-    lies less than `near` in front of the camera (the rectangle would not bound the projection there)."""
+    hi finds what marching it from the camera does. lo, hi (P, TH, TW) and ok (P,) bool: P partial results, part
+    p from the brick slabs bi = p, p + P, ... (the caller takes the min / max over P); ok[p] is set False where a
+    corner lies less than `near` in front of the camera (the rectangle would not bound the projection there)."""
     nbx, nby, nbz = bstate.shape
-    th, tw = lo.shape
-    for bi in range(nbx):
-        for bj in range(nby):
-            for bk in range(nbz):
-                if bstate[bi, bj, bk] == 1:
-                    continue
-                smin, smax = np.inf, -np.inf
-                xmin, xmax, ymin, ymax = np.inf, -np.inf, np.inf, -np.inf
-                for q in range(8):
-                    ix = min(8.0 * (bi + (q & 1)), h[0])
-                    iy = min(8.0 * (bj + ((q >> 1) & 1)), h[1])
-                    iz = min(8.0 * (bk + (q >> 2)), h[2])
-                    dx = m[0, 0] * ix + m[0, 1] * iy + m[0, 2] * iz + t[0] - cam[0]
-                    dy = m[1, 0] * ix + m[1, 1] * iy + m[1, 2] * iz + t[1] - cam[1]
-                    dz = m[2, 0] * ix + m[2, 1] * iy + m[2, 2] * iz + t[2] - cam[2]
-                    # view coordinates (rot: camera -> world, orthonormal; the camera looks down -Z)
-                    vx = rot[0, 0] * dx + rot[1, 0] * dy + rot[2, 0] * dz
-                    vy = rot[0, 1] * dx + rot[1, 1] * dy + rot[2, 1] * dz
-                    s = -(rot[0, 2] * dx + rot[1, 2] * dy + rot[2, 2] * dz)
-                    if not s >= near:
-                        return False
-                    x = cx + f * vx / s
-                    y = height - (cy + f * vy / s)   # rows run down
-                    smin = min(smin, s)
-                    smax = max(smax, s)
-                    xmin = min(xmin, x)
-                    xmax = max(xmax, x)
-                    ymin = min(ymin, y)
-                    ymax = max(ymax, y)
-                c0 = max(int(math.floor((xmin - 1.0) / tile)), 0)
-                c1 = min(int(math.floor((xmax + 1.0) / tile)), tw - 1)
-                r0 = max(int(math.floor((ymin - 1.0) / tile)), 0)
-                r1 = min(int(math.floor((ymax + 1.0) / tile)), th - 1)
-                smin *= 1.0 - PROXY_MARGIN
-                smax *= 1.0 + PROXY_MARGIN
-                for tr in range(r0, r1 + 1):
-                    for tc in range(c0, c1 + 1):
-                        lo[tr, tc] = min(lo[tr, tc], smin)
-                        hi[tr, tc] = max(hi[tr, tc], smax)
-    return True
+    parts, th, tw = lo.shape
+    for p in nb.prange(parts):
+        for bi in range(p, nbx, parts):
+            for bj in range(nby):
+                for bk in range(nbz):
+                    if bstate[bi, bj, bk] == 1 or not ok[p]:
+                        continue
+                    smin, smax = np.inf, -np.inf
+                    xmin, xmax, ymin, ymax = np.inf, -np.inf, np.inf, -np.inf
+                    for q in range(8):
+                        ix = min(8.0 * (bi + (q & 1)), h[0])
+                        iy = min(8.0 * (bj + ((q >> 1) & 1)), h[1])
+                        iz = min(8.0 * (bk + (q >> 2)), h[2])
+                        dx = m[0, 0] * ix + m[0, 1] * iy + m[0, 2] * iz + t[0] - cam[0]
+                        dy = m[1, 0] * ix + m[1, 1] * iy + m[1, 2] * iz + t[1] - cam[1]
+                        dz = m[2, 0] * ix + m[2, 1] * iy + m[2, 2] * iz + t[2] - cam[2]
+                        # view coordinates (rot: camera -> world, orthonormal; the camera looks down -Z)
+                        vx = rot[0, 0] * dx + rot[1, 0] * dy + rot[2, 0] * dz
+                        vy = rot[0, 1] * dx + rot[1, 1] * dy + rot[2, 1] * dz
+                        s = -(rot[0, 2] * dx + rot[1, 2] * dy + rot[2, 2] * dz)
+                        if not s >= near:
+                            ok[p] = False
+                            break
+                        x = cx + f * vx / s
+                        y = height - (cy + f * vy / s)   # rows run down
+                        smin = min(smin, s)
+                        smax = max(smax, s)
+                        xmin = min(xmin, x)
+                        xmax = max(xmax, x)
+                        ymin = min(ymin, y)
+                        ymax = max(ymax, y)
+                    if not ok[p]:
+                        continue
+                    c0 = max(int(math.floor((xmin - 1.0) / tile)), 0)
+                    c1 = min(int(math.floor((xmax + 1.0) / tile)), tw - 1)
+                    r0 = max(int(math.floor((ymin - 1.0) / tile)), 0)
+                    r1 = min(int(math.floor((ymax + 1.0) / tile)), th - 1)
+                    smin *= 1.0 - PROXY_MARGIN
+                    smax *= 1.0 + PROXY_MARGIN
+                    for tr in range(r0, r1 + 1):
+                        for tc in range(c0, c1 + 1):
+                            lo[p, tr, tc] = min(lo[p, tr, tc], smin)
+                            hi[p, tr, tc] = max(hi[p, tr, tc], smax)
 
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")

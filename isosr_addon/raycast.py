@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 import time
 
+import numba
 import numpy as np
 
 from .ao import AO_STEP, default_radius
@@ -132,17 +133,20 @@ def proxy_tiles(bricks, sp: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.
     none), so that the cast marches only there; both (0, 0) (march every ray in full) where a brick that may hold
     a surface reaches the camera's plane."""
     H, W = camera.height, camera.width
-    lo = np.full((-(-H // PROXY_TILE), -(-W // PROXY_TILE)), np.inf)
+    parts = 2 * numba.get_num_threads()   # partial tiles, one per slab set of bricks (the kernel's threads)
+    lo = np.full((parts, -(-H // PROXY_TILE), -(-W // PROXY_TILE)), np.inf)
     hi = np.full(lo.shape, -np.inf)
+    ok = np.ones(parts, bool)
     cx, cy = camera.principal_point
     rot, pos = np.ascontiguousarray(camera.rotation, np.float64), np.asarray(camera.position, np.float64)
     near = 1e-6 * float(camera.clip_start)
     for j in range(sp.shape[0]):
         m, t, h = sp[j, SP_M:SP_M + 9].reshape(3, 3), sp[j, SP_T:SP_T + 3], sp[j, SP_H:SP_H + 3]
-        if not proxy_tiles_kernel(bricks[j], m, t, h, rot, pos, float(camera.focal_px), float(cx), float(cy),
-                                  float(H), near, PROXY_TILE, lo, hi):
+        proxy_tiles_kernel(bricks[j], m, t, h, rot, pos, float(camera.focal_px), float(cx), float(cy), float(H),
+                           near, PROXY_TILE, lo, hi, ok)
+        if not ok.all():
             return np.zeros((0, 0)), np.zeros((0, 0))
-    return lo, hi
+    return lo.min(0), hi.max(0)
 
 
 def edge_map(coverage: np.ndarray, surface: np.ndarray, position: np.ndarray, normal: np.ndarray,
