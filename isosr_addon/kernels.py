@@ -557,41 +557,47 @@ PROXY_TILE = 8   # pixels per side of the cast's proxy tiles (proxy_tiles_kernel
 PROXY_MARGIN = 1e-5   # relative depth margin of a tile's interval, beyond float rounding of the corners' depths
 
 
+@jit
+def brick_corner_view(m, t, h, rot, cam, bi, bj, bk, q):
+    """View coordinates (x, y, depth) of corner q (bit 0: +x, 1: +y, 2: +z) of brick (bi, bj, bk): array index
+    [8 b, min(8 b + 8, h)] per axis, world = m idx + t; rot camera -> world (orthonormal, looking down -Z)."""
+    ix = min(8.0 * (bi + (q & 1)), h[0])
+    iy = min(8.0 * (bj + ((q >> 1) & 1)), h[1])
+    iz = min(8.0 * (bk + (q >> 2)), h[2])
+    dx = m[0, 0] * ix + m[0, 1] * iy + m[0, 2] * iz + t[0] - cam[0]
+    dy = m[1, 0] * ix + m[1, 1] * iy + m[1, 2] * iz + t[1] - cam[1]
+    dz = m[2, 0] * ix + m[2, 1] * iy + m[2, 2] * iz + t[2] - cam[2]
+    return (rot[0, 0] * dx + rot[1, 0] * dy + rot[2, 0] * dz, rot[0, 1] * dx + rot[1, 1] * dy + rot[2, 1] * dz,
+            -(rot[0, 2] * dx + rot[1, 2] * dy + rot[2, 2] * dz))
+
+
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")
-def proxy_tiles_kernel(bstate, m, t, h, rot, cam, f, cx, cy, height, near, tile, lo, hi, ok):
+def proxy_tiles_kernel(bstate, m, t, h, rot, cam, f, cx, cy, height, near, tile, lo, hi):
     """Where in the frame one surface may lie, per tile x tile pixels: lo / hi float64 lowered / raised to the
-    min / max view depth of the corners of every brick not wholly outside (bstate != 1; brick b spans
-    array index [8 b, min(8 b + 8, h)] per axis, world = m idx + t) whose projected corners' bounding rectangle,
-    grown by a pixel, overlaps the tile. A camera ray from outside the solid hits the surface (or a face of the
-    box or of a cut-away, where the solid is cut) only in such a brick, and a brick's corners bound the view
-    depth of its every point (depth is linear, the brick convex), so marching each ray between its tile's lo and
-    hi finds what marching it from the camera does. lo, hi (P, TH, TW) and ok (P,) bool: P partial results, part
-    p from the brick slabs bi = p, p + P, ... (the caller takes the min / max over P); ok[p] is set False where a
-    corner lies less than `near` in front of the camera (the rectangle would not bound the projection there)."""
+    min / max view depth of every brick not wholly outside (bstate != 1) over the tiles its bounding rectangle,
+    grown by a pixel, overlaps. A camera ray from outside the solid hits the surface (or a face of the box or of
+    a cut-away, where the solid is cut) only in such a brick, and rays see only depths >= near (the caller's
+    clip_start, a little less): so a brick is taken as its part at depth >= near, the convex hull of its corners
+    there and of its edges' crossings of that plane, whose projection those points bound and whose depth they
+    bound (depth is linear); a brick wholly nearer is left out. Marching each ray between its tile's lo and hi
+    then finds what marching it from the camera does. lo, hi (P, TH, TW): P partial results, part p from the
+    brick slabs bi = p, p + P, ... (the caller takes the min / max over P)."""
     nbx, nby, nbz = bstate.shape
     parts, th, tw = lo.shape
     for p in nb.prange(parts):
         for bi in range(p, nbx, parts):
             for bj in range(nby):
                 for bk in range(nbz):
-                    if bstate[bi, bj, bk] == 1 or not ok[p]:
+                    if bstate[bi, bj, bk] == 1:
                         continue
                     smin, smax = np.inf, -np.inf
                     xmin, xmax, ymin, ymax = np.inf, -np.inf, np.inf, -np.inf
+                    behind = 0
                     for q in range(8):
-                        ix = min(8.0 * (bi + (q & 1)), h[0])
-                        iy = min(8.0 * (bj + ((q >> 1) & 1)), h[1])
-                        iz = min(8.0 * (bk + (q >> 2)), h[2])
-                        dx = m[0, 0] * ix + m[0, 1] * iy + m[0, 2] * iz + t[0] - cam[0]
-                        dy = m[1, 0] * ix + m[1, 1] * iy + m[1, 2] * iz + t[1] - cam[1]
-                        dz = m[2, 0] * ix + m[2, 1] * iy + m[2, 2] * iz + t[2] - cam[2]
-                        # view coordinates (rot: camera -> world, orthonormal; the camera looks down -Z)
-                        vx = rot[0, 0] * dx + rot[1, 0] * dy + rot[2, 0] * dz
-                        vy = rot[0, 1] * dx + rot[1, 1] * dy + rot[2, 1] * dz
-                        s = -(rot[0, 2] * dx + rot[1, 2] * dy + rot[2, 2] * dz)
+                        vx, vy, s = brick_corner_view(m, t, h, rot, cam, bi, bj, bk, q)
                         if not s >= near:
-                            ok[p] = False
-                            break
+                            behind += 1
+                            continue
                         x = cx + f * vx / s
                         y = height - (cy + f * vy / s)   # rows run down
                         smin = min(smin, s)
@@ -600,12 +606,30 @@ def proxy_tiles_kernel(bstate, m, t, h, rot, cam, f, cx, cy, height, near, tile,
                         xmax = max(xmax, x)
                         ymin = min(ymin, y)
                         ymax = max(ymax, y)
-                    if not ok[p]:
+                    if behind == 8:
                         continue
-                    c0 = max(int(math.floor((xmin - 1.0) / tile)), 0)
-                    c1 = min(int(math.floor((xmax + 1.0) / tile)), tw - 1)
-                    r0 = max(int(math.floor((ymin - 1.0) / tile)), 0)
-                    r1 = min(int(math.floor((ymax + 1.0) / tile)), th - 1)
+                    if behind > 0:   # the brick crosses the plane: its edges' crossings bound the rest
+                        for q in range(8):
+                            for axis in range(3):
+                                if q & (1 << axis):
+                                    continue
+                                ax, ay, sa = brick_corner_view(m, t, h, rot, cam, bi, bj, bk, q)
+                                bx, by, sb = brick_corner_view(m, t, h, rot, cam, bi, bj, bk, q | (1 << axis))
+                                if (sa >= near) == (sb >= near):
+                                    continue
+                                w = (near - sa) / (sb - sa)
+                                x = cx + f * (ax + w * (bx - ax)) / near
+                                y = height - (cy + f * (ay + w * (by - ay)) / near)
+                                smin = near
+                                xmin = min(xmin, x)
+                                xmax = max(xmax, x)
+                                ymin = min(ymin, y)
+                                ymax = max(ymax, y)
+                    # clamped in float first: a crossing of the plane near the camera projects far out
+                    c0 = int(min(max(math.floor((xmin - 1.0) / tile), 0.0), float(tw)))
+                    c1 = int(min(max(math.floor((xmax + 1.0) / tile), -1.0), tw - 1.0))
+                    r0 = int(min(max(math.floor((ymin - 1.0) / tile), 0.0), float(th)))
+                    r1 = int(min(max(math.floor((ymax + 1.0) / tile), -1.0), th - 1.0))
                     smin *= 1.0 - PROXY_MARGIN
                     smax *= 1.0 + PROXY_MARGIN
                     for tr in range(r0, r1 + 1):

@@ -130,22 +130,18 @@ def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = No
 def proxy_tiles(bricks, sp: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
     """(lo, hi) (ceil(H / PROXY_TILE), ceil(W / PROXY_TILE)) float64: per tile of the frame, the view depths
     between which its camera rays may meet a surface of the packed scene (kernels.proxy_tiles_kernel; lo > hi:
-    none), so that the cast marches only there; both (0, 0) (march every ray in full) where a brick that may hold
-    a surface reaches the camera's plane."""
+    none), so that the cast marches only there."""
     H, W = camera.height, camera.width
     parts = 2 * numba.get_num_threads()   # partial tiles, one per slab set of bricks (the kernel's threads)
     lo = np.full((parts, -(-H // PROXY_TILE), -(-W // PROXY_TILE)), np.inf)
     hi = np.full(lo.shape, -np.inf)
-    ok = np.ones(parts, bool)
     cx, cy = camera.principal_point
     rot, pos = np.ascontiguousarray(camera.rotation, np.float64), np.asarray(camera.position, np.float64)
-    near = 1e-6 * float(camera.clip_start)
+    near = (1.0 - 1e-6) * float(camera.clip_start)   # rays start at clip_start
     for j in range(sp.shape[0]):
         m, t, h = sp[j, SP_M:SP_M + 9].reshape(3, 3), sp[j, SP_T:SP_T + 3], sp[j, SP_H:SP_H + 3]
         proxy_tiles_kernel(bricks[j], m, t, h, rot, pos, float(camera.focal_px), float(cx), float(cy), float(H),
-                           near, PROXY_TILE, lo, hi, ok)
-        if not ok.all():
-            return np.zeros((0, 0)), np.zeros((0, 0))
+                           near, PROXY_TILE, lo, hi)
     return lo.min(0), hi.max(0)
 
 

@@ -161,20 +161,32 @@ def test_proxy_tiles_change_the_cost_never_the_result(monkeypatch, sphere, edge_
         assert got.meta["primary_rays"] == want.meta["primary_rays"]
 
 
-def test_proxy_tiles_give_way_where_a_brick_reaches_the_camera(sphere):
-    """A camera inside the volume (bricks behind it project nowhere sensible): no proxy, every ray marched in full,
-    and the passes are those of the plain march; a frame the volume misses casts nothing."""
-    from conftest import SPHERE_C, SPHERE_VOXEL, camera_towards
+def test_proxy_tiles_with_bricks_behind_and_around_the_camera(monkeypatch, sphere):
+    """Bricks wholly nearer than clip_start are left out, and one the near plane cuts counts as its part beyond it:
+    a camera inside the solid marches every tile from clip_start, one inside the box beside the sphere (part of
+    the volume behind it) culls tiles, and both give the plain cast's passes bit for bit; a frame the volume
+    misses casts nothing."""
+    from conftest import SPHERE_C, SPHERE_R, camera_towards
     from isosr_addon.raycast import proxy_tiles
     from isosr_addon.scene import Scene, Surface
 
+    C = np.asarray(SPHERE_C)
     scene = Scene([Surface(sphere, 0.0)])
-    inside = camera_towards(np.asarray(SPHERE_C), (1, 0, 0), 0.5, width=64, height=48, fov_deg=60)
+    inside = camera_towards(C, (1, 0, 0), 0.5, width=64, height=48, fov_deg=60)
+    beside = camera_towards(C + [0, 0, SPHERE_R + 0.1], (1, 0, 0.02), 2.0, width=96, height=64, fov_deg=70)
+    assert np.abs(beside.position - C).max() < SPHERE_R + 0.5   # in the volume's box (its narrow band's)
     lo, hi = proxy_tiles(scene.pack()[1], scene.pack()[3], inside)
-    assert lo.shape == hi.shape == (0, 0)
-    g, plain = render_gbuffer(scene, inside), render_gbuffer(scene, inside, skip_empty=False)
-    assert g.coverage.mean() == 1.0 and np.abs(g.depth - plain.depth).max() < 0.25 / 1024 * SPHERE_VOXEL
-    away = camera_towards(np.asarray(SPHERE_C) + [0, 30.0, 0], (1, 0, 0), 10.0, width=64, height=48, fov_deg=40)
+    assert (lo <= inside.clip_start).all() and (hi > lo).all()
+    lo, hi = proxy_tiles(scene.pack()[1], scene.pack()[3], beside)
+    assert 0.05 < (lo <= hi).mean() < 0.95
+    got = [render_gbuffer(scene, cam, edge_ssaa=2) for cam in (inside, beside)]
+    assert got[0].coverage.mean() == 1.0 and 0.05 < got[1].coverage.mean() < 0.95
+    no_proxy(monkeypatch)
+    for g, cam in zip(got, (inside, beside)):
+        want = render_gbuffer(scene, cam, edge_ssaa=2)
+        for p in ("coverage", "depth", "normal", "surface"):
+            np.testing.assert_array_equal(getattr(g, p), getattr(want, p), err_msg=p)
+    away = camera_towards(C + [0, 30.0, 0], (1, 0, 0), 10.0, width=64, height=48, fov_deg=40)
     lo, hi = proxy_tiles(scene.pack()[1], scene.pack()[3], away)
     assert lo.shape == (6, 8) and not (lo <= hi).any()
     assert render_gbuffer(scene, away).coverage.max() == 0
