@@ -571,6 +571,13 @@ def brick_corner_view(m, t, h, rot, cam, bi, bj, bk, q):
             -(rot[0, 2] * dx + rot[1, 2] * dy + rot[2, 2] * dz))
 
 
+@jit
+def view_to_pixel(vx, vy, s, f, cx, cy, height):
+    """(column, row) continuous pixel coordinates, rows running down, of view point (vx, vy) at depth s > 0: the
+    inverse of cast_kernel's ray through a pixel."""
+    return cx + f * vx / s, height - (cy + f * vy / s)
+
+
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")
 def proxy_tiles_kernel(bstate, m, t, h, rot, cam, f, cx, cy, height, near, tile, lo, hi):
     """Where in the frame one surface may lie, per tile x tile pixels: lo / hi float64 lowered / raised to the
@@ -598,8 +605,7 @@ def proxy_tiles_kernel(bstate, m, t, h, rot, cam, f, cx, cy, height, near, tile,
                         if not s >= near:
                             behind += 1
                             continue
-                        x = cx + f * vx / s
-                        y = height - (cy + f * vy / s)   # rows run down
+                        x, y = view_to_pixel(vx, vy, s, f, cx, cy, height)
                         smin = min(smin, s)
                         smax = max(smax, s)
                         xmin = min(xmin, x)
@@ -618,8 +624,8 @@ def proxy_tiles_kernel(bstate, m, t, h, rot, cam, f, cx, cy, height, near, tile,
                                 if (sa >= near) == (sb >= near):
                                     continue
                                 w = (near - sa) / (sb - sa)
-                                x = cx + f * (ax + w * (bx - ax)) / near
-                                y = height - (cy + f * (ay + w * (by - ay)) / near)
+                                x, y = view_to_pixel(ax + w * (bx - ax), ay + w * (by - ay), near, f, cx, cy,
+                                                     height)
                                 smin = near
                                 xmin = min(xmin, x)
                                 xmax = max(xmax, x)

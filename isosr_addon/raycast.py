@@ -6,11 +6,11 @@ hold a surface project (proxy_tiles: a tile none reaches casts nothing), and for
 box (the nearest hit over surfaces wins, and marching stops at the nearest so far), marched in array-index
 space with a step of `step` voxels (skipping bricks, and inside the others trilinear cells, that lie wholly on
 the ray's side of the isovalue), and the first crossing of the isovalue in either direction (outside -> inside,
-or inside -> outside for a camera inside the solid) is refined by bisection. Normals are the outward gradient of the trilinear field
-by central differences at +-0.5 voxel; where the ray enters the box already inside the solid (the solid is cut
-by the box), the box face is the surface and its normal is the face's; where a cut-away opens the solid, the
-cut face is the surface, with the cut's normal. Ambient occlusion (ao.py) is computed in the same pass when
-asked for.
+or inside -> outside for a camera inside the solid) is refined by bisection. Normals are the outward gradient of
+the trilinear field by central differences at +-0.5 voxel; where the ray enters the box already inside the solid
+(the solid is cut by the box), the box face is the surface and its normal is the face's; where a cut-away opens
+the solid, the cut face is the surface, with the cut's normal. Ambient occlusion (ao.py) is computed in the same
+pass when asked for.
 """
 from __future__ import annotations
 
@@ -93,7 +93,7 @@ def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = No
     surface = np.empty((H, W), np.int32)
     count = np.zeros(H, np.int64)
     t0 = time.perf_counter()
-    tlo, thi = proxy_tiles(bricks, sp, camera) if skip_empty else (np.zeros((0, 0)),) * 2
+    tlo, thi = proxy_tiles(bricks, sp, camera) if skip_empty else NO_TILES
 
     def cast(kmap, es):
         cast_kernel(vols, bricks, cells, sp, clips, lut, camera.position, camera.rotation, camera.focal_px, cx, cy,
@@ -125,6 +125,9 @@ def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = No
     if scene.has_colors:
         g.diffuse_color, g.object_index = color, scene.object_index(surface)
     return g
+
+
+NO_TILES = (np.zeros((0, 0)),) * 2   # cast_kernel's (tlo, thi) for marching every camera ray in full
 
 
 def proxy_tiles(bricks, sp: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:

@@ -109,7 +109,16 @@ def no_proxy(monkeypatch):
     """Every camera ray marched from the camera, as before the proxy tiles (raycast.proxy_tiles)."""
     import isosr_addon.raycast as rc
 
-    monkeypatch.setattr(rc, "proxy_tiles", lambda bricks, sp, camera: (np.zeros((0, 0)),) * 2)
+    monkeypatch.setattr(rc, "proxy_tiles", lambda bricks, sp, camera: rc.NO_TILES)
+
+
+def tiles(scene, cam):
+    """The proxy tiles (lo, hi) of a scene seen by cam (raycast.proxy_tiles as it is at the call: no_proxy's
+    after it)."""
+    from isosr_addon.raycast import proxy_tiles
+
+    vols, bricks, cells, sp, clips, lut = scene.pack()
+    return proxy_tiles(bricks, sp, cam)
 
 
 def proxy_cases(sphere):
@@ -139,13 +148,12 @@ def test_proxy_tiles_change_the_cost_never_the_result(monkeypatch, sphere, edge_
     begins and stop it where the last ends: the passes are bit for bit those of marching from the camera, while
     most of a framed volume's tiles cast nothing."""
     from isosr_addon.kernels import PROXY_TILE
-    from isosr_addon.raycast import proxy_tiles
 
     cases = list(proxy_cases(sphere))
     fast = {}
     for k, (name, scene, cam) in enumerate(cases):
         g = fast[name] = render_gbuffer(scene, cam, edge_ssaa=edge_ssaa)
-        lo, hi = proxy_tiles(scene.pack()[1], scene.pack()[3], cam)
+        lo, hi = tiles(scene, cam)
         assert lo.shape == (-(-cam.height // PROXY_TILE), -(-cam.width // PROXY_TILE)), name
         # every covered pixel lies in a used tile, within its depths
         lo_px, hi_px = (a.repeat(PROXY_TILE, 0).repeat(PROXY_TILE, 1)[:cam.height, :cam.width] for a in (lo, hi))
@@ -167,7 +175,6 @@ def test_proxy_tiles_with_bricks_behind_and_around_the_camera(monkeypatch, spher
     the volume behind it) culls tiles, and both give the plain cast's passes bit for bit; a frame the volume
     misses casts nothing."""
     from conftest import SPHERE_C, SPHERE_R, camera_towards
-    from isosr_addon.raycast import proxy_tiles
     from isosr_addon.scene import Scene, Surface
 
     C = np.asarray(SPHERE_C)
@@ -175,18 +182,18 @@ def test_proxy_tiles_with_bricks_behind_and_around_the_camera(monkeypatch, spher
     inside = camera_towards(C, (1, 0, 0), 0.5, width=64, height=48, fov_deg=60)
     beside = camera_towards(C + [0, 0, SPHERE_R + 0.1], (1, 0, 0.02), 2.0, width=96, height=64, fov_deg=70)
     assert np.abs(beside.position - C).max() < SPHERE_R + 0.5   # in the volume's box (its narrow band's)
-    lo, hi = proxy_tiles(scene.pack()[1], scene.pack()[3], inside)
+    lo, hi = tiles(scene, inside)
     assert (lo <= inside.clip_start).all() and (hi > lo).all()
-    lo, hi = proxy_tiles(scene.pack()[1], scene.pack()[3], beside)
+    lo, hi = tiles(scene, beside)
     assert 0.05 < (lo <= hi).mean() < 0.95
     got = [render_gbuffer(scene, cam, edge_ssaa=2) for cam in (inside, beside)]
     assert got[0].coverage.mean() == 1.0 and 0.05 < got[1].coverage.mean() < 0.95
+    away = camera_towards(C + [0, 30.0, 0], (1, 0, 0), 10.0, width=64, height=48, fov_deg=40)
+    lo, hi = tiles(scene, away)
+    assert lo.shape == (6, 8) and not (lo <= hi).any()
+    assert render_gbuffer(scene, away).coverage.max() == 0
     no_proxy(monkeypatch)
     for g, cam in zip(got, (inside, beside)):
         want = render_gbuffer(scene, cam, edge_ssaa=2)
         for p in ("coverage", "depth", "normal", "surface"):
             np.testing.assert_array_equal(getattr(g, p), getattr(want, p), err_msg=p)
-    away = camera_towards(C + [0, 30.0, 0], (1, 0, 0), 10.0, width=64, height=48, fov_deg=40)
-    lo, hi = proxy_tiles(scene.pack()[1], scene.pack()[3], away)
-    assert lo.shape == (6, 8) and not (lo <= hi).any()
-    assert render_gbuffer(scene, away).coverage.max() == 0
