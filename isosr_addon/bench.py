@@ -30,6 +30,22 @@ from .passes import depth_range, network_channels
 from .pipeline import SRRenderer, SRSettings
 from .raycast import render_gbuffer
 
+# AO seed of the reference's frame 0 (frame i: + i), apart from every seed a scored row uses (the ray-cast rows:
+# the frame index; --sr ao: the sub-frame index, and REFINE_SEED + it). A row with the reference's seed shares
+# its per-pixel stratification, so its sample noise, and scores too high: 64 rays on vtk_neghip read 43.45 dB
+# AO / 58.47 dB colour against a same-seed reference and 40.72 / 57.27 against this one.
+REFERENCE_SEED = 1 << 28
+
+
+def reference_gbuffer(scene, camera, iso=None, frame: int = 0, ao_samples: int = 256, **kw):
+    """The reference passes of a bench frame: 2x2 spp, `ao_samples` AO rays, seeded apart from every scored row."""
+    return render_gbuffer(scene, camera, iso, ssaa=2, ao_samples=ao_samples, seed=REFERENCE_SEED + frame, **kw)
+
+
+def raycast_gbuffer(scene, camera, iso=None, frame: int = 0, ao_samples: int = 0, edge_ssaa: int = 0, **kw):
+    """A bench's full-size ray-cast row of a frame (`raycast AO k`, `..., edge AA`): AO seeded by the frame index."""
+    return render_gbuffer(scene, camera, iso, ao_samples=ao_samples, seed=frame, edge_ssaa=edge_ssaa, **kw)
+
 
 def _median_time(fn, frames: int, runs: int, slow_seconds: float) -> tuple[float, list]:
     """Median seconds per frame of fn(i) over runs (stops early once slow_seconds are spent); last outputs."""
@@ -106,13 +122,13 @@ def run_bench(volume, iso: float, cameras, ao_counts=(16, 64, 256), networks=("f
         log(f"{name}: {secs:.3f} s/frame ({n_timed} timed frames)")
 
     top = max(ao_counts)
-    secs, ref, n = _median_time(lambda i: render_gbuffer(volume, cameras[i], iso, ssaa=2, ao_samples=top, seed=i),
-                                N, runs, slow_seconds)
+    secs, ref, n = _median_time(lambda i: reference_gbuffer(volume, cameras[i], iso, i, top), N, runs,
+                                slow_seconds)
     add(f"reference (2x2 spp, AO {top})", "reference", secs, [enc(g) for g in ref], n)
     for edge, tag in ((0, ""), (SRSettings().edge_ssaa, ", edge AA")):
         for k in sorted(ao_counts) + [0]:
-            secs, outs, n = _median_time(lambda i: render_gbuffer(volume, cameras[i], iso, ao_samples=k, seed=i,
-                                                                  edge_ssaa=edge), N, runs, slow_seconds)
+            secs, outs, n = _median_time(lambda i: raycast_gbuffer(volume, cameras[i], iso, i, k, edge), N, runs,
+                                         slow_seconds)
             add(f"raycast AO {k}{tag}" if k else f"raycast no AO{tag}", "raycast", secs, [enc(g) for g in outs], n)
 
     flops = {}
@@ -148,8 +164,8 @@ def run_bench(volume, iso: float, cameras, ao_counts=(16, 64, 256), networks=("f
             log("Cycles: bpy is not available, skipped")
         if scene is not None:
             # Cycles' AO has no distance falloff: its AO is also scored against our reference without falloff
-            no_falloff = [enc(render_gbuffer(volume, cameras[i], iso, ssaa=2, ao_samples=top, ao_falloff=False,
-                                             seed=i)) for i in range(N)]
+            no_falloff = [enc(reference_gbuffer(volume, cameras[i], iso, i, top, ao_falloff=False))
+                          for i in range(N)]
             cycles_ref.render(scene, cameras[0].with_size(8, 8), 1)   # Volume to Mesh once, outside the timing
             for k in sorted(cycles_samples):
                 secs, outs, n = _median_time(lambda i: cycles_ref.render(scene, cameras[i], k)[0], N, runs,

@@ -25,6 +25,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import bench_ao  # noqa: E402
 from readme_block import add_table_args, emit_table  # noqa: E402
 from isosr_addon.atomic import write_json_atomic  # noqa: E402
+from isosr_addon.bench import raycast_gbuffer  # noqa: E402
 from isosr_addon.metrics import frame_metrics  # noqa: E402
 from isosr_addon.pipeline import SRRenderer, SRSettings  # noqa: E402
 from isosr_addon.raycast import render_gbuffer  # noqa: E402
@@ -55,7 +56,7 @@ def evaluate(name: str, size, frames: int, scored: list[int], rays: int, bilater
         floor = bench_ao.floor(vol, name, iso, cams[i], i, rays, enc, edge_ssaa)
         second = bench_ao.cached_frame(["second", name, iso, cams[i].to_dict(), i], lambda: enc(
             render_gbuffer(vol, cams[i], iso, ssaa=2, ao_samples=256, seed=1000 + i)))
-        ray64 = enc(render_gbuffer(vol, cams[i], iso, ao_samples=64, seed=i, edge_ssaa=edge_ssaa))
+        ray64 = enc(raycast_gbuffer(vol, cams[i], iso, i, 64, edge_ssaa))
         bil = enc(frame.gbuffer)
         row = dict(frame=i + 1)
         for key, pred, gt in (("reference_vs_second_seed", second, ref), ("floor", floor, ref),

@@ -26,7 +26,7 @@ sys.path.insert(0, ROOT)
 
 from isosr_addon import aosr  # noqa: E402
 from isosr_addon.atomic import atomic_write, write_json_atomic  # noqa: E402
-from isosr_addon.bench import pareto  # noqa: E402
+from isosr_addon.bench import REFERENCE_SEED, pareto, raycast_gbuffer, reference_gbuffer  # noqa: E402
 from isosr_addon.camera import orbit_path  # noqa: E402
 from isosr_addon.metrics import frame_metrics  # noqa: E402
 from isosr_addon.passes import depth_range, network_channels  # noqa: E402
@@ -78,10 +78,10 @@ def cached_frame(key: list, render) -> np.ndarray:
 
 
 def reference(vol, name: str, iso: float, cam, i: int, enc) -> np.ndarray:
-    """The reference frame (2x2 spp, 256 AO rays) in the network encoding, cached (same volume, camera and seed
+    """The reference frame (bench.reference_gbuffer) in the network encoding, cached (same volume, camera and seed
     give the same frame)."""
-    return cached_frame([name, iso, cam.to_dict(), i],
-                        lambda: enc(render_gbuffer(vol, cam, iso, ssaa=2, ao_samples=256, seed=i)))
+    return cached_frame([name, iso, cam.to_dict(), i, "seed", REFERENCE_SEED + i],
+                        lambda: enc(reference_gbuffer(vol, cam, iso, i)))
 
 
 def floor(vol, name: str, iso: float, cam, i: int, rays: int, enc, edge_ssaa: int = 0) -> np.ndarray:
@@ -159,7 +159,7 @@ def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], lo
         if i in ref:
             for method, (k, edge) in raycasts.items():
                 t0 = time.perf_counter()
-                g = render_gbuffer(vol, cams[i], iso, ssaa=ssaa, ao_samples=k, seed=i, edge_ssaa=edge)
+                g = raycast_gbuffer(vol, cams[i], iso, i, k, edge, ssaa=ssaa)
                 SHADING.frame(g, cams[i])   # timed as the pipeline's frames are: passes and the shaded Combined
                 ts[method].append(time.perf_counter() - t0)
                 outs[method][i] = enc(g)

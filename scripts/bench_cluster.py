@@ -25,11 +25,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 from isosr_addon.atomic import write_json_atomic  # noqa: E402
+from isosr_addon.bench import reference_gbuffer  # noqa: E402
 from isosr_addon.camera import orbit_path, save_camera_path  # noqa: E402
 from isosr_addon.metrics import frame_metrics  # noqa: E402
 from isosr_addon.passes import depth_range, network_channels  # noqa: E402
 from isosr_addon.pipeline import SRRenderer, SRSettings  # noqa: E402
-from isosr_addon.raycast import render_gbuffer  # noqa: E402
 from isosr_addon.volume import load_volume  # noqa: E402
 
 
@@ -86,7 +86,7 @@ def fidelity(args) -> dict:
     def passes(f):   # Combined and every pass in the network encoding (depth over the path's range, 0..1)
         return [f.combined, *network_channels(f.gbuffer, near, far, with_ao=True)]
 
-    refs = {i: network_channels(render_gbuffer(vol, cams[i], args.iso, ssaa=2, ao_samples=256, seed=i),
+    refs = {i: network_channels(reference_gbuffer(vol, cams[i], args.iso, i),
                                 near, far, with_ao=True) for i in scored}
 
     def colour_psnr(frames):

@@ -20,6 +20,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 from isosr_addon.atomic import atomic_write  # noqa: E402
+from isosr_addon.bench import reference_gbuffer  # noqa: E402
 from isosr_addon.camera import orbit_path  # noqa: E402
 from isosr_addon.cli import main as cli  # noqa: E402
 from isosr_addon.exr import read_exr  # noqa: E402
@@ -28,7 +29,6 @@ from isosr_addon.metrics import colour, masked_psnr  # noqa: E402
 from isosr_addon.passes import LAYER, mask_from_coverage  # noqa: E402
 from isosr_addon.pipeline import Shading  # noqa: E402
 from isosr_addon.pngio import write_png  # noqa: E402
-from isosr_addon.raycast import render_gbuffer  # noqa: E402
 from isosr_addon.volume import load_volume  # noqa: E402
 
 # neghip, not the nut the tests use: its lobes occlude each other (at 64 rays a tenth of its pixels have AO < 0.8
@@ -87,7 +87,7 @@ def main():
     cam = orbit_path(c, r, FRAMES, *SIZE, azimuth_start=30.0, azimuth_end=390.0, elevation=30.0,
                      distance=DISTANCE)[SHOWN - 1]
     t0 = time.perf_counter()
-    ref = render_gbuffer(vol, cam, ISO, ssaa=2, ao_samples=256, seed=SHOWN - 1)
+    ref = reference_gbuffer(vol, cam, ISO, SHOWN - 1)
     t_ref = time.perf_counter() - t0
     ref_combined = Shading()(ref.view_normal, ref.coverage, ref.ao)
     ref_grey = grey_colour(mask_from_coverage(ref.coverage), ref.view_normal, ref.ao)

@@ -22,11 +22,11 @@ sys.path.insert(0, ROOT)
 
 from isosr_addon import sr  # noqa: E402
 from isosr_addon.atomic import write_json_atomic  # noqa: E402
+from isosr_addon.bench import reference_gbuffer  # noqa: E402
 from isosr_addon.camera import orbit_path  # noqa: E402
 from isosr_addon.metrics import frame_metrics  # noqa: E402
 from isosr_addon.passes import network_channels  # noqa: E402
 from isosr_addon.pipeline import SRRenderer, SRSettings  # noqa: E402
-from isosr_addon.raycast import render_gbuffer  # noqa: E402
 from isosr_addon.training.dataset import VALIDATION_VOLUMES  # noqa: E402
 from isosr_addon.volume import load_volume  # noqa: E402
 
@@ -99,7 +99,7 @@ def evaluate(models: dict, size, frames: int) -> dict:
             if i == 0:
                 continue
             ren = next(iter(rens.values()))
-            gt = network_channels(render_gbuffer(vol, cams[i], iso, ssaa=2, ao_samples=64, seed=i),
+            gt = network_channels(reference_gbuffer(vol, cams[i], iso, i, 64),
                                   ren.near, ren.far, with_ao=True)
             for m in models:
                 scores[m].append(frame_metrics(hr[m][:, :size[1], :size[0]], gt, ssim=False))

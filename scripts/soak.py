@@ -17,11 +17,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 from isosr_addon.atomic import write_json_atomic  # noqa: E402
+from isosr_addon.bench import reference_gbuffer  # noqa: E402
 from isosr_addon.camera import orbit_path  # noqa: E402
 from isosr_addon.metrics import frame_metrics  # noqa: E402
 from isosr_addon.passes import depth_range, network_channels  # noqa: E402
 from isosr_addon.pipeline import SRRenderer, SRSettings  # noqa: E402
-from isosr_addon.raycast import render_gbuffer  # noqa: E402
 from isosr_addon.volume import load_volume  # noqa: E402
 
 
@@ -44,7 +44,7 @@ def soak(vol, iso, cams, settings, checks) -> dict:
         bad += int(not (np.isfinite(f.combined).all() and np.isfinite(f.gbuffer.depth).all()))
         rss.append(rss_mb())
         if i + 1 in checks:
-            ref = network_channels(render_gbuffer(vol, cams[i], iso, ssaa=2, ao_samples=256, seed=i), near, far,
+            ref = network_channels(reference_gbuffer(vol, cams[i], iso, i), near, far,
                                    with_ao=True)
             psnr[i + 1] = colour_psnr(f, ref)
     # drift at the same view: the last frame after the whole run against the same frame rendered fresh (a new

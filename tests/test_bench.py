@@ -4,8 +4,9 @@ import os
 
 import numpy as np
 
-from isosr_addon.bench import pareto, run_bench, write_report
+from isosr_addon.bench import pareto, raycast_gbuffer, reference_gbuffer, run_bench, write_report
 from isosr_addon.camera import orbit_path
+from isosr_addon.raycast import render_gbuffer
 from isosr_addon.volume import load_volume
 
 from conftest import ROOT
@@ -19,6 +20,26 @@ def test_pareto_front_keeps_only_unbeaten_methods():
     rows = [row("ref", 10, 99, "reference"), row("slow good", 5, 40), row("fast bad", 0.1, 20),
             row("dominated", 1.0, 19), row("middle", 0.5, 30), row("tie slower", 0.6, 30)]
     assert pareto(rows) == ["slow good", "fast bad", "middle"]
+
+
+def test_reference_shares_no_sample_noise_with_the_rows_it_scores():
+    # A ray-cast row that shares the reference's AO stratification (same seed, same pixel) shares its noise: its
+    # error against the reference reads about half that of the same row with any other seed (measured: 0.45-0.53
+    # at 64 rays; vtk_neghip at 1080p read 2.7 dB AO too high). Rows as the benches render them must score as
+    # an independent seed does.
+    vol = load_volume(os.path.join(ROOT, "demo_data", "vtk_nut.vdb"))
+    c, r = vol.bounding_sphere()
+    cams = orbit_path(c, r, 3, 128, 96, azimuth_start=30, azimuth_end=40, elevation=25)
+    bench_err, other_err = 0.0, 0.0
+    for i, cam in enumerate(cams):
+        ref = reference_gbuffer(vol, cam, 135.44, i)
+        row = raycast_gbuffer(vol, cam, 135.44, i, 64, 2)
+        others = [render_gbuffer(vol, cam, 135.44, ao_samples=64, seed=s, edge_ssaa=2) for s in (101, 202, 303)]
+        inside = (ref.coverage > 0.99) & (row.coverage > 0.99)
+        bench_err += np.mean((row.ao - ref.ao)[inside] ** 2)
+        other_err += np.mean([np.mean((o.ao - ref.ao)[inside] ** 2) for o in others])
+    assert other_err > 0
+    assert 0.75 < bench_err / other_err < 1.33
 
 
 def test_tiny_bench_end_to_end(tmp_path):
