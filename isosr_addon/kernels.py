@@ -233,14 +233,16 @@ def march(vol, bstate, cells, bsize, sign, iso, ox, oy, oz, dx, dy, dz, s0, s1, 
                 run = skippable_run(bstate, cells, want, px, py, pz, ix, iy, iz, ci, cj, ck, 1.0, s1 - s)
         if run >= 0.0:
             # Back onto the plain march's sample grid s0 + n*ds, so skipping changes the cost and never which
-            # sample first crosses (only the bisection bracket starts at the run's end).
+            # sample first crosses.
             s_prev = s + run
             n = max(n + 1, int(math.ceil((s_prev - s0) / ds)))
             s = s0 + n * ds
             continue
         g = sign * (trilinear(vol, px, py, pz) - iso)
         if (g > 0.0) != out0:
-            a = s_prev
+            # The bracket is the grid's, [sample n - 1, n], however the march got here: that sample lies in a
+            # skipped run or was sampled on our side, so skipping and the proxy's start never move the hit.
+            a = s0 + (n - 1) * ds
             b = s
             for _ in range(nbisect):
                 m = 0.5 * (a + b)
@@ -558,12 +560,13 @@ PROXY_MARGIN = 1e-5   # relative depth margin of a tile's interval, beyond float
 
 
 @jit
-def brick_corner_view(m, t, h, rot, cam, bi, bj, bk, q):
-    """View coordinates (x, y, depth) of corner q (bit 0: +x, 1: +y, 2: +z) of brick (bi, bj, bk): array index
-    [8 b, min(8 b + 8, h)] per axis, world = m idx + t; rot camera -> world (orthonormal, looking down -Z)."""
-    ix = min(8.0 * (bi + (q & 1)), h[0])
-    iy = min(8.0 * (bj + ((q >> 1) & 1)), h[1])
-    iz = min(8.0 * (bk + (q >> 2)), h[2])
+def brick_corner_view(m, t, h, rot, cam, size, bi, bj, bk, q):
+    """View coordinates (x, y, depth) of corner q (bit 0: +x, 1: +y, 2: +z) of brick (bi, bj, bk) of size^3
+    cells: array index [size b, min(size (b + 1), h)] per axis, world = m idx + t; rot camera -> world
+    (orthonormal, looking down -Z)."""
+    ix = min(size * (bi + (q & 1)), h[0])
+    iy = min(size * (bj + ((q >> 1) & 1)), h[1])
+    iz = min(size * (bk + (q >> 2)), h[2])
     dx = m[0, 0] * ix + m[0, 1] * iy + m[0, 2] * iz + t[0] - cam[0]
     dy = m[1, 0] * ix + m[1, 1] * iy + m[1, 2] * iz + t[1] - cam[1]
     dz = m[2, 0] * ix + m[2, 1] * iy + m[2, 2] * iz + t[2] - cam[2]
@@ -579,9 +582,9 @@ def view_to_pixel(vx, vy, s, f, cx, cy, height):
 
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")
-def proxy_tiles_kernel(bstate, m, t, h, rot, cam, f, cx, cy, height, near, tile, lo, hi):
+def proxy_tiles_kernel(bstate, size, m, t, h, rot, cam, f, cx, cy, height, near, tile, lo, hi):
     """Where in the frame one surface may lie, per tile x tile pixels: lo / hi float64 lowered / raised to the
-    min / max view depth of every brick not wholly outside (bstate != 1) over the tiles its bounding rectangle,
+    min / max view depth of every brick (of size^3 cells) not wholly outside (bstate != 1) over the tiles its bounding rectangle,
     grown by a pixel, overlaps. A camera ray from outside the solid hits the surface (or a face of the box or of
     a cut-away, where the solid is cut) only in such a brick, and rays see only depths >= near (the caller's
     clip_start, a little less): so a brick is taken as its part at depth >= near, the convex hull of its corners
@@ -601,7 +604,7 @@ def proxy_tiles_kernel(bstate, m, t, h, rot, cam, f, cx, cy, height, near, tile,
                     xmin, xmax, ymin, ymax = np.inf, -np.inf, np.inf, -np.inf
                     behind = 0
                     for q in range(8):
-                        vx, vy, s = brick_corner_view(m, t, h, rot, cam, bi, bj, bk, q)
+                        vx, vy, s = brick_corner_view(m, t, h, rot, cam, size, bi, bj, bk, q)
                         if not s >= near:
                             behind += 1
                             continue
@@ -619,8 +622,8 @@ def proxy_tiles_kernel(bstate, m, t, h, rot, cam, f, cx, cy, height, near, tile,
                             for axis in range(3):
                                 if q & (1 << axis):
                                     continue
-                                ax, ay, sa = brick_corner_view(m, t, h, rot, cam, bi, bj, bk, q)
-                                bx, by, sb = brick_corner_view(m, t, h, rot, cam, bi, bj, bk, q | (1 << axis))
+                                ax, ay, sa = brick_corner_view(m, t, h, rot, cam, size, bi, bj, bk, q)
+                                bx, by, sb = brick_corner_view(m, t, h, rot, cam, size, bi, bj, bk, q | (1 << axis))
                                 if (sa >= near) == (sb >= near):
                                     continue
                                 w = (near - sa) / (sb - sa)

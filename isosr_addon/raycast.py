@@ -93,7 +93,7 @@ def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = No
     surface = np.empty((H, W), np.int32)
     count = np.zeros(H, np.int64)
     t0 = time.perf_counter()
-    tlo, thi = proxy_tiles(bricks, sp, camera) if skip_empty else NO_TILES
+    tlo, thi = proxy_tiles(scene.proxy(), sp, camera) if skip_empty else NO_TILES
 
     def cast(kmap, es):
         cast_kernel(vols, bricks, cells, sp, clips, lut, camera.position, camera.rotation, camera.focal_px, cx, cy,
@@ -130,10 +130,10 @@ def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = No
 NO_TILES = (np.zeros((0, 0)),) * 2   # cast_kernel's (tlo, thi) for marching every camera ray in full
 
 
-def proxy_tiles(bricks, sp: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+def proxy_tiles(proxy, sp: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
     """(lo, hi) (ceil(H / PROXY_TILE), ceil(W / PROXY_TILE)) float64: per tile of the frame, the view depths
     between which its camera rays may meet a surface of the packed scene (kernels.proxy_tiles_kernel; lo > hi:
-    none), so that the cast marches only there."""
+    none), so that the cast marches only there. proxy: per surface (brick state, brick size), Scene.proxy."""
     H, W = camera.height, camera.width
     parts = 2 * numba.get_num_threads()   # partial tiles, one per slab set of bricks (the kernel's threads)
     lo = np.full((parts, -(-H // PROXY_TILE), -(-W // PROXY_TILE)), np.inf)
@@ -143,8 +143,9 @@ def proxy_tiles(bricks, sp: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.
     near = (1.0 - 1e-6) * float(camera.clip_start)   # rays start at clip_start
     for j in range(sp.shape[0]):
         m, t, h = sp[j, SP_M:SP_M + 9].reshape(3, 3), sp[j, SP_T:SP_T + 3], sp[j, SP_H:SP_H + 3]
-        proxy_tiles_kernel(bricks[j], m, t, h, rot, pos, float(camera.focal_px), float(cx), float(cy), float(H),
-                           near, PROXY_TILE, lo, hi)
+        state, size = proxy[j]
+        proxy_tiles_kernel(state, float(size), m, t, h, rot, pos, float(camera.focal_px), float(cx), float(cy),
+                           float(H), near, PROXY_TILE, lo, hi)
     return lo.min(0), hi.max(0)
 
 

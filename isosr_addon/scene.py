@@ -148,6 +148,7 @@ class Scene:
     surfaces: list
     clips: list = field(default_factory=list)
     _packed: tuple | None = field(default=None, repr=False)
+    _proxy: tuple | None = field(default=None, repr=False)
 
     def __post_init__(self):
         if not self.surfaces:
@@ -248,6 +249,12 @@ class Scene:
                 cells += [_PAD_CELLS] * (MAX_SURFACES - len(cells))
             self._packed = (tuple(values), tuple(bricks), tuple(cells), sp, clips, lut)
         return self._packed
+
+    def proxy(self) -> tuple:
+        """Per surface (brick state, brick size): what the cast's proxy tiles project (Volume.proxy_state)."""
+        if self._proxy is None:
+            self._proxy = tuple(s.volume.proxy_state(s.iso) for s in self.surfaces)
+        return self._proxy
 
 
 def as_scene(volume_or_scene, iso=None) -> Scene:

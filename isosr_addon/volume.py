@@ -25,6 +25,11 @@ from .errors import IsoSRError
 
 PAD = 1
 BRICK = 8
+# The cast's proxy (raycast.proxy_tiles) projects bricks of PROXY_BRICK^3 cells where a volume has at most
+# PROXY_FINE_BRICKS of them, else the march's: finer bricks bound a small volume's surface more tightly in the
+# frame, at a cost per brick that a large volume's count would not repay.
+PROXY_BRICK = 4
+PROXY_FINE_BRICKS = 1 << 16
 # A dense copy beyond this many voxels (2 GiB of float32) is refused rather than swapping the machine.
 MAX_DENSE_VOXELS = 512 * 1024 * 1024
 SCALAR_GRID_TYPES = ("FloatGrid", "DoubleGrid", "Int32Grid", "Int64Grid")
@@ -72,6 +77,7 @@ class Volume:
     # route places its Volume-to-Mesh helper with it.
     object_matrix: np.ndarray = field(default_factory=lambda: np.eye(4))
     _bricks: tuple | None = field(default=None, repr=False)
+    _proxy_bricks: tuple | None = field(default=None, repr=False)   # bricks(PROXY_BRICK), where proxy_state uses it
     # uniform_cells per (isovalue, sign); not copied by dataclasses.replace, so new values never meet old bits
     _cells: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
@@ -114,16 +120,30 @@ class Volume:
         core = self.values[PAD:-PAD, PAD:-PAD, PAD:-PAD]
         return float(core.min()), float(core.max())
 
-    def bricks(self) -> tuple[np.ndarray, np.ndarray]:
+    def bricks(self, size: int = BRICK) -> tuple[np.ndarray, np.ndarray]:
         """Per-brick min and max of the trilinear field, (bx, by, bz) float32 each; brick b covers the cells
-        [b*BRICK, (b+1)*BRICK) of the array, so its range bounds every trilinear sample inside it."""
-        if self._bricks is None:
-            self._bricks = _brick_minmax(self.values, BRICK)
-        return self._bricks
+        [b*size, (b+1)*size) of the array, so its range bounds every trilinear sample inside it. Kept for BRICK
+        and PROXY_BRICK."""
+        if size == BRICK:
+            if self._bricks is None:
+                self._bricks = _brick_minmax(self.values, BRICK)
+            return self._bricks
+        if size == PROXY_BRICK:
+            if self._proxy_bricks is None:
+                self._proxy_bricks = _brick_minmax(self.values, PROXY_BRICK)
+            return self._proxy_bricks
+        return _brick_minmax(self.values, size)
 
-    def brick_state(self, iso: float) -> np.ndarray:
-        """(bx, by, bz) int8 per brick: +1 all outside, -1 all inside, 0 the isosurface may cross it."""
-        bmin, bmax = self.bricks()
+    def proxy_state(self, iso: float) -> tuple[np.ndarray, int]:
+        """(brick_state(iso, size), size): the bricks the cast's proxy tiles project (PROXY_FINE_BRICKS)."""
+        fine = int(np.prod([max(1, -(-(n - 1) // PROXY_BRICK)) for n in self.values.shape]))
+        size = PROXY_BRICK if fine <= PROXY_FINE_BRICKS else BRICK
+        return self.brick_state(iso, size), size
+
+    def brick_state(self, iso: float, size: int = BRICK) -> np.ndarray:
+        """(bx, by, bz) int8 per brick of size^3 cells: +1 all outside, -1 all inside, 0 the isosurface may cross
+        it."""
+        bmin, bmax = self.bricks(size)
         g_lo = np.minimum(self.sign * (bmin - iso), self.sign * (bmax - iso))
         g_hi = np.maximum(self.sign * (bmin - iso), self.sign * (bmax - iso))
         state = np.zeros(bmin.shape, np.int8)
@@ -135,7 +155,8 @@ class Volume:
         """This grid moved by a (4, 4) object matrix (Blender's matrix_world): a new placement sharing the values,
         brick ranges and cell bits, which depend on the values only (a moving object is placed every frame)."""
         m = np.asarray(matrix, np.float64)
-        out = replace(self, index_to_world=m @ self.index_to_world, object_matrix=m, _bricks=self.bricks())
+        out = replace(self, index_to_world=m @ self.index_to_world, object_matrix=m, _bricks=self.bricks(),
+                      _proxy_bricks=self._proxy_bricks)
         out._cells = self._cells
         return out
 

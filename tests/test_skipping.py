@@ -9,6 +9,14 @@ from isosr_addon.camera import orbit_path
 from isosr_addon.raycast import render_gbuffer
 from isosr_addon.volume import load_volume
 
+PASSES = ("coverage", "depth", "position", "normal", "view_normal", "surface")
+
+
+def assert_same_passes(got, want, name=""):
+    """Every geometry pass bit for bit: skipping and the proxy tiles change the cost, never the result."""
+    for p in PASSES:
+        np.testing.assert_array_equal(getattr(got, p), getattr(want, p), err_msg=f"{name}: {p}")
+
 
 @pytest.mark.parametrize("iso,elev", [(135.44, 25.0), (60.0, -40.0), (220.0, 80.0)])
 def test_skipping_matches_plain_march(iso, elev):
@@ -19,10 +27,8 @@ def test_skipping_matches_plain_march(iso, elev):
     state = vol.brick_state(iso)
     assert (state != 0).mean() > 0.2  # skipping really happens here
     plain = render_gbuffer(vol, cam, iso, step=0.5, skip_empty=False)
-    assert np.array_equal(fast.hit, plain.hit) and fast.hit.sum() > 100
-    # only the bisection bracket differs: depth within a step / 2^10
-    assert np.abs(fast.depth - plain.depth).max() < 0.5 / 1024 * vol.voxel_size.max()
-    assert np.abs(fast.normal - plain.normal).max() < 1e-2
+    assert fast.hit.sum() > 100
+    assert_same_passes(fast, plain)   # the bisection brackets the grid's samples, however the march got there
 
 
 def test_brick_ranges_equal_the_cell_corner_definition_in_a_fraction_of_the_memory():
@@ -92,12 +98,12 @@ def test_cell_skipping_alone_matches_plain_march(monkeypatch, iso, elev):
     c, r = vol.bounding_sphere()
     cam = orbit_path(c, r, 1, 120, 90, azimuth_start=20.0, elevation=elev, distance=1.6)[0]
     plain = render_gbuffer(vol, cam, iso, step=0.5, skip_empty=False)
-    monkeypatch.setattr(Volume, "brick_state", lambda self, iso: np.zeros(self.bricks()[0].shape, np.int8))
+    monkeypatch.setattr(Volume, "brick_state", lambda self, iso, size=8: np.zeros(self.bricks(size)[0].shape,
+                                                                                  np.int8))
     cells = render_gbuffer(vol, cam, iso, step=0.5)
     assert corner_uniform(vol.values, vol.sign, iso).mean() > 0.8   # the cells skip most of the box
-    assert np.array_equal(cells.hit, plain.hit) and cells.hit.sum() > 100
-    assert np.abs(cells.depth - plain.depth).max() < 0.5 / 1024 * vol.voxel_size.max()
-    assert np.abs(cells.normal - plain.normal).max() < 1e-2
+    assert cells.hit.sum() > 100
+    assert_same_passes(cells, plain)
     # the march reads the bits: with every cell marked uniform, rays walk through the surface
     real = Volume.uniform_cells
     monkeypatch.setattr(Volume, "uniform_cells", lambda self, iso: np.full_like(real(self, iso), 255))
@@ -109,7 +115,7 @@ def no_proxy(monkeypatch):
     """Every camera ray marched from the camera, as before the proxy tiles (raycast.proxy_tiles)."""
     import isosr_addon.raycast as rc
 
-    monkeypatch.setattr(rc, "proxy_tiles", lambda bricks, sp, camera: rc.NO_TILES)
+    monkeypatch.setattr(rc, "proxy_tiles", lambda proxy, sp, camera: rc.NO_TILES)
 
 
 def tiles(scene, cam):
@@ -117,8 +123,7 @@ def tiles(scene, cam):
     after it)."""
     from isosr_addon.raycast import proxy_tiles
 
-    vols, bricks, cells, sp, clips, lut = scene.pack()
-    return proxy_tiles(bricks, sp, cam)
+    return proxy_tiles(scene.proxy(), scene.pack()[3], cam)
 
 
 def proxy_cases(sphere):
@@ -164,9 +169,10 @@ def test_proxy_tiles_change_the_cost_never_the_result(monkeypatch, sphere, edge_
     no_proxy(monkeypatch)
     for name, scene, cam in cases:
         want, got = render_gbuffer(scene, cam, edge_ssaa=edge_ssaa), fast[name]
-        for p in ("coverage", "depth", "position", "normal", "view_normal", "surface"):
-            np.testing.assert_array_equal(getattr(got, p), getattr(want, p), err_msg=f"{name}: {p}")
+        assert_same_passes(got, want, name)
         assert got.meta["primary_rays"] == want.meta["primary_rays"]
+        # and the march of every sample, skipping nothing
+        assert_same_passes(got, render_gbuffer(scene, cam, edge_ssaa=edge_ssaa, skip_empty=False), name)
 
 
 def test_proxy_tiles_with_bricks_behind_and_around_the_camera(monkeypatch, sphere):
@@ -194,6 +200,4 @@ def test_proxy_tiles_with_bricks_behind_and_around_the_camera(monkeypatch, spher
     assert render_gbuffer(scene, away).coverage.max() == 0
     no_proxy(monkeypatch)
     for g, cam in zip(got, (inside, beside)):
-        want = render_gbuffer(scene, cam, edge_ssaa=2)
-        for p in ("coverage", "depth", "normal", "surface"):
-            np.testing.assert_array_equal(getattr(g, p), getattr(want, p), err_msg=p)
+        assert_same_passes(g, render_gbuffer(scene, cam, edge_ssaa=2))
