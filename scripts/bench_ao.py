@@ -1,5 +1,6 @@
 """Full-resolution geometry with super-resolved AO (`--sr ao`) against its baselines, on whole frames of the
-held-out (validation) volumes, a slow orbit, scored against the reference (ray-caster, 2x2 spp, 256 AO rays).
+held-out (validation) volumes, a slow orbit, scored against the reference (ray-caster, 2x2 spp, 256 AO rays,
+seeded apart from every row it scores: bench.reference_gbuffer).
 
 Every pipeline method renders all frames in order (the accumulation and the networks carry their state); the
 reference and the full-resolution ray-casts (no state) render only the scored frames. All methods render in
