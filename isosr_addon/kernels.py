@@ -584,14 +584,14 @@ def view_to_pixel(vx, vy, s, f, cx, cy, height):
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")
 def proxy_tiles_kernel(bstate, size, m, t, h, rot, cam, f, cx, cy, height, near, tile, lo, hi):
     """Where in the frame one surface may lie, per tile x tile pixels: lo / hi float64 lowered / raised to the
-    min / max view depth of every brick (of size^3 cells) not wholly outside (bstate != 1) over the tiles its bounding rectangle,
-    grown by a pixel, overlaps. A camera ray from outside the solid hits the surface (or a face of the box or of
-    a cut-away, where the solid is cut) only in such a brick, and rays see only depths >= near (the caller's
-    clip_start, a little less): so a brick is taken as its part at depth >= near, the convex hull of its corners
-    there and of its edges' crossings of that plane, whose projection those points bound and whose depth they
-    bound (depth is linear); a brick wholly nearer is left out. Marching each ray between its tile's lo and hi
-    then finds what marching it from the camera does. lo, hi (P, TH, TW): P partial results, part p from the
-    brick slabs bi = p, p + P, ... (the caller takes the min / max over P)."""
+    min / max view depth of every brick (of size^3 cells) not wholly outside (bstate != 1) over the tiles its
+    bounding rectangle, grown by a pixel, overlaps. A camera ray from outside the solid hits the surface (or a
+    face of the box or of a cut-away, where the solid is cut) only in such a brick, and rays see only depths >=
+    near (the caller's clip_start, a little less): so a brick is taken as its part at depth >= near, the convex
+    hull of its corners there and of its edges' crossings of that plane, whose projection those points bound and
+    whose depth they bound (depth is linear); a brick wholly nearer is left out. Marching each ray between its
+    tile's lo and hi then finds what marching it from the camera does. lo, hi (P, TH, TW): P partial results,
+    part p from the brick slabs bi = p, p + P, ... (the caller takes the min / max over P)."""
     nbx, nby, nbz = bstate.shape
     parts, th, tw = lo.shape
     for p in nb.prange(parts):

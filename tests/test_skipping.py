@@ -147,18 +147,31 @@ def proxy_cases(sphere):
     yield "nested, plane cut", nested, camera_towards(C, (0, 0.2, 1), 10.0, width=81, height=64, fov_deg=50)
 
 
-@pytest.mark.parametrize("edge_ssaa", [0, 2])
-def test_proxy_tiles_change_the_cost_never_the_result(monkeypatch, sphere, edge_ssaa):
+@pytest.mark.parametrize("edge_ssaa,proxy_brick", [(0, 4), (2, 8)])
+def test_proxy_tiles_change_the_cost_never_the_result(monkeypatch, sphere, edge_ssaa, proxy_brick):
     """The proxy tiles start each camera ray's march on its own sample grid where a brick that may hold a surface
     begins and stop it where the last ends: the passes are bit for bit those of marching from the camera, while
-    most of a framed volume's tiles cast nothing."""
+    most of a framed volume's tiles cast nothing; with the small volumes' 4^3 bricks and with the march's 8^3."""
+    import isosr_addon.volume as V
     from isosr_addon.kernels import PROXY_TILE
+    from isosr_addon.raycast import proxy_tiles
 
+    if proxy_brick == V.BRICK:
+        monkeypatch.setattr(V, "PROXY_FINE_BRICKS", 0)
     cases = list(proxy_cases(sphere))
     fast = {}
     for k, (name, scene, cam) in enumerate(cases):
+        assert {size for _, size in scene.proxy()} == {proxy_brick}, name
         g = fast[name] = render_gbuffer(scene, cam, edge_ssaa=edge_ssaa)
         lo, hi = tiles(scene, cam)
+        if proxy_brick < V.BRICK:   # inside the 8^3 bricks' tiles and depths, and on the framed views fewer
+            c_lo, c_hi = proxy_tiles([(s.volume.brick_state(s.iso), V.BRICK) for s in scene.surfaces],
+                                     scene.pack()[3], cam)
+            used = lo <= hi
+            assert (c_lo[used] <= c_hi[used]).all(), name
+            assert (lo[used] >= c_lo[used] * (1 - 1e-9)).all() and (hi[used] <= c_hi[used] * (1 + 1e-9)).all()
+            if k < 2:
+                assert used.mean() < (c_lo <= c_hi).mean(), name
         assert lo.shape == (-(-cam.height // PROXY_TILE), -(-cam.width // PROXY_TILE)), name
         # every covered pixel lies in a used tile, within its depths
         lo_px, hi_px = (a.repeat(PROXY_TILE, 0).repeat(PROXY_TILE, 1)[:cam.height, :cam.width] for a in (lo, hi))
