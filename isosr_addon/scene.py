@@ -251,9 +251,14 @@ class Scene:
         return self._packed
 
     def proxy(self) -> tuple:
-        """Per surface (brick state, brick size): what the cast's proxy tiles project (Volume.proxy_state)."""
+        """Per surface (brick state, brick size): what the cast's proxy tiles project, the march's bricks (pack)
+        or a small volume's finer ones (Volume.proxy_brick)."""
         if self._proxy is None:
-            self._proxy = tuple(s.volume.proxy_state(s.iso) for s in self.surfaces)
+            proxy = []
+            for s, state in zip(self.surfaces, self.pack()[1]):
+                size = s.volume.proxy_brick
+                proxy.append((state if size == BRICK else s.volume.brick_state(s.iso, size), size))
+            self._proxy = tuple(proxy)
         return self._proxy
 
 

@@ -77,7 +77,7 @@ class Volume:
     # route places its Volume-to-Mesh helper with it.
     object_matrix: np.ndarray = field(default_factory=lambda: np.eye(4))
     _bricks: tuple | None = field(default=None, repr=False)
-    _proxy_bricks: tuple | None = field(default=None, repr=False)   # bricks(PROXY_BRICK), where proxy_state uses it
+    _proxy_bricks: tuple | None = field(default=None, repr=False)   # bricks(PROXY_BRICK), computed on first use
     # uniform_cells per (isovalue, sign); not copied by dataclasses.replace, so new values never meet old bits
     _cells: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
@@ -122,23 +122,22 @@ class Volume:
 
     def bricks(self, size: int = BRICK) -> tuple[np.ndarray, np.ndarray]:
         """Per-brick min and max of the trilinear field, (bx, by, bz) float32 each; brick b covers the cells
-        [b*size, (b+1)*size) of the array, so its range bounds every trilinear sample inside it. Kept for BRICK
-        and PROXY_BRICK."""
+        [b*size, (b+1)*size) of the array, so its range bounds every trilinear sample inside it. size: BRICK (the
+        march's) or PROXY_BRICK, each computed once."""
         if size == BRICK:
             if self._bricks is None:
                 self._bricks = _brick_minmax(self.values, BRICK)
             return self._bricks
-        if size == PROXY_BRICK:
-            if self._proxy_bricks is None:
-                self._proxy_bricks = _brick_minmax(self.values, PROXY_BRICK)
-            return self._proxy_bricks
-        return _brick_minmax(self.values, size)
+        assert size == PROXY_BRICK, size
+        if self._proxy_bricks is None:
+            self._proxy_bricks = _brick_minmax(self.values, PROXY_BRICK)
+        return self._proxy_bricks
 
-    def proxy_state(self, iso: float) -> tuple[np.ndarray, int]:
-        """(brick_state(iso, size), size): the bricks the cast's proxy tiles project (PROXY_FINE_BRICKS)."""
-        fine = int(np.prod([max(1, -(-(n - 1) // PROXY_BRICK)) for n in self.values.shape]))
-        size = PROXY_BRICK if fine <= PROXY_FINE_BRICKS else BRICK
-        return self.brick_state(iso, size), size
+    @property
+    def proxy_brick(self) -> int:
+        """The side in cells of the bricks the cast's proxy tiles project (PROXY_FINE_BRICKS)."""
+        fine = int(np.prod(_brick_counts(self.values.shape, PROXY_BRICK)))
+        return PROXY_BRICK if fine <= PROXY_FINE_BRICKS else BRICK
 
     def brick_state(self, iso: float, size: int = BRICK) -> np.ndarray:
         """(bx, by, bz) int8 per brick of size^3 cells: +1 all outside, -1 all inside, 0 the isosurface may cross
@@ -194,11 +193,16 @@ def suggest_isovalue(volume: Volume) -> float:
     return float(mids[int(np.argmax(between))])
 
 
+def _brick_counts(shape, b: int) -> list[int]:
+    """Bricks of b^3 cells per axis of an array of this shape (the last may be partial)."""
+    return [max(1, -(-(n - 1) // b)) for n in shape]
+
+
 def _brick_minmax(values: np.ndarray, b: int) -> tuple[np.ndarray, np.ndarray]:
     """Per brick of b^3 trilinear cells, the min and max of the voxels those cells touch: brick k of an axis
     covers cells [k b, (k + 1) b), so voxels [k b, k b + b] (one shared with the next brick). The first axis is
     reduced in slabs of b + 1 voxel planes, so no full-size temporary is made (peak ~1/8 of the volume on top)."""
-    nb = [max(1, -(-(n - 1) // b)) for n in values.shape]
+    nb = _brick_counts(values.shape, b)
 
     def reduce(red, fill):
         out = np.stack([red(values[k * b:k * b + b + 1], axis=0) for k in range(nb[0])])
