@@ -32,8 +32,8 @@ from .raycast import render_gbuffer
 
 # AO seed of the reference's frame 0 (frame i: + i), apart from every seed a scored row uses (the ray-cast rows:
 # the frame index; --sr ao: the sub-frame index, and REFINE_SEED + it). A row with the reference's seed shares
-# its per-pixel stratification, so its sample noise, and scores too high: 64 rays on vtk_neghip read 43.45 dB
-# AO / 58.47 dB colour against a same-seed reference and 40.72 / 57.27 against this one.
+# its per-pixel stratification, so its sample noise, and scores too high: 64 rays on vtk_neghip read 3.13 dB AO
+# and 1.47 dB colour higher against a same-seed reference (bench/ao_sr_1080.json, this run and the one before).
 REFERENCE_SEED = 1 << 28
 
 
