@@ -324,21 +324,6 @@ def net_features(g: GBuffer, camera: Camera, ao: np.ndarray, count: np.ndarray, 
 NET_MARGIN = 24            # LR pixels of context kept around the covered box (the U-Net's receptive field)
 
 
-def covered_box(coverage: np.ndarray, align: int, margin: int) -> tuple[slice, slice] | None:
-    """HR (rows, cols) slices of the covered pixels' bounding box grown by `margin` pixels, its start on the
-    `align` grid and its size a multiple of `align` where the frame allows; None without coverage."""
-    rows, cols = np.nonzero(np.any(coverage > 0, 1)), np.nonzero(np.any(coverage > 0, 0))
-    if not rows[0].size:
-        return None
-    H, W = coverage.shape
-
-    def span(lo, hi, n):
-        a = max(0, (lo - margin) // align * align)
-        b = min(-(-(hi + 1 + margin) // align) * align, -(-n // align) * align)
-        return slice(a, min(b, n))
-    return span(rows[0][0], rows[0][-1], H), span(cols[0][0], cols[0][-1], W)
-
-
 def apply_residual(ao: np.ndarray, residual: np.ndarray, coverage: np.ndarray, factor: int) -> np.ndarray:
     """(H, W) AO: the bilateral result plus the network's (f^2, h, w) residual unfolded, clipped to [0, 1], AO
     background off the surface."""

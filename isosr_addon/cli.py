@@ -11,6 +11,7 @@ import time
 from .ao import DEFAULT_AO_SAMPLES
 from .cancel import GracefulStop, sigint_deferred
 from .errors import IsoSRError
+from .heap import keep_frame_memory
 from .exr import DEFAULT_CODEC, EXR_CODECS, LOSSY_CODECS
 from .passes import EXR_PASSES, EXR_PRECISIONS
 from .scene import COLOR_MAPS, parse_sun, parse_surface
@@ -573,6 +574,7 @@ def _load_libraries(args) -> None:
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv   # anywhere on the line: show the traceback of an unexpected error
+    keep_frame_memory()   # this process renders frame after frame (heap.py)
     try:
         with sigint_deferred():   # a Ctrl-C while the libraries load is taken after (see cancel.py)
             args = build_parser().parse_args([a for a in argv if a != "--debug"])

@@ -54,10 +54,14 @@ def parse_cluster(text: str) -> tuple[str, int | str]:
 
 def dask_setup(worker) -> None:
     """Preload of the local workers (in their main thread): Ctrl-C in the terminal reaches the whole process
-    group, and the client alone handles it (stopping chunks between frames), so the workers ignore it."""
+    group, and the client alone handles it (stopping chunks between frames), so the workers ignore it; their
+    heap keeps a frame's memory for the next (heap.py)."""
     import signal
 
+    from .heap import keep_frame_memory
+
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    keep_frame_memory()   # as the CLI's process
 
 
 def _worker_inputs(spec: RenderJobSpec, run_id: str):

@@ -1,6 +1,6 @@
 """Every numba kernel of the engine, in one module so numba's on-disk cache (keyed on this file) never mixes
 old and new code: trilinear sampling, gradients, ray/box clipping, the isovalue march with brick skipping and
-bisection, the AO rays (definition in ao.py) and the primary ray-caster (raycast.py wraps it). The kernels
+regula falsi, the AO rays (definition in ao.py) and the primary ray-caster (raycast.py wraps it). The kernels
 called from Python release the GIL (nogil) where numba's threading layer is threadsafe, so Python threads run
 beside them: the CLI's writer, and the Blender engine's frame rendering ahead while Blender needs Python.
 
@@ -43,10 +43,12 @@ jit = nb.njit(cache=True, fastmath=FASTMATH, inline="always", error_model="numpy
 called = nb.njit(cache=True, fastmath=FASTMATH, error_model="numpy")
 
 HIT_NONE = 0
-HIT_SURFACE = 1   # a crossing of the isovalue inside the box, refined by bisection
+HIT_SURFACE = 1   # a crossing of the isovalue inside the box, refined by regula falsi (refine_crossing)
 HIT_BOX = 2       # the ray entered the box already inside the solid: the box face is the surface
 
-BISECTION_STEPS = 10
+CROSSING_STEPS = 5      # refine_crossing's steps for a camera ray's hit (see there)
+AO_CROSSING_STEPS = 2   # and an AO ray's: only its distance matters, through the falloff (at most 0.08 of a
+                        # step off, where AO's radius is tens of voxels)
 GRADIENT_H = 0.5      # central differences at +-0.5 voxel
 AO_OFFSET = 1.0       # AO rays start this many voxels outward along the gradient
 GOLDEN = 0.6180339887498949
@@ -180,7 +182,36 @@ def skippable_run(bstate, cells, want, px, py, pz, ix, iy, iz, i, j, k, size, s_
 
 
 @jit
-def march(vol, bstate, cells, bsize, sign, iso, ox, oy, oz, dx, dy, dz, s0, s1, ds, start_outside, nbisect,
+def refine_crossing(vol, sign, iso, ox, oy, oz, dx, dy, dz, a, b, ga, gb, out0, steps):
+    """The crossing of the isovalue along o + s d within the bracket [a, b], g = sign * (value - iso) being ga
+    at a (on the side out0: outside, g > 0, or not) and gb at b (across): `steps` steps of regula falsi, Illinois
+    variant (the end kept twice in a row has its value halved), then the secant root of the last bracket;
+    always within [a, b]. The field along a ray is smooth (a cubic within a trilinear cell), where this converges
+    far faster than bisection: on 3000 camera rays of each held-out volume at 1080p, 5 steps put 99.9% of hits
+    within 1.8e-6 voxel of the crossing (the 10 bisection steps before them: their bracket, 1.2e-4), the
+    farthest 2.4e-3 voxel (vtk_nut; normal 0.037 degrees off), for half the samples (scripts/crossing_check.py,
+    bench/crossing_1080.json)."""
+    side = 0
+    for _ in range(steps):
+        t = ga / (ga - gb)   # in [0, 1]: ga and gb lie on opposite sides of 0 (NaN only from a NaN field)
+        m = a + (b - a) * (t if 0.0 <= t <= 1.0 else 0.5)
+        gm = sign * (trilinear(vol, ox + m * dx, oy + m * dy, oz + m * dz) - iso)
+        if (gm > 0.0) == out0:
+            a, ga = m, gm
+            if side == 1:
+                gb *= 0.5
+            side = 1
+        else:
+            b, gb = m, gm
+            if side == -1:
+                ga *= 0.5
+            side = -1
+    t = ga / (ga - gb)
+    return a + (b - a) * (t if 0.0 <= t <= 1.0 else 0.5)
+
+
+@jit
+def march(vol, bstate, cells, bsize, sign, iso, ox, oy, oz, dx, dy, dz, s0, s1, ds, start_outside, nrefine,
           s_from):
     """First crossing of the isovalue along o + s*d for s in [s0, s1], either direction.
 
@@ -207,6 +238,7 @@ def march(vol, bstate, cells, bsize, sign, iso, ox, oy, oz, dx, dy, dz, s0, s1, 
     iy = 1.0 / dy if dy != 0.0 else 0.0
     iz = 1.0 / dz if dz != 0.0 else 0.0
     n = 1  # samples sit at s0 + n * ds
+    g_prev, n_prev = g0, 0   # the last sample taken (on the ray's side) and its n
     if s_from > s0 + ds:   # outside up to s_from (out0 above is True there: see proxy_tiles_kernel)
         n = int((s_from - s0) / ds)
     s_prev = s0 + (n - 1) * ds
@@ -241,17 +273,12 @@ def march(vol, bstate, cells, bsize, sign, iso, ox, oy, oz, dx, dy, dz, s0, s1, 
         g = sign * (trilinear(vol, px, py, pz) - iso)
         if (g > 0.0) != out0:
             # The bracket is the grid's, [sample n - 1, n], however the march got here: that sample lies in a
-            # skipped run or was sampled on our side, so skipping and the proxy's start never move the hit.
+            # skipped run or was sampled on our side (its value the same either way), so skipping and the
+            # proxy's start never move the hit.
             a = s0 + (n - 1) * ds
-            b = s
-            for _ in range(nbisect):
-                m = 0.5 * (a + b)
-                gm = sign * (trilinear(vol, ox + m * dx, oy + m * dy, oz + m * dz) - iso)
-                if (gm > 0.0) == out0:
-                    a = m
-                else:
-                    b = m
-            return 0.5 * (a + b), HIT_SURFACE
+            ga = g_prev if n_prev == n - 1 else sign * (trilinear(vol, ox + a * dx, oy + a * dy, oz + a * dz) - iso)
+            return refine_crossing(vol, sign, iso, ox, oy, oz, dx, dy, dz, a, s, ga, g, out0, nrefine), HIT_SURFACE
+        g_prev, n_prev = g, n
         s_prev = s
         n += 1
         s = s0 + n * ds
@@ -382,7 +409,7 @@ def clip_interval(clips, k, ox, oy, oz, dx, dy, dz):
     return a, b, nx, ny, nz
 
 
-def _trace(vols, bricks, cells, sp, clips, ox, oy, oz, dx, dy, dz, s_lo, s_hi, s_from, step, nbisect, normal):
+def _trace(vols, bricks, cells, sp, clips, ox, oy, oz, dx, dy, dz, s_lo, s_hi, s_from, step, nrefine, normal):
     """Nearest hit of the world ray o + s d for s in [s_lo, s_hi] over every surface, outside the cut-aways.
 
     step: march step in voxels of each surface's volume; s_from: see march (0: none). Returns (s, j, kind, nx,
@@ -432,7 +459,7 @@ def _trace(vols, bricks, cells, sp, clips, ox, oy, oz, dx, dy, dz, s_lo, s_hi, s
             sign = sp[j, SP_SIGN]
             qlen = math.sqrt(qx * qx + qy * qy + qz * qz)
             s_hit, kind = march(vol, bricks[j], cells[j], 8, sign, sp[j, SP_ISO], px, py, pz, qx, qy, qz, v0,
-                                v1, step / qlen, at_box or from_cut, nbisect, s_from)
+                                v1, step / qlen, at_box or from_cut, nrefine, s_from)
             if kind == HIT_NONE or s_hit > best:
                 continue
             # Faces on one cut tie: the nested solid shows (of one volume's isosurfaces, the one whose inside is
@@ -533,7 +560,7 @@ def ao_point(vols, bricks, cells, sp, clips, j, px, py, pz, nx, ny, nz, n_rays, 
         wy = lx * ty + ly * by + lz * ny
         wz = lx * tz + ly * bz + lz * nz
         d, hit, _, _, _, _ = trace(vols, bricks, cells, sp, clips, ox, oy, oz, wx, wy, wz, 0.0, radius, 0.0,
-                                     ao_step, 8, False)
+                                     ao_step, AO_CROSSING_STEPS, False)
         if hit < 0:
             continue
         if falloff:
@@ -668,132 +695,148 @@ def cast_kernel(vols, bricks, cells, sp, clips, lut, cam_pos, rot, f, cx, cy, k,
     use_map = kmap.shape[0] == H and kmap.shape[1] == W
     kk0 = k * k   # the uniform pass's counts, outside the loop (no integer division per pixel there)
     ao_per_sub0 = max(1, ao_samples // kk0) if ao_samples > 0 else 0
+    span = tile if use_proxy else W   # pixels per tile along a row (one tile per row without the proxy)
     for r in nb.prange(H):
         samples = 0
-        for c in range(W):
-            kp, kk, ao_per_sub = k, kk0, ao_per_sub0
-            e, q0, q1 = 0, -1, -1
-            if use_map:
-                kp = np.int64(kmap[r, c])
-                if kp == 0:
-                    continue
-                kk = kp * kp
-                ao_per_sub = max(1, ao_samples // kk) if ao_samples > 0 else 0
-                e = eidx[r, c]
-                q0, q1 = kp // 4, (3 * kp) // 4   # the sub-rows (and -columns) nearest 1/4 and 3/4 of the pixel
-            ao_total = ao_per_sub * kk
-            s_from, s_hi = 0.0, clip_end
+        for tc in range((W + span - 1) // span):
+            c0, c1 = tc * span, min(W, (tc + 1) * span)
+            t_from, t_hi = 0.0, clip_end
             if use_proxy:
-                s_from = tlo[r // tile, c // tile]
-                s_hi = min(s_hi, thi[r // tile, c // tile])
-            hits = 0
-            apx = apy = apz = 0.0
-            anx = any_ = anz = 0.0
-            avx = avy = avz = 0.0
-            acr = acg = acb = 0.0
-            adep = 0.0
-            aao = 0.0
-            nearest = np.inf
-            nsurf = -1
-            for sub in range(kk):
-                sy = sub // kp
-                sx = sub - sy * kp
-                x = c + (sx + 0.5) / kp
-                yup = H - (r + (sy + 0.5) / kp)
-                dcx = (x - cx) / f
-                dcy = (yup - cy) / f
-                # world direction per unit depth (camera looks down -Z): s is the view depth
-                dwx = rot[0, 0] * dcx + rot[0, 1] * dcy - rot[0, 2]
-                dwy = rot[1, 0] * dcx + rot[1, 1] * dcy - rot[1, 2]
-                dwz = rot[2, 0] * dcx + rot[2, 1] * dcy - rot[2, 2]
-                samples += 1
-                if not (s_from < s_hi and clip_start < s_hi):   # no brick that may hold a surface projects here
+                t_from = tlo[r // tile, tc]
+                t_hi = min(t_hi, thi[r // tile, tc])
+                if not use_map and not (t_from < t_hi and clip_start < t_hi):
+                    # no brick reaches this tile: its pixels are misses, written without the rays' setup (which
+                    # costs more than the write, and most of a frame's tiles are empty)
+                    samples += kk0 * (c1 - c0)
+                    for c in range(c0, c1):
+                        surf[r, c] = -1
+                        depth[r, c] = depth_background
+                        if ao_per_sub0 > 0:
+                            ao[r, c] = ao_background
                     continue
-                s_hit, j, kind, nx, ny, nz = trace_inlined(vols, bricks, cells, sp, clips, campos_x, campos_y,
-                                                           campos_z, dwx, dwy, dwz, clip_start, s_hi, s_from, step,
-                                                           BISECTION_STEPS, True)
-                if j < 0:
-                    continue
-                hits += 1
-                wx = campos_x + s_hit * dwx
-                wy = campos_y + s_hit * dwy
-                wz = campos_z + s_hit * dwz
-                apx += wx
-                apy += wy
-                apz += wz
-                anx += nx
-                any_ += ny
-                anz += nz
-                avx += rot[0, 0] * nx + rot[1, 0] * ny + rot[2, 0] * nz
-                avy += rot[0, 1] * nx + rot[1, 1] * ny + rot[2, 1] * nz
-                avz += rot[0, 2] * nx + rot[1, 2] * ny + rot[2, 2] * nz
-                adep += s_hit
-                if with_color:
-                    cr, cg, cb = surface_color(vols, sp, lut, j, wx, wy, wz)
-                    acr += cr
-                    acg += cg
-                    acb += cb
-                if s_hit < nearest:
-                    nearest = s_hit
-                    nsurf = j
-                if use_map and (sy == q0 or sy == q1) and (sx == q0 or sx == q1):
-                    slot = 2 * (sy == q1) + (sx == q1)
-                    epos[e, slot, 0], epos[e, slot, 1], epos[e, slot, 2] = wx, wy, wz
-                    enrm[e, slot, 0], enrm[e, slot, 1], enrm[e, slot, 2] = nx, ny, nz
-                    edep[e, slot] = s_hit
-                    esurf[e, slot] = j
-                if ao_per_sub > 0:
-                    occ = ao_point(vols, bricks, cells, sp, clips, j, wx, wy, wz, nx, ny, nz, ao_per_sub,
-                                   sub * ao_per_sub, ao_total, ao_radius, ao_step, ao_falloff, seed, r * W + c)
-                    aao += 1.0 - occ / ao_per_sub
-            surf[r, c] = nsurf
-            if hits == 0:
-                depth[r, c] = depth_background
-                if ao_per_sub > 0:
-                    ao[r, c] = ao_background
+            for c in range(c0, c1):
+                kp, kk, ao_per_sub = k, kk0, ao_per_sub0
+                e, q0, q1 = 0, -1, -1
                 if use_map:
-                    cov[r, c] = 0.0
+                    kp = np.int64(kmap[r, c])
+                    if kp == 0:
+                        continue
+                    kk = kp * kp
+                    ao_per_sub = max(1, ao_samples // kk) if ao_samples > 0 else 0
+                    e = eidx[r, c]
+                    q0, q1 = kp // 4, (3 * kp) // 4   # the sub-rows (and -columns) nearest 1/4 and 3/4 of the pixel
+                ao_total = ao_per_sub * kk
+                s_from, s_hi = t_from, t_hi
+                hits = 0
+                apx = apy = apz = 0.0
+                anx = any_ = anz = 0.0
+                avx = avy = avz = 0.0
+                acr = acg = acb = 0.0
+                adep = 0.0
+                aao = 0.0
+                nearest = np.inf
+                nsurf = -1
+                for sub in range(kk):
+                    sy = sub // kp
+                    sx = sub - sy * kp
+                    x = c + (sx + 0.5) / kp
+                    yup = H - (r + (sy + 0.5) / kp)
+                    dcx = (x - cx) / f
+                    dcy = (yup - cy) / f
+                    # world direction per unit depth (camera looks down -Z): s is the view depth
+                    dwx = rot[0, 0] * dcx + rot[0, 1] * dcy - rot[0, 2]
+                    dwy = rot[1, 0] * dcx + rot[1, 1] * dcy - rot[1, 2]
+                    dwz = rot[2, 0] * dcx + rot[2, 1] * dcy - rot[2, 2]
+                    samples += 1
+                    if not (s_from < s_hi and clip_start < s_hi):   # no brick that may hold a surface projects here
+                        continue
+                    s_hit, j, kind, nx, ny, nz = trace_inlined(vols, bricks, cells, sp, clips, campos_x, campos_y,
+                                                               campos_z, dwx, dwy, dwz, clip_start, s_hi, s_from, step,
+                                                               CROSSING_STEPS, True)
+                    if j < 0:
+                        continue
+                    hits += 1
+                    wx = campos_x + s_hit * dwx
+                    wy = campos_y + s_hit * dwy
+                    wz = campos_z + s_hit * dwz
+                    apx += wx
+                    apy += wy
+                    apz += wz
+                    anx += nx
+                    any_ += ny
+                    anz += nz
+                    avx += rot[0, 0] * nx + rot[1, 0] * ny + rot[2, 0] * nz
+                    avy += rot[0, 1] * nx + rot[1, 1] * ny + rot[2, 1] * nz
+                    avz += rot[0, 2] * nx + rot[1, 2] * ny + rot[2, 2] * nz
+                    adep += s_hit
+                    if with_color:
+                        cr, cg, cb = surface_color(vols, sp, lut, j, wx, wy, wz)
+                        acr += cr
+                        acg += cg
+                        acb += cb
+                    if s_hit < nearest:
+                        nearest = s_hit
+                        nsurf = j
+                    if use_map and (sy == q0 or sy == q1) and (sx == q0 or sx == q1):
+                        slot = 2 * (sy == q1) + (sx == q1)
+                        epos[e, slot, 0], epos[e, slot, 1], epos[e, slot, 2] = wx, wy, wz
+                        enrm[e, slot, 0], enrm[e, slot, 1], enrm[e, slot, 2] = nx, ny, nz
+                        edep[e, slot] = s_hit
+                        esurf[e, slot] = j
+                    if ao_per_sub > 0:
+                        occ = ao_point(vols, bricks, cells, sp, clips, j, wx, wy, wz, nx, ny, nz, ao_per_sub,
+                                       sub * ao_per_sub, ao_total, ao_radius, ao_step, ao_falloff, seed, r * W + c)
+                        aao += 1.0 - occ / ao_per_sub
+                surf[r, c] = nsurf
+                if hits == 0:
+                    depth[r, c] = depth_background
+                    if ao_per_sub > 0:
+                        ao[r, c] = ao_background
+                    if use_map:
+                        cov[r, c] = 0.0
+                        for q in range(3):
+                            pos[r, c, q] = nrm[r, c, q] = vnrm[r, c, q] = 0.0
+                            if with_color:
+                                color[r, c, q] = 0.0
+                    continue
+                inv = 1.0 / hits
+                cov[r, c] = hits / kk
+                pos[r, c, 0] = apx * inv
+                pos[r, c, 1] = apy * inv
+                pos[r, c, 2] = apz * inv
+                depth[r, c] = adep * inv
+                if ao_per_sub > 0:
+                    ao[r, c] = aao * inv
+                if with_color:
+                    color[r, c, 0] = acr * inv
+                    color[r, c, 1] = acg * inv
+                    color[r, c, 2] = acb * inv
+                ln = math.sqrt(anx * anx + any_ * any_ + anz * anz)
+                lv = math.sqrt(avx * avx + avy * avy + avz * avz)
+                if ln > 1e-12:  # opposite normals inside one pixel can cancel: keep a zero vector then
+                    nrm[r, c, 0] = anx / ln
+                    nrm[r, c, 1] = any_ / ln
+                    nrm[r, c, 2] = anz / ln
+                    vnrm[r, c, 0] = avx / lv
+                    vnrm[r, c, 1] = avy / lv
+                    vnrm[r, c, 2] = avz / lv
+                elif use_map:
                     for q in range(3):
-                        pos[r, c, q] = nrm[r, c, q] = vnrm[r, c, q] = 0.0
-                        if with_color:
-                            color[r, c, q] = 0.0
-                continue
-            inv = 1.0 / hits
-            cov[r, c] = hits / kk
-            pos[r, c, 0] = apx * inv
-            pos[r, c, 1] = apy * inv
-            pos[r, c, 2] = apz * inv
-            depth[r, c] = adep * inv
-            if ao_per_sub > 0:
-                ao[r, c] = aao * inv
-            if with_color:
-                color[r, c, 0] = acr * inv
-                color[r, c, 1] = acg * inv
-                color[r, c, 2] = acb * inv
-            ln = math.sqrt(anx * anx + any_ * any_ + anz * anz)
-            lv = math.sqrt(avx * avx + avy * avy + avz * avz)
-            if ln > 1e-12:  # opposite normals inside one pixel can cancel: keep a zero vector then
-                nrm[r, c, 0] = anx / ln
-                nrm[r, c, 1] = any_ / ln
-                nrm[r, c, 2] = anz / ln
-                vnrm[r, c, 0] = avx / lv
-                vnrm[r, c, 1] = avy / lv
-                vnrm[r, c, 2] = avz / lv
-            elif use_map:
-                for q in range(3):
-                    nrm[r, c, q] = vnrm[r, c, q] = 0.0
+                        nrm[r, c, q] = vnrm[r, c, q] = 0.0
         count[r] = samples
 
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")
-def edge_kernel(cov, surf, pos, nrm, depth, focal, plane_tol, crease_cos, k, out):
+def edge_kernel(cov, surf, pos, nrm, depth, focal, plane_tol, crease_cos, k, r0, r1, c0, c1, out):
     """raycast.edge_map: out (H, W) uint8 = k at the pixels where the 1-sample geometry is discontinuous within
     the 8 neighbours (one of the two misses the surface or shows another one; the neighbour's point lies more
     than plane_tol pixel footprints off this pixel's tangent plane; or their normals differ, n_p . n_q <
-    crease_cos), 0 elsewhere. Returns nothing; out.sum() / k counts them."""
+    crease_cos), 0 elsewhere. Only rows r0..r1 - 1 and columns c0..c1 - 1 are written (the rest of out is left
+    as it is: the caller passes the covered box grown by a pixel, outside which none is an edge). Returns
+    nothing; out.sum() / k counts them."""
     H, W = cov.shape
-    for r in nb.prange(H):
-        for c in range(W):
+    for r in nb.prange(r0, r1):
+        for c in range(c0, c1):
             hit = cov[r, c] > 0.0
             edge = False
             px, py, pz = pos[r, c, 0], pos[r, c, 1], pos[r, c, 2]

@@ -210,3 +210,18 @@ def network_channels(g: GBuffer, near: float, far: float, with_ao: bool = False)
     if with_ao:
         planes.append(np.ones(g.shape, np.float32) if g.ao is None else np.asarray(g.ao, np.float32))
     return np.stack(planes).astype(np.float32)
+
+
+def covered_box(coverage: np.ndarray, align: int, margin: int) -> tuple[slice, slice] | None:
+    """HR (rows, cols) slices of the covered pixels' bounding box grown by `margin` pixels, its start on the
+    `align` grid and its size a multiple of `align` where the frame allows; None without coverage."""
+    rows, cols = np.nonzero(np.any(coverage > 0, 1)), np.nonzero(np.any(coverage > 0, 0))
+    if not rows[0].size:
+        return None
+    H, W = coverage.shape
+
+    def span(lo, hi, n):
+        a = max(0, (lo - margin) // align * align)
+        b = min(-(-(hi + 1 + margin) // align) * align, -(-n // align) * align)
+        return slice(a, min(b, n))
+    return span(rows[0][0], rows[0][-1], H), span(cols[0][0], cols[0][-1], W)

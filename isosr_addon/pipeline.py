@@ -33,7 +33,7 @@ from .camera import Camera
 from .errors import IsoSRError
 from .flow import flow_targets, screen_flow, vector_pass
 from .gbuffer import centre_depth
-from .passes import (HR_BACKGROUND, GBuffer, coverage_from_mask, denormalize_depth, depth_range,
+from .passes import (HR_BACKGROUND, GBuffer, covered_box, coverage_from_mask, denormalize_depth, depth_range,
                      network_channels)
 from .raycast import DEFAULT_STEP, check_edge_ssaa, render_gbuffer
 from .shading import Shading
@@ -353,7 +353,7 @@ class SRRenderer:
         cam = self.cameras[i]
         H, W = cam.height, cam.width
         g = GBuffer.background((H, W), position=with_position, ao=self.settings.ao)
-        box = aosr.covered_box(hr[0, :H, :W] > -1.0, 1, 0)   # mask -1: coverage 0
+        box = covered_box(hr[0, :H, :W] > -1.0, 1, 0)   # mask -1: coverage 0
         if box is None:
             return g
         rows, cols = box
@@ -508,7 +508,7 @@ class AOStrategy:
         t3 = time.perf_counter()   # the splat, the filter and its extra samples
         g.ao, history, value, count = aosr.filter_frame(ag, cam, history, points, ao, f, s.ao_filter, refine)
         t["ao_upscale"] = time.perf_counter() - t3
-        box = aosr.covered_box(g.coverage, 4 * f, aosr.NET_MARGIN * f) if self.net is not None else None
+        box = covered_box(g.coverage, 4 * f, aosr.NET_MARGIN * f) if self.net is not None else None
         if box is not None:   # a residual over the bilateral result, read from the HR geometry around the surface
             t4 = time.perf_counter()
             sub = GBuffer(coverage=g.coverage[box], position=g.position[box], normal=g.normal[box],

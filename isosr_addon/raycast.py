@@ -6,7 +6,7 @@ hold a surface project (proxy_tiles: a tile none reaches casts nothing), and for
 box (the nearest hit over surfaces wins, and marching stops at the nearest so far), marched in array-index
 space with a step of `step` voxels (skipping bricks, and inside the others trilinear cells, that lie wholly on
 the ray's side of the isovalue), and the first crossing of the isovalue in either direction (outside -> inside,
-or inside -> outside for a camera inside the solid) is refined by bisection. Normals are the outward gradient of
+or inside -> outside for a camera inside the solid) is refined by regula falsi. Normals are the outward gradient of
 the trilinear field by central differences at +-0.5 voxel; where the ray enters the box already inside the solid
 (the solid is cut by the box), the box face is the surface and its normal is the face's; where a cut-away opens
 the solid, the cut face is the surface, with the cut's normal. Ambient occlusion (ao.py) is computed in the same
@@ -24,7 +24,7 @@ from .ao import AO_STEP, default_radius
 from .camera import Camera
 from .errors import IsoSRError
 from .kernels import PROXY_TILE, SP_H, SP_M, SP_T, cast_kernel, edge_kernel, proxy_tiles_kernel
-from .passes import AO_BACKGROUND, DEPTH_BACKGROUND, EdgeSamples, GBuffer
+from .passes import AO_BACKGROUND, DEPTH_BACKGROUND, EdgeSamples, GBuffer, covered_box
 from .scene import Scene, as_scene
 from .volume import Volume
 
@@ -154,7 +154,11 @@ def edge_map(coverage: np.ndarray, surface: np.ndarray, position: np.ndarray, no
              crease_cos: float = EDGE_CREASE_COS) -> np.ndarray:
     """(H, W) uint8: k at the pixels of a G-buffer's passes where the geometry is discontinuous within their 8
     neighbours (silhouettes, another surface, depth steps, creases: kernels.edge_kernel), 0 elsewhere."""
-    out = np.empty(coverage.shape, np.uint8)
+    out = np.zeros(coverage.shape, np.uint8)
+    box = covered_box(coverage, 1, 1)   # a pixel farther from the surface has no covered neighbour
+    if box is None:
+        return out
+    rows, cols = box
     edge_kernel(coverage, surface, position, normal, depth, float(camera.focal_px), float(plane_tol),
-                float(crease_cos), int(k), out)
+                float(crease_cos), int(k), rows.start, rows.stop, cols.start, cols.stop, out)
     return out

@@ -29,6 +29,7 @@ from isosr_addon import aosr  # noqa: E402
 from isosr_addon.atomic import atomic_write, write_json_atomic  # noqa: E402
 from isosr_addon.bench import REFERENCE_SEED, pareto, raycast_gbuffer, reference_gbuffer  # noqa: E402
 from isosr_addon.camera import orbit_path  # noqa: E402
+from isosr_addon.heap import keep_frame_memory  # noqa: E402
 from isosr_addon.metrics import frame_metrics  # noqa: E402
 from isosr_addon.passes import depth_range, network_channels  # noqa: E402
 from isosr_addon.pipeline import SRRenderer, SRSettings  # noqa: E402
@@ -327,6 +328,7 @@ def main():
             plot(doc, args.plot)
         print(table(doc) + "\n\n" + choice(doc))
         return 0
+    keep_frame_memory()   # the CLI's process setting, for every row alike (heap.py)
     size = tuple(int(x) for x in args.size.split("x"))
     scored = [int(x) - 1 for x in args.scored.split(",") if 0 < int(x) <= args.frames]
     log = lambda m: print(m, file=sys.stderr, flush=True)

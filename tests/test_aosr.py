@@ -11,7 +11,7 @@ from isosr_addon.ao import ao_at_points
 from isosr_addon.camera import orbit_path
 from isosr_addon.errors import IsoSRError
 from isosr_addon.exr import read_exr
-from isosr_addon.passes import AO_BACKGROUND, GBuffer
+from isosr_addon.passes import AO_BACKGROUND, GBuffer, covered_box
 from isosr_addon.pipeline import SRRenderer, SRSettings
 from isosr_addon.raycast import render_gbuffer
 from isosr_addon.volume import load_volume
@@ -609,14 +609,14 @@ def test_net_features_kernel_equals_the_numpy_twin():
 
 def test_covered_box_is_aligned_and_holds_the_surface():
     cov = np.zeros((100, 130), np.float32)
-    assert aosr.covered_box(cov, 16, 8) is None
+    assert covered_box(cov, 16, 8) is None
     cov[40:45, 70:90] = 1
-    rs, cs = aosr.covered_box(cov, 16, 8)
+    rs, cs = covered_box(cov, 16, 8)
     assert rs.start % 16 == 0 and cs.start % 16 == 0 and (rs.stop - rs.start) % 16 == 0
     assert rs.start <= 32 and rs.stop >= 53 and cs.start <= 62 and cs.stop >= 98
     assert cov[rs, cs].sum() == cov.sum()
     cov[95:, 125:] = 1   # reaching the frame's corner: clipped to the frame
-    rs, cs = aosr.covered_box(cov, 16, 8)
+    rs, cs = covered_box(cov, 16, 8)
     assert rs.stop == 100 and cs.stop == 130
 
 

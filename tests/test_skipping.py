@@ -214,3 +214,27 @@ def test_proxy_tiles_with_bricks_behind_and_around_the_camera(monkeypatch, spher
     no_proxy(monkeypatch)
     for g, cam in zip(got, (inside, beside)):
         assert_same_passes(g, render_gbuffer(scene, cam, edge_ssaa=2))
+
+
+def test_refined_hits_converge_to_the_crossing():
+    """kernels.refine_crossing (regula falsi, Illinois): camera rays of the demo volume refined with the shipped
+    number of steps lie where the same bracket refined to convergence (40 steps) does, the median within 1e-7
+    voxel of view depth (the 10 bisection steps used before left ~6e-5, up to their bracket's 1.2e-4) and every
+    one within 5e-3 voxel; the steps never change whether a ray hits (crossing_check asserts it)."""
+    import sys
+
+    sys.path.insert(0, os.path.join(ROOT, "scripts"))
+    from crossing_check import TRUTH_STEPS, errors, hits
+    from isosr_addon import kernels
+    from isosr_addon.scene import as_scene
+
+    vol = load_volume(os.path.join(ROOT, "demo_data", "vtk_nut.vdb"))
+    c, r = vol.bounding_sphere()
+    cam = orbit_path(c, r, 1, 480, 270, azimuth_start=50.0, elevation=25.0)[0]
+    res = hits(as_scene(vol, 135.44), cam, 400, [kernels.CROSSING_STEPS, 1, TRUTH_STEPS])
+    voxel = float(vol.voxel_size.min())
+    shipped = errors(res[kernels.CROSSING_STEPS], res[TRUTH_STEPS], voxel)
+    assert shipped["hits"] > 150
+    err = np.abs(res[kernels.CROSSING_STEPS][:, 0] - res[TRUTH_STEPS][:, 0])[res[TRUTH_STEPS][:, 1] >= 0] / voxel
+    assert np.median(err) < 1e-7 and shipped["depth_max"] < 5e-3
+    assert errors(res[1], res[TRUTH_STEPS], voxel)["depth_max"] > shipped["depth_max"]   # the steps do refine
