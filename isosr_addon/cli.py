@@ -11,8 +11,8 @@ import time
 from .ao import DEFAULT_AO_SAMPLES
 from .cancel import GracefulStop, sigint_deferred
 from .errors import IsoSRError
-from .heap import keep_frame_memory
 from .exr import DEFAULT_CODEC, EXR_CODECS, LOSSY_CODECS
+from .heap import keep_frame_memory
 from .passes import EXR_PASSES, EXR_PRECISIONS
 from .scene import COLOR_MAPS, parse_sun, parse_surface
 from .shading import Shading

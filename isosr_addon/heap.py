@@ -4,8 +4,9 @@ only, so the CLI can call it before numpy loads.
 Every frame allocates and frees the same full-frame arrays (a 1080p G-buffer alone is ~100 MB). glibc's malloc
 maps arrays above its threshold (at most 32 MB, raised as they are freed) freshly from the kernel and returns
 freed memory above its trim threshold, so each frame faults its pages in again, which a virtual machine makes
-dear. Serving them from a heap that keeps freed memory made `--sr ao` at 1080p ~7% faster here (vtk_neghip,
-three alternating process pairs; see the note of the commit). Blender is not changed: its host decides its heap.
+dear. Serving them from a heap that keeps freed memory made `--sr ao`'s frame at 1080p ~7% faster here
+(vtk_neghip, frames 9-32 of bench_ao's orbit, in-process, three alternating pairs of processes with and without:
+0.279 / 0.269 / 0.247 s against 0.260 / 0.251 / 0.225 s; ad hoc). Blender is not changed: its host decides.
 """
 from __future__ import annotations
 

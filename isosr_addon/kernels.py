@@ -189,8 +189,8 @@ def refine_crossing(vol, sign, iso, ox, oy, oz, dx, dy, dz, a, b, ga, gb, out0, 
     always within [a, b]. The field along a ray is smooth (a cubic within a trilinear cell), where this converges
     far faster than bisection: on 3000 camera rays of each held-out volume at 1080p, 5 steps put 99.9% of hits
     within 1.8e-6 voxel of the crossing (the 10 bisection steps before them: their bracket, 1.2e-4), the
-    farthest 2.4e-3 voxel (vtk_nut; normal 0.037 degrees off), for half the samples (scripts/crossing_check.py,
-    bench/crossing_1080.json)."""
+    farthest 2.4e-3 voxel (vtk_nut; normal 0.037 degrees off), for 5 or 6 samples instead of 10
+    (scripts/crossing_check.py, bench/crossing_1080.json)."""
     side = 0
     for _ in range(steps):
         t = ga / (ga - gb)   # in [0, 1]: ga and gb lie on opposite sides of 0 (NaN only from a NaN field)
