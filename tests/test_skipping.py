@@ -238,3 +238,22 @@ def test_refined_hits_converge_to_the_crossing():
     err = np.abs(res[kernels.CROSSING_STEPS][:, 0] - res[TRUTH_STEPS][:, 0])[res[TRUTH_STEPS][:, 1] >= 0] / voxel
     assert np.median(err) < 1e-7 and shipped["depth_max"] < 5e-3
     assert errors(res[1], res[TRUTH_STEPS], voxel)["depth_max"] > shipped["depth_max"]   # the steps do refine
+
+
+def test_edge_map_over_the_covered_box_equals_the_whole_frame():
+    """raycast.edge_map runs edge_kernel over the covered box grown by a pixel only: on a framed view and a
+    close-up (surface at the frame's border) it marks exactly the pixels the kernel marks over the whole frame."""
+    from isosr_addon.kernels import edge_kernel
+    from isosr_addon.raycast import edge_map
+
+    vol = load_volume(os.path.join(ROOT, "demo_data", "vtk_nut.vdb"))
+    c, r = vol.bounding_sphere()
+    for dist in (None, 1.2):
+        cam = orbit_path(c, r, 1, 160, 90, azimuth_start=40.0, elevation=25.0, distance=dist)[0]
+        g = render_gbuffer(vol, cam, 135.44)
+        whole = np.full(g.shape, 7, np.uint8)
+        edge_kernel(g.coverage, g.surface, g.position, g.normal, g.depth, float(cam.focal_px), 1.0, 0.95, 2, 0,
+                    g.shape[0], 0, g.shape[1], whole)
+        got = edge_map(g.coverage, g.surface, g.position, g.normal, g.depth, cam, 2, 1.0, 0.95)
+        np.testing.assert_array_equal(got, whole)
+        assert 0 < (got > 0).sum() < got.size
