@@ -63,11 +63,28 @@ def shared_volume(name: str):
     return load_volume(os.path.join(SHARED, entry["file"])), float(entry["otsu_isovalue"])
 
 
-def cached_frame(key: list, render) -> np.ndarray:
-    """render() (a deterministic encoded frame), cached outside the work tree under a hash of the JSON key."""
+# the modules a cached frame's pixels depend on: a change to any of them (a kernel's refinement, a seed) renders
+# the frames again instead of scoring against those of older code
+ENGINE_MODULES = ("ao", "bench", "camera", "kernels", "passes", "raycast", "scene", "volume")
+
+
+def engine_digest() -> str:
+    """Hash of the source of ENGINE_MODULES (isosr_addon/*.py)."""
     import hashlib
 
-    digest = hashlib.sha256(json.dumps(key).encode()).hexdigest()[:20]
+    h = hashlib.sha256()
+    for name in ENGINE_MODULES:
+        with open(os.path.join(ROOT, "isosr_addon", f"{name}.py"), "rb") as f:
+            h.update(f.read())
+    return h.hexdigest()[:16]
+
+
+def cached_frame(key: list, render) -> np.ndarray:
+    """render() (a deterministic encoded frame), cached outside the work tree under a hash of the JSON key and of
+    the engine's source (engine_digest)."""
+    import hashlib
+
+    digest = hashlib.sha256(json.dumps([engine_digest()] + list(key)).encode()).hexdigest()[:20]
     path = os.path.join(os.environ.get("ISOSR_CACHE", os.path.expanduser("~/.cache/isosr")), "bench-ref",
                         f"{digest}.npy")
     if os.path.exists(path):
