@@ -47,8 +47,8 @@ HIT_SURFACE = 1   # a crossing of the isovalue inside the box, refined by regula
 HIT_BOX = 2       # the ray entered the box already inside the solid: the box face is the surface
 
 CROSSING_STEPS = 5      # refine_crossing's steps for a camera ray's hit (see there)
-AO_CROSSING_STEPS = 2   # and an AO ray's: only its distance matters, through the falloff (at most 0.08 of a
-                        # step off, where AO's radius is tens of voxels)
+AO_CROSSING_STEPS = 2   # and an AO ray's: only its distance matters, through the falloff, against a radius of
+                        # tens of voxels (2 steps left camera rays' hits at most 0.08 voxel off, ad hoc)
 GRADIENT_H = 0.5      # central differences at +-0.5 voxel
 AO_OFFSET = 1.0       # AO rays start this many voxels outward along the gradient
 GOLDEN = 0.6180339887498949
