@@ -117,7 +117,17 @@ def _start(cluster: str, settings):
                                      scheduler_kwargs={"dashboard": False}, memory_limit=0,
                                      silence_logs=logging.ERROR, preload=[__name__],
                                      env={"NUMBA_NUM_THREADS": str(per), "OMP_NUM_THREADS": str(per)})
-    return distributed.Client(local), local, replace(settings, threads=per)
+    client = distributed.Client(local)
+    try:
+        # every worker registered before the job is scattered to them all: a broadcast reaches only the workers
+        # known then, and a worker that dies holding the only copy loses it (and its chunks are cancelled)
+        client.wait_for_workers(arg, timeout=120)
+    except (TimeoutError, OSError):
+        client.close()
+        local.close()
+        raise IsoSRError(f"the local cluster's {arg} workers did not start within 120 s; try fewer "
+                         f"(--cluster local:N)") from None
+    return client, local, replace(settings, threads=per)
 
 
 def chunks_for(frames: list[int], workers: int, warmup: int, restart_every: int, start_frame: int,
