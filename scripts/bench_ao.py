@@ -14,6 +14,7 @@ frames before the 16-phase jitter cycle completes and frames 17+.
 """
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import platform
@@ -68,6 +69,7 @@ def shared_volume(name: str):
 ENGINE_MODULES = ("ao", "bench", "camera", "kernels", "passes", "raycast", "scene", "volume")
 
 
+@functools.lru_cache(maxsize=None)   # read once a run: the source does not change under a running bench
 def engine_digest() -> str:
     """Hash of the source of ENGINE_MODULES (isosr_addon/*.py)."""
     import hashlib

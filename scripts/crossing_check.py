@@ -33,14 +33,14 @@ def hits(scene, cam, rays: int, steps: list[int], seed: int = 1) -> dict:
     lo, hi = proxy_tiles(scene.proxy(), sp, cam)
     tiled = np.argwhere(lo <= hi)
     rng = np.random.default_rng(seed)
-    H, W, f = cam.height, cam.width, cam.focal_px
-    cx, cy = cam.principal_point
+    H, W = cam.height, cam.width
+    dirs = cam.pixel_directions()   # as cast_kernel's camera rays: view-axis component 1
     out = {k: [] for k in steps}
     for _ in range(rays):
         tr, tc = tiled[rng.integers(len(tiled))]
         r = min(H - 1, tr * kernels.PROXY_TILE + rng.integers(kernels.PROXY_TILE))
         c = min(W - 1, tc * kernels.PROXY_TILE + rng.integers(kernels.PROXY_TILE))
-        d = cam.rotation @ np.array([(c + 0.5 - cx) / f, (H - (r + 0.5) - cy) / f, -1.0])   # as cast_kernel
+        d = dirs[r, c]
         for k in steps:
             s, j, _, nx, ny, nz = kernels.trace(vols, bricks, cells, sp, clips, *cam.position, *d, cam.clip_start,
                                                 min(cam.clip_end, hi[tr, tc]), lo[tr, tc], DEFAULT_STEP, k, True)
