@@ -43,8 +43,9 @@ from .ao import ao_at_points
 from .camera import Camera
 from .errors import IsoSRError
 from .kernels import (bilateral_edges_kernel, bilateral_kernel, bilateral_scatter_kernel, block_sample_kernel,
-                      mark_around_kernel, net_features_kernel, splat_add_kernel, splat_targets_kernel)
-from .passes import AO_BACKGROUND, EdgeSamples, GBuffer
+                      guide_planes_kernel, guide_right_pad, mark_around_kernel, net_features_kernel, parallel_threads,
+                      splat_add_kernel, splat_targets_kernel)
+from .passes import AO_BACKGROUND, EdgeSamples, GBuffer, covered_box
 from .sr import OnnxNetwork
 
 AO_UPSCALERS = ("bilateral", "network", "bilinear")
@@ -200,20 +201,48 @@ class SampleHistory:
         return np.divide(vsum, count, out=np.zeros_like(vsum), where=count > 0), count
 
 
+class Guide(NamedTuple):
+    """bilateral's taps as planes (kernels.guide_planes_kernel): (8, h, w) float32 of the HR pixels from (r0, c0)
+    on: position, normal, value, count."""
+
+    planes: np.ndarray
+    r0: int
+    c0: int
+
+    def update(self, rows: np.ndarray, cols: np.ndarray, value: np.ndarray, count: np.ndarray) -> None:
+        """Take value and count (H, W) at the HR pixels (rows, cols) (new samples) into the planes."""
+        self.planes[6, rows - self.r0, cols - self.c0] = value[rows, cols]
+        self.planes[7, rows - self.r0, cols - self.c0] = count[rows, cols]
+
+
+def guide_planes(g: GBuffer, value: np.ndarray, count: np.ndarray, factor: int) -> Guide:
+    """The Guide of bilateral's taps over the covered box of g, padded for the widest window (radius factor) and
+    the kernel's vectors (kernels.guide_right_pad)."""
+    box = covered_box(g.coverage, 1, 0)
+    rows, cols = box if box is not None else (slice(0, 0), slice(0, 0))
+    h, w = rows.stop - rows.start, cols.stop - cols.start
+    planes = np.empty((8, h + 2 * factor, w + factor + guide_right_pad(factor)), np.float32)
+    r0, c0 = rows.start - factor, cols.start - factor
+    guide_planes_kernel(g.position, g.normal, value, count, r0, c0, planes)
+    return Guide(planes, r0, c0)
+
+
 def bilateral(g: GBuffer, camera: Camera, value: np.ndarray, count: np.ndarray, factor: int,
               fs: FilterSettings = FilterSettings(), spread: np.ndarray | None = None, weight: np.ndarray | None = None,
-              only: np.ndarray | None = None, out: np.ndarray | None = None) -> np.ndarray:
+              only: np.ndarray | None = None, out: np.ndarray | None = None, guide: Guide | None = None) -> np.ndarray:
     """(H, W) float32 HR AO: the accumulated samples filtered by the joint bilateral kernel (AO 1 off the surface);
     at edge pixels (g.edges) the mean of the filter at each sub-sample that hit. spread and weight (H, W) float32,
     if given, get the weighted standard deviation of the samples about the result and the sum of the weights (at
     edge pixels, of the filter at the mean point); only (H, W) bool, if given, limits the filter to its pixels and
-    g.edges', writing into out (the rest left as it is)."""
+    g.edges', writing into out (the rest left as it is); guide: guide_planes of these value and count, if the
+    caller holds them."""
     out = np.empty(g.shape, np.float32) if out is None else out
     none = np.zeros((0, 0), np.float32)
     args = _filter_args(camera, factor, fs)
-    bilateral_kernel(value, count, g.position, g.normal, g.coverage, g.depth, *args, AO_BACKGROUND,
+    guide = guide_planes(g, value, count, factor) if guide is None else guide
+    bilateral_kernel(guide.planes, g.coverage, g.depth, guide.r0 + factor, guide.c0 + factor, *args, AO_BACKGROUND,
                      none.astype(bool) if only is None else only, out, none if spread is None else spread,
-                     none if weight is None else weight)
+                     none if weight is None else weight, parallel_threads())
     if g.edges is not None and len(g.edges.pixels):
         e = g.edges
         bilateral_edges_kernel(e.pixels, e.position, e.normal, e.depth, e.surface, value, count, g.position,
@@ -246,7 +275,8 @@ def filter_frame(g: GBuffer, camera: Camera, history: SampleHistory, points: Sur
     value, count = history.with_samples(points, ao, fs.history).splat(g, camera, fs)
     refine = fs.refine_spread > 0
     spread, weight = (np.empty(g.shape, np.float32), np.empty(g.shape, np.float32)) if refine else (None, None)
-    out = bilateral(g, camera, value, count, factor, fs, spread=spread, weight=weight)
+    guide = guide_planes(g, value, count, factor)
+    out = bilateral(g, camera, value, count, factor, fs, spread=spread, weight=weight, guide=guide)
     rows, cols = unresolved_pixels(count, spread, fs.refine_spread, int(fs.refine_budget * len(ao))) if refine \
         else (np.zeros(0, np.int64),) * 2
     if not len(rows):
@@ -254,6 +284,7 @@ def filter_frame(g: GBuffer, camera: Camera, history: SampleHistory, points: Sur
     more, more_ao = sample(rows, cols)
     # each lands on its own pixel (its point, or an edge pixel's sub-sample), which had no sample
     value[rows, cols], count[rows, cols] = more_ao, 1.0
+    guide.update(rows, cols, value, count)
     own = np.zeros(g.shape, bool)   # (untouched pages of np.zeros cost nothing: only these pixels are written)
     own[rows, cols] = True
     skip = np.zeros(g.shape, bool)
@@ -269,7 +300,7 @@ def filter_frame(g: GBuffer, camera: Camera, history: SampleHistory, points: Sur
         near = np.zeros(g.shape, bool)
         mark_around_kernel(rows, cols, int(factor), near)   # the filter's largest window (bilateral: factor)
         edges = g.edges.subset(near.flat[g.edges.pixels])
-    bilateral(replace(g, edges=edges), camera, value, count, factor, fs, only=own, out=out)
+    bilateral(replace(g, edges=edges), camera, value, count, factor, fs, only=own, out=out, guide=guide)
     points = SurfacePoints(*(np.concatenate(pair) for pair in zip(points, more)))
     return out, history.with_samples(points, np.concatenate([ao, more_ao]), fs.history), value, count
 

@@ -1060,9 +1060,77 @@ def bilateral_sums(r, c, rad, gauss, px, py, pz, nx, ny, nz, foot, value, count,
     return num, num2, den
 
 
+WINDOW_COUNTS = 64   # window_table's counts: 0..63 (counts are whole numbers; past the table, computed per pixel)
+
+
+@jit
+def window_table(n_tab, radius, sigma0, sigma_min, truncate, truncate_empty):
+    """bilateral_window of the counts 0..n_tab - 1: their half-widths (n_tab,) int64 and Gaussians (n_tab,
+    2 radius + 1) float32, indexed as bilateral_window's."""
+    rad_tab = np.empty(n_tab, np.int64)
+    gauss_tab = np.empty((n_tab, 2 * radius + 1), np.float32)
+    for n in range(n_tab):
+        rad_tab[n] = bilateral_window(float(n), radius, sigma0, sigma_min, truncate, truncate_empty, gauss_tab[n])
+    return rad_tab, gauss_tab
+
+
+@nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")
+def guide_planes_kernel(pos, nrm, value, count, r0, c0, guide):
+    """guide (8, h, w) float32: the planes position x, y, z, normal x, y, z, value, count of the HR pixels from
+    (r0, c0) on, zero past the frame (count 0: a tap that weighs nothing); bilateral_kernel's input, one
+    contiguous row per plane."""
+    H, W = count.shape
+    for i in nb.prange(guide.shape[1]):
+        r = r0 + i
+        for j in range(guide.shape[2]):
+            c = c0 + j
+            inside = 0 <= r < H and 0 <= c < W
+            for k in range(3):
+                guide[k, i, j] = pos[r, c, k] if inside else 0.0
+                guide[3 + k, i, j] = nrm[r, c, k] if inside else 0.0
+            guide[6, i, j] = value[r, c] if inside else 0.0
+            guide[7, i, j] = count[r, c] if inside else 0.0
+
+
+def parallel_threads() -> int:
+    """The threads numba's parallel kernels run on now (set_num_threads)."""
+    return nb.get_num_threads()
+
+
+@jit
+def guide_right_pad(radius):
+    """Columns of bilateral_kernel's guide right of the box: its window, or what the first vector of 8 reads."""
+    return max(radius, 7 - radius)
+
+
+@jit
+def guide_tap(guide, rq, q, ws, px, py, pz, nx, ny, nz, quarter_inv_foot2):
+    """bilateral_tap of the tap at (rq, q) of guide (guide_planes_kernel) with spatial weight ws (the Gaussians;
+    its count is multiplied in here): (weight, value)."""
+    wt = bilateral_tap(ws * guide[7, rq, q], px, py, pz, nx, ny, nz, quarter_inv_foot2, guide[0, rq, q],
+                       guide[1, rq, q], guide[2, rq, q], guide[3, rq, q], guide[4, rq, q], guide[5, rq, q])
+    return wt, guide[6, rq, q]
+
+
+@jit
+def guide_taps8(guide, rq, q0, gx, g0, gy, px, py, pz, nx, ny, nz, qf):
+    """The sums (num, num2, den) of bilateral_kernel's 8 taps (rq, q0..q0 + 7) of guide, spatial weights
+    gy gx[g0..g0 + 7]: a fixed count, one vector."""
+    zero = np.float32(0.0)
+    num = zero
+    num2 = zero
+    den = zero
+    for k in range(8):
+        wt, v = guide_tap(guide, rq, q0 + k, gy * gx[g0 + k], px, py, pz, nx, ny, nz, qf)
+        num += wt * v
+        num2 += wt * v * v
+        den += wt
+    return num, num2, den
+
+
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
-def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, sigma_min, truncate,
-                     truncate_empty, plane_tol, background, only, out, spread, weight):
+def bilateral_kernel(guide, cov, depth, r0, c0, focal, radius, sigma0, sigma_min, truncate, truncate_empty,
+                     plane_tol, background, only, out, spread, weight, threads):
     """Joint bilateral filter of sparse, accumulated samples (value, count; count 0 off the surface, as
     aosr.SampleHistory.splat leaves it) guided by the exact HR geometry (aosr.py): out[p] = sum_q w(p, q) count_q
     value_q / sum_q w(p, q) count_q over q within min(radius, ceil(t sigma)) pixels (t = truncate, or truncate_empty
@@ -1070,31 +1138,75 @@ def bilateral_kernel(value, count, pos, nrm, cov, depth, focal, radius, sigma0, 
     sqrt(1 + count_p), at least sigma_min, pixels) x max(1 - x/4, 0)^4 for x = (distance of q's point from p's tangent
     plane / (plane_tol pixel footprints))^2 (exp(-x) near 0, exactly 0 from x = 4: no exp per tap) x max(n_p . n_q,
     0)^8, plus 1e-6 of the spatial weight so a pixel whose neighbours all differ still takes their mean; `background` at
-    uncovered pixels and where nothing is sampled nearby. float32 sums; the taps have no branch (a tap of count 0 weighs
-    0), which is what makes the inner loop fast. Where only is (H, W) bool, just its pixels are filtered (the rest
-    of out is left as it is); where spread is (H, W) float32, it gets the weighted standard deviation of the values
-    about out (0 off the surface), and where weight is, the sum of the weights (bilateral_scatter_kernel's). Any of
-    the three may be a (0, 0) dummy."""
+    uncovered pixels and where nothing is sampled nearby. float32 sums.
+
+    The points, normals, values and counts are read from guide (guide_planes_kernel from (r0 - radius, c0 -
+    radius), over a box that holds every covered pixel, padded by radius, on the right by guide_right_pad): a
+    window row of the widest window is read as vectors of 8 contiguous taps of each plane (a tap past the pixel's
+    own window has spatial weight 0 and adds nothing) and the rest one at a time. Gathering a pixel's 5-9 taps of
+    interleaved planes instead took
+    2.4x the time (vtk_nut at 1080p). The taps have no branch (a tap of count 0 weighs 0). Where only is (H, W)
+    bool, just its pixels are filtered (the rest of out is left as it is); where spread is (H, W) float32, it
+    gets the weighted standard deviation of the values about out (0 off the surface), and where weight is, the
+    sum of the weights (bilateral_scatter_kernel's). Any of the three may be a (0, 0) dummy. threads: numba's
+    (parallel_threads())."""
     H, W = cov.shape
+    R = radius
+    h, w = guide.shape[1] - 2 * R, guide.shape[2] - R - guide_right_pad(R)
+    rad_tab, gauss_tab = window_table(WINDOW_COUNTS, radius, sigma0, sigma_min, truncate, truncate_empty)
     use_only = only.shape[0] == H and only.shape[1] == W
     use_spread = spread.shape[0] == H and spread.shape[1] == W
     use_weight = weight.shape[0] == H and weight.shape[1] == W
-    for r in nb.prange(H):
-        gauss = np.empty(2 * radius + 1, np.float32)
+    zero = np.float32(0.0)
+    full = max((2 * R + 1) // 8, 1)   # vectors of 8 in a window row of the widest window
+    # numba gives each of its `threads` threads an equal run of the iterations: thread t's run is rows t,
+    # t + threads, ..., so a surface that covers part of the frame is shared evenly, neighbouring rows in turn
+    per = -(-H // threads)
+    for b in nb.prange(per * threads):
+        r = (b % per) * threads + b // per
+        if r >= H:
+            continue
+        gauss = np.empty(2 * R + 1, np.float32)
+        # the Gaussian at offsets -R..R, 0 past the pixel's own window (and past R, where a vector reads further)
+        gx = np.zeros(max(2 * R + 1, 8), np.float32)
+        i = r - r0
         for c in range(W):
             if use_only and not only[r, c]:
                 continue
-            if cov[r, c] <= 0.0:
+            j = c - c0
+            if not (0 <= i < h and 0 <= j < w and cov[r, c] > 0.0):
                 out[r, c] = background
                 if use_spread:
                     spread[r, c] = 0.0
                 if use_weight:
                     weight[r, c] = 0.0
                 continue
-            rad = bilateral_window(count[r, c], radius, sigma0, sigma_min, truncate, truncate_empty, gauss)
-            num, num2, den = bilateral_sums(r, c, rad, gauss, pos[r, c, 0], pos[r, c, 1], pos[r, c, 2],
-                                            nrm[r, c, 0], nrm[r, c, 1], nrm[r, c, 2], plane_tol * depth[r, c] / focal,
-                                            value, count, pos, nrm)
+            n = guide[7, i + R, j + R]
+            tabled = n < WINDOW_COUNTS and int(n) == n
+            rad = rad_tab[int(n)] if tabled else \
+                bilateral_window(n, radius, sigma0, sigma_min, truncate, truncate_empty, gauss)   # (rare)
+            for k in range(2 * R + 1):
+                gx[k] = (gauss_tab[int(n), k - R + rad] if tabled else gauss[k - R + rad]) if abs(k - R) <= rad \
+                    else zero
+            px, py, pz = guide[0, i + R, j + R], guide[1, i + R, j + R], guide[2, i + R, j + R]
+            nx, ny, nz = guide[3, i + R, j + R], guide[4, i + R, j + R], guide[5, i + R, j + R]
+            qf = quarter_inv_square(plane_tol * depth[r, c] / focal)
+            num = zero
+            num2 = zero
+            den = zero
+            for dy in range(-rad, rad + 1):
+                rq = i + R + dy
+                gy = gx[dy + R]
+                for blk in range(full):   # offsets -R.. in vectors of 8 (j is the guide's column of offset -R)
+                    s1, s2, s0 = guide_taps8(guide, rq, j + 8 * blk, gx, 8 * blk, gy, px, py, pz, nx, ny, nz, qf)
+                    num += s1
+                    num2 += s2
+                    den += s0
+                for k in range(max(8 * full, R - rad), R + rad + 1):   # the rest, one at a time
+                    wt, v = guide_tap(guide, rq, j + k, gy * gx[k], px, py, pz, nx, ny, nz, qf)
+                    num += wt * v
+                    num2 += wt * v * v
+                    den += wt
             m = num / den if den > 0.0 else background
             out[r, c] = m
             if use_spread:
@@ -1113,12 +1225,8 @@ def bilateral_scatter_kernel(rows, cols, value, count, pos, nrm, cov, depth, foc
     whose count and so window changed; edge pixels filtered at their sub-samples). rows ascending (raster order):
     the samples go in bands of 2 radius + 1 rows, every other band at once, so no two threads touch one pixel."""
     H, W = cov.shape
-    # the windows of the counts 0..n_tab - 1 (counts are whole numbers), as bilateral_window has them
-    n_tab = 64
-    rad_tab = np.empty(n_tab, np.int64)
-    gauss_tab = np.empty((n_tab, 2 * radius + 1), np.float32)
-    for n in range(n_tab):
-        rad_tab[n] = bilateral_window(float(n), radius, sigma0, sigma_min, truncate, truncate_empty, gauss_tab[n])
+    n_tab = WINDOW_COUNTS
+    rad_tab, gauss_tab = window_table(n_tab, radius, sigma0, sigma_min, truncate, truncate_empty)
     band = 2 * radius + 1
     n_bands = H // band + 1
     starts = np.searchsorted(rows, np.arange(n_bands + 1) * band)

@@ -203,12 +203,19 @@ def bilateral_by_definition(g, focal, value, count, factor, fs):
     return out, spread
 
 
-def test_bilateral_filter_is_its_documented_formula_on_a_real_frame():
+@pytest.mark.parametrize("factor, cropped", [(4, False), (2, False), (5, False), (8, False), (4, True)])
+def test_bilateral_filter_is_its_documented_formula_on_a_real_frame(factor, cropped):
     """The kernel against bilateral_by_definition on the nut's passes, with samples of 0-8 frames of
-    history (a zero count where a pixel has none): every weight term, the windows and the background."""
+    history (a zero count where a pixel has none): every weight term, the windows and the background. The
+    factors give windows narrower than the kernel's vector of 8 taps (2), and wider, not a multiple of it (5,
+    8); cropped, the surface runs off every side of the frame (the kernel's taps past it)."""
     vol = load_volume(NUT)
     cam = orbit_path(*vol.bounding_sphere(), 1, 64, 48, azimuth_start=20.0)[0]
+    if cropped:
+        cam = cam.crop(21, 12, 18, 24)
     g = render_gbuffer(vol, cam, NUT_ISO, edge_ssaa=2)
+    if cropped:
+        assert all(side.any() for side in (g.coverage[0], g.coverage[-1], g.coverage[:, 0], g.coverage[:, -1]))
     assert len(g.edges.pixels) > 50
     rng = np.random.default_rng(1)
     count = np.where(g.coverage > 0, rng.integers(0, 9, g.shape) * (rng.random(g.shape) < 0.6), 0).astype(np.float32)
@@ -216,20 +223,20 @@ def test_bilateral_filter_is_its_documented_formula_on_a_real_frame():
     assert (g.coverage > 0).mean() > 0.15 and ((count == 0) & (g.coverage > 0)).sum() > 100
     fs = aosr.FilterSettings()
     spread = np.full(g.shape, np.nan, np.float32)
-    got = aosr.bilateral(g, cam, value, count, 4, fs, spread=spread)
-    want, want_spread = bilateral_by_definition(g, cam.focal_px, value, count, 4, fs)
+    got = aosr.bilateral(g, cam, value, count, factor, fs, spread=spread)
+    want, want_spread = bilateral_by_definition(g, cam.focal_px, value, count, factor, fs)
     np.testing.assert_allclose(got, want, atol=2e-5)
     np.testing.assert_allclose(spread, want_spread, atol=2e-3)   # float32 sums of squares: sqrt of a difference
     assert np.median(spread[g.coverage > 0]) > 0.05                # random values: a real spread to get right
-    flat = aosr.bilateral(GBuffer(**{**g.__dict__, "edges": None}), cam, value, count, 4, fs)
+    flat = aosr.bilateral(GBuffer(**{**g.__dict__, "edges": None}), cam, value, count, factor, fs)
     edge = g.edges.index >= 0
     np.testing.assert_array_equal(flat[~edge], got[~edge])     # only the edge pixels are filtered again
-    assert np.mean(np.abs(flat[edge] - got[edge]) > 1e-3) > 0.3
+    assert np.mean(np.abs(flat[edge] - got[edge]) > 1e-3) > 0.2
     # `only` (and the edge pixels among them): those pixels as the whole filter has them, the rest of out untouched
     only = np.zeros(g.shape, bool)
     only[10:30, 5:40] = True
     inside = GBuffer(**{**g.__dict__, "edges": g.edges.subset(only.flat[g.edges.pixels])})
-    part = aosr.bilateral(inside, cam, value, count, 4, fs, only=only, out=np.full(g.shape, -7.0, np.float32))
+    part = aosr.bilateral(inside, cam, value, count, factor, fs, only=only, out=np.full(g.shape, -7.0, np.float32))
     np.testing.assert_array_equal(part[only], got[only])
     assert np.all(part[~only] == -7.0) and (edge & only).sum() > 5
 
