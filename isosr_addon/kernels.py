@@ -1144,12 +1144,11 @@ def bilateral_kernel(guide, cov, depth, r0, c0, focal, radius, sigma0, sigma_min
     radius), over a box that holds every covered pixel, padded by radius, on the right by guide_right_pad): a
     window row of the widest window is read as vectors of 8 contiguous taps of each plane (a tap past the pixel's
     own window has spatial weight 0 and adds nothing) and the rest one at a time. Gathering a pixel's 5-9 taps of
-    interleaved planes instead took
-    2.4x the time (vtk_nut at 1080p). The taps have no branch (a tap of count 0 weighs 0). Where only is (H, W)
-    bool, just its pixels are filtered (the rest of out is left as it is); where spread is (H, W) float32, it
-    gets the weighted standard deviation of the values about out (0 off the surface), and where weight is, the
-    sum of the weights (bilateral_scatter_kernel's). Any of the three may be a (0, 0) dummy. threads: numba's
-    (parallel_threads())."""
+    interleaved planes instead took 2.2x the time (vtk_nut and vtk_neghip at 1080p, ad hoc). The taps have no
+    branch (a tap of count 0 weighs 0). Where only is (H, W) bool, just its pixels are filtered (the rest of out
+    is left as it is); where spread is (H, W) float32, it gets the weighted standard deviation of the values
+    about out (0 off the surface), and where weight is, the sum of the weights (bilateral_scatter_kernel's). Any
+    of the three may be a (0, 0) dummy. threads: numba's (parallel_threads())."""
     H, W = cov.shape
     R = radius
     h, w = guide.shape[1] - 2 * R, guide.shape[2] - R - guide_right_pad(R)
