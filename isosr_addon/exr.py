@@ -3,11 +3,14 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 
+import numba as nb
 import numpy as np
 
 from .atomic import atomic_write
 from .errors import IsoSRError
+from .kernels import NOGIL
 
 # Blender's own multilayer writer sets this attribute; its reader accepts files with it as multilayer.
 BLENDER_MULTILAYER_ATTR = ("BlenderMultiChannel", "Blender V2.55.1 and newer")
@@ -26,21 +29,190 @@ DEFAULT_CODEC = "rle"
 def write_exr(path: str, channels: dict[str, np.ndarray], meta: dict | None = None, codec: str = DEFAULT_CODEC) -> None:
     """Write (H, W) float32 or float16 (HALF) channels named `Layer.Pass.Channel` as one scanline EXR (codec: an
     EXR_CODECS name), metadata as JSON in the `isosr` header attribute. Written to a temporary file in the same
-    folder, renamed."""
+    folder, renamed. none and rle are encoded here (scanline_exr), the other codecs by OpenEXR."""
+    if codec not in EXR_CODECS:
+        raise IsoSRError(f"unknown EXR codec {codec!r}; use one of {', '.join(EXR_CODECS)}")
+    strings = {BLENDER_MULTILAYER_ATTR[0]: BLENDER_MULTILAYER_ATTR[1]}
+    if meta:
+        strings[META_KEY] = json.dumps(meta, sort_keys=True, default=_jsonable)
+    chans = {name: np.ascontiguousarray(arr, np.float16 if np.asarray(arr).dtype == np.float16 else np.float32)
+             for name, arr in channels.items()}
+    if codec in OWN_CODECS:
+        data = scanline_exr(chans, strings, codec)
+        with atomic_write(path, ".exr") as tmp, open(tmp, "wb") as f:
+            f.write(data)
+        return
     import OpenEXR
 
     if OpenEXR.global_thread_count() == 0:   # compress scanline blocks on every core (measured 0.47 -> 0.33 s at 1080p)
         OpenEXR.set_global_thread_count(os.cpu_count() or 1)
-    if codec not in EXR_CODECS:
-        raise IsoSRError(f"unknown EXR codec {codec!r}; use one of {', '.join(EXR_CODECS)}")
-    header = {"compression": getattr(OpenEXR, EXR_CODECS[codec]), "type": OpenEXR.scanlineimage,
-              BLENDER_MULTILAYER_ATTR[0]: BLENDER_MULTILAYER_ATTR[1]}
-    if meta:
-        header[META_KEY] = json.dumps(meta, sort_keys=True, default=_jsonable)
-    chans = {name: np.ascontiguousarray(arr, np.float16 if np.asarray(arr).dtype == np.float16 else np.float32)
-             for name, arr in channels.items()}
+    header = {"compression": getattr(OpenEXR, EXR_CODECS[codec]), "type": OpenEXR.scanlineimage, **strings}
     with atomic_write(path, ".exr") as tmp, OpenEXR.File(header, chans) as f:
         f.write(tmp)
+
+
+# The codecs encoded here: OpenEXR's own writer spends 0.27 s on a 1080p frame's 100 MB even uncompressed, ten
+# times what the bytes cost (measured in the commit that added this). Both keep one scanline per chunk.
+OWN_CODECS = {"none": 0, "rle": 1}
+_HALF, _FLOAT = 1, 2   # EXR pixel types
+_MAX_SHORT_NAME = 31   # longer attribute or channel names need the long-names flag in the version field
+
+
+def scanline_exr(channels: dict[str, np.ndarray], strings: dict[str, str], codec: str) -> np.ndarray:
+    """The bytes (uint8) of a single-part scanline EXR file of (H, W) float16/float32 `channels` with string
+    attributes `strings`, codec "none" or "rle": what OpenEXR writes for the same input, byte for byte (tested).
+    Channels in name order, as the format stores them; a chunk that RLE would not shrink is stored raw."""
+    names = sorted(channels)
+    if not names:
+        raise IsoSRError("an EXR file needs at least one channel")
+    H, W = channels[names[0]].shape
+    if H == 0 or W == 0 or any(channels[n].shape != (H, W) for n in names):
+        raise IsoSRError(f"EXR channels must share one non-empty (H, W) size, got "
+                         f"{sorted({channels[n].shape for n in names})}")
+    halves = nb.typed.List([channels[n].view(np.uint16) for n in names if channels[n].dtype == np.float16]
+                           or [np.zeros((1, 1), np.uint16)])
+    fulls = nb.typed.List([channels[n].view(np.uint32) for n in names if channels[n].dtype == np.float32]
+                          or [np.zeros((1, 1), np.uint32)])
+    is_half = np.array([channels[n].dtype == np.float16 for n in names])
+    slot = np.array([int(np.sum(is_half[:i] == is_half[i])) for i in range(len(names))], np.int64)
+    row_bytes = W * int(np.sum(np.where(is_half, 2, 4)))
+    chunks = np.empty((H, row_bytes), np.uint8)
+    sizes = np.empty(H, np.int64)
+    scanline_chunks_kernel(halves, fulls, is_half, slot, codec == "rle", chunks, sizes)
+
+    chlist = b"".join(n.encode() + b"\0" + struct.pack("<iB3xii", _HALF if h else _FLOAT, 0, 1, 1)
+                      for n, h in zip(names, is_half)) + b"\0"
+    window = struct.pack("<4i", 0, 0, W - 1, H - 1)
+    attrs = {"channels": ("chlist", chlist), "compression": ("compression", bytes([OWN_CODECS[codec]])),
+             "dataWindow": ("box2i", window), "displayWindow": ("box2i", window),
+             "lineOrder": ("lineOrder", b"\0"), "pixelAspectRatio": ("float", struct.pack("<f", 1.0)),
+             "screenWindowCenter": ("v2f", struct.pack("<2f", 0.0, 0.0)),
+             "screenWindowWidth": ("float", struct.pack("<f", 1.0)), "type": ("string", b"scanlineimage"),
+             **{k: ("string", v.encode()) for k, v in strings.items()}}
+    long_names = max(len(n.encode()) for n in [*names, *attrs]) > _MAX_SHORT_NAME
+    header = struct.pack("<4sI", b"\x76\x2f\x31\x01", 2 | (0x400 if long_names else 0)) + b"".join(
+        k.encode() + b"\0" + t.encode() + b"\0" + struct.pack("<i", len(v)) + v
+        for k, (t, v) in sorted(attrs.items(), key=lambda kv: kv[0].encode())) + b"\0"
+    starts = len(header) + 8 * H + np.concatenate([[0], np.cumsum(8 + sizes)[:-1]])
+    out = np.empty(int(starts[-1] + 8 + sizes[-1]), np.uint8)
+    out[:len(header)] = np.frombuffer(header, np.uint8)
+    out[len(header):len(header) + 8 * H] = starts.astype("<u8").view(np.uint8)
+    assemble_chunks_kernel(chunks, sizes, starts, out)
+    return out
+
+
+@nb.njit(cache=True, inline="always")
+def _has_zero_byte(w):
+    """Whether any of the 8 bytes of uint64 w is 0."""
+    return ((w - np.uint64(0x0101010101010101)) & ~w & np.uint64(0x8080808080808080)) != 0
+
+
+@nb.njit(parallel=True, nogil=NOGIL, cache=True)
+def scanline_chunks_kernel(halves, fulls, is_half, slot, rle, chunks, sizes):
+    """Row y of the EXR's pixel data into chunks[y, :sizes[y]]: the channels' values in order, little-endian
+    (halves: (H, W) uint16 planes, fulls: (H, W) uint32, is_half/slot: each channel's list and index in it),
+    then with rle OpenEXR's RLE (_rle_row) where it is shorter."""
+    H, n_bytes = chunks.shape
+    blocks = min(H, 64)   # rows b, b + 64, ...: one set of scratch buffers per block, not per row
+    for b in nb.prange(blocks):
+        t = np.empty(n_bytes, np.uint8)
+        z = np.ones((n_bytes + 15) // 8 * 8, np.uint8)
+        enc = np.empty(n_bytes + 256, np.uint8)
+        for y in range(b, H, blocks):
+            raw = chunks[y]
+            _pack_row(y, halves, fulls, is_half, slot, raw)
+            sizes[y] = n_bytes
+            if rle:
+                n = _rle_row(raw, t, z, enc)
+                if n < n_bytes:
+                    raw[:n] = enc[:n]
+                    sizes[y] = n
+
+
+@nb.njit(cache=True)
+def _pack_row(y, halves, fulls, is_half, slot, raw):
+    """Row y of every channel, in order, into raw as little-endian bytes."""
+    p = 0
+    for c in range(is_half.shape[0]):
+        if is_half[c]:
+            a = halves[slot[c]]
+            for x in range(a.shape[1]):
+                v = a[y, x]
+                raw[p] = v & 0xFF
+                raw[p + 1] = v >> 8
+                p += 2
+        else:
+            f = fulls[slot[c]]
+            for x in range(f.shape[1]):
+                v = f[y, x]
+                raw[p] = v & 0xFF
+                raw[p + 1] = (v >> 8) & 0xFF
+                raw[p + 2] = (v >> 16) & 0xFF
+                raw[p + 3] = v >> 24
+                p += 4
+
+
+@nb.njit(cache=True)
+def _rle_row(raw, t, z, enc):
+    """OpenEXR's RLE of the bytes raw (even length) into enc; returns its length, or one >= len(raw) where it
+    would not be shorter. t, z: scratch of raw's length, z padded to whole words with ones."""
+    n_bytes = raw.shape[0]
+    half = n_bytes // 2
+    # even bytes, then odd bytes, each the difference to the one before, offset by 128
+    t[0] = raw[0]
+    t[half] = raw[1] - raw[n_bytes - 2] + 128
+    for i in range(1, half):
+        t[i] = raw[2 * i] - raw[2 * i - 2] + 128
+        t[half + i] = raw[2 * i + 1] - raw[2 * i - 1] + 128
+    # z[i] == 0 where t[i:i + 3] are equal: a run starts there; elsewhere bytes are copied, up to 127 at a
+    # time, until the next run (OpenEXR's rule, with the test for a run hoisted out of the scan). Both scans
+    # step 8 bytes at a time where a word of z allows it (1.7x faster on a 1080p frame).
+    for i in range(n_bytes - 2):
+        z[i] = (t[i] ^ t[i + 1]) | (t[i + 1] ^ t[i + 2])
+    z8 = z.view(np.uint64)
+    n = 0
+    s = 0
+    while s < n_bytes and n < n_bytes:
+        e = s + 1
+        if z[s] == 0:   # (length - 1, byte) for 3 to 128 equal bytes
+            v = t[s]
+            stop = min(n_bytes, s + 128)
+            while e < stop:
+                if e & 7 == 0 and e + 8 <= stop and z8[e >> 3] == 0 and t[e] == v:
+                    e += 8      # t[e] == v and no change in t[e:e + 10]
+                elif t[e] == v:
+                    e += 1
+                else:
+                    break
+            enc[n] = e - s - 1
+            enc[n + 1] = v
+            n += 2
+        else:           # (-length, bytes) for 1 to 127 others
+            stop = min(n_bytes, s + 127)
+            while e < stop:
+                if e & 7 == 0 and e + 8 <= stop and not _has_zero_byte(z8[e >> 3]):
+                    e += 8
+                elif z[e] != 0:
+                    e += 1
+                else:
+                    break
+            enc[n] = 256 - (e - s)
+            for k in range(e - s):
+                enc[n + 1 + k] = t[s + k]
+            n += 1 + e - s
+        s = e
+    return n
+
+
+@nb.njit(parallel=True, nogil=NOGIL, cache=True)
+def assemble_chunks_kernel(chunks, sizes, starts, out):
+    """Each chunk at out[starts[y]:]: its line number and byte count (int32, little-endian), then its bytes."""
+    for y in nb.prange(chunks.shape[0]):
+        p = starts[y]
+        for k in range(4):
+            out[p + k] = (y >> (8 * k)) & 0xFF
+            out[p + 4 + k] = (sizes[y] >> (8 * k)) & 0xFF
+        out[p + 8:p + 8 + sizes[y]] = chunks[y, :sizes[y]]
 
 
 def read_exr(path: str) -> tuple[dict[str, np.ndarray], dict]:

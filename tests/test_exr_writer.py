@@ -1,0 +1,89 @@
+"""The EXR encoder for codecs none and rle (exr.scanline_exr) writes what OpenEXR's own writer writes, byte for
+byte: OpenEXR is the independent path, and Blender reads these files as passes (test_exr_blender.py)."""
+import numpy as np
+import pytest
+
+from conftest import SPHERE_C, camera_towards
+from isosr_addon.errors import IsoSRError
+from isosr_addon.exr import (BLENDER_MULTILAYER_ATTR, EXR_CODECS, OWN_CODECS, read_exr, scanline_exr,
+                             write_exr)
+from isosr_addon.gbuffer import render_frame
+from isosr_addon.passes import exr_dtype
+from isosr_addon.shading import shade
+
+STRINGS = {BLENDER_MULTILAYER_ATTR[0]: BLENDER_MULTILAYER_ATTR[1], "isosr": '{"frame": 3}'}
+
+
+def openexr_bytes(tmp_path, channels, strings, codec) -> bytes:
+    import OpenEXR
+
+    header = {"compression": getattr(OpenEXR, EXR_CODECS[codec]), "type": OpenEXR.scanlineimage, **strings}
+    path = str(tmp_path / f"openexr_{codec}.exr")
+    with OpenEXR.File(header, dict(channels)) as f:   # OpenEXR.File replaces the dict's values: give it a copy
+        f.write(path)
+    return open(path, "rb").read()
+
+
+def runs_and_noise(rng, shape, dtype):
+    """Rows of constant runs of every length around RLE's limits (1-3, 127-129, 255-257 bytes) between noise."""
+    H, W = shape
+    out = np.empty(H * W, dtype)
+    p = 0
+    while p < out.size:
+        n = int(rng.choice([1, 2, 3, 4, 7, 8, 9, 63, 64, 65, 127, 128, 129, 255, 256, 257]))
+        if rng.random() < 0.5:
+            out[p:p + n] = dtype(rng.integers(0, 4))
+        else:
+            out[p:p + n] = rng.standard_normal(len(out[p:p + n])).astype(dtype)
+        p += n
+    return out.reshape(H, W)
+
+
+@pytest.mark.parametrize("codec", sorted(OWN_CODECS))
+@pytest.mark.parametrize("shape", [(1, 1), (5, 3), (9, 301), (4, 1024)])
+def test_encoder_writes_what_openexr_writes(tmp_path, codec, shape):
+    rng = np.random.default_rng(shape[1])
+    channels = {"ViewLayer.Combined.R": runs_and_noise(rng, shape, np.float16),
+                "ViewLayer.Combined.A": np.ones(shape, np.float16),
+                "ViewLayer.Depth.Z": runs_and_noise(rng, shape, np.float32),
+                "ViewLayer.Normal.X": np.full(shape, np.nan, np.float16),
+                "ViewLayer.Vector.X": np.where(rng.random(shape) < 0.5, np.inf, -0.0).astype(np.float32)}
+    mine = scanline_exr(channels, STRINGS, codec).tobytes()
+    assert mine == openexr_bytes(tmp_path, channels, STRINGS, codec)
+
+
+@pytest.mark.parametrize("codec", sorted(OWN_CODECS))
+def test_encoder_on_a_rendered_frame_and_long_names(tmp_path, sphere, codec):
+    """A real frame's passes (background, surface, the float32 Depth that RLE cannot shrink), all-half and
+    all-float channel sets, and a channel name past 31 bytes (the version field's long-names flag)."""
+    cams = [camera_towards(SPHERE_C, (1, 0.2, 0.3), 10.0, width=96, height=61)] * 2
+    g = render_frame(sphere, cams, 1, 0.0, ao_samples=4)
+    channels = {k: np.asarray(v, exr_dtype(k.split(".")[1], "half"))
+                for k, v in g.exr_channels(shade(g.view_normal, g.coverage, g.ao), "half").items()}
+    assert 0.1 < g.coverage.mean() < 0.9
+    halves = {k: v for k, v in channels.items() if v.dtype == np.float16}
+    fulls = {k: v for k, v in channels.items() if v.dtype == np.float32}
+    long = {"ViewLayer." + "L" * 40 + ".V": channels["ViewLayer.Mask.V"]}
+    for chans in (channels, halves, fulls, long):
+        assert scanline_exr(chans, STRINGS, codec).tobytes() == openexr_bytes(tmp_path, chans, STRINGS, codec)
+    if codec == "rle":   # the background's runs shrink the file; a smaller file is RLE at work, not raw rows
+        assert scanline_exr(channels, STRINGS, codec).size < 0.6 * scanline_exr(channels, STRINGS, "none").size
+
+
+def test_written_file_reads_back_exactly(tmp_path):
+    rng = np.random.default_rng(2)
+    channels = {"A.B.Z": rng.standard_normal((7, 11)).astype(np.float32),
+                "A.B.Y": rng.standard_normal((7, 11)).astype(np.float16)}
+    path = str(tmp_path / "f.exr")
+    write_exr(path, channels, {"frame": 9})
+    back, meta = read_exr(path)
+    assert meta == {"frame": 9}
+    for k, v in channels.items():
+        assert np.array_equal(back[k], v.astype(np.float32))
+
+
+def test_encoder_refuses_channels_of_different_sizes():
+    with pytest.raises(IsoSRError, match="share one non-empty"):
+        scanline_exr({"a": np.zeros((2, 3), np.float16), "b": np.zeros((3, 2), np.float16)}, {}, "rle")
+    with pytest.raises(IsoSRError, match="at least one channel"):
+        scanline_exr({}, {}, "none")
