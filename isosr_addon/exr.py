@@ -29,7 +29,7 @@ DEFAULT_CODEC = "rle"
 def write_exr(path: str, channels: dict[str, np.ndarray], meta: dict | None = None, codec: str = DEFAULT_CODEC) -> None:
     """Write (H, W) float32 or float16 (HALF) channels named `Layer.Pass.Channel` as one scanline EXR (codec: an
     EXR_CODECS name), metadata as JSON in the `isosr` header attribute. Written to a temporary file in the same
-    folder, renamed. none and rle are encoded here (scanline_exr), the other codecs by OpenEXR."""
+    folder, renamed. none and rle are encoded here (write_scanline_exr), the other codecs by OpenEXR."""
     if codec not in EXR_CODECS:
         raise IsoSRError(f"unknown EXR codec {codec!r}; use one of {', '.join(EXR_CODECS)}")
     strings = {BLENDER_MULTILAYER_ATTR[0]: BLENDER_MULTILAYER_ATTR[1]}
@@ -38,9 +38,8 @@ def write_exr(path: str, channels: dict[str, np.ndarray], meta: dict | None = No
     chans = {name: np.ascontiguousarray(arr, np.float16 if np.asarray(arr).dtype == np.float16 else np.float32)
              for name, arr in channels.items()}
     if codec in OWN_CODECS:
-        data = scanline_exr(chans, strings, codec)
         with atomic_write(path, ".exr") as tmp, open(tmp, "wb") as f:
-            f.write(data)
+            write_scanline_exr(f, chans, strings, codec)
         return
     import OpenEXR
 
@@ -58,10 +57,13 @@ _HALF, _FLOAT = 1, 2   # EXR pixel types
 _MAX_SHORT_NAME = 31   # longer attribute or channel names need the long-names flag in the version field
 
 
-def scanline_exr(channels: dict[str, np.ndarray], strings: dict[str, str], codec: str) -> np.ndarray:
-    """The bytes (uint8) of a single-part scanline EXR file of (H, W) float16/float32 `channels` with string
-    attributes `strings`, codec "none" or "rle": what OpenEXR writes for the same input, byte for byte (tested).
-    Channels in name order, as the format stores them; a chunk that RLE would not shrink is stored raw."""
+def write_scanline_exr(f, channels: dict[str, np.ndarray], strings: dict[str, str], codec: str,
+                       band: int = 128) -> None:
+    """Write into the seekable binary file f, from its start, a single-part scanline EXR of the (H, W)
+    float16/float32 `channels` with string attributes `strings`, codec "none" or "rle": what OpenEXR writes for
+    the same input, byte for byte (tested). Channels in name order, as the format stores them; a row that RLE
+    would not shrink is stored raw. Encoded and written `band` rows at a time (memory: one band's chunks), the
+    table of chunk offsets filled in last, as OpenEXR does."""
     names = sorted(channels)
     if not names:
         raise IsoSRError("an EXR file needs at least one channel")
@@ -69,17 +71,12 @@ def scanline_exr(channels: dict[str, np.ndarray], strings: dict[str, str], codec
     if H == 0 or W == 0 or any(channels[n].shape != (H, W) for n in names):
         raise IsoSRError(f"EXR channels must share one non-empty (H, W) size, got "
                          f"{sorted({channels[n].shape for n in names})}")
-    halves = nb.typed.List([channels[n].view(np.uint16) for n in names if channels[n].dtype == np.float16]
-                           or [np.zeros((1, 1), np.uint16)])
-    fulls = nb.typed.List([channels[n].view(np.uint32) for n in names if channels[n].dtype == np.float32]
-                          or [np.zeros((1, 1), np.uint32)])
     is_half = np.array([channels[n].dtype == np.float16 for n in names])
-    slot = np.array([int(np.sum(is_half[:i] == is_half[i])) for i in range(len(names))], np.int64)
+    halves, half_slot = _planes([channels[n] for n, h in zip(names, is_half) if h], (H, W), np.uint16)
+    fulls, full_slot = _planes([channels[n] for n, h in zip(names, is_half) if not h], (H, W), np.uint32)
+    slot = np.empty(len(names), np.int64)
+    slot[is_half], slot[~is_half] = half_slot, full_slot
     row_bytes = W * int(np.sum(np.where(is_half, 2, 4)))
-    chunks = np.empty((H, row_bytes), np.uint8)
-    sizes = np.empty(H, np.int64)
-    scanline_chunks_kernel(halves, fulls, is_half, slot, codec == "rle", chunks, sizes)
-
     chlist = b"".join(n.encode() + b"\0" + struct.pack("<iB3xii", _HALF if h else _FLOAT, 0, 1, 1)
                       for n, h in zip(names, is_half)) + b"\0"
     window = struct.pack("<4i", 0, 0, W - 1, H - 1)
@@ -93,12 +90,36 @@ def scanline_exr(channels: dict[str, np.ndarray], strings: dict[str, str], codec
     header = struct.pack("<4sI", b"\x76\x2f\x31\x01", 2 | (0x400 if long_names else 0)) + b"".join(
         k.encode() + b"\0" + t.encode() + b"\0" + struct.pack("<i", len(v)) + v
         for k, (t, v) in sorted(attrs.items(), key=lambda kv: kv[0].encode())) + b"\0"
-    starts = len(header) + 8 * H + np.concatenate([[0], np.cumsum(8 + sizes)[:-1]])
-    out = np.empty(int(starts[-1] + 8 + sizes[-1]), np.uint8)
-    out[:len(header)] = np.frombuffer(header, np.uint8)
-    out[len(header):len(header) + 8 * H] = starts.astype("<u8").view(np.uint8)
-    assemble_chunks_kernel(chunks, sizes, starts, out)
-    return out
+    f.write(header + bytes(8 * H))
+    offsets = np.empty(H, "<u8")
+    chunks = np.empty((min(band, H), 8 + row_bytes), np.uint8)   # rle touches ~the bytes each row keeps
+    sizes = np.empty(len(chunks), np.int64)
+    at = len(header) + 8 * H
+    for y0 in range(0, H, band):
+        n = min(band, H - y0)
+        scanline_chunks_kernel(halves, fulls, is_half, slot, y0, codec == "rle", chunks[:n], sizes[:n])
+        offsets[y0:y0 + n] = at + np.concatenate([[0], np.cumsum(8 + sizes[:n - 1])])
+        at += int(np.sum(8 + sizes[:n]))
+        f.writelines(chunks[k, :8 + sizes[k]] for k in range(n))
+    f.seek(len(header))
+    f.write(offsets.tobytes())
+
+
+def _planes(arrays: list[np.ndarray], shape: tuple[int, int], bits) -> tuple[np.ndarray, np.ndarray]:
+    """((n, H, W) array of `bits` (uint16, uint32), (len(arrays),) int64): planes holding the (H, W) arrays and
+    each one's index in them. Their common base where they all are planes of one C-contiguous (n, H, W) array
+    (GBuffer.exr_channels builds them so), else a stack of copies; (1, 1, 1) zeros for no arrays."""
+    if not arrays:
+        return np.zeros((1, 1, 1), bits), np.zeros(0, np.int64)
+    base = arrays[0].base
+    if isinstance(base, np.ndarray) and base.ndim == 3 and base.shape[1:] == shape and base.flags.c_contiguous \
+            and base.itemsize == np.dtype(bits).itemsize and all(a.base is base and a.flags.c_contiguous
+                                                                 for a in arrays):
+        offsets = np.array([a.ctypes.data - base.ctypes.data for a in arrays], np.int64)
+        plane = base[0].nbytes
+        if np.all(offsets % plane == 0) and np.all((0 <= offsets) & (offsets < base.nbytes)):
+            return base.view(bits), offsets // plane
+    return np.stack([a.view(bits) for a in arrays]), np.arange(len(arrays), dtype=np.int64)
 
 
 @nb.njit(cache=True, inline="always")
@@ -108,25 +129,32 @@ def _has_zero_byte(w):
 
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True)
-def scanline_chunks_kernel(halves, fulls, is_half, slot, rle, chunks, sizes):
-    """Row y of the EXR's pixel data into chunks[y, :sizes[y]]: the channels' values in order, little-endian
-    (halves: (H, W) uint16 planes, fulls: (H, W) uint32, is_half/slot: each channel's list and index in it),
-    then with rle OpenEXR's RLE (_rle_row) where it is shorter."""
-    H, n_bytes = chunks.shape
-    blocks = min(H, 64)   # rows b, b + 64, ...: one set of scratch buffers per block, not per row
+def scanline_chunks_kernel(halves, fulls, is_half, slot, y0, rle, chunks, sizes):
+    """Row y0 + k of the EXR's pixel data as its chunk, into chunks[k, :8 + sizes[k]]: line number and byte count
+    (int32, little-endian), then the channels' values in order, little-endian (halves: (n, H, W) uint16
+    planes, fulls: (m, H, W) uint32, is_half/slot: each channel's stack and index in it), with rle OpenEXR's RLE
+    (_rle_row) where it is shorter."""
+    rows = chunks.shape[0]
+    n_bytes = chunks.shape[1] - 8
+    blocks = min(rows, 16)   # rows b, b + 16, ...: one set of scratch buffers per block, not per row
     for b in nb.prange(blocks):
+        raw = np.empty(n_bytes, np.uint8)
         t = np.empty(n_bytes, np.uint8)
         z = np.ones((n_bytes + 15) // 8 * 8, np.uint8)
         enc = np.empty(n_bytes + 256, np.uint8)
-        for y in range(b, H, blocks):
-            raw = chunks[y]
+        for k in range(b, rows, blocks):
+            y = y0 + k
             _pack_row(y, halves, fulls, is_half, slot, raw)
-            sizes[y] = n_bytes
-            if rle:
-                n = _rle_row(raw, t, z, enc)
-                if n < n_bytes:
-                    raw[:n] = enc[:n]
-                    sizes[y] = n
+            n = _rle_row(raw, t, z, enc) if rle else n_bytes
+            if n < n_bytes:
+                chunks[k, 8:8 + n] = enc[:n]
+            else:
+                n = n_bytes
+                chunks[k, 8:8 + n] = raw
+            sizes[k] = n
+            for i in range(4):
+                chunks[k, i] = (y >> (8 * i)) & 0xFF
+                chunks[k, 4 + i] = (n >> (8 * i)) & 0xFF
 
 
 @nb.njit(cache=True)
@@ -135,16 +163,14 @@ def _pack_row(y, halves, fulls, is_half, slot, raw):
     p = 0
     for c in range(is_half.shape[0]):
         if is_half[c]:
-            a = halves[slot[c]]
-            for x in range(a.shape[1]):
-                v = a[y, x]
+            for x in range(halves.shape[2]):
+                v = halves[slot[c], y, x]
                 raw[p] = v & 0xFF
                 raw[p + 1] = v >> 8
                 p += 2
         else:
-            f = fulls[slot[c]]
-            for x in range(f.shape[1]):
-                v = f[y, x]
+            for x in range(fulls.shape[2]):
+                v = fulls[slot[c], y, x]
                 raw[p] = v & 0xFF
                 raw[p + 1] = (v >> 8) & 0xFF
                 raw[p + 2] = (v >> 16) & 0xFF
@@ -202,17 +228,6 @@ def _rle_row(raw, t, z, enc):
             n += 1 + e - s
         s = e
     return n
-
-
-@nb.njit(parallel=True, nogil=NOGIL, cache=True)
-def assemble_chunks_kernel(chunks, sizes, starts, out):
-    """Each chunk at out[starts[y]:]: its line number and byte count (int32, little-endian), then its bytes."""
-    for y in nb.prange(chunks.shape[0]):
-        p = starts[y]
-        for k in range(4):
-            out[p + k] = (y >> (8 * k)) & 0xFF
-            out[p + 4 + k] = (sizes[y] >> (8 * k)) & 0xFF
-        out[p + 8:p + 8 + sizes[y]] = chunks[y, :sizes[y]]
 
 
 def read_exr(path: str) -> tuple[dict[str, np.ndarray], dict]:

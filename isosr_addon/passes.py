@@ -139,37 +139,34 @@ class GBuffer:
 
     def exr_channels(self, combined: np.ndarray | None = None, precision: str = "full") -> dict[str, np.ndarray]:
         """Channel name -> (H, W) float32 (float16 for the colour-like passes at precision "half", exr_dtype) for
-        a multilayer EXR (only the passes that exist)."""
+        a multilayer EXR (only the passes that exist). The channels of each type are planes of one (n, H, W)
+        array, which exr.write_exr encodes without copying them again; a single-plane pass (AO) gives all its
+        channels the one plane."""
+        passes = [("Combined", combined), ("Depth", self.depth), ("Normal", self.normal),
+                  ("ViewNormal", self.view_normal), ("Ambient Occlusion", self.ao),
+                  ("Mask", mask_from_coverage(self.coverage)), ("DiffCol", self.diffuse_color),
+                  ("IndexOB", self.object_index), ("Vector", self.vector)]
+        passes = [(name, np.asarray(arr, np.float32)) for name, arr in passes if arr is not None]
+        halves = [exr_dtype(name, precision) == np.float16 for name, _ in passes]
+        planes = [1 if arr.ndim == 2 else arr.shape[-1] for _, arr in passes]
+        H, W = self.shape
+        stacks = {h: np.empty((sum(n for n, hh in zip(planes, halves) if hh == h), H, W),
+                              np.uint16 if h else np.float32) for h in (True, False)}
+        used = {True: 0, False: 0}
         ch: dict[str, np.ndarray] = {}
-
-        def put(name, arr):
-            arr = np.asarray(arr, np.float32)
-            suffixes = EXR_PASSES[name]
-            if arr.ndim == 2:
-                arr = arr[..., None]
-            if exr_dtype(name, precision) == np.float16:   # numpy's astype(float16), bit for bit, in one pass
+        for (name, arr), half, n in zip(passes, halves, planes):
+            i = used[half]
+            used[half] += n
+            dst = stacks[half][i:i + n]
+            if half:   # numpy's astype(float16), bit for bit, in one pass
                 from .kernels import half_planes_kernel
 
-                planes = np.empty((arr.shape[-1],) + arr.shape[:2], np.uint16)
-                half_planes_kernel(np.ascontiguousarray(arr), planes)
-                arr = np.moveaxis(planes.view(np.float16), 0, -1)
-            for i, s in enumerate(suffixes):
-                ch[f"{LAYER}.{name}.{s}"] = np.ascontiguousarray(arr[..., min(i, arr.shape[-1] - 1)])
-
-        if combined is not None:
-            put("Combined", combined)
-        put("Depth", self.depth)
-        put("Normal", self.normal)
-        put("ViewNormal", self.view_normal)
-        if self.ao is not None:
-            put("Ambient Occlusion", self.ao)   # one plane for R, G and B
-        put("Mask", mask_from_coverage(self.coverage))
-        if self.diffuse_color is not None:
-            put("DiffCol", self.diffuse_color)
-        if self.object_index is not None:
-            put("IndexOB", self.object_index)
-        if self.vector is not None:
-            put("Vector", self.vector)
+                half_planes_kernel(np.ascontiguousarray(arr.reshape(H, W, n)), dst)
+                dst = dst.view(np.float16)
+            else:
+                dst[:] = np.moveaxis(arr.reshape(H, W, n), -1, 0)
+            for k, s in enumerate(EXR_PASSES[name]):
+                ch[f"{LAYER}.{name}.{s}"] = dst[min(k, n - 1)]
         return ch
 
 

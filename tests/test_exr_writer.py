@@ -1,12 +1,14 @@
-"""The EXR encoder for codecs none and rle (exr.scanline_exr) writes what OpenEXR's own writer writes, byte for
+"""The EXR encoder for codecs none and rle (exr.write_scanline_exr) writes what OpenEXR's own writer writes, byte for
 byte: OpenEXR is the independent path, and Blender reads these files as passes (test_exr_blender.py)."""
+import io
+
 import numpy as np
 import pytest
 
 from conftest import SPHERE_C, camera_towards
 from isosr_addon.errors import IsoSRError
-from isosr_addon.exr import (BLENDER_MULTILAYER_ATTR, EXR_CODECS, OWN_CODECS, read_exr, scanline_exr,
-                             write_exr)
+from isosr_addon.exr import (BLENDER_MULTILAYER_ATTR, EXR_CODECS, OWN_CODECS, _planes, read_exr, write_exr,
+                             write_scanline_exr)
 from isosr_addon.gbuffer import render_frame
 from isosr_addon.passes import exr_dtype
 from isosr_addon.shading import shade
@@ -22,6 +24,12 @@ def openexr_bytes(tmp_path, channels, strings, codec) -> bytes:
     with OpenEXR.File(header, dict(channels)) as f:   # OpenEXR.File replaces the dict's values: give it a copy
         f.write(path)
     return open(path, "rb").read()
+
+
+def file_bytes(channels, strings, codec, band=128) -> bytes:
+    f = io.BytesIO()
+    write_scanline_exr(f, channels, strings, codec, band)
+    return f.getvalue()
 
 
 def runs_and_noise(rng, shape, dtype):
@@ -48,8 +56,9 @@ def test_encoder_writes_what_openexr_writes(tmp_path, codec, shape):
                 "ViewLayer.Depth.Z": runs_and_noise(rng, shape, np.float32),
                 "ViewLayer.Normal.X": np.full(shape, np.nan, np.float16),
                 "ViewLayer.Vector.X": np.where(rng.random(shape) < 0.5, np.inf, -0.0).astype(np.float32)}
-    mine = scanline_exr(channels, STRINGS, codec).tobytes()
-    assert mine == openexr_bytes(tmp_path, channels, STRINGS, codec)
+    expected = openexr_bytes(tmp_path, channels, STRINGS, codec)
+    for band in (1, 2, 128):   # rows encoded and written a band at a time
+        assert file_bytes(channels, STRINGS, codec, band) == expected
 
 
 @pytest.mark.parametrize("codec", sorted(OWN_CODECS))
@@ -64,10 +73,14 @@ def test_encoder_on_a_rendered_frame_and_long_names(tmp_path, sphere, codec):
     halves = {k: v for k, v in channels.items() if v.dtype == np.float16}
     fulls = {k: v for k, v in channels.items() if v.dtype == np.float32}
     long = {"ViewLayer." + "L" * 40 + ".V": channels["ViewLayer.Mask.V"]}
+    # exr_channels' planes are encoded where they lie, not stacked again
+    for dtype, bits in ((np.float16, np.uint16), (np.float32, np.uint32)):
+        arrays = [v for v in channels.values() if v.dtype == dtype]
+        assert np.shares_memory(_planes(arrays, g.shape, bits)[0], arrays[0])
     for chans in (channels, halves, fulls, long):
-        assert scanline_exr(chans, STRINGS, codec).tobytes() == openexr_bytes(tmp_path, chans, STRINGS, codec)
+        assert file_bytes(chans, STRINGS, codec) == openexr_bytes(tmp_path, chans, STRINGS, codec)
     if codec == "rle":   # the background's runs shrink the file; a smaller file is RLE at work, not raw rows
-        assert scanline_exr(channels, STRINGS, codec).size < 0.6 * scanline_exr(channels, STRINGS, "none").size
+        assert len(file_bytes(channels, STRINGS, codec)) < 0.6 * len(file_bytes(channels, STRINGS, "none"))
 
 
 def test_written_file_reads_back_exactly(tmp_path):
@@ -84,6 +97,6 @@ def test_written_file_reads_back_exactly(tmp_path):
 
 def test_encoder_refuses_channels_of_different_sizes():
     with pytest.raises(IsoSRError, match="share one non-empty"):
-        scanline_exr({"a": np.zeros((2, 3), np.float16), "b": np.zeros((3, 2), np.float16)}, {}, "rle")
+        file_bytes({"a": np.zeros((2, 3), np.float16), "b": np.zeros((3, 2), np.float16)}, {}, "rle")
     with pytest.raises(IsoSRError, match="at least one channel"):
-        scanline_exr({}, {}, "none")
+        file_bytes({}, {}, "none")
