@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import os
 import struct
+import sys
 
 import numba as nb
 import numpy as np
@@ -21,46 +22,55 @@ EXR_CODECS = {"none": "NO_COMPRESSION", "rle": "RLE_COMPRESSION", "zips": "ZIPS_
               "piz": "PIZ_COMPRESSION", "pxr24": "PXR24_COMPRESSION", "b44": "B44_COMPRESSION",
               "dwaa": "DWAA_COMPRESSION", "dwab": "DWAB_COMPRESSION"}
 LOSSY_CODECS = ("pxr24", "b44", "dwaa", "dwab")
-# rle: lossless, 2.2x faster to write than zip for 1.5x the size (bench/exr_codecs.json); at 1080p the zip encode
+# rle: lossless, 3x faster to write than zip for 1.5x the size (bench/exr_codecs.json); at 1080p the zip encode
 # (0.5 s a frame, mostly the 32-bit Vector pass) is more than the rest of an animation frame (bench/e2e_1080.json)
 DEFAULT_CODEC = "rle"
 
 
-def write_exr(path: str, channels: dict[str, np.ndarray], meta: dict | None = None, codec: str = DEFAULT_CODEC) -> None:
-    """Write (H, W) float32 or float16 (HALF) channels named `Layer.Pass.Channel` as one scanline EXR (codec: an
-    EXR_CODECS name), metadata as JSON in the `isosr` header attribute. Written to a temporary file in the same
-    folder, renamed. none and rle are encoded here (write_scanline_exr), the other codecs by OpenEXR."""
-    if codec not in EXR_CODECS:
-        raise IsoSRError(f"unknown EXR codec {codec!r}; use one of {', '.join(EXR_CODECS)}")
+def header_strings(meta: dict | None) -> dict[str, str]:
+    """The string attributes of our EXR header: Blender's multilayer marker, meta as JSON (if any)."""
     strings = {BLENDER_MULTILAYER_ATTR[0]: BLENDER_MULTILAYER_ATTR[1]}
     if meta:
         strings[META_KEY] = json.dumps(meta, sort_keys=True, default=_jsonable)
+    return strings
+
+
+def write_exr(path: str, channels: dict[str, np.ndarray], meta: dict | None = None, codec: str = DEFAULT_CODEC,
+              openexr: bool = False) -> None:
+    """Write (H, W) float32 or float16 (HALF) channels named `Layer.Pass.Channel` as one scanline EXR (codec: an
+    EXR_CODECS name), metadata as JSON in the `isosr` header attribute. Written to a temporary file in the same
+    folder, renamed. rle is encoded here (write_rle_exr), the other codecs by OpenEXR (every codec with
+    openexr, which the tests and scripts/bench_exr.py compare with)."""
+    if codec not in EXR_CODECS:
+        raise IsoSRError(f"unknown EXR codec {codec!r}; use one of {', '.join(EXR_CODECS)}")
+    strings = header_strings(meta)
     chans = {name: np.ascontiguousarray(arr, np.float16 if np.asarray(arr).dtype == np.float16 else np.float32)
              for name, arr in channels.items()}
-    if codec in OWN_CODECS:
+    if codec in OWN_CODECS and not openexr and sys.byteorder == "little":   # the encoder copies native bytes
         with atomic_write(path, ".exr") as tmp, open(tmp, "wb") as f:
-            write_scanline_exr(f, chans, strings, codec)
+            write_rle_exr(f, chans, strings)
         return
     import OpenEXR
 
     if OpenEXR.global_thread_count() == 0:   # compress scanline blocks on every core (measured 0.47 -> 0.33 s at 1080p)
         OpenEXR.set_global_thread_count(os.cpu_count() or 1)
     header = {"compression": getattr(OpenEXR, EXR_CODECS[codec]), "type": OpenEXR.scanlineimage, **strings}
-    with atomic_write(path, ".exr") as tmp, OpenEXR.File(header, chans) as f:
+    with atomic_write(path, ".exr") as tmp, OpenEXR.File(header, dict(chans)) as f:   # File() replaces the values
         f.write(tmp)
 
 
-# The codecs encoded here: OpenEXR's own writer spends 0.27 s on a 1080p frame's 100 MB even uncompressed, ten
-# times what the bytes cost (measured in the commit that added this). Both keep one scanline per chunk.
-OWN_CODECS = {"none": 0, "rle": 1}
+# RLE (the default codec) is encoded here: OpenEXR's writer took 0.30 s (half) and 0.51 s (full precision) on a
+# 1080p frame where this takes 0.16 and 0.24 s, the same bytes (bench/exr_codecs.json). Uncompressed, ours was no
+# faster (1.0-1.1x OpenEXR's time in a run of that bench that also timed it), so `none` stays with OpenEXR.
+OWN_CODECS = ("rle",)
+_RLE = 1   # EXR compression id
 _HALF, _FLOAT = 1, 2   # EXR pixel types
 _MAX_SHORT_NAME = 31   # longer attribute or channel names need the long-names flag in the version field
 
 
-def write_scanline_exr(f, channels: dict[str, np.ndarray], strings: dict[str, str], codec: str,
-                       band: int = 128) -> None:
+def write_rle_exr(f, channels: dict[str, np.ndarray], strings: dict[str, str], band: int = 128) -> None:
     """Write into the seekable binary file f, from its start, a single-part scanline EXR of the (H, W)
-    float16/float32 `channels` with string attributes `strings`, codec "none" or "rle": what OpenEXR writes for
+    float16/float32 `channels` with string attributes `strings`, compressed with RLE: what OpenEXR writes for
     the same input, byte for byte (tested). Channels in name order, as the format stores them; a row that RLE
     would not shrink is stored raw. Encoded and written `band` rows at a time (memory: one band's chunks), the
     table of chunk offsets filled in last, as OpenEXR does."""
@@ -80,7 +90,7 @@ def write_scanline_exr(f, channels: dict[str, np.ndarray], strings: dict[str, st
     chlist = b"".join(n.encode() + b"\0" + struct.pack("<iB3xii", _HALF if h else _FLOAT, 0, 1, 1)
                       for n, h in zip(names, is_half)) + b"\0"
     window = struct.pack("<4i", 0, 0, W - 1, H - 1)
-    attrs = {"channels": ("chlist", chlist), "compression": ("compression", bytes([OWN_CODECS[codec]])),
+    attrs = {"channels": ("chlist", chlist), "compression": ("compression", bytes([_RLE])),
              "dataWindow": ("box2i", window), "displayWindow": ("box2i", window),
              "lineOrder": ("lineOrder", b"\0"), "pixelAspectRatio": ("float", struct.pack("<f", 1.0)),
              "screenWindowCenter": ("v2f", struct.pack("<2f", 0.0, 0.0)),
@@ -93,14 +103,17 @@ def write_scanline_exr(f, channels: dict[str, np.ndarray], strings: dict[str, st
     f.write(header + bytes(8 * H))
     offsets = np.empty(H, "<u8")
     chunks = np.empty((min(band, H), 8 + row_bytes), np.uint8)   # rle touches ~the bytes each row keeps
+    packed = np.empty(chunks.size, np.uint8)   # one write a band: a write a row cost 0.05 s more at 1080p
     sizes = np.empty(len(chunks), np.int64)
     at = len(header) + 8 * H
     for y0 in range(0, H, band):
         n = min(band, H - y0)
-        scanline_chunks_kernel(halves, fulls, is_half, slot, y0, codec == "rle", chunks[:n], sizes[:n])
-        offsets[y0:y0 + n] = at + np.concatenate([[0], np.cumsum(8 + sizes[:n - 1])])
-        at += int(np.sum(8 + sizes[:n]))
-        f.writelines(chunks[k, :8 + sizes[k]] for k in range(n))
+        rle_chunks_kernel(halves, fulls, is_half, slot, y0, chunks[:n], sizes[:n])
+        starts = np.concatenate([[0], np.cumsum(8 + sizes[:n])])
+        offsets[y0:y0 + n] = at + starts[:-1]
+        at += int(starts[-1])
+        pack_rows_kernel(chunks[:n], starts, packed)
+        f.write(packed[:starts[-1]])
     f.seek(len(header))
     f.write(offsets.tobytes())
 
@@ -129,11 +142,11 @@ def _has_zero_byte(w):
 
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True)
-def scanline_chunks_kernel(halves, fulls, is_half, slot, y0, rle, chunks, sizes):
+def rle_chunks_kernel(halves, fulls, is_half, slot, y0, chunks, sizes):
     """Row y0 + k of the EXR's pixel data as its chunk, into chunks[k, :8 + sizes[k]]: line number and byte count
     (int32, little-endian), then the channels' values in order, little-endian (halves: (n, H, W) uint16
-    planes, fulls: (m, H, W) uint32, is_half/slot: each channel's stack and index in it), with rle OpenEXR's RLE
-    (_rle_row) where it is shorter."""
+    planes, fulls: (m, H, W) uint32, is_half/slot: each channel's stack and index in it), in OpenEXR's RLE
+    (_rle_row) where that is shorter, else raw."""
     rows = chunks.shape[0]
     n_bytes = chunks.shape[1] - 8
     blocks = min(rows, 16)   # rows b, b + 16, ...: one set of scratch buffers per block, not per row
@@ -145,37 +158,34 @@ def scanline_chunks_kernel(halves, fulls, is_half, slot, y0, rle, chunks, sizes)
         for k in range(b, rows, blocks):
             y = y0 + k
             _pack_row(y, halves, fulls, is_half, slot, raw)
-            n = _rle_row(raw, t, z, enc) if rle else n_bytes
+            n = _rle_row(raw, t, z, enc)
             if n < n_bytes:
                 chunks[k, 8:8 + n] = enc[:n]
             else:
                 n = n_bytes
-                chunks[k, 8:8 + n] = raw
+                chunks[k, 8:] = raw
             sizes[k] = n
             for i in range(4):
                 chunks[k, i] = (y >> (8 * i)) & 0xFF
                 chunks[k, 4 + i] = (n >> (8 * i)) & 0xFF
 
 
+@nb.njit(parallel=True, nogil=NOGIL, cache=True)
+def pack_rows_kernel(chunks, starts, out):
+    """Row k of chunks, its first starts[k + 1] - starts[k] bytes, at out[starts[k]:]."""
+    for k in nb.prange(chunks.shape[0]):
+        out[starts[k]:starts[k + 1]] = chunks[k, :starts[k + 1] - starts[k]]
+
+
 @nb.njit(cache=True)
 def _pack_row(y, halves, fulls, is_half, slot, raw):
-    """Row y of every channel, in order, into raw as little-endian bytes."""
+    """Row y of every channel, in order, into raw as its bytes: little-endian, the EXR's order, on the machines
+    write_exr lets this run on."""
     p = 0
     for c in range(is_half.shape[0]):
-        if is_half[c]:
-            for x in range(halves.shape[2]):
-                v = halves[slot[c], y, x]
-                raw[p] = v & 0xFF
-                raw[p + 1] = v >> 8
-                p += 2
-        else:
-            for x in range(fulls.shape[2]):
-                v = fulls[slot[c], y, x]
-                raw[p] = v & 0xFF
-                raw[p + 1] = (v >> 8) & 0xFF
-                raw[p + 2] = (v >> 16) & 0xFF
-                raw[p + 3] = v >> 24
-                p += 4
+        row = (halves[slot[c], y].view(np.uint8) if is_half[c] else fulls[slot[c], y].view(np.uint8))
+        raw[p:p + row.shape[0]] = row
+        p += row.shape[0]
 
 
 @nb.njit(cache=True)

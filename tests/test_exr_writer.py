@@ -1,4 +1,4 @@
-"""The EXR encoder for codecs none and rle (exr.write_scanline_exr) writes what OpenEXR's own writer writes, byte for
+"""The EXR encoder for rle (exr.write_rle_exr) writes what OpenEXR's own writer writes, byte for
 byte: OpenEXR is the independent path, and Blender reads these files as passes (test_exr_blender.py)."""
 import io
 
@@ -7,28 +7,24 @@ import pytest
 
 from conftest import SPHERE_C, camera_towards
 from isosr_addon.errors import IsoSRError
-from isosr_addon.exr import (BLENDER_MULTILAYER_ATTR, EXR_CODECS, OWN_CODECS, _planes, read_exr, write_exr,
-                             write_scanline_exr)
+from isosr_addon.exr import _planes, header_strings, read_exr, write_exr, write_rle_exr
 from isosr_addon.gbuffer import render_frame
 from isosr_addon.passes import exr_dtype
 from isosr_addon.shading import shade
 
-STRINGS = {BLENDER_MULTILAYER_ATTR[0]: BLENDER_MULTILAYER_ATTR[1], "isosr": '{"frame": 3}'}
+META = {"frame": 3}
 
 
-def openexr_bytes(tmp_path, channels, strings, codec) -> bytes:
-    import OpenEXR
-
-    header = {"compression": getattr(OpenEXR, EXR_CODECS[codec]), "type": OpenEXR.scanlineimage, **strings}
-    path = str(tmp_path / f"openexr_{codec}.exr")
-    with OpenEXR.File(header, dict(channels)) as f:   # OpenEXR.File replaces the dict's values: give it a copy
-        f.write(path)
+def file_bytes(tmp_path, channels, openexr=False, codec="rle") -> bytes:
+    """The file write_exr writes: rle encoded here, or with openexr by OpenEXR's own writer."""
+    path = str(tmp_path / f"{codec}_{openexr}.exr")
+    write_exr(path, channels, META, codec, openexr=openexr)
     return open(path, "rb").read()
 
 
-def file_bytes(channels, strings, codec, band=128) -> bytes:
+def banded_bytes(channels, band) -> bytes:
     f = io.BytesIO()
-    write_scanline_exr(f, channels, strings, codec, band)
+    write_rle_exr(f, channels, header_strings(META), band)
     return f.getvalue()
 
 
@@ -47,22 +43,21 @@ def runs_and_noise(rng, shape, dtype):
     return out.reshape(H, W)
 
 
-@pytest.mark.parametrize("codec", sorted(OWN_CODECS))
 @pytest.mark.parametrize("shape", [(1, 1), (5, 3), (9, 301), (4, 1024)])
-def test_encoder_writes_what_openexr_writes(tmp_path, codec, shape):
+def test_encoder_writes_what_openexr_writes(tmp_path, shape):
     rng = np.random.default_rng(shape[1])
     channels = {"ViewLayer.Combined.R": runs_and_noise(rng, shape, np.float16),
                 "ViewLayer.Combined.A": np.ones(shape, np.float16),
                 "ViewLayer.Depth.Z": runs_and_noise(rng, shape, np.float32),
                 "ViewLayer.Normal.X": np.full(shape, np.nan, np.float16),
                 "ViewLayer.Vector.X": np.where(rng.random(shape) < 0.5, np.inf, -0.0).astype(np.float32)}
-    expected = openexr_bytes(tmp_path, channels, STRINGS, codec)
-    for band in (1, 2, 128):   # rows encoded and written a band at a time
-        assert file_bytes(channels, STRINGS, codec, band) == expected
+    expected = file_bytes(tmp_path, channels, openexr=True)
+    assert file_bytes(tmp_path, channels) == expected
+    for band in (1, 2):   # rows encoded and written a band at a time
+        assert banded_bytes(channels, band) == expected
 
 
-@pytest.mark.parametrize("codec", sorted(OWN_CODECS))
-def test_encoder_on_a_rendered_frame_and_long_names(tmp_path, sphere, codec):
+def test_encoder_on_a_rendered_frame_and_long_names(tmp_path, sphere):
     """A real frame's passes (background, surface, the float32 Depth that RLE cannot shrink), all-half and
     all-float channel sets, and a channel name past 31 bytes (the version field's long-names flag)."""
     cams = [camera_towards(SPHERE_C, (1, 0.2, 0.3), 10.0, width=96, height=61)] * 2
@@ -78,9 +73,9 @@ def test_encoder_on_a_rendered_frame_and_long_names(tmp_path, sphere, codec):
         arrays = [v for v in channels.values() if v.dtype == dtype]
         assert np.shares_memory(_planes(arrays, g.shape, bits)[0], arrays[0])
     for chans in (channels, halves, fulls, long):
-        assert file_bytes(chans, STRINGS, codec) == openexr_bytes(tmp_path, chans, STRINGS, codec)
-    if codec == "rle":   # the background's runs shrink the file; a smaller file is RLE at work, not raw rows
-        assert len(file_bytes(channels, STRINGS, codec)) < 0.6 * len(file_bytes(channels, STRINGS, "none"))
+        assert file_bytes(tmp_path, chans) == file_bytes(tmp_path, chans, openexr=True)
+    # the background's runs shrink the file: RLE at work, not raw rows
+    assert len(file_bytes(tmp_path, channels)) < 0.6 * len(file_bytes(tmp_path, channels, codec="none"))
 
 
 def test_written_file_reads_back_exactly(tmp_path):
@@ -97,6 +92,6 @@ def test_written_file_reads_back_exactly(tmp_path):
 
 def test_encoder_refuses_channels_of_different_sizes():
     with pytest.raises(IsoSRError, match="share one non-empty"):
-        file_bytes({"a": np.zeros((2, 3), np.float16), "b": np.zeros((3, 2), np.float16)}, {}, "rle")
+        banded_bytes({"a": np.zeros((2, 3), np.float16), "b": np.zeros((3, 2), np.float16)}, 128)
     with pytest.raises(IsoSRError, match="at least one channel"):
-        file_bytes({}, {}, "none")
+        banded_bytes({}, 128)
