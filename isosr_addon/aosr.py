@@ -202,17 +202,19 @@ class SampleHistory:
 
 
 class Guide(NamedTuple):
-    """bilateral's taps as planes (kernels.guide_planes_kernel): (8, h, w) float32 of the HR pixels from (r0, c0)
-    on: position, normal, value, count."""
+    """bilateral's taps as planes (kernels.guide_planes_kernel): (8, h, w) float32 of position, normal, value,
+    count over the covered box from HR pixel (r0, c0) on, padded by `pad` pixels (the window radius) before it."""
 
     planes: np.ndarray
     r0: int
     c0: int
+    pad: int
 
     def update(self, rows: np.ndarray, cols: np.ndarray, value: np.ndarray, count: np.ndarray) -> None:
         """Take value and count (H, W) at the HR pixels (rows, cols) (new samples) into the planes."""
-        self.planes[6, rows - self.r0, cols - self.c0] = value[rows, cols]
-        self.planes[7, rows - self.r0, cols - self.c0] = count[rows, cols]
+        i, j = rows - self.r0 + self.pad, cols - self.c0 + self.pad
+        self.planes[6, i, j] = value[rows, cols]
+        self.planes[7, i, j] = count[rows, cols]
 
 
 def guide_planes(g: GBuffer, value: np.ndarray, count: np.ndarray, factor: int) -> Guide:
@@ -222,9 +224,8 @@ def guide_planes(g: GBuffer, value: np.ndarray, count: np.ndarray, factor: int) 
     rows, cols = box if box is not None else (slice(0, 0), slice(0, 0))
     h, w = rows.stop - rows.start, cols.stop - cols.start
     planes = np.empty((8, h + 2 * factor, w + factor + guide_right_pad(factor)), np.float32)
-    r0, c0 = rows.start - factor, cols.start - factor
-    guide_planes_kernel(g.position, g.normal, value, count, r0, c0, planes)
-    return Guide(planes, r0, c0)
+    guide_planes_kernel(g.position, g.normal, value, count, rows.start - factor, cols.start - factor, planes)
+    return Guide(planes, rows.start, cols.start, factor)
 
 
 def bilateral(g: GBuffer, camera: Camera, value: np.ndarray, count: np.ndarray, factor: int,
@@ -240,7 +241,7 @@ def bilateral(g: GBuffer, camera: Camera, value: np.ndarray, count: np.ndarray, 
     none = np.zeros((0, 0), np.float32)
     args = _filter_args(camera, factor, fs)
     guide = guide_planes(g, value, count, factor) if guide is None else guide
-    bilateral_kernel(guide.planes, g.coverage, g.depth, guide.r0 + factor, guide.c0 + factor, *args, AO_BACKGROUND,
+    bilateral_kernel(guide.planes, g.coverage, g.depth, guide.r0, guide.c0, *args, AO_BACKGROUND,
                      none.astype(bool) if only is None else only, out, none if spread is None else spread,
                      none if weight is None else weight, parallel_threads())
     if g.edges is not None and len(g.edges.pixels):

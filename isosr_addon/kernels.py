@@ -1113,14 +1113,14 @@ def guide_tap(guide, rq, q, ws, px, py, pz, nx, ny, nz, quarter_inv_foot2):
 
 
 @jit
-def guide_taps8(guide, rq, q0, gx, g0, gy, px, py, pz, nx, ny, nz, qf):
-    """The sums (num, num2, den) of bilateral_kernel's 8 taps (rq, q0..q0 + 7) of guide, spatial weights
-    gy gx[g0..g0 + 7]: a fixed count, one vector."""
+def guide_taps(guide, rq, q0, gx, g0, n, gy, px, py, pz, nx, ny, nz, qf):
+    """The sums (num, num2, den) of bilateral_kernel's n taps (rq, q0..q0 + n - 1) of guide, spatial weights
+    gy gx[g0..g0 + n - 1]. Called with n = 8, a constant once inlined, it is one vector."""
     zero = np.float32(0.0)
     num = zero
     num2 = zero
     den = zero
-    for k in range(8):
+    for k in range(n):
         wt, v = guide_tap(guide, rq, q0 + k, gy * gx[g0 + k], px, py, pz, nx, ny, nz, qf)
         num += wt * v
         num2 += wt * v * v
@@ -1197,15 +1197,15 @@ def bilateral_kernel(guide, cov, depth, r0, c0, focal, radius, sigma0, sigma_min
                 rq = i + R + dy
                 gy = gx[dy + R]
                 for blk in range(full):   # offsets -R.. in vectors of 8 (j is the guide's column of offset -R)
-                    s1, s2, s0 = guide_taps8(guide, rq, j + 8 * blk, gx, 8 * blk, gy, px, py, pz, nx, ny, nz, qf)
+                    s1, s2, s0 = guide_taps(guide, rq, j + 8 * blk, gx, 8 * blk, 8, gy, px, py, pz, nx, ny, nz, qf)
                     num += s1
                     num2 += s2
                     den += s0
-                for k in range(max(8 * full, R - rad), R + rad + 1):   # the rest, one at a time
-                    wt, v = guide_tap(guide, rq, j + k, gy * gx[k], px, py, pz, nx, ny, nz, qf)
-                    num += wt * v
-                    num2 += wt * v * v
-                    den += wt
+                k0 = max(8 * full, R - rad)   # the rest, one at a time
+                s1, s2, s0 = guide_taps(guide, rq, j + k0, gx, k0, R + rad + 1 - k0, gy, px, py, pz, nx, ny, nz, qf)
+                num += s1
+                num2 += s2
+                den += s0
             m = num / den if den > 0.0 else background
             out[r, c] = m
             if use_spread:
