@@ -1,6 +1,7 @@
 """The EXR encoder for rle (exr.write_rle_exr) writes what OpenEXR's own writer writes, byte for
 byte: OpenEXR is the independent path, and Blender reads these files as passes (test_exr_blender.py)."""
 import io
+import os
 
 import numpy as np
 import pytest
@@ -95,3 +96,24 @@ def test_encoder_refuses_channels_of_different_sizes():
         banded_bytes({"a": np.zeros((2, 3), np.float16), "b": np.zeros((3, 2), np.float16)}, 128)
     with pytest.raises(IsoSRError, match="at least one channel"):
         banded_bytes({}, 128)
+
+
+def test_a_write_that_fails_half_way_leaves_no_file(tmp_path, monkeypatch):
+    """A full disk in the middle of the encoder's bands: the error reaches the caller, and neither the file nor
+    its temporary stays (write_exr writes through atomic_write)."""
+    import errno
+
+    import isosr_addon.exr as exr
+
+    class FillsUp(io.FileIO):
+        def write(self, b):
+            if self.tell() > 1000:
+                raise OSError(errno.ENOSPC, "No space left on device")
+            return super().write(b)
+
+    monkeypatch.setattr(exr, "open", lambda path, mode: FillsUp(path, "w"), raising=False)
+    rng = np.random.default_rng(3)
+    channels = {"A.B.Y": rng.standard_normal((300, 40)).astype(np.float16)}
+    with pytest.raises(OSError, match="No space"):
+        write_exr(str(tmp_path / "f.exr"), channels, META)
+    assert os.listdir(tmp_path) == []
