@@ -231,7 +231,8 @@ def test_bilateral_filter_is_its_documented_formula_on_a_real_frame(factor, crop
     flat = aosr.bilateral(GBuffer(**{**g.__dict__, "edges": None}), cam, value, count, factor, fs)
     edge = g.edges.index >= 0
     np.testing.assert_array_equal(flat[~edge], got[~edge])     # only the edge pixels are filtered again
-    assert np.mean(np.abs(flat[edge] - got[edge]) > 1e-3) > 0.2
+    # a share that the data sets: 0.26 at factor 2, whose windows are narrow
+    assert np.mean(np.abs(flat[edge] - got[edge]) > 1e-3) > (0.2 if factor == 2 else 0.3)
     # `only` (and the edge pixels among them): those pixels as the whole filter has them, the rest of out untouched
     only = np.zeros(g.shape, bool)
     only[10:30, 5:40] = True
