@@ -166,6 +166,10 @@ class FilterSettings:
     # standard deviation, AO units) by more than this: detail finer than the window (filter_frame); 0: never
     refine_spread: float = 0.01
     refine_budget: float = 0.5    # at most this many such samples per regular sample, the widest spread first
+    # the filter fits AO as linear in the taps' normals (kernels.fit_value) with this ridge, in units of tap weight
+    # x (normal component)^2, instead of taking their mean: AO changes with the direction a surface faces, and
+    # the mean blurs that (training volumes, tune_aosr.py); None: the weighted mean
+    normal_fit: float | None = 0.0625
 
 
 @dataclass(frozen=True)
@@ -241,14 +245,19 @@ def bilateral(g: GBuffer, camera: Camera, value: np.ndarray, count: np.ndarray, 
     none = np.zeros((0, 0), np.float32)
     args = _filter_args(camera, factor, fs)
     guide = guide_planes(g, value, count, factor) if guide is None else guide
-    bilateral_kernel(guide.planes, g.coverage, g.depth, guide.r0, guide.c0, *args, AO_BACKGROUND,
+    bilateral_kernel(guide.planes, g.coverage, g.depth, guide.r0, guide.c0, *args, _ridge(fs), AO_BACKGROUND,
                      none.astype(bool) if only is None else only, out, none if spread is None else spread,
                      none if weight is None else weight, parallel_threads())
     if g.edges is not None and len(g.edges.pixels):
         e = g.edges
         bilateral_edges_kernel(e.pixels, e.position, e.normal, e.depth, e.surface, value, count, g.position,
-                               g.normal, g.coverage, *args, AO_BACKGROUND, out)
+                               g.normal, g.coverage, *args, _ridge(fs), AO_BACKGROUND, out)
     return out
+
+
+def _ridge(fs: FilterSettings) -> float:
+    """The kernels' ridge: fs.normal_fit, or -1 for the weighted mean."""
+    return -1.0 if fs.normal_fit is None else float(fs.normal_fit)
 
 
 def _filter_args(camera: Camera, factor: int, fs: FilterSettings) -> tuple:
@@ -275,7 +284,8 @@ def filter_frame(g: GBuffer, camera: Camera, history: SampleHistory, points: Sur
     sub-frame, and the (value, count) the filter read: SampleHistory.splat's)."""
     value, count = history.with_samples(points, ao, fs.history).splat(g, camera, fs)
     refine = fs.refine_spread > 0
-    spread, weight = (np.empty(g.shape, np.float32), np.empty(g.shape, np.float32)) if refine else (None, None)
+    spread = np.empty(g.shape, np.float32) if refine else None
+    weight = np.empty(g.shape, np.float32) if refine and fs.normal_fit is None else None   # (the scatter's)
     guide = guide_planes(g, value, count, factor)
     out = bilateral(g, camera, value, count, factor, fs, spread=spread, weight=weight, guide=guide)
     rows, cols = unresolved_pixels(count, spread, fs.refine_spread, int(fs.refine_budget * len(ao))) if refine \
@@ -286,22 +296,23 @@ def filter_frame(g: GBuffer, camera: Camera, history: SampleHistory, points: Sur
     # each lands on its own pixel (its point, or an edge pixel's sub-sample), which had no sample
     value[rows, cols], count[rows, cols] = more_ao, 1.0
     guide.update(rows, cols, value, count)
-    own = np.zeros(g.shape, bool)   # (untouched pages of np.zeros cost nothing: only these pixels are written)
-    own[rows, cols] = True
-    skip = np.zeros(g.shape, bool)
-    skip[rows, cols] = True
-    if g.edges is not None:
-        skip.flat[g.edges.pixels] = True
-    # the new samples as taps of their neighbours' sums; their own pixels (a new window) and the edge pixels
-    # near them (filtered at their sub-samples) again in full
-    bilateral_scatter_kernel(rows, cols, value, count, g.position, g.normal, g.coverage, g.depth,
-                             *_filter_args(camera, factor, fs), skip, out, weight)
-    edges = None
-    if g.edges is not None:
-        near = np.zeros(g.shape, bool)
-        mark_around_kernel(rows, cols, int(factor), near)   # the filter's largest window (bilateral: factor)
-        edges = g.edges.subset(near.flat[g.edges.pixels])
-    bilateral(replace(g, edges=edges), camera, value, count, factor, fs, only=own, out=out, guide=guide)
+    near = np.zeros(g.shape, bool)   # (untouched pages of np.zeros cost nothing: only these pixels are written)
+    mark_around_kernel(rows, cols, int(factor), near)   # the filter's largest window (bilateral: factor)
+    if fs.normal_fit is None:
+        # the mean's sums are kept (out, weight): the new samples are added as taps of their neighbours' sums, and
+        # only their own pixels (a new window) and the edge pixels near them (filtered at their sub-samples) are
+        # filtered again in full
+        again = np.zeros(g.shape, bool)
+        again[rows, cols] = True
+        skip = again.copy()
+        if g.edges is not None:
+            skip.flat[g.edges.pixels] = True
+        bilateral_scatter_kernel(rows, cols, value, count, g.position, g.normal, g.coverage, g.depth,
+                                 *_filter_args(camera, factor, fs), skip, out, weight)
+    else:   # the fit's sums are not kept: every pixel within a window of a new sample is filtered again
+        again = near
+    edges = None if g.edges is None else g.edges.subset(near.flat[g.edges.pixels])
+    bilateral(replace(g, edges=edges), camera, value, count, factor, fs, only=again, out=out, guide=guide)
     points = SurfacePoints(*(np.concatenate(pair) for pair in zip(points, more)))
     return out, history.with_samples(points, np.concatenate([ao, more_ao]), fs.history), value, count
 

@@ -1036,28 +1036,81 @@ def bilateral_tap(ws, px, py, pz, nx, ny, nz, quarter_inv_foot2, qx, qy, qz, mx,
 
 
 @jit
-def bilateral_sums(r, c, rad, gauss, px, py, pz, nx, ny, nz, foot, value, count, pos, nrm):
-    """bilateral_kernel's sums (num, num2, den) over the taps within rad of pixel (r, c) for the surface point p
-    (px, py, pz) with unit normal n and pixel footprint foot (world units, plane_tol included): the weighted sums
-    of the values, of their squares and of the weights."""
+def tangent_frame(nx, ny, nz):
+    """(tx, ty, tz, bx, by, bz): an orthonormal pair of axes orthogonal to the normal n (which need not be unit:
+    an edge pixel's mean normal), the normal fit's regressors' axes (fit_value; its ridge is isotropic, so the
+    fit does not depend on which pair). n = 0 gives t only (b = 0)."""
+    inv = np.float32(1.0) / max(math.sqrt(nx * nx + ny * ny + nz * nz), np.float32(1e-30))
+    nx, ny, nz = nx * inv, ny * inv, nz * inv
+    ax, ay = (np.float32(1.0), np.float32(0.0)) if abs(nx) < 0.9 else (np.float32(0.0), np.float32(1.0))
+    d = ax * nx + ay * ny
+    tx, ty, tz = ax - d * nx, ay - d * ny, -d * nz
+    inv = np.float32(1.0) / max(math.sqrt(tx * tx + ty * ty + tz * tz), np.float32(1e-30))
+    tx, ty, tz = tx * inv, ty * inv, tz * inv
+    return tx, ty, tz, ny * tz - nz * ty, nz * tx - nx * tz, nx * ty - ny * tx
+
+
+@jit
+def fit_terms(w, v, tx, ty, tz, bx, by, bz, mx, my, mz):
+    """The normal fit's terms (FIT_SUMS) of one tap of weight w, value v and normal m: w, w v, w v^2, w z,
+    w z z^T (3), w v z, for z = (t . m, b . m) (fit_value)."""
+    z0 = tx * mx + ty * my + tz * mz
+    z1 = bx * mx + by * my + bz * mz
+    wv = w * v
+    return w, wv, wv * v, w * z0, w * z1, w * z0 * z0, w * z0 * z1, w * z1 * z1, wv * z0, wv * z1
+
+
+@jit
+def fit_value(acc, ridge, background):
+    """(value, spread) from a pixel's sums (fit_terms'): the weighted least-squares fit of the taps' values as linear
+    in their normals' components z along the pixel's tangent axes, ridge-regularized (minimize
+    sum w (v - a - b . z)^2 + ridge |b|^2), evaluated at the pixel's own normal (z = 0): the intercept a, clipped to
+    [0, 1]. AO varies with the direction a surface faces across a window (towards a wall, into a crevice), and
+    the plain weighted mean blurs that; the fit follows it. ridge < 0: the plain mean. spread: the weighted
+    standard deviation of the values about their mean. `background` where the sums weigh nothing."""
+    s0 = acc[0]
+    if not s0 > 0.0:
+        return background, np.float32(0.0)
+    inv = np.float32(1.0) / s0
+    mean = acc[1] * inv
+    spread = math.sqrt(max(acc[2] * inv - mean * mean, np.float32(0.0)))
+    if ridge < 0.0:
+        return mean, spread
+    m0, m1 = acc[3] * inv, acc[4] * inv
+    c00 = acc[5] * inv - m0 * m0 + ridge * inv
+    c01 = acc[6] * inv - m0 * m1
+    c11 = acc[7] * inv - m1 * m1 + ridge * inv
+    g0, g1 = acc[8] * inv - mean * m0, acc[9] * inv - mean * m1
+    det = c00 * c11 - c01 * c01
+    if not det > np.float32(1e-30):   # no spread of normals to fit (ridge 0 on a plane): the mean
+        return mean, spread
+    b0 = (c11 * g0 - c01 * g1) / det
+    b1 = (c00 * g1 - c01 * g0) / det
+    return min(max(mean - b0 * m0 - b1 * m1, np.float32(0.0)), np.float32(1.0)), spread
+
+
+FIT_SUMS = 10   # fit_terms' sums
+
+
+@jit
+def bilateral_sums(r, c, rad, gauss, px, py, pz, nx, ny, nz, foot, value, count, pos, nrm, acc):
+    """bilateral_kernel's sums (fit_terms', into acc (FIT_SUMS,) float32, zeroed here) over the taps within rad
+    of pixel (r, c) for the surface point p (px, py, pz) with unit normal n and pixel footprint foot (world
+    units, plane_tol included)."""
     H, W = count.shape
-    zero = np.float32(0.0)
     quarter_inv_foot2 = quarter_inv_square(foot)
-    num = zero
-    num2 = zero
-    den = zero
+    tx, ty, tz, bx, by, bz = tangent_frame(nx, ny, nz)
+    acc[:] = 0.0
     c0, c1 = max(c - rad, 0), min(c + rad + 1, W)
     for rr in range(max(r - rad, 0), min(r + rad + 1, H)):
         gy = gauss[rr - r + rad]
         for cc in range(c0, c1):
+            mx, my, mz = nrm[rr, cc, 0], nrm[rr, cc, 1], nrm[rr, cc, 2]
             w = bilateral_tap(gy * gauss[cc - c + rad] * count[rr, cc], px, py, pz, nx, ny, nz, quarter_inv_foot2,
-                              pos[rr, cc, 0], pos[rr, cc, 1], pos[rr, cc, 2], nrm[rr, cc, 0], nrm[rr, cc, 1],
-                              nrm[rr, cc, 2])
-            v = value[rr, cc]
-            num += w * v
-            num2 += w * v * v
-            den += w
-    return num, num2, den
+                              pos[rr, cc, 0], pos[rr, cc, 1], pos[rr, cc, 2], mx, my, mz)
+            t = fit_terms(w, value[rr, cc], tx, ty, tz, bx, by, bz, mx, my, mz)
+            for k in range(FIT_SUMS):
+                acc[k] += t[k]
 
 
 WINDOW_COUNTS = 64   # window_table's counts: 0..63 (counts are whole numbers; past the table, computed per pixel)
@@ -1104,36 +1157,37 @@ def guide_right_pad(radius):
 
 
 @jit
-def guide_tap(guide, rq, q, ws, px, py, pz, nx, ny, nz, quarter_inv_foot2):
-    """bilateral_tap of the tap at (rq, q) of guide (guide_planes_kernel) with spatial weight ws (the Gaussians;
-    its count is multiplied in here): (weight, value)."""
-    wt = bilateral_tap(ws * guide[7, rq, q], px, py, pz, nx, ny, nz, quarter_inv_foot2, guide[0, rq, q],
-                       guide[1, rq, q], guide[2, rq, q], guide[3, rq, q], guide[4, rq, q], guide[5, rq, q])
-    return wt, guide[6, rq, q]
-
-
-@jit
-def guide_taps(guide, rq, q0, gx, g0, n, gy, px, py, pz, nx, ny, nz, qf):
-    """The sums (num, num2, den) of bilateral_kernel's n taps (rq, q0..q0 + n - 1) of guide, spatial weights
-    gy gx[g0..g0 + n - 1]. Called with n = 8, a constant once inlined, it is one vector."""
-    zero = np.float32(0.0)
-    num = zero
-    num2 = zero
-    den = zero
+def guide_taps(guide, rq, q0, gx, g0, n, gy, px, py, pz, nx, ny, nz, tx, ty, tz, bx, by, bz, qf, sums):
+    """sums (a tuple of FIT_SUMS) plus fit_terms' sums of bilateral_kernel's n taps (rq, q0..q0 + n - 1) of guide,
+    spatial weights gy gx[g0..g0 + n - 1], for the pixel's tangent axes t, b. Called with n = 8, a constant once
+    inlined, it is one vector; the sums stay scalars (an array of them would be stored at every tap)."""
+    s0, s1, s2, s3, s4, s5, s6, s7, s8, s9 = sums
     for k in range(n):
-        wt, v = guide_tap(guide, rq, q0 + k, gy * gx[g0 + k], px, py, pz, nx, ny, nz, qf)
-        num += wt * v
-        num2 += wt * v * v
-        den += wt
-    return num, num2, den
+        q = q0 + k
+        mx, my, mz = guide[3, rq, q], guide[4, rq, q], guide[5, rq, q]
+        w = bilateral_tap(gy * gx[g0 + k] * guide[7, rq, q], px, py, pz, nx, ny, nz, qf, guide[0, rq, q],
+                          guide[1, rq, q], guide[2, rq, q], mx, my, mz)
+        t = fit_terms(w, guide[6, rq, q], tx, ty, tz, bx, by, bz, mx, my, mz)
+        s0 += t[0]
+        s1 += t[1]
+        s2 += t[2]
+        s3 += t[3]
+        s4 += t[4]
+        s5 += t[5]
+        s6 += t[6]
+        s7 += t[7]
+        s8 += t[8]
+        s9 += t[9]
+    return s0, s1, s2, s3, s4, s5, s6, s7, s8, s9
 
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
 def bilateral_kernel(guide, cov, depth, r0, c0, focal, radius, sigma0, sigma_min, truncate, truncate_empty,
-                     plane_tol, background, only, out, spread, weight, threads):
+                     plane_tol, ridge, background, only, out, spread, weight, threads):
     """Joint bilateral filter of sparse, accumulated samples (value, count; count 0 off the surface, as
-    aosr.SampleHistory.splat leaves it) guided by the exact HR geometry (aosr.py): out[p] = sum_q w(p, q) count_q
-    value_q / sum_q w(p, q) count_q over q within min(radius, ceil(t sigma)) pixels (t = truncate, or truncate_empty
+    aosr.SampleHistory.splat leaves it) guided by the exact HR geometry (aosr.py): out[p] = the weighted fit of the
+    values q linear in their normals (fit_value, with `ridge`; ridge < 0: the weighted mean sum_q w(p, q) count_q
+    value_q / sum_q w(p, q) count_q) over q within min(radius, ceil(t sigma)) pixels (t = truncate, or truncate_empty
     where p has no sample of its own: sparse samples need the wider window); w = spatial Gaussian (sigma = sigma0 /
     sqrt(1 + count_p), at least sigma_min, pixels) x max(1 - x/4, 0)^4 for x = (distance of q's point from p's tangent
     plane / (plane_tol pixel footprints))^2 (exp(-x) near 0, exactly 0 from x = 4: no exp per tap) x max(n_p . n_q,
@@ -1147,7 +1201,7 @@ def bilateral_kernel(guide, cov, depth, r0, c0, focal, radius, sigma0, sigma_min
     interleaved planes instead took 2.2x the time (vtk_nut and vtk_neghip at 1080p, ad hoc). The taps have no
     branch (a tap of count 0 weighs 0). Where only is (H, W) bool, just its pixels are filtered (the rest of out
     is left as it is); where spread is (H, W) float32, it gets the weighted standard deviation of the values
-    about out (0 off the surface), and where weight is, the sum of the weights (bilateral_scatter_kernel's). Any
+    about their mean (0 off the surface), and where weight is, the sum of the weights (bilateral_scatter_kernel's). Any
     of the three may be a (0, 0) dummy. threads: numba's (parallel_threads())."""
     H, W = cov.shape
     R = radius
@@ -1168,6 +1222,7 @@ def bilateral_kernel(guide, cov, depth, r0, c0, focal, radius, sigma0, sigma_min
         gauss = np.empty(2 * R + 1, np.float32)
         # the Gaussian at offsets -R..R, 0 past the pixel's own window (and past R, where a vector reads further)
         gx = np.zeros(max(2 * R + 1, 8), np.float32)
+        acc = np.empty(FIT_SUMS, np.float32)
         i = r - r0
         for c in range(W):
             if use_only and not only[r, c]:
@@ -1189,29 +1244,25 @@ def bilateral_kernel(guide, cov, depth, r0, c0, focal, radius, sigma0, sigma_min
                     else zero
             px, py, pz = guide[0, i + R, j + R], guide[1, i + R, j + R], guide[2, i + R, j + R]
             nx, ny, nz = guide[3, i + R, j + R], guide[4, i + R, j + R], guide[5, i + R, j + R]
+            tx, ty, tz, bx, by, bz = tangent_frame(nx, ny, nz)
             qf = quarter_inv_square(plane_tol * depth[r, c] / focal)
-            num = zero
-            num2 = zero
-            den = zero
+            sums = (zero, zero, zero, zero, zero, zero, zero, zero, zero, zero)
             for dy in range(-rad, rad + 1):
                 rq = i + R + dy
                 gy = gx[dy + R]
                 for blk in range(full):   # offsets -R.. in vectors of 8 (j is the guide's column of offset -R)
-                    s1, s2, s0 = guide_taps(guide, rq, j + 8 * blk, gx, 8 * blk, 8, gy, px, py, pz, nx, ny, nz, qf)
-                    num += s1
-                    num2 += s2
-                    den += s0
+                    sums = guide_taps(guide, rq, j + 8 * blk, gx, 8 * blk, 8, gy, px, py, pz, nx, ny, nz, tx, ty, tz,
+                                      bx, by, bz, qf, sums)
                 k0 = max(8 * full, R - rad)   # the rest, one at a time
-                s1, s2, s0 = guide_taps(guide, rq, j + k0, gx, k0, R + rad + 1 - k0, gy, px, py, pz, nx, ny, nz, qf)
-                num += s1
-                num2 += s2
-                den += s0
-            m = num / den if den > 0.0 else background
-            out[r, c] = m
+                sums = guide_taps(guide, rq, j + k0, gx, k0, R + rad + 1 - k0, gy, px, py, pz, nx, ny, nz, tx, ty, tz,
+                                  bx, by, bz, qf, sums)
+            for k in range(FIT_SUMS):
+                acc[k] = sums[k]
+            out[r, c], sd = fit_value(acc, ridge, background)
             if use_spread:
-                spread[r, c] = math.sqrt(max(num2 / den - m * m, 0.0)) if den > 0.0 else 0.0
+                spread[r, c] = sd
             if use_weight:
-                weight[r, c] = den
+                weight[r, c] = acc[0]
 
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
@@ -1276,10 +1327,10 @@ def mark_around_kernel(rows, cols, radius, out):
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
 def bilateral_edges_kernel(pixels, epos, enrm, edep, esurf, value, count, pos, nrm, cov, focal, radius, sigma0,
-                           sigma_min, truncate, truncate_empty, plane_tol, background, out):
+                           sigma_min, truncate, truncate_empty, plane_tol, ridge, background, out):
     """bilateral_kernel again at the edge pixels (passes.EdgeSamples: pixels (E,), epos, enrm (E, 4, 3), edep,
-    esurf (E, 4)): out[p] = the mean over p's sub-samples that hit of the filter evaluated at each sub-sample's
-    own point, normal and footprint (the reference's AO there is the mean over its sub-samples' AO, and the
+    esurf (E, 4)): out[p] = the mean over p's sub-samples that hit of the filter (its fit, with `ridge`) evaluated
+    at each sub-sample's own point, normal (the fit's tangent axes) and footprint (the reference's AO there is the mean over its sub-samples' AO, and the
     pixel's mean point may lie between two surfaces); pixels without coverage are left as they are."""
     H, W = cov.shape
     for e in nb.prange(pixels.shape[0]):
@@ -1287,16 +1338,16 @@ def bilateral_edges_kernel(pixels, epos, enrm, edep, esurf, value, count, pos, n
         if cov[r, c] <= 0.0:
             continue
         gauss = np.empty(2 * radius + 1, np.float32)
+        acc = np.empty(FIT_SUMS, np.float32)
         rad = bilateral_window(count[r, c], radius, sigma0, sigma_min, truncate, truncate_empty, gauss)
         total = 0.0
         hits = 0
         for s in range(4):
             if esurf[e, s] < 0:
                 continue
-            num, _, den = bilateral_sums(r, c, rad, gauss, epos[e, s, 0], epos[e, s, 1], epos[e, s, 2],
-                                         enrm[e, s, 0], enrm[e, s, 1], enrm[e, s, 2], plane_tol * edep[e, s] / focal,
-                                         value, count, pos, nrm)
-            total += num / den if den > 0.0 else background
+            bilateral_sums(r, c, rad, gauss, epos[e, s, 0], epos[e, s, 1], epos[e, s, 2], enrm[e, s, 0],
+                           enrm[e, s, 1], enrm[e, s, 2], plane_tol * edep[e, s] / focal, value, count, pos, nrm, acc)
+            total += fit_value(acc, ridge, background)[0]
             hits += 1
         if hits > 0:
             out[r, c] = total / hits

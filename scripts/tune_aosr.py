@@ -35,9 +35,10 @@ def variants() -> dict:
     v = {"default": BASE}
     for field, values in (("history", (8, 16, 64)), ("sigma", (0.25, 0.5, 0.6, 0.8, 1.0)), ("truncate", (1.0, 2.0)),
                           ("plane_tol", (1.0, 4.0)), ("refine_spread", (0.0, 0.005, 0.02, 0.04)),
-                          ("refine_budget", (0.25, 1.0))):
+                          ("refine_budget", (0.25, 1.0)), ("normal_fit", (None, 0.02, 0.2))):
         for x in values:
-            v[f"{field} {x:g}"] = dataclasses.replace(BASE, ao_filter=dataclasses.replace(F, **{field: x}))
+            v[f"{field} {'off' if x is None else format(x, 'g')}"] = \
+                dataclasses.replace(BASE, ao_filter=dataclasses.replace(F, **{field: x}))
     for k in (4, 8, 32):
         v[f"ao_rays {k}"] = dataclasses.replace(BASE, ao_rays=k)
     v["1/2 size"] = dataclasses.replace(BASE, factor=2)

@@ -14,7 +14,7 @@ from isosr_addon.exr import read_exr
 from isosr_addon.passes import AO_BACKGROUND, GBuffer, covered_box
 from isosr_addon.pipeline import SRRenderer, SRSettings
 from isosr_addon.raycast import render_gbuffer
-from isosr_addon.volume import load_volume
+from isosr_addon.volume import load_volume, volume_from_array
 
 from conftest import ROOT, block_volume, camera_towards
 
@@ -151,6 +151,32 @@ def test_bilateral_keeps_constants_and_does_not_bleed_across_depth_edges():
     assert np.all(out[:, :4] == 1.0) and np.all(np.isfinite(out))
 
 
+def ball_on_slab():
+    """A fog volume (48^3, 1-voxel ramp, iso 0.5): a ball of radius 12 resting on a slab, touching it. Its AO
+    darkens smoothly as the ball's normal turns towards the slab: AO that changes with the normal."""
+    x, y, z = np.meshgrid(*(np.arange(48, dtype=np.float32),) * 3, indexing="ij")
+    ball = 12.0 - np.sqrt((x - 24) ** 2 + (y - 24) ** 2 + (z - 20.5) ** 2)
+    return volume_from_array(np.clip(0.5 + np.maximum(ball, 8.5 - z), 0, 1))
+
+
+def test_normal_fit_follows_ao_that_changes_with_the_normal_where_the_mean_blurs_it():
+    """The default mode over 12 frames of a slow pan round a ball on a slab, against per-pixel AO (512 rays): the
+    filter's normal fit is at least 15% closer (MSE; 27% when measured) than the mean of the same samples."""
+    vol = ball_on_slab()
+    cams = [camera_towards((24, 24, 14), (1.0, 0.6 + 0.01 * k, 0.7), 70.0, width=128, height=96, fov_deg=40.0)
+            for k in range(12)]
+    ref = render_gbuffer(vol, cams[-1], 0.5, ao_samples=512)
+    hit = ref.coverage > 0
+    assert hit.mean() > 0.5 and ref.ao[hit].min() < 0.2
+    errs = {}
+    for fit in (aosr.FilterSettings().normal_fit, None):
+        rend = SRRenderer(vol, 0.5, cams, SRSettings(sr="ao", ao_filter=aosr.FilterSettings(normal_fit=fit)))
+        for i in range(12):
+            got = rend.render(i, vector=False).gbuffer.ao
+        errs[fit] = float(np.mean((got[hit] - ref.ao[hit]) ** 2))
+    assert errs[aosr.FilterSettings().normal_fit] < 0.85 * errs[None], errs
+
+
 def test_bilateral_window_is_wider_where_a_pixel_has_no_sample_of_its_own():
     """Taps reach ceil(truncate sigma) pixels; truncate_empty where the pixel has no sample (count 0), so sparse
     samples 4 pixels away still reach it at an empty history (at sigma 0.4 of the factor, 1.6 px: 2 sigma reaches 4,
@@ -173,8 +199,9 @@ def test_bilateral_window_is_wider_where_a_pixel_has_no_sample_of_its_own():
 
 def bilateral_by_definition(g, focal, value, count, factor, fs):
     """bilateral_kernel's documented formula, tap by tap in float64 numpy: the independent path it is checked
-    against; at edge pixels (g.edges) the mean of the formula at each sub-sample that hit. Returns (out, spread:
-    the weighted standard deviation of the values about the formula at the pixel's mean point)."""
+    against (the weights, then the normal fit of fs.normal_fit or the mean); at edge pixels (g.edges) the mean of
+    the formula at each sub-sample that hit. Returns (out, spread: the weighted standard deviation of the values
+    about their mean at the pixel's mean point)."""
     H, W = g.shape
     out = np.full((H, W), AO_BACKGROUND)
     spread = np.zeros((H, W))
@@ -190,8 +217,17 @@ def bilateral_by_definition(g, focal, value, count, factor, fs):
         w = spatial * (np.maximum(1 - x / 4, 0) ** 4 * np.maximum(g.normal[rr, cc] @ n, 0) ** 8 + 1e-6)
         if not w.sum() > 0:
             return AO_BACKGROUND, 0.0
-        m = (w * value[rr, cc]).sum() / w.sum()
-        return m, np.sqrt(max((w * value[rr, cc] ** 2).sum() / w.sum() - m * m, 0.0))
+        v = value[rr, cc].astype(np.float64)
+        m = (w * v).sum() / w.sum()
+        spread = np.sqrt(max((w * v ** 2).sum() / w.sum() - m * m, 0.0))
+        if fs.normal_fit is None:
+            return m, spread
+        # the normal fit: weighted ridge least squares of v ~ a + b . z, z the taps' normals along any orthonormal
+        # pair of axes orthogonal to n (here from an SVD), solved as normal equations; the intercept, clipped
+        axes = np.linalg.svd((n / np.linalg.norm(n))[None])[2][1:]
+        X = np.concatenate([np.ones((w.size, 1)), g.normal[rr, cc].reshape(-1, 3).astype(np.float64) @ axes.T], 1)
+        A = X.T @ (w.reshape(-1, 1) * X) + np.diag([0.0, fs.normal_fit, fs.normal_fit])
+        return float(np.clip(np.linalg.solve(A, X.T @ (w * v).ravel())[0], 0.0, 1.0)), spread
 
     for r, c in zip(*np.nonzero(g.coverage > 0)):
         out[r, c], spread[r, c] = at(r, c, g.position[r, c], g.normal[r, c], g.depth[r, c])
@@ -203,12 +239,14 @@ def bilateral_by_definition(g, focal, value, count, factor, fs):
     return out, spread
 
 
-@pytest.mark.parametrize("factor, cropped", [(4, False), (2, False), (5, False), (8, False), (4, True)])
-def test_bilateral_filter_is_its_documented_formula_on_a_real_frame(factor, cropped):
+@pytest.mark.parametrize("factor, cropped, fit", [(4, False, True), (2, False, True), (5, False, True),
+                                                 (8, False, True), (4, True, True), (4, False, False)])
+def test_bilateral_filter_is_its_documented_formula_on_a_real_frame(factor, cropped, fit):
     """The kernel against bilateral_by_definition on the nut's passes, with samples of 0-8 frames of
-    history (a zero count where a pixel has none): every weight term, the windows and the background. The
-    factors give windows narrower than the kernel's vector of 8 taps (2), and wider, not a multiple of it (5,
-    8); cropped, the surface runs off every side of the frame (the kernel's taps past it)."""
+    history (a zero count where a pixel has none): every weight term, the windows, the normal fit (or, not fit,
+    the mean) and the background. The factors give windows narrower than the kernel's vector of 8 taps (2), and
+    wider, not a multiple of it (5, 8); cropped, the surface runs off every side of the frame (the kernel's taps
+    past it)."""
     vol = load_volume(NUT)
     cam = orbit_path(*vol.bounding_sphere(), 1, 64, 48, azimuth_start=20.0)[0]
     if cropped:
@@ -221,7 +259,8 @@ def test_bilateral_filter_is_its_documented_formula_on_a_real_frame(factor, crop
     count = np.where(g.coverage > 0, rng.integers(0, 9, g.shape) * (rng.random(g.shape) < 0.6), 0).astype(np.float32)
     value = np.where(count > 0, rng.random(g.shape), 0).astype(np.float32)
     assert (g.coverage > 0).mean() > 0.15 and ((count == 0) & (g.coverage > 0)).sum() > 100
-    fs = aosr.FilterSettings()
+    fs = aosr.FilterSettings() if fit else aosr.FilterSettings(normal_fit=None)
+    assert (fs.normal_fit is not None) == fit
     spread = np.full(g.shape, np.nan, np.float32)
     got = aosr.bilateral(g, cam, value, count, factor, fs, spread=spread)
     want, want_spread = bilateral_by_definition(g, cam.focal_px, value, count, factor, fs)
@@ -468,9 +507,14 @@ def test_refinement_samples_where_the_filter_blurs_and_brings_ao_closer():
     v2, c2 = hist.splat(g, cams[0], fs)
     np.testing.assert_array_equal(c2, count)
     np.testing.assert_allclose(v2, value, atol=1e-6)
-    # added as taps to their neighbours' sums (bilateral_scatter_kernel), the result is the filter's in full
+    # the pixels near them filtered again (the normal fit), the result is the filter's in full
     np.testing.assert_allclose(out, aosr.bilateral(g, cams[0], value, count, 4, fs), atol=1e-5)
     assert not np.array_equal(out, first)
+    # and so with the mean, whose new samples are added as taps to their neighbours' sums (bilateral_scatter_kernel)
+    mean = dataclasses.replace(fs, normal_fit=None)
+    out_m, _, value_m, count_m = aosr.filter_frame(g, cams[0], aosr.SampleHistory(), pts, ao, 4, mean, sample)
+    np.testing.assert_allclose(out_m, aosr.bilateral(g, cams[0], value_m, count_m, 4, mean), atol=1e-5)
+    assert len(asked) == 2 and np.abs(out_m - out).max() > 0.01   # the fit is not the mean
 
     ref = render_gbuffer(vol, cams[-1], 0.5, ao_samples=512)
     hit = ref.coverage > 0
