@@ -22,7 +22,12 @@ factor x factor block per frame, then accumulated over frames and filtered to fu
 - **Filter** (`bilateral`): joint bilateral upsampling (Kopf et al. 2007) of the accumulated samples, weighted
   by their counts, with the geometry's tangent planes and normals as the range terms; the spatial width
   shrinks as a pixel's own history grows, so a still camera converges to per-pixel samples. At an edge pixel it
-  is evaluated at each of its sub-samples and averaged, as the reference averages its sub-samples' AO.
+  is evaluated at each of its sub-samples and averaged, as the reference averages its sub-samples' AO. Not the
+  samples' weighted mean: a weighted least-squares fit of them as linear in their normals (the guide of a
+  guided filter is the normal), ridge-regularized, evaluated at the pixel's own normal (`normal_fit`,
+  kernels.fit_value). Across a window of a curved surface AO changes with the direction the surface faces
+  (towards a wall, into a crevice), which the mean blurs: on 1080p frames of the held-out volumes the fit gained
+  0.1-1.3 dB AO for +0.04-0.06 s a frame, about what 8 more rays a sample cost (README, `--sr ao`).
 - **Refinement** (`filter_frame`): the filter also measures how far the samples it gathers spread about its
   result; where that exceeds `refine_spread` at a pixel without a sample of its own, AO varies within the
   window (a crevice, a contact shadow, a rim) and the filter would blur it, so that pixel gets a sample this

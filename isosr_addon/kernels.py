@@ -1201,8 +1201,8 @@ def bilateral_kernel(guide, cov, depth, r0, c0, focal, radius, sigma0, sigma_min
     interleaved planes instead took 2.2x the time (vtk_nut and vtk_neghip at 1080p, ad hoc). The taps have no
     branch (a tap of count 0 weighs 0). Where only is (H, W) bool, just its pixels are filtered (the rest of out
     is left as it is); where spread is (H, W) float32, it gets the weighted standard deviation of the values
-    about their mean (0 off the surface), and where weight is, the sum of the weights (bilateral_scatter_kernel's). Any
-    of the three may be a (0, 0) dummy. threads: numba's (parallel_threads())."""
+    about their mean (0 off the surface), and where weight is, the sum of the weights (bilateral_scatter_kernel's).
+    Any of the three may be a (0, 0) dummy. threads: numba's (parallel_threads())."""
     H, W = cov.shape
     R = radius
     h, w = guide.shape[1] - 2 * R, guide.shape[2] - R - guide_right_pad(R)
@@ -1330,8 +1330,9 @@ def bilateral_edges_kernel(pixels, epos, enrm, edep, esurf, value, count, pos, n
                            sigma_min, truncate, truncate_empty, plane_tol, ridge, background, out):
     """bilateral_kernel again at the edge pixels (passes.EdgeSamples: pixels (E,), epos, enrm (E, 4, 3), edep,
     esurf (E, 4)): out[p] = the mean over p's sub-samples that hit of the filter (its fit, with `ridge`) evaluated
-    at each sub-sample's own point, normal (the fit's tangent axes) and footprint (the reference's AO there is the mean over its sub-samples' AO, and the
-    pixel's mean point may lie between two surfaces); pixels without coverage are left as they are."""
+    at each sub-sample's own point, normal (the fit's tangent axes) and footprint (the reference's AO there is
+    the mean over its sub-samples' AO, and the pixel's mean point may lie between two surfaces); pixels without
+    coverage are left as they are."""
     H, W = cov.shape
     for e in nb.prange(pixels.shape[0]):
         r, c = pixels[e] // W, pixels[e] % W

@@ -44,6 +44,8 @@ PIPELINE = {
     "HR + AO bilateral, one frame (16 rays)": SRSettings(sr="ao", ao_rays=16, temporal=False),
     "HR + AO bilateral, temporal (16 rays)": SRSettings(sr="ao", ao_rays=16),   # the default of --sr ao
     "HR + AO bilateral, temporal (16 rays), no edge AA": SRSettings(sr="ao", ao_rays=16, edge_ssaa=0),
+    "HR + AO bilateral, temporal (16 rays), mean, no normal fit": SRSettings(
+        sr="ao", ao_rays=16, ao_filter=aosr.FilterSettings(normal_fit=None)),
     "HR + AO bilateral, temporal (16 rays), no refinement": SRSettings(
         sr="ao", ao_rays=16, ao_filter=aosr.FilterSettings(refine_spread=0.0)),
     "HR + AO bilateral, temporal (8 rays)": SRSettings(sr="ao", ao_rays=8),
