@@ -5,7 +5,7 @@ stratifications (the samples' seed offset; geometry and jitter unchanged) and sc
 
 - variance: the spread of the result between seeds (sample noise left after accumulation and filtering);
 - bias^2: the squared error of the mean over the seeds, less the variance it still holds (var / seeds) and
-  less the floor's own noise (estimated from a 64-ray frame: MSE(64 rays, floor) x 64 / (rays + 64)).
+  less the floor's own noise (half the squared difference from a floor of other seeds, ao_floor.floor_noise).
 
 MSE = bias^2 + variance, each split by pixel class: silhouette (a covered pixel with an uncovered 4-neighbour),
 crease (the tangent planes of a 4-neighbour disagree by more than 1% of the depth: contacts and folds), and
@@ -32,7 +32,6 @@ from readme_block import add_table_args, emit_table  # noqa: E402
 from isosr_addon import aosr  # noqa: E402
 from isosr_addon.pipeline import SRRenderer, SRSettings  # noqa: E402
 from isosr_addon.training.export import git_commit  # noqa: E402
-from isosr_addon.raycast import render_gbuffer  # noqa: E402
 
 SEED_STRIDE = 100003   # seed offset between the runs: far from every frame index's own seed
 COUNT_BINS = ((0, 4), (4, 16), (16, 1e9))   # accumulated samples in a pixel's factor x factor block
@@ -95,7 +94,7 @@ def evaluate(name, size, frames, scored, rays, seeds, ao_rays, log) -> dict:
             if i not in scored:
                 continue
             floor = bench_ao.floor(vol, name, iso, cams[i], i, rays, enc)[5].astype(np.float64)
-            r64 = enc(render_gbuffer(vol, cams[i], iso, ao_samples=64, seed=i))[5].astype(np.float64)
+            other = bench_ao.floor(vol, name, iso, cams[i], i, rays, enc, second=True)[5].astype(np.float64)
             g = frame.gbuffer
             classes = pixel_classes(g)
             stack = np.stack(outs)
@@ -104,14 +103,14 @@ def evaluate(name, size, frames, scored, rays, seeds, ao_rays, log) -> dict:
             mse1 = ((stack - floor) ** 2).mean(0)            # one seed's squared error, averaged over the seeds
             cov = g.coverage > 0
             ncov = cov.sum()
-            # independent noise of the floor's own rays: sigma^2 / rays, from MSE(64, floor) = sigma^2 (1/64 + 1/rays)
-            floor_noise = float(((r64 - floor) ** 2)[cov].mean()) * 64 / (rays + 64)
-            bias2 = (mean - floor) ** 2 - var / seeds - floor_noise
+            noise = 0.5 * (other - floor) ** 2                # the floor's own rays' (ao_floor.floor_noise)
+            bias2 = (mean - floor) ** 2 - var / seeds - noise
             count = block_sum(np.mean(counts, 0), 4)
             row = dict(frame=i + 1, covered_pixels=int(ncov),
                        psnr_vs_floor=float(-10 * np.log10(mse1[cov].mean())),
                        mse=float(mse1[cov].mean()), variance=float(var[cov].mean()),
-                       bias2=float(bias2[cov].mean()), floor_noise=floor_noise, classes={}, counts={})
+                       bias2=float(bias2[cov].mean()), floor_noise=float(noise[cov].mean()), classes={},
+                       counts={})
             for cname, m in list(classes.items()) + [(f"count {lo:g}-{hi:g}", cov & (count >= lo) & (count < hi))
                                                      for lo, hi in COUNT_BINS]:
                 # each class's share of the frame's MSE sum, and its own variance / bias split

@@ -1,10 +1,10 @@
 """How much better than `--sr ao` can any AO upscaler score on 1-spp geometry? On bench_ao's frames (same
 volumes, orbit, reference and encoding), per scored frame: the reference's own noise (a second reference with
 other seeds), the 1-spp floor (1-spp geometry with `--rays` AO rays a pixel: the AO an exact 1-spp upscaler
-would output, as the reference's 2x2 sub-pixels see more than one point of the pixel), and the AO PSNR of the
-temporal bilateral (`--sr ao`, at its default AO rays unless --bilateral-rays) and of ray-casting 64 rays,
-against the reference and against the floor frame, and the colour (shaded frame) PSNR of each against the
-reference: how much colour exact AO could still add. With --edge-ssaa K the geometry of all three is the
+would output, as the reference's 2x2 sub-pixels see more than one point of the pixel; the room is measured to it
+less its own rays' noise, floor_noise), and the AO PSNR of the temporal bilateral (`--sr ao`, at its default AO
+rays unless --bilateral-rays) and of ray-casting 64 rays, against the reference and against the floor frame, and
+the colour (shaded frame) PSNR of each against the reference: how much colour exact AO could still add. With --edge-ssaa K the geometry of all three is the
 edge-supersampled one (`--sr ao`'s default is 2). Writes JSON; with --readme the table goes into README.md's
 <!-- ao_floor --> block.
 
@@ -33,6 +33,19 @@ from isosr_addon.training.dataset import VALIDATION_VOLUMES  # noqa: E402
 
 TARGET_DB = 1.5          # issue 10: the AO network over the bilateral, AO
 TARGET_COLOUR_DB = 1.0   # and colour
+
+
+def floor_noise(vol, name: str, iso: float, cam, i: int, rays: int, enc, edge_ssaa: int, floor) -> float:
+    """The floor frame's own AO noise: its MSE against exact AO over the covered pixels, half that between it and
+    a floor of other seeds (the AO rays' lattice makes noise fall faster than 1 / rays, 137x from 64 to 1024 rays
+    on tests/test_bench.py's ball on a slab, so no 1 / rays rule from fewer rays can stand in for it)."""
+    other = bench_ao.floor(vol, name, iso, cam, i, rays, enc, edge_ssaa, second=True)
+    return 0.5 * mse(psnrs(other, floor)[0])
+
+
+def mse(db: float) -> float:
+    """The MSE of a PSNR (peak 1)."""
+    return 10.0 ** (-db / 10.0)
 
 
 def psnrs(pred, gt) -> tuple[float, float]:
@@ -65,18 +78,24 @@ def evaluate(name: str, size, frames: int, scored: list[int], rays: int, bilater
             row[key], colour = psnrs(pred, gt)
             if gt is ref and key != "reference_vs_second_seed":
                 row[f"colour_{key}"] = colour   # the shaded frame: what a better AO could still change
+        # exact AO scores above the floor frame, which holds its own rays' noise (independent of the reference's)
+        row["floor_noise"] = floor_noise(vol, name, iso, cams[i], i, rays, enc, edge_ssaa, floor)
+        row["floor_noise_free"] = float(-10 * np.log10(max(mse(row["floor"]) - row["floor_noise"], 1e-12)))
         per.append(row)
         log(f"{name} frame {i + 1}: " + ", ".join(f"{k} {v:.2f}" for k, v in per[-1].items() if k != "frame"))
-    mean = {k: round(float(np.mean([p[k] for p in per])), 2) for k in per[0] if k != "frame"}
-    # MSE against the reference = the method's own error + the floor's (independent): the share of its own error
-    # that a method must remove to gain TARGET_DB over the bilateral
-    mse = lambda db: 10.0 ** (-db / 10.0)
-    own = mse(mean["bilateral"]) - mse(mean["floor"])
-    need = mse(mean["bilateral"] + TARGET_DB) - mse(mean["floor"])
+    mean = {k: round(float(np.mean([p[k] for p in per])), 2) for k in per[0] if k not in ("frame", "floor_noise")}
+    # MSE against the reference = the method's own error + that of exact AO (independent): the share of its own
+    # error that a method must remove to gain TARGET_DB over the bilateral
+    def to_remove(method: float, bound: float, target: float) -> float | None:
+        own, need = mse(method) - mse(bound), mse(method + target) - mse(bound)
+        return round(1.0 - need / own, 3) if own > 0 and need > 0 else None   # None: beyond the bound
+
     return dict(volume=name, iso=iso, frames=[p["frame"] for p in per], per_frame=per, mean=mean,
-                room_db=round(mean["floor"] - mean["bilateral"], 2),
+                room_db=round(mean["floor_noise_free"] - mean["bilateral"], 2),
                 colour_room_db=round(mean["colour_floor"] - mean["colour_bilateral"], 2),
-                own_error_to_remove_for_target=round(1.0 - need / own, 3) if own > 0 and need > 0 else None)
+                own_error_to_remove_for_target=to_remove(mean["bilateral"], mean["floor_noise_free"], TARGET_DB),
+                colour_error_to_remove_for_target=to_remove(mean["colour_bilateral"], mean["colour_floor"],
+                                                            TARGET_COLOUR_DB))
 
 
 def table(doc: dict) -> str:
@@ -85,22 +104,25 @@ def table(doc: dict) -> str:
         "1-spp geometry"
     lines = [f"{doc['size'][0]}x{doc['size'][1]}, bench_ao's orbit, frames {', '.join(map(str, doc['frames']))} "
              f"(mean); AO PSNR in dB over the covered pixels. Floor: {geometry} with {doc['rays']} AO rays a "
-             f"pixel, scored against the 2x2-spp reference; `--sr ao` and the 64 rays on the same geometry. "
-             f"`to remove`: the share of the bilateral's own error (its MSE above the floor's) that a method must "
-             f"remove to score +{TARGET_DB} dB over it. Colour: "
+             f"pixel, scored against the 2x2-spp reference, and without its own rays' noise (half the MSE between "
+             f"it and a floor of other seeds): exact AO, which room and `to remove` are measured to; `--sr ao` and the "
+             f"64 rays on the same geometry. `to remove`: the share of the bilateral's own error (its MSE above "
+             f"exact AO's) that a method must remove to score +{TARGET_DB} dB over it. Colour: "
              f"PSNR of the shaded frame over the whole window; its room is what exact AO would add to `--sr ao`'s "
-             f"colour (issue 10 asks +{TARGET_COLOUR_DB:g} dB).", "",
-             "| volume | reference vs a second seed | floor (exact AO) | "
+             f"colour (issue 10 asks +{TARGET_COLOUR_DB:g} dB), and `to remove` the share of `--sr ao`'s colour "
+             f"error above the floor's that a method must remove for it.", "",
+             "| volume | reference vs a second seed | floor | exact AO (floor less its noise) | "
              f"`--sr ao --edge-ssaa {edge}` (bilateral, {doc.get('bilateral_rays', 8)} rays) | "
              f"64 rays | room above `--sr ao` | to remove for +{TARGET_DB} dB | colour: floor | colour: `--sr ao` | "
-             "colour room |", "|---|---|---|---|---|---|---|---|---|---|"]
+             f"colour room | colour: to remove for +{TARGET_COLOUR_DB:g} dB |", "|---" * 12 + "|"]
+    share = lambda x: "unreachable" if x is None else f"{100 * x:.0f}%"
     for v in doc["volumes"]:
         m = v["mean"]
-        share = "unreachable" if v["own_error_to_remove_for_target"] is None else \
-            f"{100 * v['own_error_to_remove_for_target']:.0f}%"
         lines.append(f"| {v['volume']} | {m['reference_vs_second_seed']:.2f} | {m['floor']:.2f} | "
-                     f"{m['bilateral']:.2f} | {m['raycast_64']:.2f} | {v['room_db']:+.2f} | {share} | "
-                     f"{m['colour_floor']:.2f} | {m['colour_bilateral']:.2f} | {v['colour_room_db']:+.2f} |")
+                     f"{m['floor_noise_free']:.2f} | {m['bilateral']:.2f} | {m['raycast_64']:.2f} | "
+                     f"{v['room_db']:+.2f} | {share(v['own_error_to_remove_for_target'])} | "
+                     f"{m['colour_floor']:.2f} | {m['colour_bilateral']:.2f} | {v['colour_room_db']:+.2f} | "
+                     f"{share(v['colour_error_to_remove_for_target'])} |")
     return "\n".join(lines)
 
 

@@ -71,16 +71,31 @@ def shared_volume(name: str):
 ENGINE_MODULES = ("ao", "bench", "camera", "kernels", "passes", "raycast", "scene", "volume")
 
 
-@functools.lru_cache(maxsize=None)   # read once a run: the source does not change under a running bench
-def engine_digest() -> str:
-    """Hash of the source of ENGINE_MODULES (isosr_addon/*.py)."""
+def code_digest(paths) -> str:
+    """Hash of the code of Python files without their docstrings and comments (their syntax trees): a docstring
+    or comment edit keeps a cached frame, any change to the code renders it again. The tree's dump differs
+    between Python versions, so each version keeps its own cache."""
+    import ast
     import hashlib
 
     h = hashlib.sha256()
-    for name in ENGINE_MODULES:
-        with open(os.path.join(ROOT, "isosr_addon", f"{name}.py"), "rb") as f:
-            h.update(f.read())
+    for path in paths:
+        with open(path, "rb") as f:
+            tree = ast.parse(f.read())
+        for node in ast.walk(tree):
+            body = getattr(node, "body", None)
+            if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and body and \
+                    isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant) and \
+                    isinstance(body[0].value.value, str):
+                node.body = body[1:] or [ast.Pass()]
+        h.update(ast.dump(tree).encode())
     return h.hexdigest()[:16]
+
+
+@functools.lru_cache(maxsize=None)   # read once a run: the source does not change under a running bench
+def engine_digest() -> str:
+    """code_digest of ENGINE_MODULES (isosr_addon/*.py)."""
+    return code_digest([os.path.join(ROOT, "isosr_addon", f"{name}.py") for name in ENGINE_MODULES])
 
 
 def cached_frame(key: list, render) -> np.ndarray:
@@ -107,12 +122,15 @@ def reference(vol, name: str, iso: float, cam, i: int, enc) -> np.ndarray:
                         lambda: enc(reference_gbuffer(vol, cam, iso, i)))
 
 
-def floor(vol, name: str, iso: float, cam, i: int, rays: int, enc, edge_ssaa: int = 0) -> np.ndarray:
+def floor(vol, name: str, iso: float, cam, i: int, rays: int, enc, edge_ssaa: int = 0,
+          second: bool = False) -> np.ndarray:
     """The floor frame of 1-spp geometry (edge-supersampled with edge_ssaa > 1), `rays` AO rays a pixel: the exact
-    AO of the pixels an upscaler of that geometry fills; encoded, cached."""
-    key = ["floor", name, iso, cam.to_dict(), i, rays] + ([edge_ssaa] if edge_ssaa > 1 else [])
-    return cached_frame(key, lambda: enc(render_gbuffer(vol, cam, iso, ao_samples=rays, seed=2000 + i,
-                                                        edge_ssaa=edge_ssaa)))
+    AO of the pixels an upscaler of that geometry fills; encoded, cached. second: the same with other AO seeds
+    (the floor's own noise is half their difference's MSE)."""
+    key = ["floor", name, iso, cam.to_dict(), i, rays] + ([edge_ssaa] if edge_ssaa > 1 else []) + \
+        (["second"] if second else [])
+    return cached_frame(key, lambda: enc(render_gbuffer(vol, cam, iso, ao_samples=rays, edge_ssaa=edge_ssaa,
+                                                        seed=(3000 if second else 2000) + i)))
 
 
 def orbit(vol, size, frames: int, degrees: float):

@@ -73,3 +73,42 @@ def test_tiny_bench_end_to_end(tmp_path):
     write_report(res, str(tmp_path))
     assert json.load(open(tmp_path / "bench.json"))["pareto_colour_psnr"]
     assert (tmp_path / "bench.png").stat().st_size > 1000 and "LR + bilinear" in (tmp_path / "bench.md").read_text()
+
+
+def test_bench_cache_digest_ignores_docstrings_and_comments_but_not_code(tmp_path):
+    """bench_ao's reference cache is keyed on the engine's code: a docstring or comment edit keeps the cached
+    frames (rebuilding them took most of a 47-minute bench), a changed constant does not."""
+    import sys
+
+    sys.path.insert(0, os.path.join(ROOT, "scripts"))
+    from bench_ao import code_digest, engine_digest
+
+    code = ('"""Module doc."""\nimport math\n\n\ndef f(x):\n    """Doc of f."""\n    return math.sqrt(x) * 2.0  # why\n\n\n'
+            'class C:\n    """Doc of C."""\n    y = 1\n')
+    variants = {"same": code, "docs": code.replace("Doc of f.", "Other words, over\n    two lines.").replace(
+        "Module doc.", "New doc.").replace("# why", "# another reason") + "\n# a trailing comment\n",
+                "code": code.replace("2.0", "3.0"), "only a doc": code.replace('    y = 1\n', '')}
+    paths = {}
+    for name, text in variants.items():
+        paths[name] = tmp_path / f"{name}.py"
+        paths[name].write_text(text)
+    digest = {name: code_digest([p]) for name, p in paths.items()}
+    assert digest["same"] == digest["docs"]
+    assert digest["code"] != digest["same"] and digest["only a doc"] != digest["same"]
+    assert len(engine_digest()) == 16
+
+
+def test_ao_rays_are_stratified_so_their_noise_falls_faster_than_one_over_rays():
+    """The AO rays of a pixel are a rotated lattice (kernels.ao_point), so the noise of a frame with N rays falls
+    faster than 1 / N: scaling a 64-ray frame's noise by 64 / 1024 overstates a 1024-ray one's (it fell 137x from
+    64 to 1024 rays here when measured, not 16x). So ao_floor measures its floor's noise with a second seed."""
+    from test_aosr import ball_on_slab
+    from conftest import camera_towards
+
+    vol = ball_on_slab()
+    cam = camera_towards((24, 24, 14), (1.0, 0.6, 0.7), 70.0, width=64, height=48, fov_deg=40.0)
+    ao = {(n, s): render_gbuffer(vol, cam, 0.5, ao_samples=n, seed=s).ao for n in (64, 1024) for s in (1, 2)}
+    hit = render_gbuffer(vol, cam, 0.5).coverage > 0
+    noise = {n: 0.5 * float(np.mean((ao[n, 1] - ao[n, 2])[hit] ** 2)) for n in (64, 1024)}
+    assert noise[1024] > 0
+    assert noise[64] / noise[1024] > 48, noise
