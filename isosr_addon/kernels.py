@@ -525,9 +525,13 @@ def surface_color(vols, sp, lut, j, wx, wy, wz):
 
 
 @called
-def ao_point(vols, bricks, cells, sp, clips, j, px, py, pz, nx, ny, nz, n_rays, first, total, radius, ao_step,
-             falloff, seed, pix):
-    """Sum of occluded_i * w(d_i) over rays `first .. first+n_rays-1` of a `total`-point lattice.
+def ao_point(vols, bricks, cells, sp, clips, j, px, py, pz, nx, ny, nz, n_rays, first, stride, total, radius,
+             ao_step, falloff, seed, pix):
+    """Sum of occluded_i * w(d_i) over the n_rays rays i = first, first + stride, ... of a `total`-point lattice.
+    A pixel's sub-samples take interleaved rays (first = the sub-sample, stride = their number): each one's rays
+    then cover the whole hemisphere, and where all see the same AO together they are the whole lattice. (Runs
+    of consecutive rays gave each sub-sample a quarter of the elevations: where sub-samples differ, at edges and
+    silhouettes, that was noise, 98% of a 1080p frame's seed-to-seed AO difference on vtk_neghip, ad hoc.)
 
     p: world point on surface j; n: its outward world normal (unit). The rays start AO_OFFSET voxels of surface
     j's volume outward along the field's gradient (the array-index direction M^T n) and see every surface.
@@ -546,7 +550,8 @@ def ao_point(vols, bricks, cells, sp, clips, j, px, py, pz, nx, ny, nz, n_rays, 
     bx, by, bz = b, sgn + ny * ny * a, -ny
     r1, r2 = hash01(seed, pix)
     occl = 0.0
-    for i in range(first, first + n_rays):
+    for k in range(n_rays):
+        i = first + k * stride
         u1 = (i + 0.5) / total + r1
         u1 -= math.floor(u1)
         u2 = i * GOLDEN + r2
@@ -577,7 +582,7 @@ def ao_points_kernel(vols, bricks, cells, sp, clips, points, normals, surface, n
                      seed, out):
     for q in nb.prange(points.shape[0]):
         occ = ao_point(vols, bricks, cells, sp, clips, surface[q], points[q, 0], points[q, 1], points[q, 2],
-                       normals[q, 0], normals[q, 1], normals[q, 2], n_rays, 0, n_rays, radius, ao_step, falloff,
+                       normals[q, 0], normals[q, 1], normals[q, 2], n_rays, 0, 1, n_rays, radius, ao_step, falloff,
                        seed, q)
         out[q] = 1.0 - occ / n_rays
 
@@ -785,7 +790,7 @@ def cast_kernel(vols, bricks, cells, sp, clips, lut, cam_pos, rot, f, cx, cy, k,
                         esurf[e, slot] = j
                     if ao_per_sub > 0:
                         occ = ao_point(vols, bricks, cells, sp, clips, j, wx, wy, wz, nx, ny, nz, ao_per_sub,
-                                       sub * ao_per_sub, ao_total, ao_radius, ao_step, ao_falloff, seed, r * W + c)
+                                       sub, kk, ao_total, ao_radius, ao_step, ao_falloff, seed, r * W + c)
                         aao += 1.0 - occ / ao_per_sub
                 surf[r, c] = nsurf
                 if hits == 0:

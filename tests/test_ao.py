@@ -88,3 +88,26 @@ def test_render_path_matches_point_path_and_is_deterministic():
     err = np.abs(g.ao[hit] - ref)
     assert hit.sum() > 500 and err.mean() < 0.01 and err.max() < 0.06
     assert g.ao[hit].min() < 0.5 < g.ao[hit].max()
+
+
+def test_supersampled_pixels_split_their_ao_rays_so_that_edges_stay_about_as_quiet_as_one_point():
+    """An edge pixel cast 2x2 (edge_ssaa 2) shares its 64 AO rays among the sub-samples that hit, interleaved
+    (kernels.ao_point): each sub-sample's 16 rays cover the whole hemisphere. Its seed-to-seed AO noise (ball on
+    a slab: silhouettes, the contact) is then within a few times that of 64 rays at one point of the pixel (2.8x
+    when measured); runs of consecutive rays, a quarter of the elevations each, gave 16x."""
+    from test_aosr import ball_on_slab
+
+    vol = ball_on_slab()
+    cam = camera_towards((24, 24, 14), (1.0, 0.6, 0.7), 70.0, width=96, height=72, fov_deg=40.0)
+    edged = {s: render_gbuffer(vol, cam, 0.5, edge_ssaa=2, ao_samples=64, seed=s) for s in (1, 2, 3, 4)}
+    point = {s: render_gbuffer(vol, cam, 0.5, ao_samples=64, seed=s) for s in (1, 2, 3, 4)}
+    edge = np.zeros(edged[1].shape, bool)
+    edge.flat[edged[1].edges.pixels] = True
+    sel = edge & (edged[1].coverage > 0) & (point[1].coverage > 0)
+    assert sel.sum() > 300
+
+    def noise(frames):   # half the mean squared difference of two seeds, two pairs
+        return np.mean([np.mean((frames[a].ao - frames[b].ao)[sel] ** 2) / 2 for a, b in ((1, 2), (3, 4))])
+
+    assert noise(point) > 0
+    assert noise(edged) < 6 * noise(point), (noise(edged), noise(point))
