@@ -48,6 +48,12 @@ def mse(db: float) -> float:
     return 10.0 ** (-db / 10.0)
 
 
+def second_reference(vol, name: str, iso: float, cam, i: int, enc) -> np.ndarray:
+    """bench_ao.reference of frame i with other AO seeds (its own noise: the two differ by nothing else); cached."""
+    return bench_ao.cached_frame(["second", name, iso, cam.to_dict(), i], lambda: enc(
+        render_gbuffer(vol, cam, iso, ssaa=2, ao_samples=256, seed=1000 + i)))
+
+
 def psnrs(pred, gt) -> tuple[float, float]:
     """(AO PSNR over the covered pixels, colour PSNR over the frame) of pred against gt."""
     m = frame_metrics(pred, gt, ssim=False)
@@ -67,8 +73,7 @@ def evaluate(name: str, size, frames: int, scored: list[int], rays: int, bilater
             continue
         ref = bench_ao.reference(vol, name, iso, cams[i], i, enc)
         floor = bench_ao.floor(vol, name, iso, cams[i], i, rays, enc, edge_ssaa)
-        second = bench_ao.cached_frame(["second", name, iso, cams[i].to_dict(), i], lambda: enc(
-            render_gbuffer(vol, cams[i], iso, ssaa=2, ao_samples=256, seed=1000 + i)))
+        second = second_reference(vol, name, iso, cams[i], i, enc)
         ray64 = enc(raycast_gbuffer(vol, cams[i], iso, i, 64, edge_ssaa))
         bil = enc(frame.gbuffer)
         row = dict(frame=i + 1)
