@@ -153,8 +153,9 @@ class FilterSettings:
     """Weights of the reprojection and the bilateral filter (pixels; footprints = world size of one pixel)."""
 
     history: int = 32           # sub-frames whose samples are kept (two jitter cycles: each pixel's own two)
-    sigma: float = 0.6          # spatial width at an empty history, in units of the factor (0.4 before the
-                                # samples were kept as points: exact counts narrow it sooner; tune_aosr.py)
+    # spatial width at an empty history, in units of the factor (0.4 before the samples were kept as points: exact
+    # counts narrow it sooner; 0.6 before the normal fit, which takes a wider window without blurring; tune_aosr.py)
+    sigma: float = 0.8
     sigma_min: float = 0.5      # pixels
     # spatial taps out to this many sigmas at a pixel with samples of its own (2 took ~1.5x the time, for <= 0.006
     # dB colour in the bench's temporal rows, <= 0.04 dB in its --accumulate 16 stills), and at one without, as
