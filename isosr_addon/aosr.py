@@ -154,8 +154,9 @@ class FilterSettings:
 
     history: int = 32           # sub-frames whose samples are kept (two jitter cycles: each pixel's own two)
     # spatial width at an empty history, in units of the factor (0.4 before the samples were kept as points: exact
-    # counts narrow it sooner; 0.6 before the normal fit, which takes a wider window without blurring; tune_aosr.py)
-    sigma: float = 0.8
+    # counts narrow it sooner; tune_aosr.py). 0.8 with the normal fit won on the training volumes (+0.14 dB AO) but
+    # lost on three of the four held-out ones (bench/ao_sr_1080.json's row `sigma 0.6`, run with 0.8 the default)
+    sigma: float = 0.6
     sigma_min: float = 0.5      # pixels
     # spatial taps out to this many sigmas at a pixel with samples of its own (2 took ~1.5x the time, for <= 0.006
     # dB colour in the bench's temporal rows, <= 0.04 dB in its --accumulate 16 stills), and at one without, as

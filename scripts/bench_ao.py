@@ -46,8 +46,8 @@ PIPELINE = {
     "HR + AO bilateral, temporal (16 rays), no edge AA": SRSettings(sr="ao", ao_rays=16, edge_ssaa=0),
     "HR + AO bilateral, temporal (16 rays), mean, no normal fit": SRSettings(
         sr="ao", ao_rays=16, ao_filter=aosr.FilterSettings(normal_fit=None)),
-    "HR + AO bilateral, temporal (16 rays), sigma 0.6 (the default before)": SRSettings(
-        sr="ao", ao_rays=16, ao_filter=aosr.FilterSettings(sigma=0.6)),
+    "HR + AO bilateral, temporal (16 rays), sigma 0.8": SRSettings(
+        sr="ao", ao_rays=16, ao_filter=aosr.FilterSettings(sigma=0.8)),
     "HR + AO bilateral, temporal (16 rays), no refinement": SRSettings(
         sr="ao", ao_rays=16, ao_filter=aosr.FilterSettings(refine_spread=0.0)),
     "HR + AO bilateral, temporal (8 rays)": SRSettings(sr="ao", ao_rays=8),
