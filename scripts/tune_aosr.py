@@ -33,7 +33,7 @@ F = FilterSettings()
 def variants() -> dict:
     """name -> SRSettings: the default, then one change at a time."""
     v = {"default": BASE}
-    for field, values in (("history", (8, 16, 64)), ("sigma", (0.25, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)), ("truncate", (1.0, 2.0)),
+    for field, values in (("history", (8, 16, 64)), ("sigma", (0.25, 0.5, 0.6, 0.8, 1.0)), ("truncate", (1.0, 2.0)),
                           ("plane_tol", (1.0, 4.0)), ("refine_spread", (0.0, 0.005, 0.02, 0.04)),
                           ("refine_budget", (0.25, 1.0)), ("normal_fit", (None, 0.02, 0.2))):
         for x in values:
