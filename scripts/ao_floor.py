@@ -4,9 +4,9 @@ other seeds), the 1-spp floor (1-spp geometry with `--rays` AO rays a pixel: the
 would output, as the reference's 2x2 sub-pixels see more than one point of the pixel; the room is measured to it
 less its own rays' noise, floor_noise), and the AO PSNR of the temporal bilateral (`--sr ao`, at its default AO
 rays unless --bilateral-rays) and of ray-casting 64 rays, against the reference and against the floor frame, and
-the colour (shaded frame) PSNR of each against the reference: how much colour exact AO could still add. With --edge-ssaa K the geometry of all three is the
-edge-supersampled one (`--sr ao`'s default is 2). Writes JSON; with --readme the table goes into README.md's
-<!-- ao_floor --> block.
+the colour (shaded frame) PSNR of each against the reference: how much colour exact AO could still add. With
+--edge-ssaa K the geometry of all three is the edge-supersampled one (`--sr ao`'s default is 2). Writes JSON;
+with --readme the table goes into README.md's <!-- ao_floor --> block.
 
     python scripts/ao_floor.py --out bench/ao_floor_1080.json --readme README.md
     python scripts/ao_floor.py --table bench/ao_floor_1080.json --readme README.md   # the table only

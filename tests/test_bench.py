@@ -83,8 +83,8 @@ def test_bench_cache_digest_ignores_docstrings_and_comments_but_not_code(tmp_pat
     sys.path.insert(0, os.path.join(ROOT, "scripts"))
     from bench_ao import code_digest, engine_digest
 
-    code = ('"""Module doc."""\nimport math\n\n\ndef f(x):\n    """Doc of f."""\n    return math.sqrt(x) * 2.0  # why\n\n\n'
-            'class C:\n    """Doc of C."""\n    y = 1\n')
+    code = ('"""Module doc."""\nimport math\n\n\ndef f(x):\n    """Doc of f."""\n'
+            '    return math.sqrt(x) * 2.0  # why\n\n\nclass C:\n    """Doc of C."""\n    y = 1\n')
     variants = {"same": code, "docs": code.replace("Doc of f.", "Other words, over\n    two lines.").replace(
         "Module doc.", "New doc.").replace("# why", "# another reason") + "\n# a trailing comment\n",
                 "code": code.replace("2.0", "3.0"), "only a doc": code.replace('    y = 1\n', '')}
