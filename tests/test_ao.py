@@ -95,10 +95,10 @@ def test_supersampled_pixels_split_their_ao_rays_so_that_edges_stay_about_as_qui
     (kernels.ao_point): each sub-sample's 16 rays cover the whole hemisphere. Its seed-to-seed AO noise (ball on
     a slab: silhouettes, the contact) is then within a few times that of 64 rays at one point of the pixel (2.8x
     when measured); runs of consecutive rays, a quarter of the elevations each, gave 16x."""
-    from test_aosr import ball_on_slab
+    from test_aosr import ball_on_slab, ball_on_slab_camera
 
     vol = ball_on_slab()
-    cam = camera_towards((24, 24, 14), (1.0, 0.6, 0.7), 70.0, width=96, height=72, fov_deg=40.0)
+    cam = ball_on_slab_camera(96, 72)
     edged = {s: render_gbuffer(vol, cam, 0.5, edge_ssaa=2, ao_samples=64, seed=s) for s in (1, 2, 3, 4)}
     point = {s: render_gbuffer(vol, cam, 0.5, ao_samples=64, seed=s) for s in (1, 2, 3, 4)}
     edge = np.zeros(edged[1].shape, bool)

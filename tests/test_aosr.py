@@ -159,12 +159,17 @@ def ball_on_slab():
     return volume_from_array(np.clip(0.5 + np.maximum(ball, 8.5 - z), 0, 1))
 
 
+def ball_on_slab_camera(width: int, height: int, turn: float = 0.0):
+    """A camera on ball_on_slab from above one side, the contact in view; turn shifts its direction a little (a
+    slow pan)."""
+    return camera_towards((24, 24, 14), (1.0, 0.6 + turn, 0.7), 70.0, width=width, height=height, fov_deg=40.0)
+
+
 def test_normal_fit_follows_ao_that_changes_with_the_normal_where_the_mean_blurs_it():
     """The default mode over 12 frames of a slow pan round a ball on a slab, against per-pixel AO (512 rays): the
     filter's normal fit is at least 15% closer (MSE; 27% when measured) than the mean of the same samples."""
     vol = ball_on_slab()
-    cams = [camera_towards((24, 24, 14), (1.0, 0.6 + 0.01 * k, 0.7), 70.0, width=128, height=96, fov_deg=40.0)
-            for k in range(12)]
+    cams = [ball_on_slab_camera(128, 96, 0.01 * k) for k in range(12)]
     ref = render_gbuffer(vol, cams[-1], 0.5, ao_samples=512)
     hit = ref.coverage > 0
     assert hit.mean() > 0.5 and ref.ao[hit].min() < 0.2

@@ -102,11 +102,10 @@ def test_ao_rays_are_stratified_so_their_noise_falls_faster_than_one_over_rays()
     """The AO rays of a pixel are a rotated lattice (kernels.ao_point), so the noise of a frame with N rays falls
     faster than 1 / N: scaling a 64-ray frame's noise by 64 / 1024 overstates a 1024-ray one's (it fell 137x from
     64 to 1024 rays here when measured, not 16x). So ao_floor measures its floor's noise with a second seed."""
-    from test_aosr import ball_on_slab
-    from conftest import camera_towards
+    from test_aosr import ball_on_slab, ball_on_slab_camera
 
     vol = ball_on_slab()
-    cam = camera_towards((24, 24, 14), (1.0, 0.6, 0.7), 70.0, width=64, height=48, fov_deg=40.0)
+    cam = ball_on_slab_camera(64, 48)
     ao = {(n, s): render_gbuffer(vol, cam, 0.5, ao_samples=n, seed=s).ao for n in (64, 1024) for s in (1, 2)}
     hit = render_gbuffer(vol, cam, 0.5).coverage > 0
     noise = {n: 0.5 * float(np.mean((ao[n, 1] - ao[n, 2])[hit] ** 2)) for n in (64, 1024)}
