@@ -51,7 +51,6 @@ PIPELINE = {
     "HR + AO bilateral, temporal (16 rays), no refinement": SRSettings(
         sr="ao", ao_rays=16, ao_filter=aosr.FilterSettings(refine_spread=0.0)),
     "HR + AO bilateral, temporal (8 rays)": SRSettings(sr="ao", ao_rays=8),
-    "HR + AO network, temporal (8 rays)": SRSettings(sr="ao", ao_rays=8, ao_upscale="network"),
     "HR + AO bilateral, temporal (1/2 size, 8 rays)": SRSettings(sr="ao", ao_rays=8, factor=2),
     "LR + bilinear (LR AO 64)": SRSettings(upscale="bilinear"),
     "LR + fast network": SRSettings(model="fast"),
@@ -353,7 +352,8 @@ def main():
     ap.add_argument("--methods", help="semicolon-separated subset of the pipeline methods (default all)")
     ap.add_argument("--references-only", action="store_true",
                     help="only render (and cache) the reference frames, e.g. ahead of a timing run on a quiet machine")
-    ap.add_argument("--ao-model", help="the AO network's .onnx for its row (default: the shipped one, if any)")
+    ap.add_argument("--ao-model", help="comma-separated AO networks' .onnx, a row each (default: the shipped one, "
+                                       "if any)")
     ap.add_argument("--out")
     ap.add_argument("--table", help="print the markdown tables of a JSON this script wrote")
     ap.add_argument("--readme", help="with --table: write them into this file's <!-- TAG:begin/end --> block")
@@ -375,12 +375,18 @@ def main():
     log = lambda m: print(m, file=sys.stderr, flush=True)
     doc = dict(size=list(size), frames=args.frames, degrees_per_frame=args.degrees, scored_frames=scored,
                machine=f"{platform.machine()}, {os.cpu_count()} cores", command=" ".join(sys.argv), volumes=[])
-    if args.ao_model:   # an AO network that is not (yet) shipped, e.g. a fresh `training ao export --out DIR`
-        PIPELINE["HR + AO network, temporal (8 rays)"] = SRSettings(sr="ao", ao_rays=8, ao_upscale="network",
-                                                                    ao_model=os.path.abspath(args.ao_model))
-    elif not os.path.exists(os.path.join(ROOT, "models", "isosr_ao_x4.onnx")):
-        del PIPELINE["HR + AO network, temporal (8 rays)"]
-        log("no AO network shipped (models/isosr_ao_x4.onnx): its row is left out")
+    # AO networks: ones that are not (yet) shipped (e.g. fresh `training ao export --out DIR`), or the shipped one;
+    # each at the AO rays it was trained with (its card's)
+    models = [os.path.abspath(m) for m in args.ao_model.split(",")] if args.ao_model else \
+        [os.path.join(ROOT, "models", "isosr_ao_x4.onnx")]
+    for model in models:
+        if not os.path.exists(model):
+            log(f"no AO network ({model}): its row is left out")
+            continue
+        card = json.load(open(os.path.splitext(model)[0] + ".json"))
+        rays = card["data_config"]["ao_rays"]
+        PIPELINE[f"HR + AO network ({card.get('arch', 'unet')}), temporal ({rays} rays)"] = SRSettings(
+            sr="ao", ao_rays=rays, ao_upscale="network", ao_model=model)
     if args.methods:
         for m in set(PIPELINE) - {m.strip() for m in args.methods.split(";")}:
             del PIPELINE[m]

@@ -187,6 +187,46 @@ def test_ao_network_mirror_and_zero_start():
                                   np.where(g.coverage > 0, np.clip(g.ao, 0, 1), 1.0))
 
 
+def test_ao_kpn_weighs_the_samples_of_its_neighbours_on_the_surface(tmp_path):
+    """kpn's output is a softmax-weighted mean of its HR neighbours' samples and the bilateral AO: with the logits
+    of one tap made overwhelming it returns that neighbour's sample (as a residual over the bilateral), a
+    neighbour off the surface weighs nothing however large its logit, and its ONNX export matches torch."""
+    import onnxruntime as ort
+
+    from isosr_addon import aosr
+    from isosr_addon.training import aonet
+
+    rng = np.random.default_rng(1)
+    f2, h, w = 16, 4, 8   # LR size: multiples of 4 (the U-Net halves it twice)
+    hr = {name: rng.uniform(0.1, 0.9, (1, 1, 4 * h, 4 * w)).astype(np.float32) for name in aosr.NET_PLANES}
+    hr["coverage"][:] = 1.0
+    hr["coverage"][..., :, 7] = 0.0   # one column off the surface
+    x = torch.cat([torch.nn.functional.pixel_unshuffle(torch.from_numpy(hr[n]), 4) for n in aosr.NET_PLANES], 1)
+    net = aonet.build_net("kpn").eval()
+    taps = aonet.KPN_TAPS ** 2
+    right = taps // 2 + 1   # the tap one pixel to the right (row-major over the 3x3 neighbourhood)
+    with torch.no_grad():
+        net.weights.bias.zero_()
+        net.weights.bias[right * f2:(right + 1) * f2] = 50.0
+        res = torch.nn.functional.pixel_shuffle(net(x), 4)[0, 0].numpy()
+    samples, bil = hr["ao_samples"][0, 0], hr["ao_bilateral"][0, 0]
+    cols = [c for c in range(4 * w - 1) if c not in (6, 7)]   # their right neighbour is on the surface
+    np.testing.assert_allclose(res[:, cols], samples[:, [c + 1 for c in cols]] - bil[:, cols], atol=1e-5)
+    # column 6: the three right-hand taps are off the surface; the six others and the bilateral share the weight
+    taps_on = [samples[1 + dy:4 * h - 1 + dy, 6 + dx] for dy in (-1, 0, 1) for dx in (-1, 0)]
+    mean = np.sum([t - bil[1:-1, 6] for t in taps_on], 0) / 7
+    np.testing.assert_allclose(res[1:-1, 6], mean, atol=1e-5)
+
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    path = str(tmp_path / "kpn.onnx")
+    aonet.export_graph(net, path)
+    got = ort.InferenceSession(path, providers=["CPUExecutionProvider"]).run(["residual"], {"features": x.numpy()})[0]
+    with torch.no_grad():
+        np.testing.assert_allclose(got, net(x).numpy(), atol=1e-5)
+
+
 @pytest.mark.parametrize("arch", ["fast", "quality"])
 def test_folded_space_to_depth_graph_equals_torch(tmp_path, arch):
     """The export's graph pass (SpaceToDepth instead of pixel_unshuffle's transpose, conv inputs permuted) keeps
@@ -259,3 +299,16 @@ def test_ao_network_dataset_training_and_resume(tmp_path):
     msgs = []
     aonet.train(tc, paths, str(tmp_path / "run"), threads=1, log=msgs.append)
     assert msgs == ["resumed at step 4"]
+
+    # validation holds out whole sequences (2 sample frames each here), never a frame of a trained one
+    val, trained = aonet.held_out_split(40, paths, replace(tc, held_out=0.25), np.random.default_rng(0))
+    assert len(val) == 10 and len(trained) == 30 and not set(val) & set(trained)
+    assert set(val // 2) & set(trained // 2) == set()
+    # the export (into a folder it makes) scores the network against the filter on both sides of that split
+    onnx_path = aonet.export(ckpt, str(tmp_path / "models"), paths, log=lambda m: None)
+    card = json.load(open(onnx_path[:-len(".onnx")] + ".json"))
+    assert card["arch"] == "unet" and card["data_config"]["ao_rays"] == cfg.ao_rays
+    assert set(card["ao_psnr_gain_db"]) == set(card["scores"]) == {"held_out", "training"}
+    for split, gain in card["ao_psnr_gain_db"].items():   # none where the filter has no error to remove
+        assert (gain is None) == (card["scores"][split]["bilateral_ao_rmse"] == 0)
+        assert gain is None or np.isfinite(gain)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import sys
@@ -58,9 +59,10 @@ class AODataConfig:
     virtual: int = 1024        # HR side of the frame the window is taken from
     min_coverage: float = 0.3
     gt_rays: int = 256
-    ao_rays: int = 8
+    ao_rays: int = 16          # --sr ao's default
     still_fraction: float = 0.25
-    version: int = 3          # 2: the accumulated samples as an input plane; 3: 256-ray ground truth
+    version: int = 5          # 2: the accumulated samples as an input plane; 3: 256-ray ground truth; 4: 16 rays,
+                              # the filter's normal fit; 5: ground truth on the pipeline's edge-supersampled geometry
 
 
 def render_ao_sequence(volume, cfg: AODataConfig, rng: np.random.Generator, tries: int = 20) -> dict | None:
@@ -87,7 +89,11 @@ def render_ao_sequence(volume, cfg: AODataConfig, rng: np.random.Generator, trie
                 g = frame.gbuffer
                 value, count = rend._ao._prev.value, rend._ao._prev.count
                 feats.append(aosr.net_features(g, crops[i], g.ao, count, FACTOR, value).astype(np.float16))
-                gt = render_gbuffer(volume, crops[i], iso, ao_samples=cfg.gt_rays, seed=1000 + i)
+                # on the pipeline's geometry: with its edge supersampling (1-spp ground truth at an edge pixel sees
+                # one sub-sample where the render averages several: 0.1% of pixels then held 42% of the squared
+                # error, and they are not to be learned)
+                gt = render_gbuffer(volume, crops[i], iso, ao_samples=cfg.gt_rays, seed=1000 + i,
+                                    edge_ssaa=rend.settings.edge_ssaa)
                 gts.append(gt.ao.astype(np.float16))
                 covs.append(g.coverage.astype(np.float16))
                 nz.append(g.view_normal[..., 2].astype(np.float16))
@@ -131,13 +137,26 @@ def load_data(paths: list[str]) -> dict:
 
 
 # --- the network (torch) ------------------------------------------------------------------------------------
-def build_net(ch: int = 24):
+ARCHS = ("unet", "kpn")
+KPN_TAPS = 3               # kpn: the HR neighbourhood (side) of accumulated samples it weighs
+
+
+def build_net(arch: str = "unet", ch: int = 24):
+    """The AO network: features (n, CHANNELS, h, w), h and w multiples of 4 -> residual (n, FACTOR^2, h, w) over the
+    bilateral AO. unet: a residual straight from a small U-Net at LR. kpn: the same U-Net predicts, per HR pixel,
+    softmax weights of the accumulated samples (ao_samples) of its KPN_TAPS^2 HR neighbours on the surface and of
+    the bilateral AO itself (a learned filter over the samples, as kernel-predicting denoisers), plus a residual."""
     import torch
     from torch import nn
+    from torch.nn import functional as F
+
+    if arch not in ARCHS:
+        raise IsoSRError(f"unknown AO network architecture {arch!r}; use one of {', '.join(ARCHS)}")
+    f2 = FACTOR * FACTOR
+    plane = lambda x, name: F.pixel_shuffle(x[:, aosr.NET_PLANES.index(name) * f2:
+                                              (aosr.NET_PLANES.index(name) + 1) * f2], FACTOR)
 
     class AONetTorch(nn.Module):
-        """features (n, CHANNELS, h, w), h and w multiples of 4 -> residual (n, FACTOR^2, h, w)."""
-
         def __init__(self):
             super().__init__()
             c1, c2, c3 = ch, ch + 8, 2 * ch
@@ -148,9 +167,16 @@ def build_net(ch: int = 24):
             self.d2, self.e3 = conv(c2, c3, 2), conv(c3, c3)
             self.u2, self.m2 = nn.Conv2d(c3, c2, 1), conv(c2, c2)
             self.u1, self.m1 = nn.Conv2d(c2, c1, 1), conv(c1, c1)
-            self.out = conv(c1, FACTOR * FACTOR)
+            self.out = conv(c1, f2)
             nn.init.zeros_(self.out.weight)
             nn.init.zeros_(self.out.bias)
+            if arch == "kpn":
+                taps = KPN_TAPS * KPN_TAPS
+                self.weights = nn.Conv2d(c1, (taps + 1) * f2, 1)
+                nn.init.zeros_(self.weights.weight)
+                with torch.no_grad():   # starts as the bilateral AO: its weight e^8 against 1 per tap
+                    self.weights.bias.zero_()
+                    self.weights.bias[taps * f2:] = 8.0
 
         def forward(self, x):
             relu = torch.relu
@@ -160,7 +186,26 @@ def build_net(ch: int = 24):
             c = relu(self.e3(relu(self.d2(b))))
             b = relu(self.m2(b + up(self.u2(c))))
             a = relu(self.m1(a + up(self.u1(b))))
-            return self.out(a)
+            residual = self.out(a)
+            if arch == "unet":
+                return residual
+            bil, samples, cov = plane(x, "ao_bilateral"), plane(x, "ao_samples"), plane(x, "coverage")
+            logits = F.pixel_shuffle(self.weights(a), FACTOR)    # (n, taps + 1, H, W)
+            k, r = KPN_TAPS, KPN_TAPS // 2
+            H, W = bil.shape[2:]
+            sp = F.pad(samples, (r, r, r, r), mode="replicate")
+            cp = F.pad(cov, (r, r, r, r))
+            diffs, masks = [], []
+            for dy in range(k):
+                for dx in range(k):
+                    diffs.append(sp[:, :, dy:dy + H, dx:dx + W] - bil)
+                    masks.append((cp[:, :, dy:dy + H, dx:dx + W] > 0).to(x.dtype))
+            diffs.append(torch.zeros_like(bil))
+            masks.append(torch.ones_like(bil))
+            # off-surface neighbours weigh nothing (the bilateral, always a candidate, keeps the sum at 1)
+            w = torch.softmax(torch.where(torch.cat(masks, 1) > 0, logits, torch.full_like(logits, -1e4)), 1)
+            mixed = (w * torch.cat(diffs, 1)).sum(1, keepdim=True)
+            return residual + F.pixel_unshuffle(mixed, FACTOR)
 
     return AONetTorch()
 
@@ -181,7 +226,8 @@ class AOTrainConfig:
     w_rmse: float = 1.0
     seed: int = 0
     checkpoint_every: int = 200
-    held_out: float = 0.1     # of the samples, for the validation loss in the history (at most 32 used)
+    held_out: float = 0.1     # of the sequences, for the validation loss in the history (at most 64 samples used)
+    arch: str = "unet"        # build_net's
 
 
 def loss_terms(net, feats, gt, cov, nz, shading: Shading = Shading()) -> dict:
@@ -199,22 +245,41 @@ def loss_terms(net, feats, gt, cov, nz, shading: Shading = Shading()) -> dict:
                 bilateral_ao_l1=mean((bil - gt).abs()), bilateral_ao_rmse=mean((bil - gt) ** 2).sqrt())
 
 
+def held_out_split(n: int, data_paths: list[str], cfg: AOTrainConfig, rng: np.random.Generator) -> tuple:
+    """(validation, training) sample indices: whole sequences held out, cfg.held_out of them (at most 64 samples
+    used); the frames of one sequence are alike, so a frame of a trained sequence would flatter."""
+    per = len(json.loads(str(np.load(data_paths[0])["config"]))["sample_frames"])
+    seqs = rng.permutation(n // per)
+    val_seq = np.sort(seqs[:max(1, int(cfg.held_out * len(seqs)))])
+    val = np.zeros(n, bool)
+    val[(val_seq[:, None] * per + np.arange(per)).ravel()] = True
+    return np.flatnonzero(val)[:64], np.flatnonzero(~val)
+
+
+def scores(net, data: dict, idx: np.ndarray) -> dict:
+    """loss_terms over the samples idx (in batches of 16), averaged."""
+    import torch
+
+    net.eval()
+    with torch.no_grad():
+        vals = [loss_terms(net, *(torch.from_numpy(data[k][idx[i:i + 16]].astype(np.float32))
+                                  for k in ("features", "gt", "coverage", "normal_z")))
+                for i in range(0, len(idx), 16)]
+    net.train()
+    return {k: float(np.mean([v[k].item() for v in vals])) for k in vals[0]}
+
+
 def train(cfg: AOTrainConfig, data_paths: list[str], run_dir: str, threads: int | None = None, log=print) -> str:
     """Train (resuming from run_dir/last.pt when its config matches); returns the checkpoint path."""
-    import math
-
     import torch
 
     if threads:
         torch.set_num_threads(threads)
     data = load_data(data_paths)
-    n = len(data["gt"])
     rng = np.random.default_rng(cfg.seed)
-    order = rng.permutation(n)
-    n_val = max(1, int(cfg.held_out * n))
-    val_idx, train_idx = order[:n_val][:32], order[n_val:]
+    val_idx, train_idx = held_out_split(len(data["gt"]), data_paths, cfg, rng)
     torch.manual_seed(cfg.seed)
-    net = build_net()
+    net = build_net(cfg.arch)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     os.makedirs(run_dir, exist_ok=True)
     ckpt = os.path.join(run_dir, "last.pt")
@@ -235,13 +300,6 @@ def train(cfg: AOTrainConfig, data_paths: list[str], run_dir: str, threads: int 
                             config=json.dumps(asdict(cfg)), history=json.dumps(history),
                             planes=list(aosr.NET_PLANES)), tmp)
 
-    def validate():
-        net.eval()
-        with torch.no_grad():
-            vals = [loss_terms(net, *tensors(val_idx[i:i + 16])) for i in range(0, len(val_idx), 16)]
-        net.train()
-        return {k: float(np.mean([v[k].item() for v in vals])) for k in vals[0]}
-
     t0 = time.time()
     while step < cfg.steps:
         for group in opt.param_groups:   # cosine decay
@@ -257,7 +315,7 @@ def train(cfg: AOTrainConfig, data_paths: list[str], run_dir: str, threads: int 
         opt.step()
         step += 1
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-            v = validate()
+            v = scores(net, data, val_idx)
             history.append(dict(step=step, train_ao_l1=t["ao_l1"].item(), **{f"val_{k}": x for k, x in v.items()},
                                 seconds=round(time.time() - t0, 1)))
             log(f"step {step}: val AO L1 {v['ao_l1']:.5f} (bilateral {v['bilateral_ao_l1']:.5f}), RMSE "
@@ -277,6 +335,20 @@ def mirror_x(feats):
     return x
 
 
+def export_graph(net, path: str) -> None:
+    """net as ONNX at path (atomically): input features (n, CHANNELS, 4h, 4w) -> residual, dynamic n, h, w."""
+    import torch
+
+    from .export import OPSET
+
+    n, h, w = torch.export.Dim("n", min=1, max=64), torch.export.Dim("h", min=1), torch.export.Dim("w", min=1)
+    with atomic_write(path, ".onnx") as tmp:
+        prog = torch.onnx.export(net, (torch.zeros(2, CHANNELS, 16, 24),), dynamo=True, opset_version=OPSET,
+                                 input_names=["features"], output_names=["residual"],
+                                 dynamic_shapes={"x": {0: n, 2: 4 * h, 3: 4 * w}})
+        prog.save(tmp, external_data=False)
+
+
 def export(ckpt: str, out_dir: str, data_paths: list[str], log=print) -> str:
     """models/isosr_ao_x4.onnx and its card; checks onnxruntime against torch on stored inputs."""
     import torch
@@ -286,16 +358,13 @@ def export(ckpt: str, out_dir: str, data_paths: list[str], log=print) -> str:
     from .export import OPSET, cpu_name, git_commit
 
     ck = torch.load(ckpt, map_location="cpu", weights_only=True)
-    net = build_net()
+    arch = json.loads(ck["config"]).get("arch", "unet")
+    net = build_net(arch)
     net.load_state_dict(ck["model"])
     net.eval()
+    os.makedirs(out_dir, exist_ok=True)
     path = os.path.join(out_dir, f"isosr_ao_x{FACTOR}.onnx")
-    n, h, w = torch.export.Dim("n", min=1, max=64), torch.export.Dim("h", min=1), torch.export.Dim("w", min=1)
-    with atomic_write(path, ".onnx") as tmp:
-        prog = torch.onnx.export(net, (torch.zeros(2, CHANNELS, 16, 24),), dynamo=True, opset_version=OPSET,
-                                 input_names=["features"], output_names=["residual"],
-                                 dynamic_shapes={"x": {0: n, 2: 4 * h, 3: 4 * w}})
-        prog.save(tmp, external_data=False)
+    export_graph(net, path)
     data = load_data(data_paths[:2])
     x = data["features"][:4].astype(np.float32)
     sess = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
@@ -304,11 +373,22 @@ def export(ckpt: str, out_dir: str, data_paths: list[str], log=print) -> str:
     if not diff < 1e-3:
         raise IsoSRError(f"ONNX export differs from torch by {diff}")
     history = json.loads(ck["history"])
-    card = dict(name="isosr_ao_x4", factor=FACTOR, kind="ao-residual", inputs=list(aosr.NET_PLANES),
+    final = history[-1] if history else None
+    # AO PSNR over the bilateral result (the baseline to beat) on the held-out sequences, and on as many training
+    # samples (how well it fits what it saw)
+    gain = lambda t: round(20 * math.log10(t["bilateral_ao_rmse"] / t["ao_rmse"]), 3) \
+        if t["bilateral_ao_rmse"] > 0 else None   # (a filter without error: nothing to gain)
+    cfg = AOTrainConfig(**json.loads(ck["config"]))
+    all_data = load_data(data_paths)
+    val_idx, train_idx = held_out_split(len(all_data["gt"]), data_paths, cfg, np.random.default_rng(cfg.seed))
+    spread = train_idx[np.linspace(0, len(train_idx) - 1, len(val_idx)).astype(int)]   # over all the volumes
+    fit = {split: scores(net, all_data, idx) for split, idx in (("held_out", val_idx), ("training", spread))}
+    card = dict(name="isosr_ao_x4", factor=FACTOR, kind="ao-residual", arch=arch, inputs=list(aosr.NET_PLANES),
                 input_channels=CHANNELS, parameters=int(sum(p.numel() for p in net.parameters())),
                 train_config=json.loads(ck["config"]), data_config=json.loads(str(np.load(data_paths[0])["config"])),
                 training_volumes=[os.path.splitext(os.path.basename(p))[0] for p in data_paths],
-                held_out_volumes=list(VALIDATION_VOLUMES), final=history[-1] if history else None,
+                held_out_volumes=list(VALIDATION_VOLUMES), final=final,
+                ao_psnr_gain_db={split: gain(t) for split, t in fit.items()}, scores=fit,
                 onnx_max_abs_diff=diff, opset=OPSET, commit=git_commit(), cpu=cpu_name(),
                 machine=f"{platform.machine()}, {os.cpu_count()} cores")
     write_json_atomic(os.path.splitext(path)[0] + ".json", card)
@@ -324,6 +404,7 @@ def main(argv=None) -> int:
     ap.add_argument("--sequences", type=int, default=AODataConfig.sequences_per_volume)
     ap.add_argument("--steps", type=int, default=AOTrainConfig.steps)
     ap.add_argument("--threads", type=int)
+    ap.add_argument("--arch", choices=ARCHS, default=AOTrainConfig.arch)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "..", "..", "models"))
     args = ap.parse_args(argv)
     data_dir = os.path.join(args.cache, "data")
@@ -336,9 +417,9 @@ def main(argv=None) -> int:
             if os.path.isdir(data_dir) else []
         if not paths:
             raise IsoSRError(f"no AO training data in {data_dir}: run `python -m isosr_addon.training ao dataset`")
-        run = os.path.join(args.cache, "run")
+        run = os.path.join(args.cache, "run" if args.arch == "unet" else f"run-{args.arch}")
         if args.step == "train":
-            train(AOTrainConfig(steps=args.steps), paths, run, args.threads)
+            train(AOTrainConfig(steps=args.steps, arch=args.arch), paths, run, args.threads)
         else:
             export(os.path.join(run, "last.pt"), os.path.normpath(args.out), paths)
         return 0
