@@ -39,10 +39,11 @@ from isosr_addon.training.dataset import VALIDATION_VOLUMES  # noqa: E402
 from isosr_addon.volume import PAD, load_volume, volume_from_array  # noqa: E402
 
 SHARED = os.path.normpath(os.path.join(ROOT, "..", "shared", "volumes"))
+DEFAULT_AO = "HR + AO bilateral, temporal (16 rays)"   # the default of --sr ao
 PIPELINE = {
     "HR + AO bilinear (LR AO 16)": SRSettings(sr="ao", ao_upscale="bilinear", ao_rays=16),
     "HR + AO bilateral, one frame (16 rays)": SRSettings(sr="ao", ao_rays=16, temporal=False),
-    "HR + AO bilateral, temporal (16 rays)": SRSettings(sr="ao", ao_rays=16),   # the default of --sr ao
+    DEFAULT_AO: SRSettings(sr="ao", ao_rays=16),
     "HR + AO bilateral, temporal (16 rays), no edge AA": SRSettings(sr="ao", ao_rays=16, edge_ssaa=0),
     "HR + AO bilateral, temporal (16 rays), mean, no normal fit": SRSettings(
         sr="ao", ao_rays=16, ao_filter=aosr.FilterSettings(normal_fit=None)),
@@ -268,7 +269,8 @@ def choice(doc: dict) -> str:
         front = "; ".join(f"{r['method']} ({r['seconds_per_frame']:.2f} s, {r['metrics']['colour_psnr']:.1f} dB)"
                           for r in rows)
         lines.append(f"| {v['volume']} | {100 * v['covered_fraction']:.0f}% | {front} |")
-    return "\n".join(lines) + "\n\n" + against_64(doc)
+    versus = against_filter(doc)
+    return "\n".join(lines) + "\n\n" + against_64(doc) + (f"\n\n{versus}" if versus else "")
 
 
 def against_64(doc: dict) -> str:
@@ -298,6 +300,26 @@ def against_64(doc: dict) -> str:
                      f"{max(ratios):.2f}x the time; within 1 dB at <= 1/8 on {sum(g[2] for g in got)} of "
                      f"{len(got)} volumes.")
     return "\n".join(lines)
+
+
+def against_filter(doc: dict) -> str:
+    """Markdown: each AO network row against the default bilateral filter (AO and colour, frames 17+; time), the
+    `--sr ao` issue's target being >= +1.5 dB AO and >= +1 dB colour at < 1.3x its time; '' without such rows."""
+    lines = ["| volume | method | AO vs the filter (17+) | colour vs it (17+) | time vs it | target met |",
+             "|---|---|---|---|---|---|"]
+    for v in doc["volumes"]:
+        rows = {r["method"]: r for r in v["rows"]}
+        ref = rows.get(DEFAULT_AO)
+        for r in v["rows"]:
+            if not r["method"].startswith("HR + AO network") or ref is None:
+                continue
+            da = r["metrics_17_on"]["ao_psnr"] - ref["metrics_17_on"]["ao_psnr"]
+            dc = r["metrics_17_on"]["colour_psnr"] - ref["metrics_17_on"]["colour_psnr"]
+            ratio = r["seconds_per_frame"] / ref["seconds_per_frame"]
+            ok = da >= 1.5 and dc >= 1 and ratio < 1.3
+            lines.append(f"| {v['volume']} | {r['method']} | {da:+.2f} dB | {dc:+.2f} dB | {ratio:.2f}x | "
+                         f"{'yes' if ok else 'no'} |")
+    return "\n".join(lines) if len(lines) > 2 else ""
 
 
 def plot(doc: dict, path: str) -> None:
