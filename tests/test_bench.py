@@ -111,3 +111,23 @@ def test_ao_rays_are_stratified_so_their_noise_falls_faster_than_one_over_rays()
     noise = {n: 0.5 * float(np.mean((ao[n, 1] - ao[n, 2])[hit] ** 2)) for n in (64, 1024)}
     assert noise[1024] > 0
     assert noise[64] / noise[1024] > 48, noise
+
+
+def test_ao_network_rows_are_scored_against_the_filter_on_the_issue_target():
+    """bench_ao's against-the-filter table: a network row meets the `--sr ao` target only at >= +1.5 dB AO and
+    >= +1 dB colour (frames 17+) at < 1.3x the default filter's time; no network rows, no table."""
+    import sys
+
+    sys.path.insert(0, os.path.join(ROOT, "scripts"))
+    from bench_ao import DEFAULT_AO, against_filter
+
+    def r(method, secs, ao, colour):
+        return {"method": method, "kind": "ao-sr", "seconds_per_frame": secs,
+                "metrics_17_on": {"ao_psnr": ao, "colour_psnr": colour}}
+
+    rows = [r(DEFAULT_AO, 0.40, 40.0, 50.0), r("HR + AO network (a)", 0.50, 41.6, 51.1),
+            r("HR + AO network (b)", 0.53, 42.0, 52.0), r("HR + AO network (c)", 0.45, 41.4, 52.0)]
+    lines = against_filter({"volumes": [{"volume": "v", "rows": rows}]}).splitlines()[2:]
+    assert [line.split("|")[-2].strip() for line in lines] == ["yes", "no", "no"]   # (b) 1.325x, (c) +1.4 dB AO
+    assert "+1.60 dB" in lines[0] and "1.25x" in lines[0]
+    assert against_filter({"volumes": [{"volume": "v", "rows": rows[:1]}]}) == ""

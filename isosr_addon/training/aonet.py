@@ -1,20 +1,21 @@
 """The AO network of `--sr ao --ao-upscale network`: data, training (checkpointed, resumable), ONNX export + card.
 
     python -m isosr_addon.training ao dataset      # sequences of the training volumes -> ~/.cache/isosr/aonet/
-    python -m isosr_addon.training ao train        # resumes from the last checkpoint
-    python -m isosr_addon.training ao export       # models/isosr_ao_x4.onnx + .json card
+    python -m isosr_addon.training ao train        # resumes from the last checkpoint (--arch kpn: build_net's)
+    python -m isosr_addon.training ao export       # models/isosr_ao_x4.onnx + .json card (--out DIR elsewhere)
 
 Data (numpy + numba only, so it runs anywhere): per sequence a random training volume and isovalue, a smooth
 camera path (training.dataset.sequence_cameras; a quarter of them still) on a virtual 1024x1024 frame, and a
 fixed 192x192 HR window of it (origin on the 4-pixel block grid, so sampling matches a full-frame render). The
 pipeline's own AO strategy (`SRRenderer`, sr="ao", bilateral) runs over the sequence; at its `sample_frames`
 the network's input (aosr.net_features, exactly what the runtime feeds it) and the ground truth (AO of the
-full-size ray-cast, `gt_rays` rays, per pixel) are stored. The ground truth takes the reference's 256 rays: at 64
-its own error against 512 rays was about as large as the bilateral filter's (an ad-hoc check), so neither the
-loss nor the validation could see an improvement.
+full-size ray-cast on the pipeline's own geometry, edge supersampling included, `gt_rays` rays, per pixel) are
+stored. The ground truth takes the reference's 256 rays: at 64 its own error against 512 rays was about as large
+as the bilateral filter's (an ad-hoc check), so neither the loss nor the validation could see an improvement.
 
 Network: a small U-Net at LR (levels 1, 1/2, 1/4 of LR, additive skips), 1x1 in, 3x3 out to factor^2 channels
-of a residual over the bilateral AO (zero-initialised: it starts as the bilateral filter). Loss over covered
+of a residual over the bilateral AO (zero-initialised: it starts as the bilateral filter); or (kpn) the same
+U-Net weighing the samples around each HR pixel (build_net). Loss over covered
 pixels: L1 on AO + L1 on the shaded grey level (ambient + diffuse |n_z|) x AO (shading.py's default headlight)
 + the RMSE of AO (PSNR is what the bench scores, and the bilateral's error is heavy-tailed: disocclusions,
 creases, where L1 barely looks).
@@ -365,7 +366,7 @@ def export(ckpt: str, out_dir: str, data_paths: list[str], log=print) -> str:
     os.makedirs(out_dir, exist_ok=True)
     path = os.path.join(out_dir, f"isosr_ao_x{FACTOR}.onnx")
     export_graph(net, path)
-    data = load_data(data_paths[:2])
+    data = load_data(data_paths)
     x = data["features"][:4].astype(np.float32)
     sess = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
     with torch.no_grad():
@@ -379,10 +380,9 @@ def export(ckpt: str, out_dir: str, data_paths: list[str], log=print) -> str:
     gain = lambda t: round(20 * math.log10(t["bilateral_ao_rmse"] / t["ao_rmse"]), 3) \
         if t["bilateral_ao_rmse"] > 0 else None   # (a filter without error: nothing to gain)
     cfg = AOTrainConfig(**json.loads(ck["config"]))
-    all_data = load_data(data_paths)
-    val_idx, train_idx = held_out_split(len(all_data["gt"]), data_paths, cfg, np.random.default_rng(cfg.seed))
+    val_idx, train_idx = held_out_split(len(data["gt"]), data_paths, cfg, np.random.default_rng(cfg.seed))
     spread = train_idx[np.linspace(0, len(train_idx) - 1, len(val_idx)).astype(int)]   # over all the volumes
-    fit = {split: scores(net, all_data, idx) for split, idx in (("held_out", val_idx), ("training", spread))}
+    fit = {split: scores(net, data, idx) for split, idx in (("held_out", val_idx), ("training", spread))}
     card = dict(name="isosr_ao_x4", factor=FACTOR, kind="ao-residual", arch=arch, inputs=list(aosr.NET_PLANES),
                 input_channels=CHANNELS, parameters=int(sum(p.numel() for p in net.parameters())),
                 train_config=json.loads(ck["config"]), data_config=json.loads(str(np.load(data_paths[0])["config"])),
