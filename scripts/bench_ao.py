@@ -40,6 +40,7 @@ from isosr_addon.volume import PAD, load_volume, volume_from_array  # noqa: E402
 
 SHARED = os.path.normpath(os.path.join(ROOT, "..", "shared", "volumes"))
 DEFAULT_AO = "HR + AO bilateral, temporal (16 rays)"   # the default of --sr ao
+NETWORK_ROW = "HR + AO network"   # the AO networks' rows: f"{NETWORK_ROW} (arch), temporal (N rays)"
 PIPELINE = {
     "HR + AO bilinear (LR AO 16)": SRSettings(sr="ao", ao_upscale="bilinear", ao_rays=16),
     "HR + AO bilateral, one frame (16 rays)": SRSettings(sr="ao", ao_rays=16, temporal=False),
@@ -308,10 +309,9 @@ def against_filter(doc: dict) -> str:
     lines = ["| volume | method | AO vs the filter (17+) | colour vs it (17+) | time vs it | target met |",
              "|---|---|---|---|---|---|"]
     for v in doc["volumes"]:
-        rows = {r["method"]: r for r in v["rows"]}
-        ref = rows.get(DEFAULT_AO)
-        for r in v["rows"]:
-            if not r["method"].startswith("HR + AO network") or ref is None:
+        ref = next((r for r in v["rows"] if r["method"] == DEFAULT_AO), None)
+        for r in v["rows"] if ref is not None else ():
+            if not r["method"].startswith(NETWORK_ROW):
                 continue
             da = r["metrics_17_on"]["ao_psnr"] - ref["metrics_17_on"]["ao_psnr"]
             dc = r["metrics_17_on"]["colour_psnr"] - ref["metrics_17_on"]["colour_psnr"]
@@ -407,7 +407,7 @@ def main():
             continue
         card = json.load(open(os.path.splitext(model)[0] + ".json"))
         rays = card["data_config"]["ao_rays"]
-        PIPELINE[f"HR + AO network ({card.get('arch', 'unet')}), temporal ({rays} rays)"] = SRSettings(
+        PIPELINE[f"{NETWORK_ROW} ({card.get('arch', 'unet')}), temporal ({rays} rays)"] = SRSettings(
             sr="ao", ao_rays=rays, ao_upscale="network", ao_model=model)
     if args.methods:
         for m in set(PIPELINE) - {m.strip() for m in args.methods.split(";")}:

@@ -132,9 +132,12 @@ def make_dataset(cfg: AODataConfig, volumes_dir: str, out: str, log=print) -> li
     return paths
 
 
+SAMPLE_KEYS = ("features", "gt", "coverage", "normal_z")   # a stored sample's arrays, in loss_terms' order
+
+
 def load_data(paths: list[str]) -> dict:
     parts = [dict(np.load(p)) for p in paths]
-    return {k: np.concatenate([p[k] for p in parts]) for k in ("features", "gt", "coverage", "normal_z")}
+    return {k: np.concatenate([p[k] for p in parts]) for k in SAMPLE_KEYS}
 
 
 # --- the network (torch) ------------------------------------------------------------------------------------
@@ -154,8 +157,6 @@ def build_net(arch: str = "unet", ch: int = 24):
     if arch not in ARCHS:
         raise IsoSRError(f"unknown AO network architecture {arch!r}; use one of {', '.join(ARCHS)}")
     f2 = FACTOR * FACTOR
-    plane = lambda x, name: F.pixel_shuffle(x[:, aosr.NET_PLANES.index(name) * f2:
-                                              (aosr.NET_PLANES.index(name) + 1) * f2], FACTOR)
 
     class AONetTorch(nn.Module):
         def __init__(self):
@@ -191,20 +192,20 @@ def build_net(arch: str = "unet", ch: int = 24):
             if arch == "unet":
                 return residual
             bil, samples, cov = plane(x, "ao_bilateral"), plane(x, "ao_samples"), plane(x, "coverage")
-            logits = F.pixel_shuffle(self.weights(a), FACTOR)    # (n, taps + 1, H, W)
+            logits = unfold(self.weights(a))    # (n, taps + 1, H, W)
             k, r = KPN_TAPS, KPN_TAPS // 2
             H, W = bil.shape[2:]
             sp = F.pad(samples, (r, r, r, r), mode="replicate")
             cp = F.pad(cov, (r, r, r, r))
-            diffs, masks = [], []
+            diffs, on = [], []
             for dy in range(k):
                 for dx in range(k):
                     diffs.append(sp[:, :, dy:dy + H, dx:dx + W] - bil)
-                    masks.append((cp[:, :, dy:dy + H, dx:dx + W] > 0).to(x.dtype))
+                    on.append(cp[:, :, dy:dy + H, dx:dx + W] > 0)
             diffs.append(torch.zeros_like(bil))
-            masks.append(torch.ones_like(bil))
+            on.append(torch.ones_like(bil, dtype=torch.bool))
             # off-surface neighbours weigh nothing (the bilateral, always a candidate, keeps the sum at 1)
-            w = torch.softmax(torch.where(torch.cat(masks, 1) > 0, logits, torch.full_like(logits, -1e4)), 1)
+            w = torch.softmax(torch.where(torch.cat(on, 1), logits, torch.full_like(logits, -1e4)), 1)
             mixed = (w * torch.cat(diffs, 1)).sum(1, keepdim=True)
             return residual + F.pixel_unshuffle(mixed, FACTOR)
 
@@ -212,9 +213,16 @@ def build_net(arch: str = "unet", ch: int = 24):
 
 
 def unfold(t, f: int = FACTOR):
-    """torch twin of aosr.depth_to_space for (n, f^2, h, w) -> (n, f h, f w)."""
-    n, _, h, w = t.shape
-    return t.reshape(n, f, f, h, w).permute(0, 3, 1, 4, 2).reshape(n, h * f, w * f)
+    """torch twin of aosr.depth_to_space for (n, C f^2, h, w) -> (n, C, f h, f w) (one DepthToSpace in ONNX)."""
+    from torch.nn import functional as F
+
+    return F.pixel_shuffle(t, f)
+
+
+def plane(feats, name: str):
+    """The HR plane `name` (aosr.NET_PLANES) of folded features (n, CHANNELS, h, w): (n, 1, FACTOR h, FACTOR w)."""
+    k, f2 = aosr.NET_PLANES.index(name), FACTOR * FACTOR
+    return unfold(feats[:, k * f2:(k + 1) * f2])
 
 
 @dataclass(frozen=True)
@@ -235,8 +243,8 @@ def loss_terms(net, feats, gt, cov, nz, shading: Shading = Shading()) -> dict:
     """Over covered pixels: AO L1 and RMSE of the network's and of the bilateral result, colour (grey) L1."""
     import torch
 
-    bil = unfold(feats[:, 5 * FACTOR * FACTOR:6 * FACTOR * FACTOR])
-    pred = torch.clamp(bil + unfold(net(feats)), 0.0, 1.0)
+    bil = plane(feats, "ao_bilateral")[:, 0]
+    pred = torch.clamp(bil + unfold(net(feats))[:, 0], 0.0, 1.0)
     m = (cov > 0).float()
     denom = m.sum().clamp_min(1.0)
     grey = shading.ambient + shading.diffuse * nz.abs()
@@ -264,7 +272,7 @@ def scores(net, data: dict, idx: np.ndarray) -> dict:
     net.eval()
     with torch.no_grad():
         vals = [loss_terms(net, *(torch.from_numpy(data[k][idx[i:i + 16]].astype(np.float32))
-                                  for k in ("features", "gt", "coverage", "normal_z")))
+                                  for k in SAMPLE_KEYS))
                 for i in range(0, len(idx), 16)]
     net.train()
     return {k: float(np.mean([v[k].item() for v in vals])) for k in vals[0]}
@@ -293,7 +301,7 @@ def train(cfg: AOTrainConfig, data_paths: list[str], run_dir: str, threads: int 
             step, history = int(ck["step"]), json.loads(ck["history"])
             log(f"resumed at step {step}")
     tensors = lambda idx: [torch.from_numpy(data[k][idx].astype(np.float32))
-                           for k in ("features", "gt", "coverage", "normal_z")]
+                           for k in SAMPLE_KEYS]
 
     def save():
         with atomic_write(ckpt, ".pt") as tmp:
@@ -359,8 +367,8 @@ def export(ckpt: str, out_dir: str, data_paths: list[str], log=print) -> str:
     from .export import OPSET, cpu_name, git_commit
 
     ck = torch.load(ckpt, map_location="cpu", weights_only=True)
-    arch = json.loads(ck["config"]).get("arch", "unet")
-    net = build_net(arch)
+    cfg = AOTrainConfig(**json.loads(ck["config"]))   # (a checkpoint from before `arch` gets the default, unet)
+    net = build_net(cfg.arch)
     net.load_state_dict(ck["model"])
     net.eval()
     os.makedirs(out_dir, exist_ok=True)
@@ -379,13 +387,12 @@ def export(ckpt: str, out_dir: str, data_paths: list[str], log=print) -> str:
     # samples (how well it fits what it saw)
     gain = lambda t: round(20 * math.log10(t["bilateral_ao_rmse"] / t["ao_rmse"]), 3) \
         if t["bilateral_ao_rmse"] > 0 else None   # (a filter without error: nothing to gain)
-    cfg = AOTrainConfig(**json.loads(ck["config"]))
     val_idx, train_idx = held_out_split(len(data["gt"]), data_paths, cfg, np.random.default_rng(cfg.seed))
     spread = train_idx[np.linspace(0, len(train_idx) - 1, len(val_idx)).astype(int)]   # over all the volumes
     fit = {split: scores(net, data, idx) for split, idx in (("held_out", val_idx), ("training", spread))}
-    card = dict(name="isosr_ao_x4", factor=FACTOR, kind="ao-residual", arch=arch, inputs=list(aosr.NET_PLANES),
+    card = dict(name="isosr_ao_x4", factor=FACTOR, kind="ao-residual", arch=cfg.arch, inputs=list(aosr.NET_PLANES),
                 input_channels=CHANNELS, parameters=int(sum(p.numel() for p in net.parameters())),
-                train_config=json.loads(ck["config"]), data_config=json.loads(str(np.load(data_paths[0])["config"])),
+                train_config=asdict(cfg), data_config=json.loads(str(np.load(data_paths[0])["config"])),
                 training_volumes=[os.path.splitext(os.path.basename(p))[0] for p in data_paths],
                 held_out_volumes=list(VALIDATION_VOLUMES), final=final,
                 ao_psnr_gain_db={split: gain(t) for split, t in fit.items()}, scores=fit,
