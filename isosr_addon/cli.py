@@ -161,7 +161,7 @@ def _add_camera_args(g) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .pipeline import SRSettings
+    from .pipeline import NETWORK_AO, SRSettings
 
     S = SRSettings()   # the render options' defaults are the settings' own
     ap = argparse.ArgumentParser(prog="python -m isosr_addon",
@@ -211,8 +211,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "same plus an AO network's residual (--ao-model), or LR-ray-cast AO upsampled bilinearly")
     m.add_argument("--ao-model", default=S.ao_model,
                    help="--ao-upscale network: the AO network's .onnx (none is shipped)")
+    m.add_argument("--network-ao", choices=NETWORK_AO, default=S.network_ao,
+                   help="a geometry network's AO: rays (default): --ao-rays rays cast at every LR pixel and "
+                        "upsampled bilinearly on the network's coverage (measured, as the classical upscalers get "
+                        "theirs), or inferred by the network from the geometry (the paper's mode, faster)")
     m.add_argument("--ao-rays", type=int, default=S.ao_rays,
-                   help=f"--sr ao: AO rays per sample (default {S.ao_rays})")
+                   help=f"--sr ao, --network-ao rays: AO rays per sample (default {S.ao_rays})")
     m.add_argument("--ssaa", type=int, default=S.ssaa, help="--sr ao: k x k sub-samples per pixel of the geometry "
                                                        f"(default {S.ssaa})")
     m.add_argument("--edge-ssaa", type=int, default=S.edge_ssaa, metavar="K",
@@ -410,6 +414,11 @@ def cmd_render(args, stop) -> int:
         if given:
             raise IsoSRError(f"{', '.join(given)}: only with --sr ao (the geometry networks run one LR frame "
                              f"per frame)")
+        if args.upscale and args.network_ao != SRSettings.network_ao:
+            raise IsoSRError("--network-ao is for the geometry networks: --upscale always ray-casts its AO at LR")
+    elif args.network_ao != SRSettings.network_ao:
+        raise IsoSRError("--network-ao is for the geometry networks: give --model with it (--sr ao samples its "
+                         "own AO)")
     elif args.source != "raycast" or args.upscale or args.model is not None:
         raise IsoSRError("--sr ao ray-casts the geometry at full size: leave out --source, --upscale and --model "
                          "(--ao-upscale picks the AO upscaler)")
@@ -420,6 +429,7 @@ def cmd_render(args, stop) -> int:
                           restart_every=args.restart_every,
                           tile=args.tile, step=args.step, threads=args.threads, source=args.source, sr=args.sr,
                           ao_upscale=args.ao_upscale, ao_rays=args.ao_rays, ssaa=args.ssaa, edge_ssaa=args.edge_ssaa,
+                          network_ao=args.network_ao,
                           accumulate=args.accumulate, ao_model=args.ao_model,
                           shading=Shading(color=args.color, ambient=args.ambient, diffuse=args.diffuse,
                                           specular=args.specular, shininess=args.shininess,

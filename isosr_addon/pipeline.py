@@ -11,6 +11,9 @@ Per frame i of a camera path (HR cameras, W x H):
   the requested one, so a chunk of a distributed render continues the recurrence like a render from the start.
 - frames whose LR side exceeds `tile` run in overlapping tiles (the overlap covers the network's receptive
   field, so tiled and untiled outputs agree to float rounding).
+- AO: ray-cast with the LR passes and upsampled on the HR coverage (`network_ao` "rays", the default, as the
+  classical upscalers do), or the network's own output ("inferred"); either way the network's AO output is what
+  its recurrence feeds back.
 
 A mode is a strategy: `sr="geometry"` (the above: LR passes super-resolved) or `sr="ao"` (`AOStrategy`: the
 geometry ray-cast at full size, only the AO sampled sparsely and upscaled, aosr.py); both share the warm-up,
@@ -60,6 +63,12 @@ class SRSettings:
     tile_overlap: int = 32     # LR pixels of context on each side of a tile
     step: float = DEFAULT_STEP
     lr_ao_samples: int = 64    # classical upscalers: AO rendered at LR with this many rays
+    # a geometry network's AO: "rays": ao_rays rays cast at every LR pixel (one sample per block, as sr="ao"'s) and
+    # upsampled bilinearly on the network's coverage (aosr.bilinear_ao), as the classical upscalers get theirs:
+    # measured, not inferred (+5.0..+6.6 dB colour on three of the four held-out volumes at 1080p, +0.2 on
+    # vtk_nut, for +0.08..+0.12 s a frame: bench/geometry_ao_1080.json); or "inferred" from the geometry by the
+    # network (the paper's mode: faster, and on none of those volumes' time-vs-colour fronts)
+    network_ao: str = "rays"
     cut_outside: float = 0.5   # camera cut: the camera turns > 30 degrees or moves > 0.3 x its distance, or
     cut_coverage: float = 0.3  # this fraction of pixels moves out of the frame, or coverage changes this much
     threads: int | None = None
@@ -92,6 +101,7 @@ class SRSettings:
 
 
 SR_MODES = ("geometry", "ao")
+NETWORK_AO = ("inferred", "rays")
 
 
 @dataclass
@@ -173,6 +183,10 @@ class SRRenderer:
                              f"got {settings.tile} (overlap {settings.tile_overlap})")
         if settings.sr not in SR_MODES:
             raise IsoSRError(f"unknown super-resolution mode {settings.sr!r}; use one of {', '.join(SR_MODES)}")
+        if settings.network_ao not in NETWORK_AO:
+            raise IsoSRError(f"unknown network AO {settings.network_ao!r}; use one of {', '.join(NETWORK_AO)}")
+        if int(settings.ao_rays) != settings.ao_rays or not 1 <= settings.ao_rays <= 256:
+            raise IsoSRError(f"AO rays per sample must be an integer from 1 to 256, got {settings.ao_rays}")
         self.scene = as_scene(volume, iso)
         self.volume, self.iso = self.scene.surfaces[0].volume, self.scene.surfaces[0].iso
         self.cameras, self.settings = cameras, settings
@@ -195,9 +209,14 @@ class SRRenderer:
         self._cycles = None  # the Cycles route's scene, built on first use
 
     # --- stages -------------------------------------------------------------------------------------------
+    @property
+    def network_ao_rays(self) -> bool:
+        """A geometry network runs and the AO comes from LR rays (network_ao "rays"), not from the network."""
+        return self.model is not None and self.settings.ao and self.settings.network_ao == "rays"
+
     def lr_passes(self, i: int) -> GBuffer:
         s = self.settings
-        ao = s.lr_ao_samples if (s.ao and self.model is None) else 0
+        ao = s.ao_rays if self.network_ao_rays else s.lr_ao_samples if (s.ao and self.model is None) else 0
         if s.source == "cycles":
             from . import cycles_ref
 
@@ -344,6 +363,10 @@ class SRRenderer:
             g.diffuse_color, g.object_index = upscale_surface_attributes(
                 lr_g.diffuse_color, lr_g.object_index, lr_g.coverage, g.coverage, self.settings.factor)
         t["passes"] = time.perf_counter() - t5
+        if self.network_ao_rays:
+            t6 = time.perf_counter()
+            g.ao = aosr.bilinear_ao(lr_g.ao, lr_g.coverage, g.coverage, self.settings.factor)
+            t["ao_upscale"] = time.perf_counter() - t6
         return g, t, cut
 
     def hr_gbuffer(self, hr: np.ndarray, i: int, with_position: bool = True) -> GBuffer:
@@ -438,8 +461,8 @@ class AOStrategy:
         s = renderer.settings
         if s.ao_upscale not in aosr.AO_UPSCALERS:
             raise IsoSRError(f"unknown AO upscaling {s.ao_upscale!r}; use one of {', '.join(aosr.AO_UPSCALERS)}")
-        for name, what in (("ao_rays", "AO rays per sample"), ("accumulate", "sub-frames to accumulate"),
-                           ("ssaa", "supersampling")):   # the factor is checked by SRRenderer
+        for name, what in (("accumulate", "sub-frames to accumulate"),
+                           ("ssaa", "supersampling")):   # the factor and AO rays are checked by SRRenderer
             v = getattr(s, name)
             if int(v) != v or not 1 <= v <= 256:
                 raise IsoSRError(f"{what} must be an integer from 1 to 256, got {v}")

@@ -21,7 +21,8 @@ class ViewportPreview:
     """Images for successive redraws of one scene. moving / resting: the settings of each phase (the shading
     is taken from `moving`)."""
 
-    def __init__(self, scene, moving: SRSettings = SRSettings(model="fast", temporal=False),
+    # moving: the cheapest image, no AO rays (the network's own AO); at rest AO converges on the exact geometry
+    def __init__(self, scene, moving: SRSettings = SRSettings(model="fast", temporal=False, network_ao="inferred"),
                  resting: SRSettings | None = None):
         self.scene, self.moving = scene, moving
         self.resting = resting or replace(moving, sr="ao", ao_upscale="bilateral", temporal=True, upscale=None)

@@ -282,6 +282,11 @@ UPSCALER_MODES = {"FAST": dict(model="fast"), "FAST_INT8": dict(model="fast_int8
 DEFAULT_UPSCALER = "AO_BILATERAL"
 
 
+def runs_geometry_network(upscaler: str) -> bool:
+    """The Upscaler item is a geometry network (its AO ray-cast at low res, or inferred with Ray-cast AO off)."""
+    return "model" in UPSCALER_MODES[upscaler]
+
+
 def full_res_geometry(upscaler: str) -> bool:
     """The Upscaler item ray-casts the geometry at full size (sr "ao"): no low-res passes, so no G-buffer source."""
     return UPSCALER_MODES[upscaler].get("sr") == "ao"
@@ -290,9 +295,10 @@ def full_res_geometry(upscaler: str) -> bool:
 # handlers.on_save_pre). An IsoSR scene of an older file whose property was left at its default meant that
 # version's default, and gets it on load (handlers.on_load_post), so the file renders as it did. Version 0: every
 # file saved before the defaults changed to the full-res geometry Upscaler and 16 AO rays; 1: before edge
-# supersampling (2x2 at the aliasing pixels) was on by default.
-SETTINGS_VERSION = 2
-OLD_DEFAULTS = {0: {"model": "FAST", "ao_rays": 8}, 1: {"edge_ssaa": 0}}
+# supersampling (2x2 at the aliasing pixels) was on by default; 2: before the geometry networks' AO was ray-cast
+# by default (Ray-cast AO).
+SETTINGS_VERSION = 3
+OLD_DEFAULTS = {0: {"model": "FAST", "ao_rays": 8}, 1: {"edge_ssaa": 0}, 2: {"ray_cast_ao": False}}
 
 
 def keep_old_defaults(scene) -> list[str]:
@@ -322,6 +328,7 @@ def sr_settings(settings, transparent: bool, frame_step: int = 1, lights: tuple 
                       warmup=settings.warmup, restart_every=settings.restart_every, source=source,
                       max_gap=max(1, frame_step),
                       ao_rays=settings.ao_rays, accumulate=settings.accumulate, edge_ssaa=settings.edge_ssaa,
+                      network_ao="rays" if settings.ray_cast_ao else "inferred",
                       shading=shading_for(settings, transparent, lights, world), **mode)
 
 
@@ -471,7 +478,7 @@ def viewport_preview(scene, depsgraph):
     settings = scene_sr_settings(scene)
     key = (desc, settings)
     if _VIEW["key"] != key:
-        moving = SRSettings(model="fast", temporal=False, shading=settings.shading)
+        moving = SRSettings(model="fast", temporal=False, network_ao="inferred", shading=settings.shading)
         _VIEW.update(key=key, preview=ViewportPreview(build_scene(desc), moving))
     return _VIEW["preview"]
 

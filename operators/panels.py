@@ -68,6 +68,13 @@ def draw_settings(layout, s, render_buttons=True):
         sub.prop(s, "ao_rays")
         sub.prop(s, "accumulate")
         col.prop(s, "edge_ssaa")
+    elif bridge.runs_geometry_network(s.model):
+        sub = col.column()
+        sub.active = s.ao
+        sub.prop(s, "ray_cast_ao")
+        row = sub.row()
+        row.active = s.ao and s.ray_cast_ao
+        row.prop(s, "ao_rays")
     col.prop(s, "ao")
     sub = col.column()
     sub.active = s.ao

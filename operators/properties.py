@@ -80,7 +80,12 @@ class IsoSRSettings(bpy.types.PropertyGroup):
          "Geometry ray-cast at full size (exact); only AO sampled at 1/4 size, jittered, accumulated over "
          "frames and upscaled by a joint bilateral filter")])
     ao_rays: IntProperty(name="AO Rays", default=16, min=1, max=256,
-                         description="Full-res geometry modes: AO rays per sample (one sample per 4x4 pixels)")
+                         description="Full-res geometry modes: AO rays per sample (one sample per 4x4 pixels); "
+                                     "network upscalers with Ray-cast AO: per low-res pixel")
+    ray_cast_ao: BoolProperty(name="Ray-cast AO", default=True,
+                              description="Network upscalers: AO ray-cast at every low-res pixel (AO Rays) and "
+                                          "upsampled on the network's geometry (measured); off: inferred by the "
+                                          "network from the geometry (faster, far less accurate)")
     edge_ssaa: IntProperty(name="Edge Supersampling", default=2, min=0, max=4,
                            description="Full-res geometry modes: k x k samples at silhouettes, depth steps and "
                                        "creases, where one sample per pixel aliases (0: off)")

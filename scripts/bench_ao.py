@@ -55,8 +55,16 @@ PIPELINE = {
     "HR + AO bilateral, temporal (8 rays)": SRSettings(sr="ao", ao_rays=8),
     "HR + AO bilateral, temporal (1/2 size, 8 rays)": SRSettings(sr="ao", ao_rays=8, factor=2),
     "LR + bilinear (LR AO 64)": SRSettings(upscale="bilinear"),
-    "LR + fast network": SRSettings(model="fast"),
+    "LR + bilinear (LR AO 16)": SRSettings(upscale="bilinear", lr_ao_samples=16),
+    "LR + bicubic (LR AO 16)": SRSettings(upscale="bicubic", lr_ao_samples=16),
+    "LR + fast network": SRSettings(model="fast", network_ao="inferred"),
+    "LR + fast network, LR AO 16": SRSettings(model="fast", network_ao="rays", ao_rays=16),
+    "LR + quality network": SRSettings(model="quality", network_ao="inferred"),
+    "LR + quality network, LR AO 16": SRSettings(model="quality", network_ao="rays", ao_rays=16),
 }
+# the geometry network rows with measured AO, against the classical upscalers given the same LR AO rays
+AGAINST_CLASSICAL = {f"LR + {net} network, LR AO 16": ("LR + bilinear (LR AO 16)", "LR + bicubic (LR AO 16)")
+                     for net in ("fast", "quality")}
 RAYCAST_AO = (8, 16, 64)
 EDGE_SSAA = SRSettings().edge_ssaa   # the ray-cast rows with and without it: the AO modes' geometry has it
 SHADING = SRSettings().shading
@@ -270,8 +278,8 @@ def choice(doc: dict) -> str:
         front = "; ".join(f"{r['method']} ({r['seconds_per_frame']:.2f} s, {r['metrics']['colour_psnr']:.1f} dB)"
                           for r in rows)
         lines.append(f"| {v['volume']} | {100 * v['covered_fraction']:.0f}% | {front} |")
-    versus = against_filter(doc)
-    return "\n".join(lines) + "\n\n" + against_64(doc) + (f"\n\n{versus}" if versus else "")
+    versus = "".join(f"\n\n{t}" for t in (against_filter(doc), against_classical(doc)) if t)
+    return "\n".join(lines) + "\n\n" + against_64(doc) + versus
 
 
 def against_64(doc: dict) -> str:
@@ -319,6 +327,29 @@ def against_filter(doc: dict) -> str:
             ok = da >= 1.5 and dc >= 1 and ratio < 1.3
             lines.append(f"| {v['volume']} | {r['method']} | {da:+.2f} dB | {dc:+.2f} dB | {ratio:.2f}x | "
                          f"{'yes' if ok else 'no'} |")
+    return "\n".join(lines) if len(lines) > 2 else ""
+
+
+def against_classical(doc: dict) -> str:
+    """Markdown: each geometry network row of AGAINST_CLASSICAL against bilinear and bicubic upscaling given the
+    same LR AO rays (normal, AO, colour PSNR and colour SSIM, frames 17+; time), the network issue's target being
+    >= +2 dB on all three passes and a higher SSIM; '' without such rows."""
+    keys = (("normal_psnr", "normal"), ("ao_psnr", "AO"), ("colour_psnr", "colour"))
+    lines = ["| volume | method | against | " + " | ".join(f"{k} vs it (17+)" for _, k in keys) +
+             " | colour SSIM vs it | time vs it | target met |", "|---" * 9 + "|"]
+    for v in doc["volumes"]:
+        rows = {r["method"]: r for r in v["rows"]}
+        for method, baselines in AGAINST_CLASSICAL.items():
+            for base in baselines:
+                if method not in rows or base not in rows:
+                    continue
+                a, b = rows[method]["metrics_17_on"], rows[base]["metrics_17_on"]
+                d = [a[k] - b[k] for k, _ in keys]
+                ds = a["colour_ssim"] - b["colour_ssim"]
+                ratio = rows[method]["seconds_per_frame"] / rows[base]["seconds_per_frame"]
+                ok = min(d) >= 2 and ds > 0
+                lines.append(f"| {v['volume']} | {method} | {base} | " + " | ".join(f"{x:+.2f} dB" for x in d) +
+                             f" | {ds:+.4f} | {ratio:.2f}x | {'yes' if ok else 'no'} |")
     return "\n".join(lines) if len(lines) > 2 else ""
 
 

@@ -41,8 +41,8 @@ FRAMES = 24
 SHOWN = 20      # after --sr ao's jitter cycle (16 frames): what every later frame of an animation looks like
 OUT = os.path.join(ROOT, "out", "demo")
 METHODS = (   # (folder, label, render options)
-    ("bilinear", "LR ray-cast + bilinear", ["--upscale", "bilinear"]),
-    ("fast", "LR ray-cast + fast network", ["--model", "fast"]),
+    ("bilinear", "LR ray-cast + bilinear (LR AO 64 rays)", ["--upscale", "bilinear"]),
+    ("fast", "LR ray-cast + fast network (LR AO 16 rays)", ["--model", "fast"]),
     ("sr_ao", "--sr ao (full-res geometry, AO upscaled)", ["--sr", "ao"]),
 )
 

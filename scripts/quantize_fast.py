@@ -92,7 +92,7 @@ def evaluate(models: dict, size, frames: int) -> dict:
         vol, iso = load_volume(os.path.join(SHARED, man[name]["file"])), man[name]["otsu_isovalue"]
         c, r = vol.bounding_sphere()
         cams = orbit_path(c, r, frames, *size, azimuth_start=0.0, azimuth_end=2.0 * frames, elevation=25.0)
-        rens = {m: SRRenderer(vol, iso, cams, SRSettings(model=p)) for m, p in models.items()}
+        rens = {m: SRRenderer(vol, iso, cams, SRSettings(model=p, network_ao="inferred")) for m, p in models.items()}
         scores = {m: [] for m in models}
         for i in range(frames):
             hr = {m: ren._step(i)[0] for m, ren in rens.items()}

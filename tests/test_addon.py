@@ -394,6 +394,11 @@ def test_a_new_scene_renders_full_res_geometry_with_upscaled_ao_by_default(addon
     s.model = "FAST"
     settings = addon.operators.bridge.scene_sr_settings(bpy.context.scene)
     assert (settings.sr, settings.source) == ("geometry", "cycles")
+    assert settings.network_ao == core.network_ao == "rays"   # measured AO for the geometry networks
+    s.ray_cast_ao, s.ao_rays = False, 8
+    settings = addon.operators.bridge.scene_sr_settings(bpy.context.scene)
+    assert (settings.network_ao, settings.ao_rays) == ("inferred", 8)
+    s.ray_cast_ao, s.ao_rays = True, 16
 
 
 def test_a_file_saved_before_the_defaults_changed_renders_as_it_did(addon, tmp_path, capsys):
@@ -407,7 +412,7 @@ def test_a_file_saved_before_the_defaults_changed_renders_as_it_did(addon, tmp_p
 
     def reopen_as_old(version=0, **set_props):
         s = bpy.context.scene.isosr
-        for name in ("model", "ao_rays", "edge_ssaa"):
+        for name in ("model", "ao_rays", "edge_ssaa", "ray_cast_ao"):
             s.property_unset(name)
         for name, value in set_props.items():
             setattr(s, name, value)
@@ -425,23 +430,28 @@ def test_a_file_saved_before_the_defaults_changed_renders_as_it_did(addon, tmp_p
         return bpy.context.scene.isosr
 
     old = reopen_as_old()
-    assert (old.model, old.ao_rays, old.edge_ssaa, old.settings_version) == ("FAST", 8, 0, bridge.SETTINGS_VERSION)
-    assert "keeps its defaults of then: model = 'FAST', ao_rays = 8, edge_ssaa = 0" in capsys.readouterr().out
-    assert bridge.scene_sr_settings(bpy.context.scene).sr == "geometry"
+    assert (old.model, old.ao_rays, old.edge_ssaa, old.ray_cast_ao, old.settings_version) == (
+        "FAST", 8, 0, False, bridge.SETTINGS_VERSION)
+    assert "keeps its defaults of then: model = 'FAST', ao_rays = 8, edge_ssaa = 0, ray_cast_ao = False" in \
+        capsys.readouterr().out
+    assert (bridge.scene_sr_settings(bpy.context.scene).sr,
+            bridge.scene_sr_settings(bpy.context.scene).network_ao) == ("geometry", "inferred")
     old = reopen_as_old(version=1)                               # saved before edge supersampling was on
-    assert (old.model, old.ao_rays, old.edge_ssaa) == (bridge.DEFAULT_UPSCALER, 16, 0)
+    assert (old.model, old.ao_rays, old.edge_ssaa, old.ray_cast_ao) == (bridge.DEFAULT_UPSCALER, 16, 0, False)
+    old = reopen_as_old(version=2, model="FAST")                 # before the networks' AO was ray-cast
+    assert (old.model, old.edge_ssaa, old.ray_cast_ao) == ("FAST", 2, False)
     old = reopen_as_old(model="AO_BILATERAL")                    # set by the user: kept, its rays pinned
     assert (old.model, old.ao_rays) == ("AO_BILATERAL", 8)
     bpy.context.scene.render.engine = "CYCLES"                  # not an IsoSR scene: the current defaults
     old = reopen_as_old()
     assert (old.model, old.ao_rays) == (bridge.DEFAULT_UPSCALER, 16)
     bpy.context.scene.render.engine = "ISOSR"
-    for name in ("model", "ao_rays", "edge_ssaa"):              # saved now: the current defaults
+    for name in ("model", "ao_rays", "edge_ssaa", "ray_cast_ao"):   # saved now: the current defaults
         bpy.context.scene.isosr.property_unset(name)
     bpy.ops.wm.save_as_mainfile(filepath=blend)
     bpy.ops.wm.open_mainfile(filepath=blend)
     now = bpy.context.scene.isosr
-    assert (now.model, now.ao_rays, now.edge_ssaa) == (bridge.DEFAULT_UPSCALER, 16, 2)
+    assert (now.model, now.ao_rays, now.edge_ssaa, now.ray_cast_ao) == (bridge.DEFAULT_UPSCALER, 16, 2, True)
 
 
 def test_panels_draw_existing_properties_and_operators(addon, tmp_path):
@@ -453,6 +463,11 @@ def test_panels_draw_existing_properties_and_operators(addon, tmp_path):
     assert {"iso", "grid", "model", "isosr.render_animation", "isosr.suggest_iso", "background", "surfaces",
             "color_grid", "use_scene_lights", "isosr.surface_add"} <= set(seen)
     seen.clear()
+    for model, shown in (("FAST", True), ("BILINEAR", False)):   # Ray-cast AO only where a network infers AO
+        bpy.context.scene.isosr.model = model
+        panels.draw_settings(_Layout(seen), bpy.context.scene.isosr)
+        assert ("ray_cast_ao" in seen) == shown
+        seen.clear()
     obj = bpy.data.objects.new("cut", None)
     bpy.context.scene.collection.objects.link(obj)
     panels.ISOSR_PT_object.draw_header(type("P", (), {"layout": _Layout(seen)})(), type("C", (), {"object": obj})())

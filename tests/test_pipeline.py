@@ -311,6 +311,39 @@ def test_render_cli_errors_are_clear(tmp_path, capsys):
     assert "Bogus" in capsys.readouterr().err
 
 
+def test_network_ao_rays_is_the_lr_ray_cast_ao_on_the_network_geometry_and_beats_the_inferred(nut):
+    """network_ao "rays": the geometry is the network's own, the AO the LR ray-cast's (ao_rays rays, the frame's
+    seed) upsampled bilinearly on the network's coverage (the pipeline's composition, checked stage by stage),
+    and closer to the reference's AO than the network's inferred AO on the demo volume."""
+    from isosr_addon import aosr
+    from isosr_addon.bench import reference_gbuffer
+    from isosr_addon.metrics import frame_metrics
+
+    cams = orbit(nut, 3, 160, 120, distance=3.0)
+    inferred = SRRenderer(nut, ISO, cams, SRSettings(model="fast", network_ao="inferred"))
+    rays = SRRenderer(nut, ISO, cams, SRSettings(model="fast", network_ao="rays", ao_rays=8))
+    near, far = depth_range(*nut.bounding_sphere(), cams)
+    for i in range(3):
+        a, b = inferred.render(i).gbuffer, rays.render(i).gbuffer
+        for name in ("coverage", "normal", "depth"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+        lr = render_gbuffer(nut, rays.lr_cameras[i], ISO, ao_samples=8, seed=i)
+        np.testing.assert_array_equal(b.ao, aosr.bilinear_ao(lr.ao, lr.coverage, b.coverage, 4))
+        assert "ao_upscale" in rays.render(i).timings
+    ref = network_channels(reference_gbuffer(nut, cams[2], ISO, 2), near, far, with_ao=True)
+    score = lambda g: frame_metrics(network_channels(g, near, far, with_ao=True), ref, ssim=False)["ao_psnr"]
+    assert score(b) > score(a) + 3.0
+
+
+def test_network_ao_is_refused_where_no_network_runs(tmp_path, capsys, nut):
+    for extra in (["--upscale", "bilinear"], []):   # a classical upscaler; --sr ao (the default)
+        assert main(["render", DEMO, "--iso", str(ISO), "--size", "40x30", "--network-ao", "inferred", *extra,
+                     "--out", str(tmp_path / "o")]) == 2
+        assert "--network-ao is for the geometry networks" in capsys.readouterr().err
+    with pytest.raises(pipeline.IsoSRError, match="unknown network AO"):
+        SRRenderer(nut, ISO, orbit(nut, 1, 16, 16), SRSettings(network_ao="cast"))
+
+
 def test_frame_steps_continue_the_recurrence_without_re_rendering(nut):
     """Blender's frame_step 2 renders 1, 3, 5...: with max_gap 2 each frame follows the last one directly."""
     cams = orbit(nut, 7, 64, 48, azimuth_end=30.0)

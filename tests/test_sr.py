@@ -109,3 +109,18 @@ def test_fused_warp_kernel_equals_warp_of_the_upsampled_flow():
     assert (a[0] == -1).any()
     box = (slice(8, 28), slice(4, 40))   # a part of the frame: the same pixels
     np.testing.assert_array_equal(sr.warp_previous_lr(hr, flow, 4, box), a[:, box[0], box[1]])
+
+
+@pytest.mark.parametrize("method", sr.UPSCALE_METHODS)
+def test_resize_kernel_equals_the_dense_resampling_matrices(method):
+    """upscale's kernel against the same taps as two dense matrices, out = R x C^T per channel (odd sizes)."""
+    x = np.random.default_rng(3).normal(size=(3, 5, 7)).astype(np.float32)
+    f = 4
+    dense = []
+    for n in (5, 7):
+        idx, w = sr._taps(n * f, n, f, method)
+        m = np.zeros((n * f, n))
+        np.add.at(m, (np.repeat(np.arange(n * f), idx.shape[1]), idx.ravel()), w.ravel())
+        dense.append(m)
+    expect = np.einsum("Yh,chw,Xw->cYX", dense[0], x.astype(np.float64), dense[1])
+    np.testing.assert_allclose(sr.upscale(x, f, method), expect, atol=1e-5)
