@@ -255,8 +255,9 @@ def test_cli_renders_a_scene_with_surfaces_cuts_colour_grid_and_sun(tmp_path):
 
 
 def test_viewport_preview_is_fast_while_moving_and_refines_at_rest(sphere):
-    """The Rendered viewport's image function: a moving view gets the fast network's frame; a resting one
-    converges, over factor^2 redraws, to the full-size ray-cast with many AO rays."""
+    """The Rendered viewport's image function: a moving view gets the fast network's frame, with the network's
+    own AO (the cheapest image); a resting one converges, over factor^2 redraws, to the full-size ray-cast with
+    many AO rays."""
     from isosr_addon.pipeline import SRRenderer, SRSettings
     from isosr_addon.preview import ViewportPreview
 
@@ -266,7 +267,8 @@ def test_viewport_preview_is_fast_while_moving_and_refines_at_rest(sphere):
     b = camera_towards(C, (1, 0.5, 0.6), 10.0, width=64, height=48)
     p = ViewportPreview(scene)
     first = p.image(a)
-    fast = SRRenderer(scene, None, [a], SRSettings(model="fast", temporal=False)).render(0).combined
+    moving = SRSettings(model="fast", temporal=False, network_ao="inferred")   # no AO rays while the view moves
+    fast = SRRenderer(scene, None, [a], moving).render(0).combined
     np.testing.assert_array_equal(first, fast)
     assert not p.refined
     # full size, converged AO, on the resting view's geometry (edge-supersampled)
