@@ -278,7 +278,7 @@ def choice(doc: dict) -> str:
         front = "; ".join(f"{r['method']} ({r['seconds_per_frame']:.2f} s, {r['metrics']['colour_psnr']:.1f} dB)"
                           for r in rows)
         lines.append(f"| {v['volume']} | {100 * v['covered_fraction']:.0f}% | {front} |")
-    versus = "".join(f"\n\n{t}" for t in (against_filter(doc), against_classical(doc)) if t)
+    versus = "".join(f"\n\n{t}" for t in (against_filter(doc), against_classical(doc), against_raycast(doc)) if t)
     return "\n".join(lines) + "\n\n" + against_64(doc) + versus
 
 
@@ -350,6 +350,25 @@ def against_classical(doc: dict) -> str:
                 ok = min(d) >= 2 and ds > 0
                 lines.append(f"| {v['volume']} | {method} | {base} | " + " | ".join(f"{x:+.2f} dB" for x in d) +
                              f" | {ds:+.4f} | {ratio:.2f}x | {'yes' if ok else 'no'} |")
+    return "\n".join(lines) if len(lines) > 2 else ""
+
+
+def against_raycast(doc: dict) -> str:
+    """Markdown: each geometry network row of AGAINST_CLASSICAL against the full-size ray-cast rows (every AO ray
+    count, with and without edge supersampling): those at most as slow with at least its colour PSNR (frames
+    17+), the network issue's target being none; '' without such rows."""
+    lines = ["| volume | method | s/frame | colour (17+) | ray-casts at least as fast and as good | target met |",
+             "|---|---|---|---|---|---|"]
+    for v in doc["volumes"]:
+        rows = {r["method"]: r for r in v["rows"]}
+        for method in (m for m in AGAINST_CLASSICAL if m in rows):
+            secs, col = rows[method]["seconds_per_frame"], rows[method]["metrics_17_on"]["colour_psnr"]
+            beat = [r for r in v["rows"] if r["kind"] == "raycast" and r["seconds_per_frame"] <= secs and
+                    r["metrics_17_on"]["colour_psnr"] >= col]
+            named = "; ".join(f"{r['method']} ({r['seconds_per_frame']:.3f} s, {r['metrics_17_on']['colour_psnr']:.2f}"
+                              f" dB)" for r in beat)
+            lines.append(f"| {v['volume']} | {method} | {secs:.3f} | {col:.2f} | {named or 'none'} | "
+                         f"{'no' if beat else 'yes'} |")
     return "\n".join(lines) if len(lines) > 2 else ""
 
 

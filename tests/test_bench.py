@@ -131,3 +131,28 @@ def test_ao_network_rows_are_scored_against_the_filter_on_the_issue_target():
     assert [line.split("|")[-2].strip() for line in lines] == ["yes", "no", "no"]   # (b) 1.325x, (c) +1.4 dB AO
     assert "+1.60 dB" in lines[0] and "1.25x" in lines[0]
     assert against_filter({"volumes": [{"volume": "v", "rows": rows[:1]}]}) == ""
+
+
+def test_geometry_network_rows_are_checked_against_every_ray_cast_at_most_as_slow():
+    """bench_ao's against-the-ray-casts table: a geometry network row meets the network issue's front target only
+    when no full-size ray-cast row is both at most as slow and at least as good in colour (frames 17+); rows of
+    other kinds never count; no network rows, no table."""
+    import sys
+
+    sys.path.insert(0, os.path.join(ROOT, "scripts"))
+    from bench_ao import AGAINST_CLASSICAL, against_raycast
+
+    net = next(iter(AGAINST_CLASSICAL))
+
+    def r(method, kind, secs, colour):
+        return {"method": method, "kind": kind, "seconds_per_frame": secs, "metrics_17_on": {"colour_psnr": colour}}
+
+    slower = r("raycast AO 16", "raycast", 0.90, 45.0)
+    worse = r("raycast no AO", "raycast", 0.20, 35.0)
+    other = r("HR + AO bilateral", "ao-sr", 0.10, 50.0)   # faster and better, but not a ray-cast
+    ok = {"volume": "a", "rows": [r(net, "geometry-sr", 0.30, 40.0), slower, worse, other]}
+    beaten = {"volume": "b", "rows": [r(net, "geometry-sr", 0.30, 40.0), r("raycast AO 8", "raycast", 0.30, 40.0)]}
+    lines = against_raycast({"volumes": [ok, beaten]}).splitlines()[2:]
+    assert [line.split("|")[-2].strip() for line in lines] == ["yes", "no"]
+    assert "| none |" in lines[0] and "raycast AO 8 (0.300 s, 40.00 dB)" in lines[1]
+    assert against_raycast({"volumes": [{"volume": "v", "rows": [slower]}]}) == ""
