@@ -74,3 +74,11 @@ def frame_metrics(pred: np.ndarray, gt: np.ndarray, border: int = 0, ssim: bool 
             out[f"{name}_ssim"] = masked_ssim(a, b, mask)
     out["mask_psnr"] = masked_psnr(n01(p[0]), n01(g[0]), full)
     return out
+
+
+def flicker(colour_t: np.ndarray, colour_prev: np.ndarray, flow: np.ndarray, valid: np.ndarray) -> float:
+    """Temporal flicker: mean |colour(t) - colour(t-1) warped to t| over valid (H, W) bool; colours (H, W) grey
+    (`colour`), flow (H, W, 2) pixels from frame t towards t-1 (flow.py's convention). 0 where nothing is valid."""
+    from .flow import warp
+
+    return float(np.abs(colour_t - warp(colour_prev, flow))[valid].mean()) if valid.any() else 0.0

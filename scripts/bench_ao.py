@@ -31,7 +31,8 @@ from isosr_addon.atomic import atomic_write, write_json_atomic  # noqa: E402
 from isosr_addon.bench import REFERENCE_SEED, pareto, raycast_gbuffer, reference_gbuffer  # noqa: E402
 from isosr_addon.camera import orbit_path  # noqa: E402
 from isosr_addon.heap import keep_frame_memory  # noqa: E402
-from isosr_addon.metrics import frame_metrics  # noqa: E402
+from isosr_addon.flow import flow_targets, flow_towards, warp  # noqa: E402
+from isosr_addon.metrics import colour, flicker, frame_metrics  # noqa: E402
 from isosr_addon.passes import depth_range, network_channels  # noqa: E402
 from isosr_addon.pipeline import SRRenderer, SRSettings  # noqa: E402
 from isosr_addon.raycast import render_gbuffer  # noqa: E402
@@ -65,6 +66,8 @@ PIPELINE = {
 # the geometry network rows with measured AO, against the classical upscalers given the same LR AO rays
 AGAINST_CLASSICAL = {f"LR + {net} network, LR AO 16": ("LR + bilinear (LR AO 16)", "LR + bicubic (LR AO 16)")
                      for net in ("fast", "quality")}
+# the upscaled-geometry rows that get a `reference AO on:` row (their passes, the reference's AO)
+BOUND_ON = (*AGAINST_CLASSICAL, *{b for bs in AGAINST_CLASSICAL.values() for b in bs})
 RAYCAST_AO = (8, 16, 64)
 EDGE_SSAA = SRSettings().edge_ssaa   # the ray-cast rows with and without it: the AO modes' geometry has it
 SHADING = SRSettings().shading
@@ -154,6 +157,25 @@ def orbit(vol, size, frames: int, degrees: float):
     return cams, lambda g: network_channels(g, near, far, with_ao=True)
 
 
+def flicker_mapping(vol, iso: float, cam, prev_cam, t: int) -> tuple[np.ndarray, np.ndarray]:
+    """How frame t's pixels move to frame t-1, from the exact geometry (1-spp ray-casts of both frames): flow
+    (H, W, 2) towards t-1 (flow.py) and valid (H, W) bool, the fully covered pixels of t whose surface point is
+    seen at t-1 (the warp's four taps there fully covered, their depth warped to t the point's within 1%). One
+    mapping for every row: flicker is measured against the true motion, not a method's own."""
+    g, gp = (raycast_gbuffer(vol, c, iso, k) for c, k in ((cam, t), (prev_cam, t - 1)))
+    full = g.coverage >= 1.0
+    flow = flow_towards(g.position.astype(np.float64), prev_cam)
+    col, row, inside = flow_targets(flow, *g.shape)
+    seen = full & inside
+    for dr in (0, 1):   # the warp's 2x2 bilinear taps at t-1, all on the surface
+        for dc in (0, 1):
+            r = np.clip(np.floor(row).astype(np.int64) + dr, 0, g.shape[0] - 1)
+            c = np.clip(np.floor(col).astype(np.int64) + dc, 0, g.shape[1] - 1)
+            seen &= gp.coverage[r, c] >= 1.0
+    z = prev_cam.project(g.position)[1]   # and the same surface: not occluded at t-1
+    return flow, seen & (np.abs(warp(gp.depth, flow) - z) <= 0.01 * np.abs(z))
+
+
 def upsample(vol, k: int):
     """The volume resampled k times finer per axis by trilinear interpolation (same world extent and surface)."""
     v = vol.values[PAD:-PAD, PAD:-PAD, PAD:-PAD]
@@ -171,23 +193,32 @@ def upsample(vol, k: int):
 
 
 def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], log, resample: int = 1,
-             references_only: bool = False, ssaa: int = 1, raycast_ao=RAYCAST_AO) -> dict:
+             references_only: bool = False, ssaa: int = 1, raycast_ao=RAYCAST_AO, flicker_at=()) -> dict:
     vol, iso = shared_volume(name)
     if resample > 1:
         vol = upsample(vol, resample)
         name = f"{name} x{resample}"
     cams, enc = orbit(vol, size, frames, degrees)
-    ref = {i: reference(vol, name, iso, cams[i], i, enc) for i in scored}
+    pairs = [t for t in flicker_at if 0 < t < frames]   # flicker between frames t-1 and t
+    ref = {i: reference(vol, name, iso, cams[i], i, enc) for i in sorted({*scored, *pairs, *(t - 1 for t in pairs)})}
     if references_only:
         return {}
     rows = []
+    mapping = {t: flicker_mapping(vol, iso, cams[t], cams[t - 1], t) for t in pairs}
+
+    def mean_flicker(outs):
+        return round(float(np.mean([flicker(colour(outs[t]), colour(outs[t - 1]), *mapping[t]) for t in pairs])),
+                     5) if pairs else None
+
+    def with_reference_ao(outs):   # a row's passes with the reference's AO: what any AO upscaler could reach
+        return {i: np.concatenate([o[:5], ref[i][5:6]]) for i, o in outs.items()}
 
     def add(method, kind, secs, outs):
         per = {i: frame_metrics(outs[i], ref[i]) for i in scored}
         score = lambda idx: {k: round(float(np.mean([per[i][k] for i in idx])), 3) for k in KEYS} if idx else {}
         rows.append(dict(method=method, kind=kind, seconds_per_frame=round(secs, 4),
                          metrics=score(scored), metrics_before_17=score([i for i in scored if i < 16]),
-                         metrics_17_on=score([i for i in scored if i >= 16])))
+                         metrics_17_on=score([i for i in scored if i >= 16]), flicker=mean_flicker(outs)))
         log(f"{name} {method}: {secs:.3f} s/frame, AO {rows[-1]['metrics']['ao_psnr']:.2f} dB, "
             f"colour {rows[-1]['metrics']['colour_psnr']:.2f} dB")
 
@@ -224,12 +255,16 @@ def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], lo
     for method in raycasts:
         add(method, "raycast", float(np.median(ts[method])), outs[method])
         if raycasts[method][0] == 0:   # the bound of any AO upscaler on this geometry: its passes, ref AO
-            oracle = {i: np.concatenate([o[:5], ref[i][5:6]]) for i, o in outs[method].items()}
             geometry = f"{spp}, edge AA" if raycasts[method][1] else spp
-            add(f"bound: {geometry} geometry + reference AO", "bound", float(np.median(ts[method])), oracle)
+            add(f"bound: {geometry} geometry + reference AO", "bound", float(np.median(ts[method])),
+                with_reference_ao(outs[method]))
     for method, rend in pipelines.items():
         add(method, "ao-sr" if rend.settings.sr == "ao" else "geometry-sr", float(np.median(ts[method])),
             outs[method])
+        if method in BOUND_ON:   # what exact AO would change on that row's upscaled geometry
+            geometry = method.split(" (LR AO")[0].split(", LR AO")[0]
+            add(f"reference AO on: {geometry} geometry", "bound", float(np.median(ts[method])),
+                with_reference_ao(outs[method]))
     if 0 in ref:   # a still: `--accumulate 16` jittered AO sub-frames of frame 1's camera
         for acc in (1, 16):
             t0 = time.perf_counter()
@@ -242,29 +277,39 @@ def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], lo
             log(f"{name} still accumulate {acc}: {secs:.3f} s, colour {m['colour_psnr']:.2f} dB")
     front = pareto([r for r in rows if r["kind"] not in ("still", "bound")])
     return dict(volume=name, iso=iso, rows=rows, pareto_colour_psnr=front, voxels=list(vol.values.shape),
+                flicker_frames=[t + 1 for t in pairs], reference_flicker=mean_flicker(ref),
                 covered_fraction=round(float(np.mean([(ref[i][0] > -1).mean() for i in scored])), 4))
 
 
 def table(doc: dict) -> str:
     """Markdown: per volume, seconds per frame and the frames-17+ scores of every method."""
+    flickers = any(v.get("reference_flicker") for v in doc["volumes"])
+    pairs = sorted({t for v in doc["volumes"] for t in v.get("flicker_frames", [])})
     lines = [f"{doc['size'][0]}x{doc['size'][1]}, {doc['frames']}-frame orbit {doc['degrees_per_frame']} degrees "
              f"apart, scored frames {', '.join(str(i + 1) for i in doc['scored_frames'])} (17+: "
              f"{', '.join(str(i + 1) for i in doc['scored_frames'] if i >= 16)}); {doc['machine']}. "
              "`*`: on the time-vs-colour front of its volume. `still:` rows render frame 1 alone (scored on it). "
              "`bound:` no method, the best any AO upscaler can do on that geometry (its time is the geometry's). "
+             "`reference AO on:` no method either, that row's upscaled geometry shaded with the reference's AO: what "
+             "exact AO would change there (not a bound: on geometry that is off, another AO can score higher). "
              "`edge AA`: the pixels at silhouettes, depth steps and creases cast again with 2x2 samples "
-             "(`--edge-ssaa 2`); the `HR + AO` rows have it unless they say `no edge AA`.",
+             "(`--edge-ssaa 2`); the `HR + AO` rows have it unless they say `no edge AA`." +
+             (f" Flicker: mean |colour(t) - colour(t-1) warped to t| over the pixels seen in both frames (the exact "
+              f"geometry's motion), t = {', '.join(map(str, pairs))}, over the reference's (the network issue asks "
+              f"<= 1.2)." if flickers else ""),
              "",
              "| volume | method | s/frame | normal PSNR | AO PSNR (17+) | colour PSNR (17+) | colour SSIM (17+) | "
-             "AO PSNR (1-16) |", "|---" * 8 + "|"]
+             "AO PSNR (1-16) |" + (" flicker / reference's |" if flickers else ""), "|---" * (8 + flickers) + "|"]
     for v in doc["volumes"]:
         for r in v["rows"]:
             m, e = r["metrics_17_on"], r["metrics_before_17"]
             star = " *" if r["method"] in v["pareto_colour_psnr"] else ""
             early = f"{e['ao_psnr']:.2f}" if e else "-"
+            fl = f" {r['flicker'] / v['reference_flicker']:.2f} |" if r.get("flicker") is not None and \
+                v.get("reference_flicker") else " - |"
             lines.append(f"| {v['volume']} | {r['method']}{star} | {r['seconds_per_frame']:.3f} | "
                          f"{m['normal_psnr']:.2f} | {m['ao_psnr']:.2f} | {m['colour_psnr']:.2f} | "
-                         f"{m['colour_ssim']:.4f} | {early} |")
+                         f"{m['colour_ssim']:.4f} | {early} |" + (fl if flickers else ""))
     return "\n".join(lines)
 
 
@@ -421,6 +466,8 @@ def main():
                                                         "and the AO modes (default 1)")
     ap.add_argument("--raycast-ao", default=",".join(map(str, RAYCAST_AO)),
                     help="AO rays of the full-size ray-cast rows besides 0 (default %(default)s; '' for none)")
+    ap.add_argument("--flicker", default="21,29", help="frame numbers t (1-based) whose flicker against t-1 is "
+                                                        "measured (default %(default)s; '' for none)")
     ap.add_argument("--methods", help="semicolon-separated subset of the pipeline methods (default all)")
     ap.add_argument("--references-only", action="store_true",
                     help="only render (and cache) the reference frames, e.g. ahead of a timing run on a quiet machine")
@@ -465,7 +512,8 @@ def main():
     for name in args.volumes.split(","):
         for k in (int(x) for x in args.resample.split(",")):
             v = evaluate(name, size, args.frames, args.degrees, scored, log, k, args.references_only, args.ssaa,
-                         [int(x) for x in args.raycast_ao.split(",") if x.strip()])
+                         [int(x) for x in args.raycast_ao.split(",") if x.strip()],
+                         [int(x) - 1 for x in args.flicker.split(",") if x.strip()])
             if args.references_only:
                 continue
             doc["volumes"].append(v)

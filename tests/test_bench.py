@@ -156,3 +156,48 @@ def test_geometry_network_rows_are_checked_against_every_ray_cast_at_most_as_slo
     assert [line.split("|")[-2].strip() for line in lines] == ["yes", "no"]
     assert "| none |" in lines[0] and "raycast AO 8 (0.300 s, 40.00 dB)" in lines[1]
     assert against_raycast({"volumes": [{"volume": "v", "rows": [slower]}]}) == ""
+
+
+def test_flicker_is_zero_for_exact_motion_and_the_noise_amplitude_for_noise():
+    """metrics.flicker: a frame that is the previous one moved by the flow has none (an integer shift, which the
+    bilinear warp reproduces exactly); with the flow ignored it is the mean |difference|; noise of +-a on the
+    moved frame reads a."""
+    from isosr_addon.metrics import flicker
+
+    y, x = np.mgrid[0:40, 0:60].astype(np.float32)
+    prev = 0.5 + 0.4 * np.sin(0.3 * x) * np.cos(0.2 * y)
+    cur = np.roll(prev, (1, -2), axis=(0, 1))   # cur[r, c] = prev[r - 1, c + 2]
+    flow = np.zeros((40, 60, 2), np.float32)
+    flow[..., 0], flow[..., 1] = 2.0, 1.0       # towards the previous frame: x right, y up (flow.py)
+    valid = np.zeros((40, 60), bool)
+    valid[5:-5, 5:-5] = True                    # away from the roll's wrap-around
+    assert flicker(cur, prev, flow, valid) < 1e-6
+    moved = float(np.abs(cur - prev)[valid].mean())
+    assert moved > 0.05 and abs(flicker(cur, prev, np.zeros_like(flow), valid) - moved) < 1e-6
+    noise = np.where(np.random.default_rng(0).random(cur.shape) < 0.5, -0.03, 0.03).astype(np.float32)
+    assert abs(flicker(cur + noise, prev, flow, valid) - 0.03) < 1e-6
+    assert flicker(cur, prev, flow, np.zeros_like(valid)) == 0.0
+
+
+def test_flicker_mapping_follows_the_surface_between_frames(sphere):
+    """bench_ao.flicker_mapping: frame t-1's own ray-cast positions, warped to t by the mapping, are frame t's at
+    the valid pixels (to 1% of the sphere's radius at 99% of them), and on a sphere turning 2 degrees the valid
+    pixels are nearly all of the fully covered ones, but none off them."""
+    import sys
+
+    sys.path.insert(0, os.path.join(ROOT, "scripts"))
+    from bench_ao import flicker_mapping
+    from isosr_addon.flow import warp
+
+    from conftest import SPHERE_C, SPHERE_R
+
+    cams = orbit_path(np.array(SPHERE_C), SPHERE_R, 2, 96, 64, azimuth_start=0, azimuth_end=2)
+    flow, valid = flicker_mapping(sphere, 0.0, cams[1], cams[0], 1)
+    gp, g = (raycast_gbuffer(sphere, c, 0.0, k) for k, c in enumerate(cams))   # frames t-1, t
+    full = g.coverage >= 1.0
+    assert not (valid & ~full).any() and valid.sum() > 0.9 * full.sum()
+    err = np.linalg.norm(warp(gp.position, flow) - g.position, axis=-1)[valid]
+    still = np.linalg.norm(gp.position - g.position, axis=-1)[valid]   # no motion: far off
+    # (bilinear interpolation of the positions errs most where the surface is seen at grazing angles)
+    assert np.percentile(err, 99) < 0.01 * SPHERE_R and np.median(err) < 0.02 * np.median(still), \
+        (np.percentile(err, 99), np.median(err), np.median(still))
