@@ -212,11 +212,13 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--ao-model", default=S.ao_model,
                    help="--ao-upscale network: the AO network's .onnx (none is shipped)")
     m.add_argument("--network-ao", choices=NETWORK_AO, default=S.network_ao,
-                   help="a geometry network's AO: rays (default): --ao-rays rays cast at every LR pixel and "
-                        "upsampled bilinearly on the network's coverage (measured, as the classical upscalers get "
-                        "theirs), or inferred by the network from the geometry (the paper's mode, faster)")
+                   help="a geometry network's AO: accumulated (default): --ao-rays rays cast at one jittered "
+                        "pixel per 4x4 block each frame, kept over frames and filtered on the network's geometry; "
+                        "rays: the same rays at every LR pixel, upsampled bilinearly on the network's coverage (as "
+                        "the classical upscalers get theirs; faster, noisier); or inferred by the network from the "
+                        "geometry (the paper's mode, fastest, far less accurate)")
     m.add_argument("--ao-rays", type=int, default=S.ao_rays,
-                   help=f"--sr ao, --network-ao rays: AO rays per sample (default {S.ao_rays})")
+                   help=f"--sr ao and a geometry network's ray-cast AO: AO rays per sample (default {S.ao_rays})")
     m.add_argument("--ssaa", type=int, default=S.ssaa, help="--sr ao: k x k sub-samples per pixel of the geometry "
                                                        f"(default {S.ssaa})")
     m.add_argument("--edge-ssaa", type=int, default=S.edge_ssaa, metavar="K",

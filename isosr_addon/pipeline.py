@@ -11,9 +11,10 @@ Per frame i of a camera path (HR cameras, W x H):
   the requested one, so a chunk of a distributed render continues the recurrence like a render from the start.
 - frames whose LR side exceeds `tile` run in overlapping tiles (the overlap covers the network's receptive
   field, so tiled and untiled outputs agree to float rounding).
-- AO: ray-cast with the LR passes and upsampled on the HR coverage (`network_ao` "rays", the default, as the
-  classical upscalers do), or the network's own output ("inferred"); either way the network's AO output is what
-  its recurrence feeds back.
+- AO: cast at one jittered HR pixel per block, kept over frames and joint-bilateral filtered on the network's
+  geometry (`network_ao` "accumulated", the default, `AccumulatedAO`); or ray-cast with the LR passes and
+  upsampled on the HR coverage ("rays", as the classical upscalers do); or the network's own output
+  ("inferred"). Either way the network's AO output is what its recurrence feeds back.
 
 A mode is a strategy: `sr="geometry"` (the above: LR passes super-resolved) or `sr="ao"` (`AOStrategy`: the
 geometry ray-cast at full size, only the AO sampled sparsely and upscaled, aosr.py); both share the warm-up,
@@ -63,12 +64,15 @@ class SRSettings:
     tile_overlap: int = 32     # LR pixels of context on each side of a tile
     step: float = DEFAULT_STEP
     lr_ao_samples: int = 64    # classical upscalers: AO rendered at LR with this many rays
-    # a geometry network's AO: "rays": ao_rays rays cast at every LR pixel (one sample per block, as sr="ao"'s) and
-    # upsampled bilinearly on the network's coverage (aosr.bilinear_ao), as the classical upscalers get theirs:
-    # measured, not inferred (+5.0..+6.6 dB colour on three of the four held-out volumes at 1080p, +0.2 on
-    # vtk_nut, for +0.08..+0.12 s a frame: bench/geometry_ao_1080.json); or "inferred" from the geometry by the
+    # a geometry network's AO (sr "geometry"; "accumulated" also applies to a classical upscaler, for the bench's
+    # baseline at equal rays): "accumulated" (AccumulatedAO): ao_rays rays at one jittered HR pixel per block
+    # each frame, kept over frames and joint-bilateral filtered on the network's geometry (against "rays" on the
+    # held-out volumes at 640x360: AO +2.3..+5.4 dB, colour +0.0..+0.2 dB, less flicker, 1.2-1.4x the time;
+    # bench/geometry_ao_640.json); "rays": the same rays at every LR pixel centre, upsampled bilinearly on the
+    # network's coverage (aosr.bilinear_ao), as the classical upscalers get theirs (+5.0..+6.6 dB colour over
+    # "inferred" on three of the four at 1080p: bench/geometry_ao_1080.json); "inferred" from the geometry by the
     # network (the paper's mode: faster, and on none of those volumes' time-vs-colour fronts)
-    network_ao: str = "rays"
+    network_ao: str = "accumulated"
     cut_outside: float = 0.5   # camera cut: the camera turns > 30 degrees or moves > 0.3 x its distance, or
     cut_coverage: float = 0.3  # this fraction of pixels moves out of the frame, or coverage changes this much
     threads: int | None = None
@@ -101,7 +105,7 @@ class SRSettings:
 
 
 SR_MODES = ("geometry", "ao")
-NETWORK_AO = ("inferred", "rays")
+NETWORK_AO = ("inferred", "rays", "accumulated")
 
 
 @dataclass
@@ -118,6 +122,15 @@ def lr_camera(camera: Camera, factor: int) -> Camera:
     """The LR camera of an HR camera: its frame padded to a multiple of `factor`, `factor` times coarser."""
     wp, hp = math.ceil(camera.width / factor) * factor, math.ceil(camera.height / factor) * factor
     return camera.crop(0, 0, wp, hp, scale=1.0 / factor)
+
+
+def jittered_lr_camera(camera: Camera, factor: int, phase: int) -> tuple[Camera, int, int]:
+    """The LR camera shifted so that LR pixel (r, c)'s centre is the centre of HR pixel (f r + dy, f c + dx), the
+    block's pixel of jitter phase `phase` (aosr.jitter_order, as sr="ao" samples): that camera and (dy, dx)."""
+    dy, dx = divmod(int(aosr.jitter_order(factor)[phase % (factor * factor)]), factor)
+    lr = lr_camera(camera, factor)
+    half = 0.5 - 0.5 * factor   # the HR offset of LR pixel 0's centre, (f - 1) / 2 + 0.5, taken back to 0.5
+    return camera.crop(dx + half, dy + half, lr.width * factor, lr.height * factor, scale=1.0 / factor), dy, dx
 
 
 def camera_jump(cam: Camera, prev: Camera, centre, max_degrees: float = 30.0, max_move: float = 0.3) -> bool:
@@ -195,6 +208,8 @@ class SRRenderer:
                              "for scenes with several surfaces or cut-aways")
         self.model = None
         self._ao = AOStrategy(self) if settings.sr == "ao" else None
+        self._net_ao = AccumulatedAO(self) if settings.sr == "geometry" and settings.ao and \
+            settings.network_ao == "accumulated" else None
         if settings.geometry_network:
             self.model = SRModel.shared(settings.model, threads=settings.threads)
             if self.model.factor != settings.factor:
@@ -216,7 +231,8 @@ class SRRenderer:
 
     def lr_passes(self, i: int) -> GBuffer:
         s = self.settings
-        ao = s.ao_rays if self.network_ao_rays else s.lr_ao_samples if (s.ao and self.model is None) else 0
+        ao = s.ao_rays if self.network_ao_rays else \
+            s.lr_ao_samples if (s.ao and self.model is None and self._net_ao is None) else 0
         if s.source == "cycles":
             from . import cycles_ref
 
@@ -322,21 +338,26 @@ class SRRenderer:
         return cut
 
     def _continues(self, i: int) -> bool:
-        """Whether frame i follows the recurrent state (the last frame rendered is 1..max_gap frames before, and
-        no restart lies between them)."""
-        last = self._ao.last if self._ao is not None else (self._state[0] if self._state is not None else None)
-        return last is not None and 0 < i - last <= max(1, self.settings.max_gap) and \
-            self.restart_of(i) <= last
+        """Whether frame i follows the recurrent state."""
+        return self.follows(i, self._ao.last if self._ao is not None else
+                            (self._state[0] if self._state is not None else None))
+
+    def follows(self, i: int, last: int | None) -> bool:
+        """Whether frame i continues from frame `last` (1..max_gap frames before it, no restart between them)."""
+        return last is not None and 0 < i - last <= max(1, self.settings.max_gap) and self.restart_of(i) <= last
 
     def recurrent_state(self) -> tuple:
         """What the next frame depends on, to roll back a frame rendered ahead (restore_recurrent_state); the
         arrays are new every frame, never written in place, so holding them is a snapshot."""
-        return self._state, self.network_pixels, None if self._ao is None else (self._ao.last, self._ao._prev)
+        return self._state, self.network_pixels, None if self._ao is None else (self._ao.last, self._ao._prev), \
+            None if self._net_ao is None else (self._net_ao.last, self._net_ao.history)
 
     def restore_recurrent_state(self, state: tuple) -> None:
-        self._state, self.network_pixels, ao = state
+        self._state, self.network_pixels, ao, net_ao = state
         if ao is not None:
             self._ao.last, self._ao._prev = ao
+        if net_ao is not None:
+            self._net_ao.last, self._net_ao.history = net_ao
 
     def restart_of(self, i: int) -> int:
         """Path index of the last restart of the recurrence at or before frame i (0 without restarts)."""
@@ -358,7 +379,8 @@ class SRRenderer:
             return g, t, cut
         hr, lr_g, t, cut = self._step(i)
         t5 = time.perf_counter()
-        g = self.hr_gbuffer(hr, i, with_position=with_position)
+        # (the accumulated AO's filter reads the world positions)
+        g = self.hr_gbuffer(hr, i, with_position=with_position or self._net_ao is not None)
         if lr_g.diffuse_color is not None:   # surface colours follow the upscaled mask, not the network
             g.diffuse_color, g.object_index = upscale_surface_attributes(
                 lr_g.diffuse_color, lr_g.object_index, lr_g.coverage, g.coverage, self.settings.factor)
@@ -367,6 +389,10 @@ class SRRenderer:
             t6 = time.perf_counter()
             g.ao = aosr.bilinear_ao(lr_g.ao, lr_g.coverage, g.coverage, self.settings.factor)
             t["ao_upscale"] = time.perf_counter() - t6
+        if self._net_ao is not None:
+            self._net_ao.step(i, g, cut, t)
+            if not with_position:
+                g.position = None
         return g, t, cut
 
     def hr_gbuffer(self, hr: np.ndarray, i: int, with_position: bool = True) -> GBuffer:
@@ -403,13 +429,16 @@ class SRRenderer:
         warm = 0
         if self.recurrent and not self._continues(i):
             self._state = None
-            if self._ao is not None:
-                self._ao.reset()
+            for strategy in (self._ao, self._net_ao):
+                if strategy is not None:
+                    strategy.reset()
             step = max(1, self.settings.max_gap)
+            advance = self._ao.step if self._ao is not None else \
+                (lambda j: self._frame(j, False)) if self._net_ao is not None else self._step
             for j in range(i - step * (self.settings.warmup // step), i, step):
                 if j < self.restart_of(i):   # the path's start, or the restart a sequential render makes
                     continue
-                (self._ao.step if self._ao is not None else self._step)(j)
+                advance(j)
                 warm += 1
         t_warm = time.perf_counter() - t_start
         want_vector = vector if vector is not None else len(self.cameras) > 1
@@ -440,6 +469,51 @@ class SRRenderer:
         if self._ao is not None:
             return f"ao:{s.ao_upscale}"
         return s.upscale or self.model.path
+
+
+class AccumulatedAO:
+    """network_ao "accumulated": a geometry-SR render's AO (a network's; a classical upscaler's too, which only
+    the bench asks for) from rays cast at one jittered HR pixel per block each
+    frame (jittered_lr_camera: exact hit points, ao_rays rays, seeded by the frame), kept as points over frames
+    (aosr.SampleHistory) and joint-bilateral filtered on the network's HR geometry, as sr="ao" does on the exact
+    one. No refinement: its extra samples would need the exact geometry at pixels of the filter's choosing."""
+
+    # the network's depth and normals are off by more than the exact geometry's: wider tangent-plane and normal
+    # tolerances for the kept samples and the filter's taps (on a training volume: +2.27 dB AO over "rays",
+    # against -0.0 at sr="ao"'s; bench/network_ao_trial_640.json)
+    FILTER = aosr.FilterSettings(plane_tol=32.0, reproject_normal=0.5, refine_spread=0.0)
+
+    def __init__(self, renderer: SRRenderer):
+        self.r = renderer
+        self.reset()
+
+    def reset(self) -> None:
+        self.last, self.history = None, aosr.SampleHistory()
+
+    def samples(self, i: int) -> tuple[aosr.SurfacePoints, np.ndarray]:
+        """Frame i's samples: the jittered LR ray-cast's hits inside the HR frame, their AO."""
+        r, s, f = self.r, self.r.settings, self.r.settings.factor
+        cam = r.cameras[i]
+        jittered, dy, dx = jittered_lr_camera(cam, f, i)
+        g = render_gbuffer(r.scene, jittered, step=s.step, ao_samples=s.ao_rays, seed=i)
+        rows, cols = np.nonzero(g.coverage > 0)
+        inside = (rows * f + dy < cam.height) & (cols * f + dx < cam.width)   # not in the LR frame's padding
+        rows, cols = rows[inside], cols[inside]
+        return aosr.SurfacePoints(g.position[rows, cols], g.normal[rows, cols], g.surface[rows, cols]), g.ao[rows, cols]
+
+    def step(self, i: int, g: GBuffer, cut: bool, t: dict) -> None:
+        """Frame i's AO into g (the network's HR passes, world positions included); the history continues from
+        the last frame unless i does not follow it or is a camera cut."""
+        r = self.r
+        keep = r.settings.temporal and not cut and r.follows(i, self.last)
+        t0 = time.perf_counter()
+        points, ao = self.samples(i)
+        t["ao_samples"] = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        g.ao, self.history, _, _ = aosr.filter_frame(g, r.cameras[i], self.history if keep else aosr.SampleHistory(),
+                                                     points, ao, r.settings.factor, self.FILTER, None)
+        self.last = i
+        t["ao_upscale"] = time.perf_counter() - t1
 
 
 class AOState(NamedTuple):

@@ -328,7 +328,7 @@ def sr_settings(settings, transparent: bool, frame_step: int = 1, lights: tuple 
                       warmup=settings.warmup, restart_every=settings.restart_every, source=source,
                       max_gap=max(1, frame_step),
                       ao_rays=settings.ao_rays, accumulate=settings.accumulate, edge_ssaa=settings.edge_ssaa,
-                      network_ao="rays" if settings.ray_cast_ao else "inferred",
+                      network_ao=SRSettings.network_ao if settings.ray_cast_ao else "inferred",
                       shading=shading_for(settings, transparent, lights, world), **mode)
 
 

@@ -83,8 +83,9 @@ class IsoSRSettings(bpy.types.PropertyGroup):
                          description="Full-res geometry modes: AO rays per sample (one sample per 4x4 pixels); "
                                      "network upscalers with Ray-cast AO: per low-res pixel")
     ray_cast_ao: BoolProperty(name="Ray-cast AO", default=True,
-                              description="Network upscalers: AO ray-cast at every low-res pixel (AO Rays) and "
-                                          "upsampled on the network's geometry (measured); off: inferred by the "
+                              description="Network upscalers: AO ray-cast (AO Rays per low-res pixel, at a "
+                                          "jittered full-res pixel each frame), accumulated over frames and "
+                                          "filtered on the network's geometry (measured); off: inferred by the "
                                           "network from the geometry (faster, far less accurate)")
     edge_ssaa: IntProperty(name="Edge Supersampling", default=2, min=0, max=4,
                            description="Full-res geometry modes: k x k samples at silhouettes, depth steps and "

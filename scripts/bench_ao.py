@@ -60,14 +60,20 @@ PIPELINE = {
     "LR + bicubic (LR AO 16)": SRSettings(upscale="bicubic", lr_ao_samples=16),
     "LR + fast network": SRSettings(model="fast", network_ao="inferred"),
     "LR + fast network, LR AO 16": SRSettings(model="fast", network_ao="rays", ao_rays=16),
+    "LR + fast network, accumulated AO 16": SRSettings(model="fast", network_ao="accumulated", ao_rays=16),
+    "LR + bilinear, accumulated AO 16": SRSettings(upscale="bilinear", network_ao="accumulated", ao_rays=16),
     "LR + quality network": SRSettings(model="quality", network_ao="inferred"),
     "LR + quality network, LR AO 16": SRSettings(model="quality", network_ao="rays", ao_rays=16),
 }
 # the geometry network rows with measured AO, against the classical upscalers given the same LR AO rays
 AGAINST_CLASSICAL = {f"LR + {net} network, LR AO 16": ("LR + bilinear (LR AO 16)", "LR + bicubic (LR AO 16)")
                      for net in ("fast", "quality")}
+# the accumulated AO (16 rays a block a frame, the same rays): against those and the bilinear upscaler given it
+AGAINST_CLASSICAL["LR + fast network, accumulated AO 16"] = (
+    "LR + bilinear (LR AO 16)", "LR + bicubic (LR AO 16)", "LR + bilinear, accumulated AO 16")
 # the upscaled-geometry rows that get a `reference AO on:` row (their passes, the reference's AO)
-BOUND_ON = (*AGAINST_CLASSICAL, *{b for bs in AGAINST_CLASSICAL.values() for b in bs})
+BOUND_ON = ("LR + fast network, LR AO 16", "LR + quality network, LR AO 16", "LR + bilinear (LR AO 16)",
+            "LR + bicubic (LR AO 16)")
 RAYCAST_AO = (8, 16, 64)
 EDGE_SSAA = SRSettings().edge_ssaa   # the ray-cast rows with and without it: the AO modes' geometry has it
 SHADING = SRSettings().shading
@@ -401,7 +407,7 @@ def against_classical(doc: dict) -> str:
 def against_raycast(doc: dict) -> str:
     """Markdown: each geometry network row of AGAINST_CLASSICAL against the full-size ray-cast rows (every AO ray
     count, with and without edge supersampling): those at most as slow with at least its colour PSNR (frames
-    17+), the network issue's target being none; '' without such rows."""
+    17+; the two fastest named), the network issue's target being none; '' without such rows."""
     lines = ["| volume | method | s/frame | colour (17+) | ray-casts at least as fast and as good | target met |",
              "|---|---|---|---|---|---|"]
     for v in doc["volumes"]:
@@ -410,11 +416,36 @@ def against_raycast(doc: dict) -> str:
             secs, col = rows[method]["seconds_per_frame"], rows[method]["metrics_17_on"]["colour_psnr"]
             beat = [r for r in v["rows"] if r["kind"] == "raycast" and r["seconds_per_frame"] <= secs and
                     r["metrics_17_on"]["colour_psnr"] >= col]
+            beat.sort(key=lambda r: r["seconds_per_frame"])
             named = "; ".join(f"{r['method']} ({r['seconds_per_frame']:.3f} s, {r['metrics_17_on']['colour_psnr']:.2f}"
-                              f" dB)" for r in beat)
+                              f" dB)" for r in beat[:2]) + (f"; {len(beat) - 2} more" if len(beat) > 2 else "")
             lines.append(f"| {v['volume']} | {method} | {secs:.3f} | {col:.2f} | {named or 'none'} | "
                          f"{'no' if beat else 'yes'} |")
     return "\n".join(lines) if len(lines) > 2 else ""
+
+
+def flicker_table(doc: dict) -> str:
+    """Markdown: every row's flicker against the reference's (bench_ao's flicker frames), the network issue's
+    target being <= 1.2x; '' for a run without flicker."""
+    vols = [v for v in doc["volumes"] if v.get("reference_flicker")]
+    if not vols:
+        return ""
+    methods = list(dict.fromkeys(r["method"] for v in vols for r in v["rows"]
+                                 if r.get("flicker") is not None and r["kind"] != "bound"))
+    lines = [f"{doc['size'][0]}x{doc['size'][1]}, flicker at frames "
+             f"{', '.join(map(str, sorted({t for v in vols for t in v['flicker_frames']})))} against frame t-1: mean "
+             "|colour(t) - colour(t-1) warped to t| over the pixels seen in both frames (warped by the exact "
+             "geometry's motion; the light follows the camera, so shading changes too), over the reference's (first "
+             "row, absolute); the network issue asks <= 1.2.", "",
+             "| method | " + " | ".join(v["volume"] for v in vols) + " |", "|---" * (len(vols) + 1) + "|",
+             "| reference (absolute) | " + " | ".join(f"{v['reference_flicker']:.4f}" for v in vols) + " |"]
+    for m in methods:
+        cells = []
+        for v in vols:
+            r = next((r for r in v["rows"] if r["method"] == m), None)
+            cells.append("-" if r is None or r.get("flicker") is None else f"{r['flicker'] / v['reference_flicker']:.2f}")
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def plot(doc: dict, path: str) -> None:
@@ -478,15 +509,17 @@ def main():
     ap.add_argument("--readme", help="with --table: write them into this file's <!-- TAG:begin/end --> block")
     ap.add_argument("--tag", default="bench_ao")
     ap.add_argument("--plot", help="with --table: the time-vs-colour figure (PNG)")
+    ap.add_argument("--flicker-table", action="store_true", help="with --table: only the flicker table")
     args = ap.parse_args()
     if args.table:
         doc = json.load(open(args.table))
+        text = flicker_table(doc) if args.flicker_table else f"{table(doc)}\n\n{choice(doc)}"
         if args.readme:
             from readme_block import replace_block
-            replace_block(args.readme, args.tag, f"{table(doc)}\n\n{choice(doc)}")
+            replace_block(args.readme, args.tag, text)
         if args.plot:
             plot(doc, args.plot)
-        print(table(doc) + "\n\n" + choice(doc))
+        print(text)
         return 0
     keep_frame_memory()   # the CLI's process setting, for every row alike (heap.py)
     size = tuple(int(x) for x in args.size.split("x"))

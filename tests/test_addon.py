@@ -394,7 +394,7 @@ def test_a_new_scene_renders_full_res_geometry_with_upscaled_ao_by_default(addon
     s.model = "FAST"
     settings = addon.operators.bridge.scene_sr_settings(bpy.context.scene)
     assert (settings.sr, settings.source) == ("geometry", "cycles")
-    assert settings.network_ao == core.network_ao == "rays"   # measured AO for the geometry networks
+    assert settings.network_ao == core.network_ao == "accumulated"   # measured AO for the geometry networks
     s.ray_cast_ao, s.ao_rays = False, 8
     settings = addon.operators.bridge.scene_sr_settings(bpy.context.scene)
     assert (settings.network_ao, settings.ao_rays) == ("inferred", 8)

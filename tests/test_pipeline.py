@@ -335,6 +335,67 @@ def test_network_ao_rays_is_the_lr_ray_cast_ao_on_the_network_geometry_and_beats
     assert score(b) > score(a) + 3.0
 
 
+def test_jittered_lr_samples_are_exactly_the_hr_pixel_centres_they_claim(nut):
+    """jittered_lr_camera: at every jitter phase, LR pixel (r, c) of the shifted LR camera sees exactly what HR
+    pixel (4 r + dy, 4 c + dx) does (the same ray: hit point, normal, depth), on a frame whose size is not a
+    multiple of the factor; the 16 phases are the 16 pixels of a block, each once."""
+    cam = orbit(nut, 1, 70, 45, distance=2.5)[0]
+    hr = render_gbuffer(nut, cam, ISO)
+    cells = set()
+    for phase in range(16):
+        jc, dy, dx = pipeline.jittered_lr_camera(cam, 4, phase)
+        cells.add((dy, dx))
+        lr = render_gbuffer(nut, jc, ISO)
+        assert (jc.width, jc.height) == (18, 12)
+        rows, cols = np.mgrid[0:12, 0:18]
+        R, C = rows * 4 + dy, cols * 4 + dx
+        inside = (R < 45) & (C < 70)
+        R, C, rows, cols = R[inside], C[inside], rows[inside], cols[inside]
+        np.testing.assert_array_equal(lr.coverage[rows, cols], hr.coverage[R, C])
+        hit = hr.coverage[R, C] > 0
+        assert hit.sum() > 20
+        for name, tol in (("position", 1e-4), ("normal", 1e-4), ("depth", 1e-4)):
+            np.testing.assert_allclose(getattr(lr, name)[rows, cols][hit], getattr(hr, name)[R, C][hit], atol=tol)
+    assert cells == {(y, x) for y in range(4) for x in range(4)}
+
+
+def test_accumulated_network_ao_converges_on_a_still_camera_and_continues_exactly(nut):
+    """network_ao "accumulated": on a still camera the jittered samples of 16 frames cover every HR pixel, so the
+    AO error against the exact surface's many-ray AO falls well below frame 1's and below the
+    bilinear upsampling of each frame's LR rays ("rays"); the geometry is the network's, untouched. A chunk that
+    starts at a restart equals the sequential render, and a frame rolled back (recurrent_state) renders again
+    identically."""
+    # blocks standing on a floor: contact shadows and crevices (the nut's AO is 1 nearly everywhere)
+    blocks = block_volume((48, 48, 32), [((0, 0, 0), (48, 48, 6)), ((8, 8, 6), (20, 20, 24)),
+                                         ((26, 10, 6), (40, 18, 16)), ((12, 28, 6), (36, 34, 28))])
+    cam = orbit(blocks, 1, 96, 72, distance=2.2)[0]
+    cams = [cam] * 17
+    acc = SRRenderer(blocks, 0.5, cams, SRSettings(model="fast", network_ao="accumulated", ao_rays=4))
+    rays = SRRenderer(blocks, 0.5, cams, SRSettings(model="fast", network_ao="rays", ao_rays=4))
+    frames = [acc.render(i, vector=False) for i in range(17)]
+    last_rays = [rays.render(i, vector=False) for i in range(17)][-1].gbuffer
+    g = frames[-1].gbuffer
+    np.testing.assert_array_equal(g.coverage, last_rays.coverage)
+    exact = render_gbuffer(blocks, cam, 0.5, ao_samples=256, seed=99)   # the samples' own surface, many rays
+    hit = (g.coverage >= 1.0) & (exact.coverage >= 1.0)
+    err = lambda f: float(np.sqrt(np.mean((f.ao[hit] - exact.ao[hit]) ** 2)))
+    assert err(g) < 0.6 * err(frames[0].gbuffer), (err(g), err(frames[0].gbuffer))
+    assert err(g) < 0.8 * err(last_rays), (err(g), err(last_rays))
+    assert "ao_samples" in frames[-1].timings and g.position is None   # not asked for: not kept
+
+    path = orbit(nut, 10, 64, 48, azimuth_end=20.0)
+    settings = SRSettings(model="fast", network_ao="accumulated", ao_rays=2, restart_every=4, warmup=4)
+    seq = SRRenderer(nut, ISO, path, settings)
+    seq_ao = [seq.render(i, vector=False).gbuffer.ao for i in range(10)]
+    chunk = SRRenderer(nut, ISO, path, settings)
+    np.testing.assert_array_equal(chunk.render(7, vector=False).gbuffer.ao, seq_ao[7])   # warms up 4, 5, 6
+    state = chunk.recurrent_state()
+    ahead = chunk.render(8, vector=False).gbuffer.ao
+    chunk.restore_recurrent_state(state)
+    np.testing.assert_array_equal(chunk.render(8, vector=False).gbuffer.ao, ahead)
+    np.testing.assert_array_equal(ahead, seq_ao[8])
+
+
 def test_network_ao_is_refused_where_no_network_runs(tmp_path, capsys, nut):
     for extra in (["--upscale", "bilinear"], []):   # a classical upscaler; --sr ao (the default)
         assert main(["render", DEMO, "--iso", str(ISO), "--size", "40x30", "--network-ao", "inferred", *extra,
