@@ -64,8 +64,7 @@ class SRSettings:
     tile_overlap: int = 32     # LR pixels of context on each side of a tile
     step: float = DEFAULT_STEP
     lr_ao_samples: int = 64    # classical upscalers: AO rendered at LR with this many rays
-    # a geometry network's AO (sr "geometry"; "accumulated" also applies to a classical upscaler, for the bench's
-    # baseline at equal rays): "accumulated" (AccumulatedAO): ao_rays rays at one jittered HR pixel per block
+    # a geometry network's AO: "accumulated" (AccumulatedAO): ao_rays rays at one jittered HR pixel per block
     # each frame, kept over frames and joint-bilateral filtered on the network's geometry (against "rays" on the
     # held-out volumes at 640x360: AO +2.3..+5.4 dB, colour +0.0..+0.2 dB, less flicker, 1.2-1.4x the time;
     # bench/geometry_ao_640.json); "rays": the same rays at every LR pixel centre, upsampled bilinearly on the
@@ -73,6 +72,9 @@ class SRSettings:
     # "inferred" on three of the four at 1080p: bench/geometry_ao_1080.json); "inferred" from the geometry by the
     # network (the paper's mode: faster, and on none of those volumes' time-vs-colour fronts)
     network_ao: str = "accumulated"
+    # a classical upscaler's AO: lr_ao_samples rays at the LR pixels, interpolated with the other passes; or
+    # "accumulated" as a network's (ao_rays rays; the bench's baseline at equal rays, not offered by the CLI)
+    classical_ao: str = "interpolated"
     cut_outside: float = 0.5   # camera cut: the camera turns > 30 degrees or moves > 0.3 x its distance, or
     cut_coverage: float = 0.3  # this fraction of pixels moves out of the frame, or coverage changes this much
     threads: int | None = None
@@ -106,6 +108,7 @@ class SRSettings:
 
 SR_MODES = ("geometry", "ao")
 NETWORK_AO = ("inferred", "rays", "accumulated")
+CLASSICAL_AO = ("interpolated", "accumulated")
 
 
 @dataclass
@@ -198,6 +201,8 @@ class SRRenderer:
             raise IsoSRError(f"unknown super-resolution mode {settings.sr!r}; use one of {', '.join(SR_MODES)}")
         if settings.network_ao not in NETWORK_AO:
             raise IsoSRError(f"unknown network AO {settings.network_ao!r}; use one of {', '.join(NETWORK_AO)}")
+        if settings.classical_ao not in CLASSICAL_AO:
+            raise IsoSRError(f"unknown classical AO {settings.classical_ao!r}; use one of {', '.join(CLASSICAL_AO)}")
         if int(settings.ao_rays) != settings.ao_rays or not 1 <= settings.ao_rays <= 256:
             raise IsoSRError(f"AO rays per sample must be an integer from 1 to 256, got {settings.ao_rays}")
         self.scene = as_scene(volume, iso)
@@ -208,8 +213,9 @@ class SRRenderer:
                              "for scenes with several surfaces or cut-aways")
         self.model = None
         self._ao = AOStrategy(self) if settings.sr == "ao" else None
+        accumulated = settings.network_ao if settings.geometry_network else settings.classical_ao
         self._net_ao = AccumulatedAO(self) if settings.sr == "geometry" and settings.ao and \
-            settings.network_ao == "accumulated" else None
+            accumulated == "accumulated" else None
         if settings.geometry_network:
             self.model = SRModel.shared(settings.model, threads=settings.threads)
             if self.model.factor != settings.factor:
@@ -472,8 +478,8 @@ class SRRenderer:
 
 
 class AccumulatedAO:
-    """network_ao "accumulated": a geometry-SR render's AO (a network's; a classical upscaler's too, which only
-    the bench asks for) from rays cast at one jittered HR pixel per block each
+    """network_ao "accumulated": a geometry-SR render's AO (a network's; a classical upscaler's with classical_ao
+    "accumulated", which only the bench asks for) from rays cast at one jittered HR pixel per block each
     frame (jittered_lr_camera: exact hit points, ao_rays rays, seeded by the frame), kept as points over frames
     (aosr.SampleHistory) and joint-bilateral filtered on the network's HR geometry, as sr="ao" does on the exact
     one. No refinement: its extra samples would need the exact geometry at pixels of the filter's choosing."""

@@ -61,7 +61,7 @@ PIPELINE = {
     "LR + fast network": SRSettings(model="fast", network_ao="inferred"),
     "LR + fast network, LR AO 16": SRSettings(model="fast", network_ao="rays", ao_rays=16),
     "LR + fast network, accumulated AO 16": SRSettings(model="fast", network_ao="accumulated", ao_rays=16),
-    "LR + bilinear, accumulated AO 16": SRSettings(upscale="bilinear", network_ao="accumulated", ao_rays=16),
+    "LR + bilinear, accumulated AO 16": SRSettings(upscale="bilinear", classical_ao="accumulated", ao_rays=16),
     "LR + quality network": SRSettings(model="quality", network_ao="inferred"),
     "LR + quality network, LR AO 16": SRSettings(model="quality", network_ao="rays", ao_rays=16),
 }
