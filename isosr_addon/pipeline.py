@@ -486,7 +486,7 @@ class AccumulatedAO:
 
     # the network's depth and normals are off by more than the exact geometry's: wider tangent-plane and normal
     # tolerances for the kept samples and the filter's taps (on a training volume: +2.27 dB AO over "rays",
-    # against -0.0 at sr="ao"'s; bench/network_ao_trial_640.json)
+    # against +0.19 dB at sr="ao"'s; scripts/network_ao_trial.py, bench/network_ao_trial_640.json)
     FILTER = aosr.FilterSettings(plane_tol=32.0, reproject_normal=0.5, refine_spread=0.0)
 
     def __init__(self, renderer: SRRenderer):

@@ -25,7 +25,9 @@ METHODS = {   # name -> command after `python -m isosr_addon` (volume, iso, came
     "reference (2x2 spp, 256 AO rays)": ["gbuffer", "--ssaa", "2", "--ao-samples", "256", "--preview"],
     "full-res ray-cast, no AO": ["gbuffer", "--ao-samples", "0", "--preview"],
     "full-res ray-cast, 64 AO rays": ["gbuffer", "--ao-samples", "64", "--preview"],
-    "fast network": ["render", "--model", "fast"],   # its AO ray-cast at LR (16 rays) since 0f3e9b6
+    # its AO: 16 rays at LR pixels since 0f3e9b6, at jittered HR pixels accumulated over frames since a212265
+    "fast network": ["render", "--model", "fast"],
+    "fast network, LR AO upsampled": ["render", "--model", "fast", "--network-ao", "rays"],
     "fast network, inferred AO": ["render", "--model", "fast", "--network-ao", "inferred"],
     "fast network, EXR zip": ["render", "--model", "fast", "--exr-codec", "zip"],
     "fast network 8-bit": ["render", "--model", "fast_int8"],
