@@ -7,7 +7,8 @@ reference and the full-resolution ray-casts (no state) render only the scored fr
 lockstep, frame by frame, so the machine's drift in speed reaches every row alike. Seconds per frame: the
 median over the frames rendered, each a shaded frame (the ray-casts' times include the shading that the
 pipeline's frames include). Scores: frame_metrics (metrics.py) averaged over the scored frames, split into
-frames before the 16-phase jitter cycle completes and frames 17+.
+frames before the 16-phase jitter cycle completes and frames 17+; flicker (metrics.flicker) at the --flicker
+frames against the frame before, warped by the exact geometry's motion (flicker_mapping).
 
     python scripts/bench_ao.py [--size 1920x1080] [--frames 32] [--volumes engine,tooth,...] --out bench/ao_sr_1080.json
     python scripts/bench_ao.py --table bench/ao_sr_1080.json --readme README.md   # README tables from the JSON
@@ -78,6 +79,8 @@ RAYCAST_AO = (8, 16, 64)
 EDGE_SSAA = SRSettings().edge_ssaa   # the ray-cast rows with and without it: the AO modes' geometry has it
 SHADING = SRSettings().shading
 KEYS = ("normal_psnr", "ao_psnr", "colour_psnr", "colour_ssim")
+FLICKER = ("mean |colour(t) - colour(t-1) warped to t| over the pixels seen in both frames (warped by the exact "
+           "geometry's motion; the light follows the camera, so shading changes too), over the reference's")
 
 
 def shared_volume(name: str):
@@ -216,7 +219,7 @@ def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], lo
         return round(float(np.mean([flicker(colour(outs[t]), colour(outs[t - 1]), *mapping[t]) for t in pairs])),
                      5) if pairs else None
 
-    def with_reference_ao(outs):   # a row's passes with the reference's AO: what any AO upscaler could reach
+    def with_reference_ao(outs):   # a row's passes with the reference's AO
         return {i: np.concatenate([o[:5], ref[i][5:6]]) for i, o in outs.items()}
 
     def add(method, kind, secs, outs):
@@ -300,9 +303,8 @@ def table(doc: dict) -> str:
              "exact AO would change there (not a bound: on geometry that is off, another AO can score higher). "
              "`edge AA`: the pixels at silhouettes, depth steps and creases cast again with 2x2 samples "
              "(`--edge-ssaa 2`); the `HR + AO` rows have it unless they say `no edge AA`." +
-             (f" Flicker: mean |colour(t) - colour(t-1) warped to t| over the pixels seen in both frames (the exact "
-              f"geometry's motion), t = {', '.join(map(str, pairs))}, over the reference's (the network issue asks "
-              f"<= 1.2)." if flickers else ""),
+             (f" Flicker (t = {', '.join(map(str, pairs))}): {FLICKER} (the network issue asks <= 1.2)."
+              if flickers else ""),
              "",
              "| volume | method | s/frame | normal PSNR | AO PSNR (17+) | colour PSNR (17+) | colour SSIM (17+) | "
              "AO PSNR (1-16) |" + (" flicker / reference's |" if flickers else ""), "|---" * (8 + flickers) + "|"]
@@ -433,10 +435,8 @@ def flicker_table(doc: dict) -> str:
     methods = list(dict.fromkeys(r["method"] for v in vols for r in v["rows"]
                                  if r.get("flicker") is not None and r["kind"] != "bound"))
     lines = [f"{doc['size'][0]}x{doc['size'][1]}, flicker at frames "
-             f"{', '.join(map(str, sorted({t for v in vols for t in v['flicker_frames']})))} against frame t-1: mean "
-             "|colour(t) - colour(t-1) warped to t| over the pixels seen in both frames (warped by the exact "
-             "geometry's motion; the light follows the camera, so shading changes too), over the reference's (first "
-             "row, absolute); the network issue asks <= 1.2.", "",
+             f"{', '.join(map(str, sorted({t for v in vols for t in v['flicker_frames']})))} against frame t-1: "
+             f"{FLICKER} (first row, absolute); the network issue asks <= 1.2.", "",
              "| method | " + " | ".join(v["volume"] for v in vols) + " |", "|---" * (len(vols) + 1) + "|",
              "| reference (absolute) | " + " | ".join(f"{v['reference_flicker']:.4f}" for v in vols) + " |"]
     for m in methods:
