@@ -88,7 +88,10 @@ def test_parse_cluster_and_clear_errors(tmp_path, path48, capsys):
 
 
 def test_cluster_render_equals_a_sequential_render_on_every_pass(tmp_path, path48):
-    cam, fast = path48, ("--model", "fast")
+    # the fast network with its AO from the LR rays: the accumulated AO's filter (float32 sums, fastmath) can differ
+    # by a half-float step between worker processes that compiled its kernels apart (a cold numba cache), so its
+    # chunks equal one run within 1e-3 (test_addon's farm chunks, Blender's default); the network's are exact
+    cam, fast = path48, ("--model", "fast", "--network-ao", "rays")
     # the fast network, restarting every 12 frames in both renders: chunks of 12 start on restarts -> exact
     seq = render(str(tmp_path / "seq"), cam, *fast, "--restart-every", "12")
     dist = render(str(tmp_path / "dist"), cam, *fast, "--restart-every", "12", "--cluster", "local:2", "--chunk", "12")
