@@ -5,7 +5,7 @@ Per frame, the LR camera is shifted by the jitter phase (aosr.jitter_order) so t
 pixel centres; its ray-cast with `rays` AO rays gives one exact sample per block, kept as points
 (aosr.SampleHistory) and filtered by aosr.filter_frame on the network's HR geometry (no refinement: its extra
 samples need the exact geometry). Scored against bench_ao's reference, with the bilinear upsampling of unjittered
-LR AO (the shipped `--network-ao rays`) and the network's geometry shaded with the reference's AO beside it. On a
+LR AO (`--network-ao rays`) and the network's geometry shaded with the reference's AO beside it. On a
 training volume (tuning on the held-out ones is not allowed):
 
     python scripts/network_ao_trial.py --volume niivue_ct_head --out bench/network_ao_trial_640.json
@@ -25,7 +25,7 @@ from bench_ao import orbit, reference, shared_volume  # noqa: E402
 from isosr_addon import aosr  # noqa: E402
 from isosr_addon.atomic import write_json_atomic  # noqa: E402
 from isosr_addon.metrics import frame_metrics  # noqa: E402
-from isosr_addon.pipeline import SRRenderer, SRSettings, lr_camera  # noqa: E402
+from isosr_addon.pipeline import SRRenderer, SRSettings, jittered_lr_camera  # noqa: E402
 from isosr_addon.raycast import render_gbuffer  # noqa: E402
 
 FILTERS = {   # tangent-plane tolerance (footprints) and reprojection normal test of the kept samples
@@ -39,10 +39,7 @@ FILTERS = {   # tangent-plane tolerance (footprints) and reprojection normal tes
 def jittered_samples(vol, iso, cam, i: int, factor: int, rays: int):
     """(SurfacePoints, AO) of frame i: the LR ray-cast shifted so each LR pixel centre is the HR pixel of jitter
     phase i in its block (exact hit points, `rays` AO rays, seed i)."""
-    dy, dx = divmod(int(aosr.jitter_order(factor)[i % (factor * factor)]), factor)
-    lc = lr_camera(cam, factor)
-    jc = cam.crop(dx + 0.5 - 0.5 * factor, dy + 0.5 - 0.5 * factor, lc.width * factor, lc.height * factor,
-                  scale=1.0 / factor)
+    jc, dy, dx = jittered_lr_camera(cam, factor, i)
     g = render_gbuffer(vol, jc, iso, ao_samples=rays, seed=i)
     r, c = np.nonzero(g.coverage > 0)
     keep = (r * factor + dy < cam.height) & (c * factor + dx < cam.width)
@@ -68,12 +65,12 @@ def main():
     settings = SRSettings(model=args.model, network_ao="rays", ao_rays=args.rays)
     ren = SRRenderer(vol, iso, cams, settings)
     history = {k: aosr.SampleHistory() for k in FILTERS}
-    scores = {k: [] for k in ("bilinear (shipped)", "reference AO", *FILTERS)}
+    scores = {k: [] for k in ("rays (bilinear upsampling)", "reference AO", *FILTERS)}
     for i in range(args.frames):
         g = ren.render(i, vector=True).gbuffer   # (vector: the world positions the filter needs)
         pts, ao = jittered_samples(vol, iso, cams[i], i, settings.factor, args.rays)
-        outs = {"bilinear (shipped)": enc(g)}
-        outs["reference AO"] = np.concatenate([outs["bilinear (shipped)"][:5], ref[i][5:6]]) if i in ref else None
+        outs = {"rays (bilinear upsampling)": enc(g)}
+        outs["reference AO"] = np.concatenate([outs["rays (bilinear upsampling)"][:5], ref[i][5:6]]) if i in ref else None
         for k, fs in FILTERS.items():
             a, history[k], _, _ = aosr.filter_frame(g, cams[i], history[k], pts, ao, settings.factor, fs, None)
             outs[k] = enc(dataclasses.replace(g, ao=a)) if i in ref else None
