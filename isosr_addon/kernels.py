@@ -1582,3 +1582,116 @@ def half_planes_kernel(src, out):
                 else:                    # rebias the exponent, round the dropped 13 bits to nearest even
                     h = (a - 0x38000000 + 0xFFF + ((a >> 13) & 1)) >> 13
                 out[k, r, c] = np.uint16(h | sign)
+
+
+@nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")
+def project_samples_kernel(points, normals, focal, rot, cam, cx, cy, H, W, col, row, z, target):
+    """Where kept geometry samples (resolve.GeometryHistory: points, normals (K, 3) world) fall in an H x W frame
+    of the camera (rot, cam, focal, cx, cy): raster position col, row (K,) (pixel (r, c)'s centre at (c, r)), view
+    depth z (K,) and target (K,) int64 = r * W + c of the nearest pixel; -1 behind the camera, outside the frame,
+    or facing away from it (the surface point is then hidden behind its own surface)."""
+    for k in nb.prange(points.shape[0]):
+        target[k] = -1
+        qx, qy, qz = points[k, 0] - cam[0], points[k, 1] - cam[1], points[k, 2] - cam[2]
+        zk = -(rot[0, 2] * qx + rot[1, 2] * qy + rot[2, 2] * qz)
+        if not zk > 0.0 or normals[k, 0] * qx + normals[k, 1] * qy + normals[k, 2] * qz >= 0.0:
+            continue
+        x = cx + focal * (rot[0, 0] * qx + rot[1, 0] * qy + rot[2, 0] * qz) / zk - 0.5
+        y = H - (cy + focal * (rot[0, 1] * qx + rot[1, 1] * qy + rot[2, 1] * qz) / zk) - 0.5
+        if not (x > -0.5 and x < W - 0.5 and y > -0.5 and y < H - 0.5):
+            continue
+        col[k], row[k], z[k] = x, y, zk
+        target[k] = int(math.floor(y + 0.5)) * W + int(math.floor(x + 0.5))
+
+
+SPLAT_BAND = 16   # rows: bands two apart share no pixel of a 3x3 footprint, so they splat in parallel
+
+
+@nb.njit(nogil=NOGIL, cache=True, error_model="numpy")
+def front_samples_kernel(target, z, cov, depth, hidden_tol, front, band_start, order):
+    """Drop projected samples (project_samples_kernel) lying behind the upscaled surface (cov, depth (H, W)) by
+    more than hidden_tol of its depth (target -1); front (H, W) = the depth of the nearest kept sample at each
+    pixel (inf: none); the kept samples of row band b (SPLAT_BAND rows) are order[band_start[b]:band_start[b +
+    1]], in their order. Serial: a min per pixel and a counting sort."""
+    W = cov.shape[1]
+    for k in range(target.shape[0]):
+        t = target[k]
+        if t < 0:
+            continue
+        r, c = t // W, t % W
+        if cov[r, c] > 0.0 and z[k] > depth[r, c] * (1.0 + hidden_tol):
+            target[k] = -1
+            continue
+        band_start[r // SPLAT_BAND + 1] += 1
+        if z[k] < front[r, c]:
+            front[r, c] = z[k]
+    for b in range(band_start.shape[0] - 1):
+        band_start[b + 1] += band_start[b]
+    fill = band_start[:-1].copy()
+    for k in range(target.shape[0]):
+        if target[k] >= 0:
+            b = (target[k] // W) // SPLAT_BAND
+            order[fill[b]] = k
+            fill[b] += 1
+
+
+@nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")
+def splat_geometry_kernel(order, band_start, target, col, row, z, normals, front, cov, depth, front_tol, sigma, acc):
+    """Each kept sample (front_samples_kernel's bands) into acc (H, W, 5) = sums of weight, weight x (depth,
+    normal xyz) at its nearest pixel and that pixel's 8 neighbours, weighted by a Gaussian (sigma pixels) of the
+    distance from its raster position to the pixel centre, where it lies within front_tol of the pixel's front
+    depth (its nearest sample's; else the upscaled depth where it covers). Even bands, then odd ones, in
+    parallel; within a band in order, so the sums do not depend on the threads."""
+    H, W = cov.shape
+    bands = band_start.shape[0] - 1
+    for parity in range(2):
+        for half in nb.prange((bands + 1 - parity) // 2):
+            b = 2 * half + parity
+            for j in range(band_start[b], band_start[b + 1]):
+                k = order[j]
+                t = target[k]
+                r0, c0 = t // W, t % W
+                zk = z[k]
+                for r in range(max(r0 - 1, 0), min(r0 + 2, H)):
+                    wr = math.exp(-0.5 * (row[k] - r) ** 2 / (sigma * sigma))
+                    for c in range(max(c0 - 1, 0), min(c0 + 2, W)):
+                        f = front[r, c]
+                        if f == np.inf:
+                            if cov[r, c] <= 0.0:
+                                continue
+                            f = depth[r, c]
+                        if zk > f * (1.0 + front_tol):
+                            continue
+                        w = wr * math.exp(-0.5 * (col[k] - c) ** 2 / (sigma * sigma))
+                        acc[r, c, 0] += w
+                        acc[r, c, 1] += w * zk
+                        for a in range(3):
+                            acc[r, c, 2 + a] += w * normals[k, a]
+
+
+@nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")
+def resolve_geometry_kernel(acc, front, prior, rot, cam, focal, cx, cy, cov, depth, normal, view_normal, position):
+    """Each pixel's geometry (cov, depth (H, W), normal, view_normal, position (H, W, 3), written in place) where
+    samples reach it (splat_geometry_kernel's acc): their weighted mean with the upscaled values weighted `prior`
+    where it covers, the position on the pixel's ray at that depth (camera rot, cam, focal, cx, cy: the Position
+    pass's convention); a pixel with a sample of its own (front < inf) is covered."""
+    H, W = cov.shape
+    for r in nb.prange(H):
+        y = (H - r - 0.5 - cy) / focal
+        for c in range(W):
+            ws = acc[r, c, 0]
+            if ws <= 0.0:
+                continue
+            w0 = prior if cov[r, c] > 0.0 else 0.0
+            tot = ws + w0
+            d = (acc[r, c, 1] + w0 * depth[r, c]) / tot
+            depth[r, c] = d
+            for j in range(3):
+                normal[r, c, j] = (acc[r, c, 2 + j] + w0 * normal[r, c, j]) / tot
+            x = (c + 0.5 - cx) / focal
+            for a in range(3):   # view normal = R^T n; position = camera + d (R (x, y, -1))
+                view_normal[r, c, a] = rot[0, a] * normal[r, c, 0] + rot[1, a] * normal[r, c, 1] + \
+                    rot[2, a] * normal[r, c, 2]
+                position[r, c, a] = cam[a] + d * (rot[a, 0] * x + rot[a, 1] * y - rot[a, 2])
+            if front[r, c] < np.inf:
+                cov[r, c] = 1.0

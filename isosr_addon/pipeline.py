@@ -11,8 +11,11 @@ Per frame i of a camera path (HR cameras, W x H):
   the requested one, so a chunk of a distributed render continues the recurrence like a render from the start.
 - frames whose LR side exceeds `tile` run in overlapping tiles (the overlap covers the network's receptive
   field, so tiled and untiled outputs agree to float rounding).
+- geometry: the jittered ray-cast below (one exact HR pixel per block a frame) kept over frames and resolved into
+  the network's output where its samples land (`network_geometry` "accumulated", the default, resolve.py); the
+  recurrence feeds back the network's own output.
 - AO: cast at one jittered HR pixel per block, kept over frames and joint-bilateral filtered on the network's
-  geometry (`network_ao` "accumulated", the default, `AccumulatedAO`); or ray-cast with the LR passes and
+  geometry (`network_ao` "accumulated", the default, `Accumulation`); or ray-cast with the LR passes and
   upsampled on the HR coverage ("rays", as the classical upscalers do); or the network's own output
   ("inferred"). Either way the network's AO output is what its recurrence feeds back.
 
@@ -40,6 +43,7 @@ from .gbuffer import centre_depth
 from .passes import (HR_BACKGROUND, GBuffer, covered_box, coverage_from_mask, denormalize_depth, depth_range,
                      network_channels)
 from .raycast import DEFAULT_STEP, check_edge_ssaa, render_gbuffer
+from .resolve import GeometryHistory, ResolveSettings, resolve_geometry
 from .shading import Shading
 from .scene import Scene, Surface, as_scene
 from .sr import UPSCALE_METHODS, SRModel, upscale_passes, upscale_surface_attributes, warp_previous_lr
@@ -64,7 +68,7 @@ class SRSettings:
     tile_overlap: int = 32     # LR pixels of context on each side of a tile
     step: float = DEFAULT_STEP
     lr_ao_samples: int = 64    # classical upscalers: AO rendered at LR with this many rays
-    # a geometry network's AO: "accumulated" (AccumulatedAO): ao_rays rays at one jittered HR pixel per block
+    # a geometry network's AO: "accumulated" (Accumulation): ao_rays rays at one jittered HR pixel per block
     # each frame, kept over frames and joint-bilateral filtered on the network's geometry (against "rays" on the
     # held-out volumes at 640x360: AO +2.3..+5.4 dB, colour +0.0..+0.2 dB, less flicker, 1.2-1.4x the time;
     # bench/geometry_ao_640.json); "rays": the same rays at every LR pixel centre, upsampled bilinearly on the
@@ -75,6 +79,11 @@ class SRSettings:
     # a classical upscaler's AO: lr_ao_samples rays at the LR pixels, interpolated with the other passes; or
     # "accumulated" as a network's (ao_rays rays; the bench's baseline at equal rays, not offered by the CLI)
     classical_ao: str = "interpolated"
+    # a geometry network's geometry: "accumulated" (Accumulation): the same jittered ray-cast's hits, kept over
+    # frames, resolved into the network's geometry where they land (resolve.py); "network": its output as it is
+    network_geometry: str = "accumulated"
+    classical_geometry: str = "interpolated"   # "accumulated": as a network's (the bench's baseline only)
+    resolve: ResolveSettings = field(default_factory=ResolveSettings)
     cut_outside: float = 0.5   # camera cut: the camera turns > 30 degrees or moves > 0.3 x its distance, or
     cut_coverage: float = 0.3  # this fraction of pixels moves out of the frame, or coverage changes this much
     threads: int | None = None
@@ -109,6 +118,8 @@ class SRSettings:
 SR_MODES = ("geometry", "ao")
 NETWORK_AO = ("inferred", "rays", "accumulated")
 CLASSICAL_AO = ("interpolated", "accumulated")
+NETWORK_GEOMETRY = ("network", "accumulated")
+CLASSICAL_GEOMETRY = ("interpolated", "accumulated")
 
 
 @dataclass
@@ -203,6 +214,12 @@ class SRRenderer:
             raise IsoSRError(f"unknown network AO {settings.network_ao!r}; use one of {', '.join(NETWORK_AO)}")
         if settings.classical_ao not in CLASSICAL_AO:
             raise IsoSRError(f"unknown classical AO {settings.classical_ao!r}; use one of {', '.join(CLASSICAL_AO)}")
+        if settings.network_geometry not in NETWORK_GEOMETRY:
+            raise IsoSRError(f"unknown network geometry {settings.network_geometry!r}; use one of "
+                             f"{', '.join(NETWORK_GEOMETRY)}")
+        if settings.classical_geometry not in CLASSICAL_GEOMETRY:
+            raise IsoSRError(f"unknown classical geometry {settings.classical_geometry!r}; use one of "
+                             f"{', '.join(CLASSICAL_GEOMETRY)}")
         if int(settings.ao_rays) != settings.ao_rays or not 1 <= settings.ao_rays <= 256:
             raise IsoSRError(f"AO rays per sample must be an integer from 1 to 256, got {settings.ao_rays}")
         self.scene = as_scene(volume, iso)
@@ -213,9 +230,10 @@ class SRRenderer:
                              "for scenes with several surfaces or cut-aways")
         self.model = None
         self._ao = AOStrategy(self) if settings.sr == "ao" else None
-        accumulated = settings.network_ao if settings.geometry_network else settings.classical_ao
-        self._net_ao = AccumulatedAO(self) if settings.sr == "geometry" and settings.ao and \
-            accumulated == "accumulated" else None
+        net = settings.geometry_network
+        ao = settings.ao and (settings.network_ao if net else settings.classical_ao) == "accumulated"
+        geometry = (settings.network_geometry if net else settings.classical_geometry) == "accumulated"
+        self._acc = Accumulation(self, ao, geometry) if settings.sr == "geometry" and (ao or geometry) else None
         if settings.geometry_network:
             self.model = SRModel.shared(settings.model, threads=settings.threads)
             if self.model.factor != settings.factor:
@@ -238,7 +256,7 @@ class SRRenderer:
     def lr_passes(self, i: int) -> GBuffer:
         s = self.settings
         ao = s.ao_rays if self.network_ao_rays else \
-            s.lr_ao_samples if (s.ao and self.model is None and self._net_ao is None) else 0
+            s.lr_ao_samples if (s.ao and self.model is None and not (self._acc and self._acc.ao)) else 0
         if s.source == "cycles":
             from . import cycles_ref
 
@@ -356,14 +374,14 @@ class SRRenderer:
         """What the next frame depends on, to roll back a frame rendered ahead (restore_recurrent_state); the
         arrays are new every frame, never written in place, so holding them is a snapshot."""
         return self._state, self.network_pixels, None if self._ao is None else (self._ao.last, self._ao._prev), \
-            None if self._net_ao is None else (self._net_ao.last, self._net_ao.history)
+            None if self._acc is None else (self._acc.last, self._acc.history)
 
     def restore_recurrent_state(self, state: tuple) -> None:
-        self._state, self.network_pixels, ao, net_ao = state
+        self._state, self.network_pixels, ao, acc = state
         if ao is not None:
             self._ao.last, self._ao._prev = ao
-        if net_ao is not None:
-            self._net_ao.last, self._net_ao.history = net_ao
+        if acc is not None:
+            self._acc.last, self._acc.history = acc
 
     def restart_of(self, i: int) -> int:
         """Path index of the last restart of the recurrence at or before frame i (0 without restarts)."""
@@ -385,20 +403,22 @@ class SRRenderer:
             return g, t, cut
         hr, lr_g, t, cut = self._step(i)
         t5 = time.perf_counter()
-        # (the accumulated AO's filter reads the world positions)
-        g = self.hr_gbuffer(hr, i, with_position=with_position or self._net_ao is not None)
-        if lr_g.diffuse_color is not None:   # surface colours follow the upscaled mask, not the network
-            g.diffuse_color, g.object_index = upscale_surface_attributes(
-                lr_g.diffuse_color, lr_g.object_index, lr_g.coverage, g.coverage, self.settings.factor)
+        # (the accumulation's resolve and filter read the world positions)
+        g = self.hr_gbuffer(hr, i, with_position=with_position or self._acc is not None)
         t["passes"] = time.perf_counter() - t5
+        if self._acc is not None:   # first: the geometry it resolves is what the AO and surface colours follow
+            self._acc.step(i, g, cut, t)
+            if not with_position:
+                g.position = None
         if self.network_ao_rays:
             t6 = time.perf_counter()
             g.ao = aosr.bilinear_ao(lr_g.ao, lr_g.coverage, g.coverage, self.settings.factor)
             t["ao_upscale"] = time.perf_counter() - t6
-        if self._net_ao is not None:
-            self._net_ao.step(i, g, cut, t)
-            if not with_position:
-                g.position = None
+        if lr_g.diffuse_color is not None:   # surface colours follow the upscaled mask, not the network
+            t7 = time.perf_counter()
+            g.diffuse_color, g.object_index = upscale_surface_attributes(
+                lr_g.diffuse_color, lr_g.object_index, lr_g.coverage, g.coverage, self.settings.factor)
+            t["passes"] += time.perf_counter() - t7
         return g, t, cut
 
     def hr_gbuffer(self, hr: np.ndarray, i: int, with_position: bool = True) -> GBuffer:
@@ -435,12 +455,12 @@ class SRRenderer:
         warm = 0
         if self.recurrent and not self._continues(i):
             self._state = None
-            for strategy in (self._ao, self._net_ao):
+            for strategy in (self._ao, self._acc):
                 if strategy is not None:
                     strategy.reset()
             step = max(1, self.settings.max_gap)
             advance = self._ao.step if self._ao is not None else \
-                (lambda j: self._frame(j, False)) if self._net_ao is not None else self._step
+                (lambda j: self._frame(j, False)) if self._acc is not None else self._step
             for j in range(i - step * (self.settings.warmup // step), i, step):
                 if j < self.restart_of(i):   # the path's start, or the restart a sequential render makes
                     continue
@@ -477,49 +497,59 @@ class SRRenderer:
         return s.upscale or self.model.path
 
 
-class AccumulatedAO:
-    """network_ao "accumulated": a geometry-SR render's AO (a network's; a classical upscaler's with classical_ao
-    "accumulated", which only the bench asks for) from rays cast at one jittered HR pixel per block each
-    frame (jittered_lr_camera: exact hit points, ao_rays rays, seeded by the frame), kept as points over frames
-    (aosr.SampleHistory) and joint-bilateral filtered on the network's HR geometry, as sr="ao" does on the exact
-    one. No refinement: its extra samples would need the exact geometry at pixels of the filter's choosing."""
+class Accumulation:
+    """What a geometry-SR render accumulates from one jittered LR ray-cast a frame (jittered_lr_camera: exact hit
+    points at one HR pixel per block, ao_rays AO rays each when `ao`, seeded by the frame), kept as points over
+    frames: with `geometry` (network_geometry "accumulated", the default for the networks) the hits resolved
+    into the upscaled geometry where they land (resolve.py); with `ao` (network_ao "accumulated") their AO
+    joint-bilateral filtered on that geometry (aosr.SampleHistory, aosr.filter_frame), as sr="ao" does on the
+    exact one. Without refinement: its extra samples would need the exact geometry at pixels of the filter's
+    choosing. A classical upscaler gets either only when the bench asks (classical_ao/classical_geometry)."""
 
     # the network's depth and normals are off by more than the exact geometry's: wider tangent-plane and normal
     # tolerances for the kept samples and the filter's taps (on a training volume: +2.27 dB AO over "rays",
     # against +0.19 dB at sr="ao"'s; scripts/network_ao_trial.py, bench/network_ao_trial_640.json)
     FILTER = aosr.FilterSettings(plane_tol=32.0, reproject_normal=0.5, refine_spread=0.0)
 
-    def __init__(self, renderer: SRRenderer):
-        self.r = renderer
+    def __init__(self, renderer: SRRenderer, ao: bool, geometry: bool):
+        self.r, self.ao, self.geometry = renderer, ao, geometry
         self.reset()
 
     def reset(self) -> None:
-        self.last, self.history = None, aosr.SampleHistory()
+        self.last, self.history = None, (aosr.SampleHistory(), GeometryHistory())
 
-    def samples(self, i: int) -> tuple[aosr.SurfacePoints, np.ndarray]:
-        """Frame i's samples: the jittered LR ray-cast's hits inside the HR frame, their AO."""
+    def samples(self, i: int) -> tuple[aosr.SurfacePoints, np.ndarray | None]:
+        """Frame i's samples: the jittered LR ray-cast's hits inside the HR frame, their AO (None without)."""
         r, s, f = self.r, self.r.settings, self.r.settings.factor
         cam = r.cameras[i]
         jittered, dy, dx = jittered_lr_camera(cam, f, i)
-        g = render_gbuffer(r.scene, jittered, step=s.step, ao_samples=s.ao_rays, seed=i)
+        g = render_gbuffer(r.scene, jittered, step=s.step, ao_samples=s.ao_rays if self.ao else 0, seed=i)
         rows, cols = np.nonzero(g.coverage > 0)
         inside = (rows * f + dy < cam.height) & (cols * f + dx < cam.width)   # not in the LR frame's padding
         rows, cols = rows[inside], cols[inside]
-        return aosr.SurfacePoints(g.position[rows, cols], g.normal[rows, cols], g.surface[rows, cols]), g.ao[rows, cols]
+        points = aosr.SurfacePoints(g.position[rows, cols], g.normal[rows, cols], g.surface[rows, cols])
+        return points, g.ao[rows, cols] if self.ao else None
 
     def step(self, i: int, g: GBuffer, cut: bool, t: dict) -> None:
-        """Frame i's AO into g (the network's HR passes, world positions included); the history continues from
-        the last frame unless i does not follow it or is a camera cut."""
-        r = self.r
-        keep = r.settings.temporal and not cut and r.follows(i, self.last)
+        """Frame i's geometry and AO into g (the upscaled HR passes, world positions included); the history
+        continues from the last frame unless i does not follow it or is a camera cut."""
+        r, s = self.r, self.r.settings
+        keep = s.temporal and not cut and r.follows(i, self.last)
+        ao_history, geometry_history = self.history if keep else (aosr.SampleHistory(), GeometryHistory())
         t0 = time.perf_counter()
         points, ao = self.samples(i)
-        t["ao_samples"] = time.perf_counter() - t0
-        t1 = time.perf_counter()
-        g.ao, self.history, _, _ = aosr.filter_frame(g, r.cameras[i], self.history if keep else aosr.SampleHistory(),
-                                                     points, ao, r.settings.factor, self.FILTER, None)
-        self.last = i
-        t["ao_upscale"] = time.perf_counter() - t1
+        t["jittered_samples"] = time.perf_counter() - t0
+        if self.geometry:
+            t1 = time.perf_counter()
+            geometry_history = geometry_history.with_samples(points.position, points.normal, s.resolve.history)
+            resolve_geometry(g, r.cameras[i], geometry_history, s.resolve)
+            t["resolve"] = time.perf_counter() - t1
+        if self.ao:
+            t2 = time.perf_counter()
+            g.ao, ao_history, _, _ = aosr.filter_frame(g, r.cameras[i], ao_history, points, ao, s.factor,
+                                                       self.FILTER, None)
+            t["ao_upscale"] = time.perf_counter() - t2
+        self.history, self.last = (ao_history, geometry_history), i
 
 
 class AOState(NamedTuple):

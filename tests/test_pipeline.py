@@ -381,7 +381,7 @@ def test_accumulated_network_ao_converges_on_a_still_camera_and_continues_exactl
     err = lambda f: float(np.sqrt(np.mean((f.ao[hit] - exact.ao[hit]) ** 2)))
     assert err(g) < 0.6 * err(frames[0].gbuffer), (err(g), err(frames[0].gbuffer))
     assert err(g) < 0.8 * err(last_rays), (err(g), err(last_rays))
-    assert "ao_samples" in frames[-1].timings and g.position is None   # not asked for: not kept
+    assert "jittered_samples" in frames[-1].timings and g.position is None   # not asked for: not kept
 
     path = orbit(nut, 10, 64, 48, azimuth_end=20.0)
     settings = SRSettings(model="fast", network_ao="accumulated", ao_rays=2, restart_every=4, warmup=4)
