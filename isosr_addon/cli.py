@@ -161,7 +161,7 @@ def _add_camera_args(g) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .pipeline import NETWORK_AO, SRSettings
+    from .pipeline import NETWORK_AO, NETWORK_GEOMETRY, SRSettings
 
     S = SRSettings()   # the render options' defaults are the settings' own
     ap = argparse.ArgumentParser(prog="python -m isosr_addon",
@@ -217,6 +217,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "rays: the same rays at every LR pixel, upsampled bilinearly on the network's coverage (as "
                         "the classical upscalers get theirs; faster, noisier); or inferred by the network from the "
                         "geometry (the paper's mode, fastest, far less accurate)")
+    m.add_argument("--network-geometry", choices=NETWORK_GEOMETRY, default=S.network_geometry,
+                   help="a geometry network's geometry: accumulated (default): the exact hits of the same jittered "
+                        "ray-cast, kept over frames, replace the network's normals, depth and coverage where they "
+                        "land; network: the network's output as it is (faster)")
     m.add_argument("--ao-rays", type=int, default=S.ao_rays,
                    help=f"--sr ao and a geometry network's ray-cast AO: AO rays per sample (default {S.ao_rays})")
     m.add_argument("--ssaa", type=int, default=S.ssaa, help="--sr ao: k x k sub-samples per pixel of the geometry "
@@ -416,11 +420,14 @@ def cmd_render(args, stop) -> int:
         if given:
             raise IsoSRError(f"{', '.join(given)}: only with --sr ao (the geometry networks run one LR frame "
                              f"per frame)")
-        if args.upscale and args.network_ao != SRSettings.network_ao:
-            raise IsoSRError("--network-ao is for the geometry networks: --upscale always ray-casts its AO at LR")
-    elif args.network_ao != SRSettings.network_ao:
-        raise IsoSRError("--network-ao is for the geometry networks: give --model with it (--sr ao samples its "
-                         "own AO)")
+        for flag, given in (("--network-ao", args.network_ao != SRSettings.network_ao),
+                            ("--network-geometry", args.network_geometry != SRSettings.network_geometry)):
+            if args.upscale and given:
+                raise IsoSRError(f"{flag} is for the geometry networks: --upscale interpolates the LR ray-cast's "
+                                 f"passes")
+    elif args.network_ao != SRSettings.network_ao or args.network_geometry != SRSettings.network_geometry:
+        raise IsoSRError("--network-ao and --network-geometry are for the geometry networks: give --model with "
+                         "them (--sr ao ray-casts the geometry at full size and samples its own AO)")
     elif args.source != "raycast" or args.upscale or args.model is not None:
         raise IsoSRError("--sr ao ray-casts the geometry at full size: leave out --source, --upscale and --model "
                          "(--ao-upscale picks the AO upscaler)")
@@ -431,7 +438,7 @@ def cmd_render(args, stop) -> int:
                           restart_every=args.restart_every,
                           tile=args.tile, step=args.step, threads=args.threads, source=args.source, sr=args.sr,
                           ao_upscale=args.ao_upscale, ao_rays=args.ao_rays, ssaa=args.ssaa, edge_ssaa=args.edge_ssaa,
-                          network_ao=args.network_ao,
+                          network_ao=args.network_ao, network_geometry=args.network_geometry,
                           accumulate=args.accumulate, ao_model=args.ao_model,
                           shading=Shading(color=args.color, ambient=args.ambient, diffuse=args.diffuse,
                                           specular=args.specular, shininess=args.shininess,

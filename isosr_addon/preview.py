@@ -22,7 +22,8 @@ class ViewportPreview:
     is taken from `moving`)."""
 
     # moving: the cheapest image, no AO rays (the network's own AO); at rest AO converges on the exact geometry
-    def __init__(self, scene, moving: SRSettings = SRSettings(model="fast", temporal=False, network_ao="inferred"),
+    def __init__(self, scene, moving: SRSettings = SRSettings(model="fast", temporal=False, network_ao="inferred",
+                                                        network_geometry="network"),
                  resting: SRSettings | None = None):
         self.scene, self.moving = scene, moving
         self.resting = resting or replace(moving, sr="ao", ao_upscale="bilateral", temporal=True, upscale=None)

@@ -478,7 +478,8 @@ def viewport_preview(scene, depsgraph):
     settings = scene_sr_settings(scene)
     key = (desc, settings)
     if _VIEW["key"] != key:
-        moving = SRSettings(model="fast", temporal=False, network_ao="inferred", shading=settings.shading)
+        moving = SRSettings(model="fast", temporal=False, network_ao="inferred", network_geometry="network",
+                            shading=settings.shading)
         _VIEW.update(key=key, preview=ViewportPreview(build_scene(desc), moving))
     return _VIEW["preview"]
 

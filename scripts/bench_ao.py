@@ -59,12 +59,18 @@ PIPELINE = {
     "LR + bilinear (LR AO 64)": SRSettings(upscale="bilinear"),
     "LR + bilinear (LR AO 16)": SRSettings(upscale="bilinear", lr_ao_samples=16),
     "LR + bicubic (LR AO 16)": SRSettings(upscale="bicubic", lr_ao_samples=16),
-    "LR + fast network": SRSettings(model="fast", network_ao="inferred"),
-    "LR + fast network, LR AO 16": SRSettings(model="fast", network_ao="rays", ao_rays=16),
-    "LR + fast network, accumulated AO 16": SRSettings(model="fast", network_ao="accumulated", ao_rays=16),
+    # the network rows below take the network's geometry as it is ("network"), except the default's
+    "LR + fast network": SRSettings(model="fast", network_ao="inferred", network_geometry="network"),
+    "LR + fast network, LR AO 16": SRSettings(model="fast", network_ao="rays", ao_rays=16, network_geometry="network"),
+    "LR + fast network, accumulated AO 16": SRSettings(model="fast", network_ao="accumulated", ao_rays=16,
+                                                       network_geometry="network"),
+    "LR + fast network, accumulated geometry and AO 16": SRSettings(model="fast", ao_rays=16),   # the default
     "LR + bilinear, accumulated AO 16": SRSettings(upscale="bilinear", classical_ao="accumulated", ao_rays=16),
-    "LR + quality network": SRSettings(model="quality", network_ao="inferred"),
-    "LR + quality network, LR AO 16": SRSettings(model="quality", network_ao="rays", ao_rays=16),
+    "LR + bilinear, accumulated geometry and AO 16": SRSettings(
+        upscale="bilinear", classical_ao="accumulated", classical_geometry="accumulated", ao_rays=16),
+    "LR + quality network": SRSettings(model="quality", network_ao="inferred", network_geometry="network"),
+    "LR + quality network, LR AO 16": SRSettings(model="quality", network_ao="rays", ao_rays=16,
+                                                 network_geometry="network"),
 }
 # the geometry network rows with measured AO, against the classical upscalers given the same LR AO rays
 AGAINST_CLASSICAL = {f"LR + {net} network, LR AO 16": ("LR + bilinear (LR AO 16)", "LR + bicubic (LR AO 16)")
@@ -72,6 +78,10 @@ AGAINST_CLASSICAL = {f"LR + {net} network, LR AO 16": ("LR + bilinear (LR AO 16)
 # the accumulated AO (16 rays a block a frame, the same rays): against those and the bilinear upscaler given it
 AGAINST_CLASSICAL["LR + fast network, accumulated AO 16"] = (
     "LR + bilinear (LR AO 16)", "LR + bicubic (LR AO 16)", "LR + bilinear, accumulated AO 16")
+# and with the same ray-cast's hits resolved into the geometry: against the bilinear upscaler given both too
+AGAINST_CLASSICAL["LR + fast network, accumulated geometry and AO 16"] = (
+    "LR + bilinear (LR AO 16)", "LR + bicubic (LR AO 16)", "LR + bilinear, accumulated AO 16",
+    "LR + bilinear, accumulated geometry and AO 16")
 # the upscaled-geometry rows that get a `reference AO on:` row (their passes, the reference's AO)
 BOUND_ON = ("LR + fast network, LR AO 16", "LR + quality network, LR AO 16", "LR + bilinear (LR AO 16)",
             "LR + bicubic (LR AO 16)")

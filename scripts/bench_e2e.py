@@ -25,8 +25,10 @@ METHODS = {   # name -> command after `python -m isosr_addon` (volume, iso, came
     "reference (2x2 spp, 256 AO rays)": ["gbuffer", "--ssaa", "2", "--ao-samples", "256", "--preview"],
     "full-res ray-cast, no AO": ["gbuffer", "--ao-samples", "0", "--preview"],
     "full-res ray-cast, 64 AO rays": ["gbuffer", "--ao-samples", "64", "--preview"],
-    # its AO: 16 rays at LR pixels since 0f3e9b6, at jittered HR pixels accumulated over frames since a212265
+    # its AO: 16 rays at LR pixels since 0f3e9b6, at jittered HR pixels accumulated over frames since a212265;
+    # those samples' hits resolved into its geometry since this row's next one was added
     "fast network": ["render", "--model", "fast"],
+    "fast network, network geometry": ["render", "--model", "fast", "--network-geometry", "network"],
     "fast network, LR AO upsampled": ["render", "--model", "fast", "--network-ao", "rays"],
     "fast network, inferred AO": ["render", "--model", "fast", "--network-ao", "inferred"],
     "fast network, EXR zip": ["render", "--model", "fast", "--exr-codec", "zip"],

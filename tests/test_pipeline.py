@@ -370,8 +370,10 @@ def test_accumulated_network_ao_converges_on_a_still_camera_and_continues_exactl
                                          ((26, 10, 6), (40, 18, 16)), ((12, 28, 6), (36, 34, 28))])
     cam = orbit(blocks, 1, 96, 72, distance=2.2)[0]
     cams = [cam] * 17
-    acc = SRRenderer(blocks, 0.5, cams, SRSettings(model="fast", network_ao="accumulated", ao_rays=4))
-    rays = SRRenderer(blocks, 0.5, cams, SRSettings(model="fast", network_ao="rays", ao_rays=4))
+    acc = SRRenderer(blocks, 0.5, cams, SRSettings(model="fast", network_ao="accumulated", ao_rays=4,
+                                                   network_geometry="network"))
+    rays = SRRenderer(blocks, 0.5, cams, SRSettings(model="fast", network_ao="rays", ao_rays=4,
+                                                    network_geometry="network"))
     frames = [acc.render(i, vector=False) for i in range(17)]
     last_rays = [rays.render(i, vector=False) for i in range(17)][-1].gbuffer
     g = frames[-1].gbuffer
@@ -384,25 +386,68 @@ def test_accumulated_network_ao_converges_on_a_still_camera_and_continues_exactl
     assert "jittered_samples" in frames[-1].timings and g.position is None   # not asked for: not kept
 
     path = orbit(nut, 10, 64, 48, azimuth_end=20.0)
+    # (the default network_geometry "accumulated": both histories continue and roll back)
     settings = SRSettings(model="fast", network_ao="accumulated", ao_rays=2, restart_every=4, warmup=4)
     seq = SRRenderer(nut, ISO, path, settings)
-    seq_ao = [seq.render(i, vector=False).gbuffer.ao for i in range(10)]
+    passes = lambda g: np.concatenate([g.ao[None], g.coverage[None], np.moveaxis(g.normal, -1, 0), g.depth[None]])
+    seq_passes = [passes(seq.render(i, vector=False).gbuffer) for i in range(10)]
     chunk = SRRenderer(nut, ISO, path, settings)
-    np.testing.assert_array_equal(chunk.render(7, vector=False).gbuffer.ao, seq_ao[7])   # warms up 4, 5, 6
+    np.testing.assert_array_equal(passes(chunk.render(7, vector=False).gbuffer), seq_passes[7])   # warms up 4-6
     state = chunk.recurrent_state()
-    ahead = chunk.render(8, vector=False).gbuffer.ao
+    ahead = passes(chunk.render(8, vector=False).gbuffer)
     chunk.restore_recurrent_state(state)
-    np.testing.assert_array_equal(chunk.render(8, vector=False).gbuffer.ao, ahead)
-    np.testing.assert_array_equal(ahead, seq_ao[8])
+    np.testing.assert_array_equal(passes(chunk.render(8, vector=False).gbuffer), ahead)
+    np.testing.assert_array_equal(ahead, seq_passes[8])
 
 
-def test_network_ao_is_refused_where_no_network_runs(tmp_path, capsys, nut):
-    for extra in (["--upscale", "bilinear"], []):   # a classical upscaler; --sr ao (the default)
-        assert main(["render", DEMO, "--iso", str(ISO), "--size", "40x30", "--network-ao", "inferred", *extra,
-                     "--out", str(tmp_path / "o")]) == 2
-        assert "--network-ao is for the geometry networks" in capsys.readouterr().err
+def test_accumulated_network_geometry_converges_on_a_still_camera_and_a_cut_resets_it():
+    """network_geometry "accumulated" (the default): on a still camera the jittered ray-cast's exact hits of 16
+    frames reach every HR pixel, so the normals and depth come far closer to the exact 1-sample HR ray-cast's than
+    the network's own and than on frame 1, and no more pixels' coverage differs from it; the network's recurrence
+    reads its own output (the same as without). After a camera cut nothing of the history is used: the frame
+    equals a render of the new view that starts at it."""
+    blocks = block_volume((48, 48, 32), [((0, 0, 0), (48, 48, 6)), ((8, 8, 6), (20, 20, 24)),
+                                         ((26, 10, 6), (40, 18, 16))])
+    cam = orbit(blocks, 1, 96, 72, distance=2.2)[0]
+    exact = render_gbuffer(blocks, cam, 0.5)
+    acc = SRRenderer(blocks, 0.5, [cam] * 17, SRSettings(model="fast", ao=False))
+    net = SRRenderer(blocks, 0.5, [cam] * 17, SRSettings(model="fast", ao=False, network_geometry="network"))
+    frames = [acc.render(i, vector=False).gbuffer for i in range(17)]
+    own = [net.render(i, vector=False).gbuffer for i in range(17)][-1]
+    hit = exact.coverage >= 1.0
+    err = lambda g: (float(np.sqrt(np.mean((g.normal[hit] - exact.normal[hit]) ** 2))),
+                     float(np.sqrt(np.mean((g.depth[hit] - exact.depth[hit]) ** 2))),
+                     int(np.count_nonzero((g.coverage > 0) != (exact.coverage > 0))))
+    last, first, network = err(frames[-1]), err(frames[0]), err(own)
+    assert last[0] < 0.65 * network[0] and last[0] < 0.65 * first[0], (last, first, network)
+    assert last[1] < 1e-3 * network[1], (last, network)   # the network leaves covered pixels at the background
+    assert last[2] <= network[2], (last, network)   # pixels are covered, never uncovered (misses do not reproject)
+    np.testing.assert_array_equal(acc._state[1], net._state[1])   # the recurrence: the network's own output
+
+    far = orbit(blocks, 1, 96, 72, distance=2.2, azimuth_start=120.0)[0]   # a 90-degree jump: a cut
+    cut = SRRenderer(blocks, 0.5, [cam] * 17 + [far], SRSettings(model="fast", ao=False))
+    for i in range(17):
+        cut.render(i, vector=False)
+    after = cut.render(17, vector=False)
+    assert after.cut
+    # (the same jitter phase: frame 17 of a path that starts there, no warm-up)
+    fresh = SRRenderer(blocks, 0.5, [far] * 18, SRSettings(model="fast", ao=False, warmup=0)).render(
+        17, vector=False).gbuffer
+    for name in ("coverage", "normal", "depth"):
+        np.testing.assert_array_equal(getattr(after.gbuffer, name), getattr(fresh, name))
+
+
+def test_network_ao_and_geometry_are_refused_where_no_network_runs(tmp_path, capsys, nut):
+    for flag, value in (("--network-ao", "inferred"), ("--network-geometry", "network")):
+        for extra in (["--upscale", "bilinear"], []):   # a classical upscaler; --sr ao (the default)
+            assert main(["render", DEMO, "--iso", str(ISO), "--size", "40x30", flag, value, *extra,
+                         "--out", str(tmp_path / "o")]) == 2
+            err = capsys.readouterr().err
+            assert flag in err and "for the geometry networks" in err and "Traceback" not in err
     with pytest.raises(pipeline.IsoSRError, match="unknown network AO"):
         SRRenderer(nut, ISO, orbit(nut, 1, 16, 16), SRSettings(network_ao="cast"))
+    with pytest.raises(pipeline.IsoSRError, match="unknown network geometry"):
+        SRRenderer(nut, ISO, orbit(nut, 1, 16, 16), SRSettings(network_geometry="exact"))
 
 
 def test_frame_steps_continue_the_recurrence_without_re_rendering(nut):

@@ -267,7 +267,8 @@ def test_viewport_preview_is_fast_while_moving_and_refines_at_rest(sphere):
     b = camera_towards(C, (1, 0.5, 0.6), 10.0, width=64, height=48)
     p = ViewportPreview(scene)
     first = p.image(a)
-    moving = SRSettings(model="fast", temporal=False, network_ao="inferred")   # no AO rays while the view moves
+    # no rays while the view moves
+    moving = SRSettings(model="fast", temporal=False, network_ao="inferred", network_geometry="network")
     fast = SRRenderer(scene, None, [a], moving).render(0).combined
     np.testing.assert_array_equal(first, fast)
     assert not p.refined

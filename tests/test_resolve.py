@@ -1,0 +1,123 @@
+"""resolve.py: exact jittered samples kept over frames, resolved into upscaled geometry."""
+import dataclasses
+
+import numpy as np
+
+from isosr_addon.camera import orbit_path
+from isosr_addon.pipeline import jittered_lr_camera
+from isosr_addon.raycast import render_gbuffer
+from isosr_addon.resolve import GeometryHistory, ResolveSettings, resolve_geometry
+
+from conftest import block_volume
+
+# blocks on a floor: flat faces at several slants, silhouettes and depth steps
+BLOCKS = block_volume((48, 48, 32), [((0, 0, 0), (48, 48, 6)), ((8, 8, 6), (20, 20, 24)),
+                                     ((26, 10, 6), (40, 18, 16))])
+
+
+def cameras(frames, degrees):
+    c, r = BLOCKS.bounding_sphere()
+    return orbit_path(c, r, frames, 90, 70, azimuth_start=20.0, azimuth_end=20.0 + degrees * (frames - 1),
+                      elevation=35.0, distance=2.2)
+
+
+def history_of(cams, rs=ResolveSettings()):
+    """The hits of each camera's jittered LR ray-cast (phase = its index), as a render keeps them."""
+    h = GeometryHistory()
+    for i, cam in enumerate(cams):
+        g = render_gbuffer(BLOCKS, jittered_lr_camera(cam, 4, i)[0], 0.5)
+        hit = g.coverage > 0
+        h = h.with_samples(g.position[hit], g.normal[hit], rs.history)
+    return h
+
+
+def perturbed(g, cam):
+    """g with its depth 3% too far, its normals turned 0.3 rad about the view axis, the positions following, and
+    one pixel in five uncovered: an upscaler's error, well inside the hidden-sample tolerance."""
+    c, s = np.cos(0.3), np.sin(0.3)
+    turn = cam.rotation @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ cam.rotation.T
+    out = dataclasses.replace(g, depth=g.depth * 1.03, normal=(g.normal @ turn.T).astype(np.float32),
+                              coverage=g.coverage.copy())
+    out.view_normal = (out.normal @ cam.rotation).astype(np.float32)
+    out.position = cam.points_at_depth(out.depth, g.coverage > 0)
+    out.coverage[::5, ::3][out.coverage[::5, ::3] > 0] = 0.0
+    return out
+
+
+def interior(g):
+    """Fully covered pixels whose 3x3 neighbourhood lies on one flat face (equal normals)."""
+    n = g.normal
+    ok = g.coverage >= 1.0
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            sh = np.roll(np.roll(n, dr, 0), dc, 1)
+            ok &= np.abs(sh - n).max(-1) < 1e-4
+            ok &= np.roll(np.roll(g.coverage, dr, 0), dc, 1) >= 1.0
+    ok[[0, -1], :] = ok[:, [0, -1]] = False
+    return ok
+
+
+def test_a_still_camera_s_jitter_cycle_resolves_the_exact_geometry():
+    """After 16 jitter phases every pixel of a still camera has its own exact sample: on flat faces the resolved
+    normal and depth are the exact ones but for the upscaler's weak prior (0.3 against ~1.6 of sample weight,
+    so under 0.2 of its error stays), the position lies on the pixel's ray at the resolved depth, and the
+    pixels the upscaler left uncovered are covered again."""
+    cam = cameras(1, 0.0)[0]
+    exact = render_gbuffer(BLOCKS, cam, 0.5)
+    g = perturbed(exact, cam)
+    dropped = (exact.coverage >= 1.0) & (g.coverage == 0)
+    own = resolve_geometry(g, cam, history_of([cam] * 16), ResolveSettings())
+    assert own >= (exact.coverage >= 1.0).sum()   # every covered pixel has a sample of its own
+    at = interior(exact)
+    assert at.sum() > 1000
+    before = perturbed(exact, cam)
+    for name in ("normal", "depth"):
+        e0 = np.abs(getattr(before, name) - getattr(exact, name))[at].max()
+        e1 = np.abs(getattr(g, name) - getattr(exact, name))[at].max()
+        assert e1 < 0.2 * e0, (name, e1, e0)
+    np.testing.assert_allclose(g.view_normal, g.normal @ cam.rotation, atol=1e-5)
+    hit = g.coverage > 0
+    np.testing.assert_allclose(g.position[hit], cam.points_at_depth(g.depth, hit)[hit], rtol=0, atol=1e-4)
+    assert (g.coverage[dropped] == 1.0).all()
+
+
+def test_samples_reproject_from_a_moving_camera_and_hidden_ones_are_ignored():
+    """Samples of 16 earlier frames of an orbit (1 degree apart) land where their surface is in the last one:
+    on flat faces the resolved depth and normal come within 0.35 of the upscaler's error (pixels without a
+    sample of their own keep more of it). Samples farther than hidden_tol behind the upscaled surface change
+    nothing: with the upscaled depth halved, every covered pixel keeps its values."""
+    cams = cameras(17, 1.0)
+    cam = cams[-1]
+    exact = render_gbuffer(BLOCKS, cam, 0.5)
+    hist = history_of(cams[:16])
+    g = perturbed(exact, cam)
+    resolve_geometry(g, cam, hist, ResolveSettings())
+    at = interior(exact)
+    before = perturbed(exact, cam)
+    for name in ("normal", "depth"):
+        e0 = np.abs(getattr(before, name) - getattr(exact, name))[at].mean()
+        e1 = np.abs(getattr(g, name) - getattr(exact, name))[at].mean()
+        assert e1 < 0.35 * e0, (name, e1, e0)
+
+    near = perturbed(exact, cam)
+    near.depth *= 0.5
+    near.position = cam.points_at_depth(near.depth, near.coverage > 0)
+    kept = dataclasses.replace(near, normal=near.normal.copy(), depth=near.depth.copy(),
+                              coverage=near.coverage.copy())
+    resolve_geometry(near, cam, hist, ResolveSettings())
+    covered = kept.coverage > 0
+    np.testing.assert_array_equal(near.depth[covered], kept.depth[covered])
+    np.testing.assert_array_equal(near.normal[covered], kept.normal[covered])
+
+
+def test_an_empty_history_or_frame_changes_nothing():
+    cam = cameras(1, 0.0)[0]
+    exact = render_gbuffer(BLOCKS, cam, 0.5)
+    g = perturbed(exact, cam)
+    ref = perturbed(exact, cam)
+    assert resolve_geometry(g, cam, GeometryHistory(), ResolveSettings()) == 0
+    np.testing.assert_array_equal(g.normal, ref.normal)
+    away = cam.crop(0, 0, 90, 70)   # samples behind a camera turned around see nothing
+    turned = dataclasses.replace(away, matrix_world=away.matrix_world @ np.diag([-1.0, 1.0, -1.0, 1.0]))
+    assert resolve_geometry(g, turned, history_of([cam] * 4), ResolveSettings()) == 0
+    np.testing.assert_array_equal(g.normal, ref.normal)
