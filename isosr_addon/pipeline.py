@@ -461,7 +461,10 @@ class SRRenderer:
             step = max(1, self.settings.max_gap)
             advance = self._ao.step if self._ao is not None else \
                 (lambda j: self._frame(j, False)) if self._acc is not None else self._step
-            for j in range(i - step * (self.settings.warmup // step), i, step):
+            first = i - step * (self.settings.warmup // step)
+            if self._acc is not None and self._acc.geometry:   # its kept hits reach further back than warm-up
+                self._acc.prefill(range(first - step * (self.settings.resolve.history // step), first, step), i)
+            for j in range(first, i, step):
                 if j < self.restart_of(i):   # the path's start, or the restart a sequential render makes
                     continue
                 advance(j)
@@ -518,17 +521,35 @@ class Accumulation:
     def reset(self) -> None:
         self.last, self.history = None, (aosr.SampleHistory(), GeometryHistory())
 
-    def samples(self, i: int) -> tuple[aosr.SurfacePoints, np.ndarray | None]:
-        """Frame i's samples: the jittered LR ray-cast's hits inside the HR frame, their AO (None without)."""
+    def samples(self, i: int, ao_rays: int | None = None) -> tuple[aosr.SurfacePoints, np.ndarray | None]:
+        """Frame i's samples: the jittered LR ray-cast's hits inside the HR frame, their AO (None without; AO
+        rays: ao_rays, default the settings' when `ao`)."""
         r, s, f = self.r, self.r.settings, self.r.settings.factor
         cam = r.cameras[i]
         jittered, dy, dx = jittered_lr_camera(cam, f, i)
-        g = render_gbuffer(r.scene, jittered, step=s.step, ao_samples=s.ao_rays if self.ao else 0, seed=i)
+        rays = (s.ao_rays if self.ao else 0) if ao_rays is None else ao_rays
+        g = render_gbuffer(r.scene, jittered, step=s.step, ao_samples=rays, seed=i)
         rows, cols = np.nonzero(g.coverage > 0)
         inside = (rows * f + dy < cam.height) & (cols * f + dx < cam.width)   # not in the LR frame's padding
         rows, cols = rows[inside], cols[inside]
         points = aosr.SurfacePoints(g.position[rows, cols], g.normal[rows, cols], g.surface[rows, cols])
-        return points, g.ao[rows, cols] if self.ao else None
+        return points, g.ao[rows, cols] if rays else None
+
+    def prefill(self, frames, i: int) -> None:
+        """Before the warm-up of frame i: the geometry history a sequential render would hold at the warm-up's
+        first frame, from the jittered ray-casts (no AO rays, no network) of `frames`, the frames before it; it
+        starts again where a camera jump lies between them (a cut that only the network's flow sees is missed)."""
+        r = self.r
+        for j in frames:
+            if j < max(r.restart_of(i), 0):   # the path's start, or the restart a sequential render makes
+                continue
+            ao, geometry = self.history
+            if self.last is None or j - self.last > max(1, r.settings.max_gap) or \
+                    camera_jump(r.cameras[j], r.cameras[self.last], r.scene.bounding_sphere()[0]):
+                geometry = GeometryHistory()
+            points = self.samples(j, ao_rays=0)[0]
+            self.history = (ao, geometry.with_samples(points.position, points.normal, r.settings.resolve.history))
+            self.last = j
 
     def step(self, i: int, g: GBuffer, cut: bool, t: dict) -> None:
         """Frame i's geometry and AO into g (the upscaled HR passes, world positions included); the history

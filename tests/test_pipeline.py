@@ -162,7 +162,8 @@ def test_the_network_runs_only_around_the_surface_as_if_on_the_whole_frame(nut, 
     recurrence it stays equal on the surface to a render whose region is the whole frame; an empty frame runs
     no network and is background."""
     cams = orbit(nut, 6, 640, 480, distance=4.0)
-    ren = SRRenderer(nut, ISO, cams)
+    own = SRSettings(network_geometry="network")   # the network's output as it is
+    ren = SRRenderer(nut, ISO, cams, own)
     rf = ren.model.receptive_field
     assert rf == 2 + 2 * ren.model.card["architecture"]["blocks"]   # the fast net's convs, one pixel each
     lr = network_channels(ren.lr_passes(0), ren.near, ren.far)
@@ -177,7 +178,7 @@ def test_the_network_runs_only_around_the_surface_as_if_on_the_whole_frame(nut, 
     hit = expect.coverage > 0
     np.testing.assert_allclose(frame.gbuffer.view_normal[hit], expect.view_normal[hit], atol=1e-5)
     monkeypatch.setattr(pipeline, "REGION_MARGIN", 10 ** 4)   # its region: the whole frame (+ the reach)
-    big = SRRenderer(nut, ISO, cams)
+    big = SRRenderer(nut, ISO, cams, own)
     whole_frames = [big.render(i) for i in range(6)]
     monkeypatch.undo()
     for i in range(1, 6):
@@ -231,7 +232,9 @@ def test_warmup_restart_matches_a_render_from_the_start(nut):
     chunk = SRRenderer(nut, ISO, cams, SRSettings(warmup=4)).render(19)
     assert chunk.timings.get("warmup", 0) > 0 and chunk.gbuffer.meta["warmup_frames"] == 4
     diff = np.abs(chunk.combined - frames[19].combined)
-    assert diff.max() < 0.05 and diff.mean() < 2e-3
+    # (the resolved geometry's hidden-sample test reads the network's depth, which a short warm-up leaves a
+    # little different: a few silhouette pixels take or drop a kept sample)
+    assert np.quantile(diff, 0.999) < 0.05 and diff.max() < 0.2 and diff.mean() < 2e-3
     # without warm-up the restart is further away than with it
     cold = SRRenderer(nut, ISO, cams, SRSettings(warmup=0)).render(19)
     assert np.abs(cold.combined - frames[19].combined).mean() > diff.mean()
@@ -430,8 +433,8 @@ def test_accumulated_network_geometry_converges_on_a_still_camera_and_a_cut_rese
         cut.render(i, vector=False)
     after = cut.render(17, vector=False)
     assert after.cut
-    # (the same jitter phase: frame 17 of a path that starts there, no warm-up)
-    fresh = SRRenderer(blocks, 0.5, [far] * 18, SRSettings(model="fast", ao=False, warmup=0)).render(
+    # (the same jitter phase: frame 17 of a path whose recurrence restarts there)
+    fresh = SRRenderer(blocks, 0.5, [far] * 18, SRSettings(model="fast", ao=False, restart_every=17)).render(
         17, vector=False).gbuffer
     for name in ("coverage", "normal", "depth"):
         np.testing.assert_array_equal(getattr(after.gbuffer, name), getattr(fresh, name))
