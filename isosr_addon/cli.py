@@ -229,8 +229,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"--sr ao: K x K sub-samples at the pixels of silhouettes, depth steps and creases, where one "
                         f"sample aliases (default {S.edge_ssaa}; 0: off)")
     m.add_argument("--accumulate", type=int, default=S.accumulate,
-                   help=f"--sr ao: jittered AO sub-frames per frame (default {S.accumulate}; 16 samples every pixel "
-                        f"of a still)")
+                   help=f"--sr ao and the geometry networks: jittered sub-frames per frame (default "
+                        f"{S.accumulate}; 16 sample every pixel of a still)")
     m.add_argument("--no-ao", action="store_true", help="leave AO out (passes and shading)")
     m.add_argument("--no-temporal", action="store_true", help="every frame from zeros (no warping)")
     m.add_argument("--start", type=int, help="first frame number to render (default: the path's first)")
@@ -415,11 +415,15 @@ def cmd_render(args, stop) -> int:
     else:
         _check_out(args.out, [frame_name(n, e) for n in todo for e in FRAME_FILES], args.overwrite)
     if args.sr == "geometry":
-        given = [f"--{o}" for o, v, d in (("ssaa", args.ssaa, 1), ("accumulate", args.accumulate, 1),
-                                          ("edge-ssaa", args.edge_ssaa, SRSettings.edge_ssaa)) if v != d]
+        given = [f"--{o}" for o, v, d in (("ssaa", args.ssaa, 1), ("edge-ssaa", args.edge_ssaa, SRSettings.edge_ssaa))
+                 if v != d]
         if given:
             raise IsoSRError(f"{', '.join(given)}: only with --sr ao (the geometry networks run one LR frame "
                              f"per frame)")
+        if args.accumulate != 1 and (args.upscale or (args.network_ao != "accumulated" and
+                                                      args.network_geometry != "accumulated")):
+            raise IsoSRError("--accumulate: with --sr ao, or a geometry network whose geometry or AO is "
+                             "accumulated (not with --upscale)")
         for flag, given in (("--network-ao", args.network_ao != SRSettings.network_ao),
                             ("--network-geometry", args.network_geometry != SRSettings.network_geometry)):
             if args.upscale and given:

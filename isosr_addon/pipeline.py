@@ -91,7 +91,8 @@ class SRSettings:
     cycles_samples: int = 4
     shading: Shading = field(default_factory=Shading)
     # sr="ao": HR geometry with ssaa x ssaa samples; AO upscaled by ao_upscale from one sample per block per
-    # sub-frame (ao_rays rays each), `accumulate` jittered sub-frames per frame
+    # sub-frame (ao_rays rays each), `accumulate` jittered sub-frames per frame (a geometry network's
+    # Accumulation too: that many jittered ray-casts a frame, the network run once)
     ao_upscale: str = "bilateral"
     ao_model: str = "ao"       # ao_upscale "network": a shipped AO model's name or an .onnx path
     ao_rays: int = 16          # 8 instead: -0.99 dB AO, -0.12 dB colour for 0.93x the time on training volumes
@@ -234,6 +235,11 @@ class SRRenderer:
         ao = settings.ao and (settings.network_ao if net else settings.classical_ao) == "accumulated"
         geometry = (settings.network_geometry if net else settings.classical_geometry) == "accumulated"
         self._acc = Accumulation(self, ao, geometry) if settings.sr == "geometry" and (ao or geometry) else None
+        if settings.sr == "geometry" and settings.accumulate != 1 and (
+                self._acc is None or int(settings.accumulate) != settings.accumulate or
+                not 1 <= settings.accumulate <= 256):
+            raise IsoSRError(f"sub-frames to accumulate must be an integer from 1 to 256, and more than 1 needs a "
+                             f"geometry network's accumulated geometry or AO, got {settings.accumulate}")
         if settings.geometry_network:
             self.model = SRModel.shared(settings.model, threads=settings.threads)
             if self.model.factor != settings.factor:
@@ -521,19 +527,27 @@ class Accumulation:
     def reset(self) -> None:
         self.last, self.history = None, (aosr.SampleHistory(), GeometryHistory())
 
-    def samples(self, i: int, ao_rays: int | None = None) -> tuple[aosr.SurfacePoints, np.ndarray | None]:
+    def samples(self, i: int, ao_rays: int | None = None, sub: int | None = None
+                ) -> tuple[aosr.SurfacePoints, np.ndarray | None]:
         """Frame i's samples: the jittered LR ray-cast's hits inside the HR frame, their AO (None without; AO
-        rays: ao_rays, default the settings' when `ao`)."""
+        rays: ao_rays, default the settings' when `ao`); sub: the sub-frame (jitter phase and seed), default i."""
         r, s, f = self.r, self.r.settings, self.r.settings.factor
         cam = r.cameras[i]
-        jittered, dy, dx = jittered_lr_camera(cam, f, i)
+        sub = i if sub is None else sub
+        jittered, dy, dx = jittered_lr_camera(cam, f, sub)
         rays = (s.ao_rays if self.ao else 0) if ao_rays is None else ao_rays
-        g = render_gbuffer(r.scene, jittered, step=s.step, ao_samples=rays, seed=i)
+        g = render_gbuffer(r.scene, jittered, step=s.step, ao_samples=rays, seed=sub)
         rows, cols = np.nonzero(g.coverage > 0)
         inside = (rows * f + dy < cam.height) & (cols * f + dx < cam.width)   # not in the LR frame's padding
         rows, cols = rows[inside], cols[inside]
         points = aosr.SurfacePoints(g.position[rows, cols], g.normal[rows, cols], g.surface[rows, cols])
         return points, g.ao[rows, cols] if rays else None
+
+    def subframes(self, i: int) -> list[int]:
+        """Jitter phases and seeds of frame i's jittered ray-casts: i, or with `accumulate` n > 1 sub-frames of
+        its camera (a still's speed/accuracy knob) i n .. i n + n - 1."""
+        n = self.r.settings.accumulate
+        return [i] if n == 1 else [i * n + a for a in range(n)]
 
     def prefill(self, frames, i: int) -> None:
         """Before the warm-up of frame i: the geometry history a sequential render would hold at the warm-up's
@@ -547,9 +561,10 @@ class Accumulation:
             if self.last is None or j - self.last > max(1, r.settings.max_gap) or \
                     camera_jump(r.cameras[j], r.cameras[self.last], r.scene.bounding_sphere()[0]):
                 geometry = GeometryHistory()
-            points = self.samples(j, ao_rays=0)[0]
-            self.history = (ao, geometry.with_samples(points.position, points.normal, r.settings.resolve.history))
-            self.last = j
+            for sub in self.subframes(j):
+                points = self.samples(j, ao_rays=0, sub=sub)[0]
+                geometry = geometry.with_samples(points.position, points.normal, r.settings.resolve.history)
+            self.history, self.last = (ao, geometry), j
 
     def step(self, i: int, g: GBuffer, cut: bool, t: dict) -> None:
         """Frame i's geometry and AO into g (the upscaled HR passes, world positions included); the history
@@ -558,11 +573,16 @@ class Accumulation:
         keep = s.temporal and not cut and r.follows(i, self.last)
         ao_history, geometry_history = self.history if keep else (aosr.SampleHistory(), GeometryHistory())
         t0 = time.perf_counter()
-        points, ao = self.samples(i)
+        subs = self.subframes(i)
+        for a, sub in enumerate(subs):
+            points, ao = self.samples(i, sub=sub)
+            if self.geometry:
+                geometry_history = geometry_history.with_samples(points.position, points.normal, s.resolve.history)
+            if self.ao and a < len(subs) - 1:   # (the last set goes through the filter)
+                ao_history = ao_history.with_samples(points, ao, self.FILTER.history)
         t["jittered_samples"] = time.perf_counter() - t0
         if self.geometry:
             t1 = time.perf_counter()
-            geometry_history = geometry_history.with_samples(points.position, points.normal, s.resolve.history)
             resolve_geometry(g, r.cameras[i], geometry_history, s.resolve)
             t["resolve"] = time.perf_counter() - t1
         if self.ao:

@@ -296,9 +296,10 @@ def full_res_geometry(upscaler: str) -> bool:
 # version's default, and gets it on load (handlers.on_load_post), so the file renders as it did. Version 0: every
 # file saved before the defaults changed to the full-res geometry Upscaler and 16 AO rays; 1: before edge
 # supersampling (2x2 at the aliasing pixels) was on by default; 2: before the geometry networks' AO was ray-cast
-# by default (Ray-cast AO).
-SETTINGS_VERSION = 3
-OLD_DEFAULTS = {0: {"model": "FAST", "ao_rays": 8}, 1: {"edge_ssaa": 0}, 2: {"ray_cast_ao": False}}
+# by default (Ray-cast AO); 3: before their geometry took the jittered ray-cast's hits (Accumulate Geometry).
+SETTINGS_VERSION = 4
+OLD_DEFAULTS = {0: {"model": "FAST", "ao_rays": 8}, 1: {"edge_ssaa": 0}, 2: {"ray_cast_ao": False},
+                3: {"accumulate_geometry": False}}
 
 
 def keep_old_defaults(scene) -> list[str]:
@@ -317,6 +318,13 @@ def keep_old_defaults(scene) -> list[str]:
     return kept
 
 
+def accumulates(settings) -> bool:
+    """Whether the settings' Upscaler takes jittered sub-frames (Accumulate): the full-res geometry modes, and a
+    geometry network whose AO (Ray-cast AO) or geometry (Accumulate Geometry) comes from the jittered ray-cast."""
+    return full_res_geometry(settings.model) or runs_geometry_network(settings.model) and (
+        settings.accumulate_geometry or (settings.ao and settings.ray_cast_ao))
+
+
 def sr_settings(settings, transparent: bool, frame_step: int = 1, lights: tuple = (), world=None):
     from ..isosr_addon.pipeline import SRSettings
 
@@ -327,8 +335,10 @@ def sr_settings(settings, transparent: bool, frame_step: int = 1, lights: tuple 
     return SRSettings(factor=int(settings.factor), ao=settings.ao, temporal=settings.temporal,
                       warmup=settings.warmup, restart_every=settings.restart_every, source=source,
                       max_gap=max(1, frame_step),
-                      ao_rays=settings.ao_rays, accumulate=settings.accumulate, edge_ssaa=settings.edge_ssaa,
+                      ao_rays=settings.ao_rays, accumulate=settings.accumulate if accumulates(settings) else 1,
+                      edge_ssaa=settings.edge_ssaa,
                       network_ao=SRSettings.network_ao if settings.ray_cast_ao else "inferred",
+                      network_geometry=SRSettings.network_geometry if settings.accumulate_geometry else "network",
                       shading=shading_for(settings, transparent, lights, world), **mode)
 
 

@@ -75,6 +75,10 @@ def draw_settings(layout, s, render_buttons=True):
         row = sub.row()
         row.active = s.ao and s.ray_cast_ao
         row.prop(s, "ao_rays")
+        col.prop(s, "accumulate_geometry")
+        sub = col.column()
+        sub.active = bridge.accumulates(s)
+        sub.prop(s, "accumulate")
     col.prop(s, "ao")
     sub = col.column()
     sub.active = s.ao

@@ -87,12 +87,18 @@ class IsoSRSettings(bpy.types.PropertyGroup):
                                           "jittered full-res pixel each frame), accumulated over frames and "
                                           "filtered on the network's geometry (measured); off: inferred by the "
                                           "network from the geometry (faster, far less accurate)")
+    accumulate_geometry: BoolProperty(name="Accumulate Geometry", default=True,
+                                      description="Network upscalers: the exact hits of the jittered ray-cast "
+                                                  "(one full-res pixel per 4x4 block a frame), kept over frames, "
+                                                  "replace the network's normals, depth and coverage where they "
+                                                  "land; off: the network's geometry as it is (faster)")
     edge_ssaa: IntProperty(name="Edge Supersampling", default=2, min=0, max=4,
                            description="Full-res geometry modes: k x k samples at silhouettes, depth steps and "
                                        "creases, where one sample per pixel aliases (0: off)")
     accumulate: IntProperty(name="Accumulate", default=1, min=1, max=64,
-                            description="Full-res geometry modes: jittered AO sub-frames per frame (16 samples "
-                                        "every pixel of a still)")
+                            description="Full-res geometry modes and network upscalers with Ray-cast AO or "
+                                        "Accumulate Geometry: jittered sub-frames per frame (16 sample every "
+                                        "pixel of a still)")
     ao: BoolProperty(name="Ambient Occlusion", default=True)
     ao_strength: FloatProperty(name="AO Strength", default=_S.ao_strength, min=0.0, max=1.0)
     temporal: BoolProperty(name="Temporal", default=True,

@@ -82,6 +82,8 @@ AGAINST_CLASSICAL["LR + fast network, accumulated AO 16"] = (
 AGAINST_CLASSICAL["LR + fast network, accumulated geometry and AO 16"] = (
     "LR + bilinear (LR AO 16)", "LR + bicubic (LR AO 16)", "LR + bilinear, accumulated AO 16",
     "LR + bilinear, accumulated geometry and AO 16")
+# stills: frame 1's camera alone, 1 and 16 jittered sub-frames (`--accumulate`)
+STILLS = {"HR + AO bilateral": SRSettings(sr="ao"), "LR + fast network": SRSettings(model="fast")}
 # the upscaled-geometry rows that get a `reference AO on:` row (their passes, the reference's AO)
 BOUND_ON = ("LR + fast network, LR AO 16", "LR + quality network, LR AO 16", "LR + bilinear (LR AO 16)",
             "LR + bicubic (LR AO 16)")
@@ -284,16 +286,20 @@ def evaluate(name: str, size, frames: int, degrees: float, scored: list[int], lo
             geometry = method.split(" (LR AO")[0].split(", LR AO")[0]
             add(f"reference AO on: {geometry} geometry", "bound", float(np.median(ts[method])),
                 with_reference_ao(outs[method]))
-    if 0 in ref:   # a still: `--accumulate 16` jittered AO sub-frames of frame 1's camera
-        for acc in (1, 16):
-            t0 = time.perf_counter()
-            g = SRRenderer(vol, iso, [cams[0]], SRSettings(sr="ao", accumulate=acc)).render(0, vector=False).gbuffer
-            secs = time.perf_counter() - t0
-            m = frame_metrics(enc(g), ref[0])
-            m = {k: round(float(m[k]), 3) for k in KEYS}
-            rows.append(dict(method=f"still: HR + AO bilateral, accumulate {acc}", kind="still",
-                             seconds_per_frame=round(secs, 4), metrics=m, metrics_before_17={}, metrics_17_on=m))
-            log(f"{name} still accumulate {acc}: {secs:.3f} s, colour {m['colour_psnr']:.2f} dB")
+    if 0 in ref:   # a still: `--accumulate 16` jittered sub-frames of frame 1's camera
+        for label, settings in STILLS.items():
+            if settings.geometry_network and not any(rend.settings.geometry_network for rend in pipelines.values()):
+                continue   # (the network's stills with the network's rows)
+            for acc in (1, 16):
+                t0 = time.perf_counter()
+                g = SRRenderer(vol, iso, [cams[0]], dataclasses.replace(settings, accumulate=acc)).render(
+                    0, vector=False).gbuffer
+                secs = time.perf_counter() - t0
+                m = frame_metrics(enc(g), ref[0])
+                m = {k: round(float(m[k]), 3) for k in KEYS}
+                rows.append(dict(method=f"still: {label}, accumulate {acc}", kind="still",
+                                 seconds_per_frame=round(secs, 4), metrics=m, metrics_before_17={}, metrics_17_on=m))
+                log(f"{name} still {label} accumulate {acc}: {secs:.3f} s, colour {m['colour_psnr']:.2f} dB")
     front = pareto([r for r in rows if r["kind"] not in ("still", "bound")])
     return dict(volume=name, iso=iso, rows=rows, pareto_colour_psnr=front, voxels=list(vol.values.shape),
                 flicker_frames=[t + 1 for t in pairs], reference_flicker=mean_flicker(ref),

@@ -399,6 +399,13 @@ def test_a_new_scene_renders_full_res_geometry_with_upscaled_ao_by_default(addon
     settings = addon.operators.bridge.scene_sr_settings(bpy.context.scene)
     assert (settings.network_ao, settings.ao_rays) == ("inferred", 8)
     s.ray_cast_ao, s.ao_rays = True, 16
+    assert settings.network_geometry == core.network_geometry == "accumulated"   # Accumulate Geometry on
+    s.accumulate_geometry, s.accumulate = False, 16
+    assert addon.operators.bridge.scene_sr_settings(bpy.context.scene).network_geometry == "network"
+    assert addon.operators.bridge.scene_sr_settings(bpy.context.scene).accumulate == 16   # (Ray-cast AO on)
+    s.model = "BILINEAR"   # no jittered sub-frames for a classical upscaler
+    assert addon.operators.bridge.scene_sr_settings(bpy.context.scene).accumulate == 1
+    s.model, s.accumulate_geometry, s.accumulate = "FAST", True, 1
 
 
 def test_a_file_saved_before_the_defaults_changed_renders_as_it_did(addon, tmp_path, capsys):
@@ -412,7 +419,7 @@ def test_a_file_saved_before_the_defaults_changed_renders_as_it_did(addon, tmp_p
 
     def reopen_as_old(version=0, **set_props):
         s = bpy.context.scene.isosr
-        for name in ("model", "ao_rays", "edge_ssaa", "ray_cast_ao"):
+        for name in ("model", "ao_rays", "edge_ssaa", "ray_cast_ao", "accumulate_geometry"):
             s.property_unset(name)
         for name, value in set_props.items():
             setattr(s, name, value)
@@ -440,18 +447,21 @@ def test_a_file_saved_before_the_defaults_changed_renders_as_it_did(addon, tmp_p
     assert (old.model, old.ao_rays, old.edge_ssaa, old.ray_cast_ao) == (bridge.DEFAULT_UPSCALER, 16, 0, False)
     old = reopen_as_old(version=2, model="FAST")                 # before the networks' AO was ray-cast
     assert (old.model, old.edge_ssaa, old.ray_cast_ao) == ("FAST", 2, False)
+    old = reopen_as_old(version=3, model="FAST")                 # before the networks' geometry took the hits
+    assert (old.model, old.ray_cast_ao, old.accumulate_geometry) == ("FAST", True, False)
     old = reopen_as_old(model="AO_BILATERAL")                    # set by the user: kept, its rays pinned
     assert (old.model, old.ao_rays) == ("AO_BILATERAL", 8)
     bpy.context.scene.render.engine = "CYCLES"                  # not an IsoSR scene: the current defaults
     old = reopen_as_old()
     assert (old.model, old.ao_rays) == (bridge.DEFAULT_UPSCALER, 16)
     bpy.context.scene.render.engine = "ISOSR"
-    for name in ("model", "ao_rays", "edge_ssaa", "ray_cast_ao"):   # saved now: the current defaults
+    for name in ("model", "ao_rays", "edge_ssaa", "ray_cast_ao", "accumulate_geometry"):   # saved now: the defaults
         bpy.context.scene.isosr.property_unset(name)
     bpy.ops.wm.save_as_mainfile(filepath=blend)
     bpy.ops.wm.open_mainfile(filepath=blend)
     now = bpy.context.scene.isosr
-    assert (now.model, now.ao_rays, now.edge_ssaa, now.ray_cast_ao) == (bridge.DEFAULT_UPSCALER, 16, 2, True)
+    assert (now.model, now.ao_rays, now.edge_ssaa, now.ray_cast_ao, now.accumulate_geometry) == (
+        bridge.DEFAULT_UPSCALER, 16, 2, True, True)
 
 
 def test_panels_draw_existing_properties_and_operators(addon, tmp_path):

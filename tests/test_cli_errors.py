@@ -75,6 +75,10 @@ def test_anisotropic_rotated_transform_is_kept(tmp_path):
     (["render", NUT, "--iso", "1", "--size", "8x8", "--edge-ssaa", "-1"], "edge supersampling must be an integer"),
     (["render", NUT, "--iso", "1", "--size", "8x8", "--upscale", "bilinear", "--edge-ssaa", "3"],
      "--edge-ssaa: only with --sr ao"),
+    (["render", NUT, "--iso", "1", "--size", "8x8", "--upscale", "bilinear", "--accumulate", "4"],
+     "--accumulate: with --sr ao, or a geometry network"),
+    (["render", NUT, "--iso", "1", "--size", "8x8", "--model", "fast", "--network-ao", "rays",
+      "--network-geometry", "network", "--accumulate", "4"], "--accumulate: with --sr ao, or a geometry network"),
     (["gbuffer", NUT, "--iso", "1", "--size", "8x8", "--camera", "missing.json"], "camera file not found"),
 ])
 def test_cli_errors_are_one_line(tmp_path, capsys, args, msg):

@@ -426,6 +426,12 @@ def test_accumulated_network_geometry_converges_on_a_still_camera_and_a_cut_rese
     assert last[1] < 1e-3 * network[1], (last, network)   # the network leaves covered pixels at the background
     assert last[2] <= network[2], (last, network)   # pixels are covered, never uncovered (misses do not reproject)
     np.testing.assert_array_equal(acc._state[1], net._state[1])   # the recurrence: the network's own output
+    # a still's `accumulate` 16: the 16 jittered ray-casts in one frame, the network once
+    still = err(SRRenderer(blocks, 0.5, [cam], SRSettings(model="fast", ao=False, accumulate=16)).render(
+        0, vector=False).gbuffer)
+    assert still[0] < 0.65 * first[0] and still[1] < 1e-3 * first[1], (still, first)
+    with pytest.raises(pipeline.IsoSRError, match="more than 1 needs a geometry network's accumulated"):
+        SRRenderer(blocks, 0.5, [cam], SRSettings(upscale="bilinear", accumulate=16))
 
     far = orbit(blocks, 1, 96, 72, distance=2.2, azimuth_start=120.0)[0]   # a 90-degree jump: a cut
     cut = SRRenderer(blocks, 0.5, [cam] * 17 + [far], SRSettings(model="fast", ao=False))
