@@ -16,7 +16,7 @@ STAMP313 := $(VENV313)/.installed
 TRAIN_STAMP := $(VENV)/.installed-train
 TRAIN := $(PY) -m isosr_addon.training
 
-.PHONY: setup demo test bench train train-fast train-ao extension clean
+.PHONY: setup demo test bench train train-fast train-ao train-quality extension clean
 
 $(STAMP): requirements.txt pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -74,12 +74,17 @@ $(TRAIN_STAMP): $(STAMP) requirements-train.txt
 	$(PY) -m pip install --quiet -r requirements-train.txt
 	touch $(TRAIN_STAMP)
 
-# Reproduces the shipped models from scratch: dataset (cached under ~/.cache/isosr, resumable), both networks
-# (checkpointed, resumable), ONNX export with the parity check, evaluation, figures and model cards in models/.
+# Reproduces the shipped model from scratch: dataset (cached under ~/.cache/isosr, resumable), the fast network
+# (checkpointed, resumable), ONNX export with the parity check, evaluation, figures and model card in models/.
 train: train-fast train-ao
+
+# The quality network (Weiss et al.'s), no longer shipped: below the fast one on colour at 12-16x its time (README,
+# "Models"). This puts models/isosr_quality_x4.onnx back, which `--model quality` then runs.
+train-quality: $(TRAIN_STAMP)
+	$(TRAIN) dataset
 	$(TRAIN) train --arch quality
 	$(TRAIN) export quality
-	$(TRAIN) evaluate
+	$(TRAIN) evaluate --networks fast quality
 
 # The AO network of `render --sr ao --ao-upscale network` (isosr_addon/training/aonet.py; resumable steps).
 train-ao: $(TRAIN_STAMP)

@@ -6,7 +6,7 @@ Methods, each rendering all frames of the path in order (networks carry their re
 - `raycast AO k`: ray-caster at full size, 1 sample per pixel, k AO rays; `raycast no AO`: without AO; `..., edge
   AA`: the same with 2x2 samples at the edge pixels (`--edge-ssaa`, the geometry of the `HR + AO` rows);
 - `LR + nearest|bilinear|bicubic`: pipeline with classical upscaling (AO rendered at LR with 64 rays);
-- `LR + fast|quality`: pipeline with the network (LR passes + flow + warp + inference + shading);
+- `LR + fast`: pipeline with the network (LR passes + flow + warp + inference + shading);
 - `HR + AO ...` (`--sr ao`): geometry ray-cast at full size, AO at 1/4 size upscaled (bilinear, or jittered,
   accumulated and joint-bilateral filtered; aosr.py), 8 AO rays per sample;
 - `Cycles k spp`: Cycles on the Volume-to-Mesh isosurface, AO pass with the same distance.
@@ -99,7 +99,7 @@ AO_SR_METHODS = {   # --sr ao at equal rays: the classical baseline and the accu
 }
 
 
-def pipeline_methods(classical=("nearest", "bilinear", "bicubic"), networks=("fast", "quality"),
+def pipeline_methods(classical=("nearest", "bilinear", "bicubic"), networks=("fast",),
                      ao_sr=tuple(AO_SR_METHODS)) -> list[tuple[str, str, SRSettings]]:
     """(method name, kind, settings) of every pipeline method the bench runs."""
     return ([(f"LR + {m}", "classical", SRSettings(upscale=m)) for m in classical] +
@@ -107,7 +107,7 @@ def pipeline_methods(classical=("nearest", "bilinear", "bicubic"), networks=("fa
             [(m, "ao-sr", AO_SR_METHODS[m]) for m in ao_sr])
 
 
-def run_bench(volume, iso: float, cameras, ao_counts=(16, 64, 256), networks=("fast", "quality"),
+def run_bench(volume, iso: float, cameras, ao_counts=(16, 64, 256), networks=("fast",),
               classical=("nearest", "bilinear", "bicubic"), cycles_samples=(1, 4, 16, 64), runs: int = 3,
               slow_seconds: float = 120.0, log=print, ao_sr=tuple(AO_SR_METHODS)) -> dict:
     N = len(cameras)

@@ -197,7 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--factor", type=int, default=S.factor,
                    help=f"upscaling factor (default {S.factor}; models exist for 4)")
     m.add_argument("--model",
-                   help=f"--sr geometry: fast, fast_int8 (8-bit), quality, or the path of an .onnx model "
+                   help=f"--sr geometry: fast, fast_int8 (8-bit), or the path of an .onnx model "
                         f"(default {S.model}); naming one picks --sr geometry")
     m.add_argument("--upscale", choices=("nearest", "bilinear", "bicubic"),
                    help="--sr geometry: classical upscaling instead of a network (AO rendered at LR and "
@@ -285,7 +285,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--ao-counts", type=_ints, default=(16, 64, 256), help="reference AO rays (default 16,64,256)")
     b.add_argument("--cycles-samples", type=_ints, default=(1, 4, 16, 64),
                    help="Cycles samples per pixel (default 1,4,16,64; 0 skips Cycles)")
-    b.add_argument("--networks", type=lambda t: tuple(x for x in t.split(",") if x), default=("fast", "quality"))
+    b.add_argument("--networks", type=lambda t: tuple(x for x in t.split(",") if x), default=("fast",))
     i = sub.add_parser("info", help="grids, transform and value range of a .vdb file")
     i.add_argument("volume")
     i.add_argument("--grid")

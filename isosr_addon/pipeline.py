@@ -52,7 +52,7 @@ from .volume import Volume
 
 @dataclass(frozen=True)
 class SRSettings:
-    """What a render computes. model: 'fast', 'quality' or an .onnx path; upscale: a classical method instead."""
+    """What a render computes. model: 'fast', 'fast_int8' or an .onnx path; upscale: a classical method instead."""
 
     factor: int = 4
     sr: str = "geometry"       # what is super-resolved: "geometry" (all passes) or "ao" (AO only, aosr.py)

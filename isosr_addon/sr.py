@@ -160,7 +160,7 @@ def warp_previous_lr(hr: np.ndarray, flow_lr: np.ndarray, factor: int,
 
 
 def model_path(name: str) -> str:
-    """A shipped model's .onnx by name ('fast', 'quality') or a path to an .onnx file."""
+    """A shipped model's .onnx by name ('fast', 'fast_int8') or a path to an .onnx file."""
     if name.endswith(".onnx") or os.sep in name:
         path = name
     else:
@@ -168,7 +168,9 @@ def model_path(name: str) -> str:
     if not os.path.exists(path):
         shipped = sorted(f[6:-8] for f in os.listdir(MODELS_DIR) if f.startswith("isosr_") and f.endswith("_x4.onnx")) \
             if os.path.isdir(MODELS_DIR) else []
-        raise IsoSRError(f"model not found: {path} (shipped models: {', '.join(shipped) or 'none'})")
+        why = " (the quality network is no longer shipped: it was below the fast one on colour at many times " \
+              "its time; `make train-quality` trains it)" if name == "quality" else ""
+        raise IsoSRError(f"model not found: {path}{why} (shipped models: {', '.join(shipped) or 'none'})")
     return path
 
 

@@ -275,8 +275,10 @@ def scene_sr_settings(scene, depsgraph=None):
 
 
 # the Upscaler property's items -> SRSettings fields
-UPSCALER_MODES = {"FAST": dict(model="fast"), "FAST_INT8": dict(model="fast_int8"), "QUALITY": dict(model="quality"),
+UPSCALER_MODES = {"FAST": dict(model="fast"), "FAST_INT8": dict(model="fast_int8"),
                   "BILINEAR": dict(upscale="bilinear"), "AO_BILATERAL": dict(sr="ao", ao_upscale="bilateral")}
+# Upscaler items no longer offered, by the number a file stores -> (what it was, the item it gets on load)
+DROPPED_UPSCALERS = {2: ("Quality", "FAST")}   # below the fast network on colour (README, "Models")
 # a new scene's Upscaler: the mode on this CPU's time-vs-colour front on every held-out volume (README,
 # bench/ao_sr_1080.json), as the CLI's default --sr
 DEFAULT_UPSCALER = "AO_BILATERAL"
@@ -308,6 +310,10 @@ def keep_old_defaults(scene) -> list[str]:
     nothing for a current file or a scene of another render engine (it takes the new defaults)."""
     s = scene.isosr
     kept = []
+    if s.get("model") in DROPPED_UPSCALERS:   # whatever the engine: the property must read as an item
+        was, now = DROPPED_UPSCALERS[s.get("model")]
+        s.model = now
+        kept.append(f"model = {now!r} (the {was} network is no longer shipped)")
     if scene.render.engine == "ISOSR":
         for version in range(s.settings_version, SETTINGS_VERSION):
             for name, value in OLD_DEFAULTS.get(version, {}).items():

@@ -70,15 +70,15 @@ class IsoSRSettings(bpy.types.PropertyGroup):
         ("RAYCAST", "IsoSR ray-caster", "Ray-cast the grid directly (fast, exact isosurface)"),
         ("CYCLES", "Cycles", "Render a Volume to Mesh isosurface with Cycles at low resolution")])
     factor: EnumProperty(name="Factor", default="4", items=[("4", "4x", "Render at 1/4 size and upscale 4x")])
+    # numbered as files store them: 2 was the Quality network, no longer shipped (bridge.DROPPED_UPSCALERS)
     model: EnumProperty(name="Upscaler", default=DEFAULT_UPSCALER, items=[
-        ("FAST", "Fast", "Fast network (CPU friendly)"),
+        ("FAST", "Fast", "Fast network (CPU friendly)", 0),
         ("FAST_INT8", "Fast (8-bit)", "The fast network quantized to 8-bit integers: faster inference on CPUs, "
-                                     "colour within a tenth of a dB of Fast (models/README.md)"),
-        ("QUALITY", "Quality", "Quality network (the paper's, slower)"),
-        ("BILINEAR", "Bilinear", "No network: bilinear upscaling, AO ray-cast at low resolution"),
+                                     "colour within a tenth of a dB of Fast (models/README.md)", 1),
+        ("BILINEAR", "Bilinear", "No network: bilinear upscaling, AO ray-cast at low resolution", 3),
         ("AO_BILATERAL", "Full-res Geometry, AO Upscaled",
          "Geometry ray-cast at full size (exact); only AO sampled at 1/4 size, jittered, accumulated over "
-         "frames and upscaled by a joint bilateral filter")])
+         "frames and upscaled by a joint bilateral filter", 4)])
     ao_rays: IntProperty(name="AO Rays", default=16, min=1, max=256,
                          description="Full-res geometry modes: AO rays per sample (one sample per 4x4 pixels); "
                                      "network upscalers with Ray-cast AO: per low-res pixel")

@@ -68,13 +68,9 @@ PIPELINE = {
     "LR + bilinear, accumulated AO 16": SRSettings(upscale="bilinear", classical_ao="accumulated", ao_rays=16),
     "LR + bilinear, accumulated geometry and AO 16": SRSettings(
         upscale="bilinear", classical_ao="accumulated", classical_geometry="accumulated", ao_rays=16),
-    "LR + quality network": SRSettings(model="quality", network_ao="inferred", network_geometry="network"),
-    "LR + quality network, LR AO 16": SRSettings(model="quality", network_ao="rays", ao_rays=16,
-                                                 network_geometry="network"),
 }
 # the geometry network rows with measured AO, against the classical upscalers given the same LR AO rays
-AGAINST_CLASSICAL = {f"LR + {net} network, LR AO 16": ("LR + bilinear (LR AO 16)", "LR + bicubic (LR AO 16)")
-                     for net in ("fast", "quality")}
+AGAINST_CLASSICAL = {"LR + fast network, LR AO 16": ("LR + bilinear (LR AO 16)", "LR + bicubic (LR AO 16)")}
 # the accumulated AO (16 rays a block a frame, the same rays): against those and the bilinear upscaler given it
 AGAINST_CLASSICAL["LR + fast network, accumulated AO 16"] = (
     "LR + bilinear (LR AO 16)", "LR + bicubic (LR AO 16)", "LR + bilinear, accumulated AO 16")
@@ -85,8 +81,7 @@ AGAINST_CLASSICAL["LR + fast network, accumulated geometry and AO 16"] = (
 # stills: frame 1's camera alone, 1 and 16 jittered sub-frames (`--accumulate`)
 STILLS = {"HR + AO bilateral": SRSettings(sr="ao"), "LR + fast network": SRSettings(model="fast")}
 # the upscaled-geometry rows that get a `reference AO on:` row (their passes, the reference's AO)
-BOUND_ON = ("LR + fast network, LR AO 16", "LR + quality network, LR AO 16", "LR + bilinear (LR AO 16)",
-            "LR + bicubic (LR AO 16)")
+BOUND_ON = ("LR + fast network, LR AO 16", "LR + bilinear (LR AO 16)", "LR + bicubic (LR AO 16)")
 RAYCAST_AO = (8, 16, 64)
 EDGE_SSAA = SRSettings().edge_ssaa   # the ray-cast rows with and without it: the AO modes' geometry has it
 SHADING = SRSettings().shading

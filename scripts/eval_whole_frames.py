@@ -42,7 +42,7 @@ def main():
                                              ao_samples=128), near, far, with_ao=True)
         lr = [network_channels(g, near, far) for g in lrs]
         preds = {"bilinear": sr.upscale_passes(lr[1], lrs[1].ao, 4, "bilinear")}
-        for m in ("fast", "quality"):
+        for m in ("fast",):   # (the quality network is no longer shipped)
             model = sr.SRModel(m)
             first = model.run(lr[0], np.zeros((6, 240, 320), np.float32))
             preds[m] = model.run(lr[1], sr.warp_previous_lr(first, flow, 4))

@@ -124,7 +124,7 @@ def check(zips: list[str], files: list[str]) -> None:
         want = sorted(f for f in files if wheel_platform(f) == plat)
         if got != want or len(want) != len(PACKAGES) * len(PYTHONS):
             raise SystemExit(f"extension: {os.path.basename(z[0])} holds wheels {got}, expected {want}")
-        for needed in ("models/isosr_fast_x4.onnx", "models/isosr_quality_x4.onnx", "__init__.py",
+        for needed in ("models/isosr_fast_x4.onnx", "__init__.py",
                        "isosr_addon/kernels.py", "blender_manifest.toml"):
             if needed not in names:
                 raise SystemExit(f"extension: {os.path.basename(z[0])} lacks {needed}")

@@ -462,6 +462,12 @@ def test_a_file_saved_before_the_defaults_changed_renders_as_it_did(addon, tmp_p
     now = bpy.context.scene.isosr
     assert (now.model, now.ao_rays, now.edge_ssaa, now.ray_cast_ao, now.accumulate_geometry) == (
         bridge.DEFAULT_UPSCALER, 16, 2, True, True)
+    capsys.readouterr()
+    now["model"] = 2   # a file that chose the Quality network, no longer shipped: it reads as Fast, said so
+    bpy.ops.wm.save_as_mainfile(filepath=blend)
+    bpy.ops.wm.open_mainfile(filepath=blend)
+    assert bpy.context.scene.isosr.model == "FAST"
+    assert "model = 'FAST' (the Quality network is no longer shipped)" in capsys.readouterr().out
 
 
 def test_panels_draw_existing_properties_and_operators(addon, tmp_path):

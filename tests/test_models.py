@@ -26,11 +26,19 @@ DEMO = os.path.join(ROOT, "demo_data", "vtk_nut.vdb")
 DEMO_ISO = 135.44
 
 
-def test_the_fast_and_quality_models_are_shipped():
+def test_the_fast_models_are_shipped_and_the_quality_one_is_refused_in_one_line(tmp_path, capsys):
+    """The quality network was dropped (README, "Models"): `--model quality` says so and what to do."""
     names = {os.path.basename(c) for c in CARDS}
-    assert {"isosr_fast_x4.json", "isosr_quality_x4.json"} <= names
+    assert {"isosr_fast_x4.json", "isosr_fast_int8_x4.json"} <= names and "isosr_quality_x4.json" not in names
     for c in CARDS:
         assert os.path.exists(c[:-5] + ".onnx")
+    from isosr_addon.cli import main
+
+    assert main(["render", DEMO, "--iso", str(DEMO_ISO), "--size", "32x24", "--model", "quality",
+                 "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "no longer shipped" in err and "make train-quality" in err and "\n" not in err
+    assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())
 
 
 @pytest.fixture(scope="module")
@@ -141,7 +149,7 @@ def test_network_beats_bilinear_at_silhouettes_on_the_held_out_demo_volume(card_
     assert np.abs(out[4] - gt[4])[covered].mean() < 0.5 * np.abs(bil[4] - gt[4])[covered].mean()   # depth
 
 
-@pytest.mark.parametrize("name,reach", [("fast", 8), ("quality", 11)])
+@pytest.mark.parametrize("name,reach", [("fast", 8)])
 def test_receptive_field_in_lr_pixels(name, reach):
     """One LR pixel changed: the HR outputs that move reach at most +-reach LR pixels from it, in rows or columns
     (models/README.md)."""

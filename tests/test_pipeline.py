@@ -134,8 +134,8 @@ def test_odd_sizes_give_exact_output_sizes(nut):
     assert np.isfinite(f.combined).all() and np.isfinite(f.gbuffer.depth).all()
 
 
-@pytest.mark.parametrize("model", ["fast", "quality"])
-def test_tiled_equals_untiled(nut, model):   # both models are shipped: a missing one fails here
+@pytest.mark.parametrize("model", ["fast", "fast_int8"])
+def test_tiled_equals_untiled(nut, model):   # both are shipped: a missing one fails here
     cams = orbit(nut, 3, 300, 220)
     whole = SRRenderer(nut, ISO, cams, SRSettings(model=model))
     tiled = SRRenderer(nut, ISO, cams, SRSettings(model=model, tile=24, tile_overlap=32))

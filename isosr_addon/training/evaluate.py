@@ -31,7 +31,7 @@ from .dataset import FACTOR, default_cache_dir, load_split
 
 BORDER = 16
 BASELINES = ("nearest", "bilinear", "bicubic")
-NETWORKS = ("fast", "quality")
+NETWORKS = ("fast",)   # the shipped ones ("quality": `make train-quality`)
 
 
 def run_sequence(method, lr: np.ndarray, lr_ao: np.ndarray, flow: np.ndarray) -> np.ndarray:
