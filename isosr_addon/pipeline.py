@@ -80,7 +80,9 @@ class SRSettings:
     # "accumulated" as a network's (ao_rays rays; the bench's baseline at equal rays, not offered by the CLI)
     classical_ao: str = "interpolated"
     # a geometry network's geometry: "accumulated" (Accumulation): the same jittered ray-cast's hits, kept over
-    # frames, resolved into the network's geometry where they land (resolve.py); "network": its output as it is
+    # frames, resolved into the network's geometry where they land (resolve.py; against "network" on the held-out
+    # volumes at 1080p: colour +0.8..+2.1 dB, normals +0.9..+2.6 dB, flicker 1.03-1.29x the reference's against
+    # 1.11-1.74x, at 1.08-1.21x the time; bench/geometry_resolve_1080.json); "network": its output as it is
     network_geometry: str = "accumulated"
     classical_geometry: str = "interpolated"   # "accumulated": as a network's (the bench's baseline only)
     resolve: ResolveSettings = field(default_factory=ResolveSettings)
