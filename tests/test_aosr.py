@@ -594,7 +594,8 @@ def test_render_cli_ao_mode_writes_exact_geometry(tmp_path):
         np.testing.assert_array_equal(a["ViewLayer.Normal.X"], b["ViewLayer.Normal.X"])
         ao = a["ViewLayer.Ambient Occlusion.R"]
         assert np.all(np.isfinite(ao)) and ao.min() >= 0 and ao.max() <= 1
-    assert main(["render", *args, "--model", "fast", "--accumulate", "4", "--out", str(tmp_path / "x")]) == 2
+    # --accumulate is for --sr ao and the networks' accumulation (test_pipeline), not a classical upscaler
+    assert main(["render", *args, "--upscale", "bilinear", "--accumulate", "4", "--out", str(tmp_path / "x")]) == 2
 
 
 def test_space_to_depth_round_trip_and_layout():

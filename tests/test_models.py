@@ -28,7 +28,7 @@ DEMO_ISO = 135.44
 
 def test_the_fast_models_are_shipped_and_the_quality_one_is_refused_in_one_line(tmp_path, capsys):
     """The quality network was dropped (README, "Models"): `--model quality` says so and what to do."""
-    names = {os.path.basename(c) for c in CARDS}
+    names = {os.path.basename(c) for c in glob.glob(os.path.join(ROOT, "models", "isosr_*_x4.json"))}
     assert {"isosr_fast_x4.json", "isosr_fast_int8_x4.json"} <= names and "isosr_quality_x4.json" not in names
     for c in CARDS:
         assert os.path.exists(c[:-5] + ".onnx")
