@@ -21,7 +21,7 @@ from .passes import GBuffer
 @dataclass(frozen=True)
 class ResolveSettings:
     """How kept samples replace upscaled geometry. Picked on training volumes at 640x360, 1-degree orbits
-    (niivue_ct_head / aneurism, the fast network, frames 17-23): normals +2.42 / +2.45 dB, colour +2.17 / +1.75 dB
+    (niivue_ct_head / aneurism, the fast network, frames 17-23): normals +2.42 / +2.45 dB, colour +2.15 / +1.75 dB
     over the network's geometry; nearest-pixel replacement without the neighbours and the prior gave +1.45 / +1.71,
     sigma 0.7 or 1.0 less, a prior of 0.6-2.0 less (/tmp trial recorded in the note of this change)."""
 
