@@ -949,6 +949,22 @@ def warp_previous_kernel(prev, flow_lr, factor, row0, col0, out):
                 out[ch, rb, cb] = v   # the mask interpolates linearly: 2 * lerp(0.5 m + 0.5) - 1 = lerp(m)
 
 
+@nb.njit(nogil=NOGIL, cache=True, error_model="numpy")
+def project_point(px, py, pz, rot, cam, focal, cx, cy, H, W):
+    """World point (px, py, pz) in an H x W frame of the camera (rot, cam, focal, cx, cy): raster position (col,
+    row) (pixel (r, c)'s centre at (c, r); the nearest pixel is floor(x + 0.5)) and view depth z; col = row = -1
+    behind the camera or outside the frame. The one projection of every kept sample (AO and geometry)."""
+    qx, qy, qz = px - cam[0], py - cam[1], pz - cam[2]
+    z = -(rot[0, 2] * qx + rot[1, 2] * qy + rot[2, 2] * qz)
+    if not z > 0.0:
+        return -1.0, -1.0, z
+    col = cx + focal * (rot[0, 0] * qx + rot[1, 0] * qy + rot[2, 0] * qz) / z - 0.5
+    row = H - (cy + focal * (rot[0, 1] * qx + rot[1, 1] * qy + rot[2, 1] * qz) / z) - 0.5
+    if not (col > -0.5 and col < W - 0.5 and row > -0.5 and row < H - 0.5):
+        return -1.0, -1.0, z
+    return col, row, z
+
+
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
 def splat_targets_kernel(points, normals, pos, nrm, cov, depth, focal, rot, cam, cx, cy, plane_tol, normal_tol,
                          eidx, epos, enrm, edep, esurf, target):
@@ -961,15 +977,8 @@ def splat_targets_kernel(points, normals, pos, nrm, cov, depth, focal, rot, cam,
     use_edges = eidx.shape[0] == H and eidx.shape[1] == W
     for k in nb.prange(points.shape[0]):
         target[k] = -1
-        qx, qy, qz = points[k, 0] - cam[0], points[k, 1] - cam[1], points[k, 2] - cam[2]
-        xc = rot[0, 0] * qx + rot[1, 0] * qy + rot[2, 0] * qz
-        yc = rot[0, 1] * qx + rot[1, 1] * qy + rot[2, 1] * qz
-        zc = rot[0, 2] * qx + rot[1, 2] * qy + rot[2, 2] * qz
-        if not -zc > 0.0:
-            continue
-        col = cx + focal * xc / -zc - 0.5
-        row = H - (cy + focal * yc / -zc) - 0.5
-        if not (col > -0.5 and col < W - 0.5 and row > -0.5 and row < H - 0.5):
+        col, row, z = project_point(points[k, 0], points[k, 1], points[k, 2], rot, cam, focal, cx, cy, H, W)
+        if col < -0.5:
             continue
         c = int(math.floor(col + 0.5))
         r = int(math.floor(row + 0.5))
@@ -1592,13 +1601,9 @@ def project_samples_kernel(points, normals, focal, rot, cam, cx, cy, H, W, col, 
     or facing away from it (the surface point is then hidden behind its own surface)."""
     for k in nb.prange(points.shape[0]):
         target[k] = -1
-        qx, qy, qz = points[k, 0] - cam[0], points[k, 1] - cam[1], points[k, 2] - cam[2]
-        zk = -(rot[0, 2] * qx + rot[1, 2] * qy + rot[2, 2] * qz)
-        if not zk > 0.0 or normals[k, 0] * qx + normals[k, 1] * qy + normals[k, 2] * qz >= 0.0:
-            continue
-        x = cx + focal * (rot[0, 0] * qx + rot[1, 0] * qy + rot[2, 0] * qz) / zk - 0.5
-        y = H - (cy + focal * (rot[0, 1] * qx + rot[1, 1] * qy + rot[2, 1] * qz) / zk) - 0.5
-        if not (x > -0.5 and x < W - 0.5 and y > -0.5 and y < H - 0.5):
+        x, y, zk = project_point(points[k, 0], points[k, 1], points[k, 2], rot, cam, focal, cx, cy, H, W)
+        if x < -0.5 or normals[k, 0] * (points[k, 0] - cam[0]) + normals[k, 1] * (points[k, 1] - cam[1]) + \
+                normals[k, 2] * (points[k, 2] - cam[2]) >= 0.0:
             continue
         col[k], row[k], z[k] = x, y, zk
         target[k] = int(math.floor(y + 0.5)) * W + int(math.floor(x + 0.5))
@@ -1636,12 +1641,15 @@ def front_samples_kernel(target, z, cov, depth, hidden_tol, front, band_start, o
 
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")
-def splat_geometry_kernel(order, band_start, target, col, row, z, normals, front, cov, depth, front_tol, sigma, acc):
+def splat_geometry_kernel(order, band_start, target, col, row, z, normals, front, cov, depth, normal, front_tol,
+                          sigma, acc):
     """Each kept sample (front_samples_kernel's bands) into acc (H, W, 5) = sums of weight, weight x (depth,
     normal xyz) at its nearest pixel and that pixel's 8 neighbours, weighted by a Gaussian (sigma pixels) of the
     distance from its raster position to the pixel centre, where it lies within front_tol of the pixel's front
-    depth (its nearest sample's; else the upscaled depth where it covers). Even bands, then odd ones, in
-    parallel; within a band in order, so the sums do not depend on the threads."""
+    depth (its nearest sample's; else the upscaled depth where it covers). A sample's normal carries to a
+    neighbour the upscaled normal's change between the two pixels (normal (H, W, 3), where it covers both), so
+    the upscaler keeps the detail within the window and the samples correct its offset. Even bands, then odd
+    ones, in parallel; within a band in order, so the sums do not depend on the threads."""
     H, W = cov.shape
     bands = band_start.shape[0] - 1
     for parity in range(2):
@@ -1663,10 +1671,12 @@ def splat_geometry_kernel(order, band_start, target, col, row, z, normals, front
                         if zk > f * (1.0 + front_tol):
                             continue
                         w = wr * math.exp(-0.5 * (col[k] - c) ** 2 / (sigma * sigma))
+                        moved = cov[r, c] > 0.0 and cov[r0, c0] > 0.0
                         acc[r, c, 0] += w
                         acc[r, c, 1] += w * zk
                         for a in range(3):
-                            acc[r, c, 2 + a] += w * normals[k, a]
+                            n = normals[k, a] + (normal[r, c, a] - normal[r0, c0, a] if moved else 0.0)
+                            acc[r, c, 2 + a] += w * n
 
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")

@@ -8,7 +8,7 @@ from isosr_addon.pipeline import jittered_lr_camera
 from isosr_addon.raycast import render_gbuffer
 from isosr_addon.resolve import GeometryHistory, ResolveSettings, resolve_geometry
 
-from conftest import block_volume
+from conftest import SPHERE_C, block_volume, camera_towards
 
 # blocks on a floor: flat faces at several slants, silhouettes and depth steps
 BLOCKS = block_volume((48, 48, 32), [((0, 0, 0), (48, 48, 6)), ((8, 8, 6), (20, 20, 24)),
@@ -21,11 +21,11 @@ def cameras(frames, degrees):
                       elevation=35.0, distance=2.2)
 
 
-def history_of(cams, rs=ResolveSettings()):
+def history_of(cams, rs=ResolveSettings(), volume=BLOCKS, iso=0.5):
     """The hits of each camera's jittered LR ray-cast (phase = its index), as a render keeps them."""
     h = GeometryHistory()
     for i, cam in enumerate(cams):
-        g = render_gbuffer(BLOCKS, jittered_lr_camera(cam, 4, i)[0], 0.5)
+        g = render_gbuffer(volume, jittered_lr_camera(cam, 4, i)[0], iso)
         hit = g.coverage > 0
         h = h.with_samples(g.position[hit], g.normal[hit], rs.history)
     return h
@@ -121,3 +121,31 @@ def test_an_empty_history_or_frame_changes_nothing():
     turned = dataclasses.replace(away, matrix_world=away.matrix_world @ np.diag([-1.0, 1.0, -1.0, 1.0]))
     assert resolve_geometry(g, turned, history_of([cam] * 4), ResolveSettings()) == 0
     np.testing.assert_array_equal(g.normal, ref.normal)
+
+
+def test_the_upscaler_s_detail_is_kept_and_only_its_offset_corrected(sphere):
+    """On a sphere, where the normal turns from pixel to pixel, an upscaler whose normals are exact but for a
+    constant offset b keeps its detail: a sample carries to a neighbour the upscaled normal's change between
+    them, so every pixel's error stays along b (a mean of the neighbours' samples would add the curvature's,
+    about 0.02 a pixel here), and shrinks to 0.3 / 1.3 of b where a pixel has a sample of its own
+    (samples of 4 jitter phases: one pixel in four)."""
+    cam = camera_towards(SPHERE_C, (0.3, 0.4, 1.0), 9.0, width=96, height=96)
+    exact = render_gbuffer(sphere, cam, 0.0)
+    b = np.array([0.05, -0.03, 0.04], np.float32)
+    covered = exact.coverage > 0
+    g = dataclasses.replace(exact, normal=exact.normal + b * covered[..., None], coverage=exact.coverage.copy())
+    own = np.zeros(exact.shape, bool)
+    for phase in range(4):
+        own[jittered_lr_camera(cam, 4, phase)[1]::4, jittered_lr_camera(cam, 4, phase)[2]::4] = True
+    resolve_geometry(g, cam, history_of([cam] * 4, volume=sphere, iso=0.0), ResolveSettings())
+    inner = exact.coverage >= 1.0
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            inner &= np.roll(np.roll(exact.coverage, dr, 0), dc, 1) >= 1.0
+    assert inner.sum() > 2000
+    err = (g.normal - exact.normal)[inner]
+    along = err @ b / np.linalg.norm(b)
+    across = np.linalg.norm(err - along[:, None] * b / np.linalg.norm(b), axis=1)
+    assert across.max() < 2e-3, across.max()
+    assert (along >= -1e-4).all() and (along <= np.linalg.norm(b) + 1e-4).all()
+    assert along[own[inner]].max() < 0.3 / 1.3 * np.linalg.norm(b) + 1e-4, along[own[inner]].max()
