@@ -28,7 +28,7 @@ class ResolveSettings:
     sigma 0.7 or 1.0 less, a prior of 0.6-2.0 less (/tmp trial recorded in the note of this change). The normals'
     transport (the module docstring) then gained, frames 33-39 of a 40-frame orbit of niivue_ct_head / aneurism /
     vtk_bolt: normals +0.50 / +0.09 / +0.70 dB, colour +0.51 / +0.14 / +0.57 dB (a 48- or 64-sub-frame history:
-    -0.19..+0.13 dB normals; the upscaled value weighted 0.5 or 1.0 in it: -0.11..+0.40; ad hoc trial, in the
+    -0.19..+0.13 dB normals; the upscaled value weighted 0.5 or 1.0 in it, not 0.3: -0.12..+0.41; ad hoc trial, in the
     note of this change)."""
 
     history: int = 32          # sub-frames whose samples are kept (two jitter cycles)
