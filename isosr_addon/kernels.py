@@ -1641,14 +1641,14 @@ def front_samples_kernel(target, z, cov, depth, hidden_tol, front, band_start, o
 
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")
-def splat_geometry_kernel(order, band_start, target, col, row, z, normals, front, cov, depth, normal, front_tol,
-                          sigma, acc):
+def splat_geometry_kernel(order, band_start, target, col, row, z, normals, front, cov, depth, normal, transport,
+                          front_tol, sigma, acc):
     """Each kept sample (front_samples_kernel's bands) into acc (H, W, 5) = sums of weight, weight x (depth,
     normal xyz) at its nearest pixel and that pixel's 8 neighbours, weighted by a Gaussian (sigma pixels) of the
     distance from its raster position to the pixel centre, where it lies within front_tol of the pixel's front
     depth (its nearest sample's; else the upscaled depth where it covers). A sample's normal carries to a
-    neighbour the upscaled normal's change between the two pixels (normal (H, W, 3), where it covers both), so
-    the upscaler keeps the detail within the window and the samples correct its offset. Even bands, then odd
+    neighbour `transport` x the upscaled normal's change between the two pixels (normal (H, W, 3), where it
+    covers both): at 1 the upscaler keeps its detail within the window and the samples correct its offset. Even bands, then odd
     ones, in parallel; within a band in order, so the sums do not depend on the threads."""
     H, W = cov.shape
     bands = band_start.shape[0] - 1
@@ -1675,7 +1675,7 @@ def splat_geometry_kernel(order, band_start, target, col, row, z, normals, front
                         acc[r, c, 0] += w
                         acc[r, c, 1] += w * zk
                         for a in range(3):
-                            n = normals[k, a] + (normal[r, c, a] - normal[r0, c0, a] if moved else 0.0)
+                            n = normals[k, a] + (transport * (normal[r, c, a] - normal[r0, c0, a]) if moved else 0.0)
                             acc[r, c, 2 + a] += w * n
 
 

@@ -7,7 +7,7 @@ surface points, normals included; kept as points over frames they reproject exac
 near them. Each pixel's geometry becomes the Gaussian-weighted mean of the samples near it on its front surface,
 with the upscaler's own value as a weak prior where it covers: the upscaler fills only what no sample reaches
 (disocclusions, the frame's new edges, the first frames). A sample's normal moved to a neighbouring pixel carries
-the upscaled normal's change between the two pixels, so within the window the upscaler supplies the detail and the
+part of the upscaled normal's change between the two pixels: within the window the upscaler supplies detail, the
 samples its offset. Pure numpy + numba.
 """
 from __future__ import annotations
@@ -26,16 +26,18 @@ class ResolveSettings:
     (niivue_ct_head / aneurism, the fast network, frames 17-23): normals +2.42 / +2.45 dB, colour +2.15 / +1.75 dB
     over the network's geometry; nearest-pixel replacement without the neighbours and the prior gave +1.45 / +1.71,
     sigma 0.7 or 1.0 less, a prior of 0.6-2.0 less (/tmp trial recorded in the note of this change). The normals'
-    transport (the module docstring) then gained, frames 33-39 of a 40-frame orbit of niivue_ct_head / aneurism /
-    vtk_bolt: normals +0.50 / +0.09 / +0.70 dB, colour +0.51 / +0.14 / +0.57 dB (a 48- or 64-sub-frame history:
-    -0.19..+0.13 dB normals; the upscaled value weighted 0.5 or 1.0 in it, not 0.3: -0.12..+0.41; ad hoc trial, in the
-    note of this change)."""
+    transport (the module docstring), frames 33-39 of a 40-frame orbit of niivue_ct_head / vtk_bolt / aneurism,
+    against none: at 0.5 normals +0.39 / +0.48 / +0.09 dB, colour +0.33 / +0.35 / +0.08 dB, flicker x1.04 / 1.00
+    / 1.05; at 1.0 normals +0.52 / +0.70 / +0.09 dB, colour +0.52 / +0.60 / +0.14 dB, but flicker x1.15 / 1.07 /
+    1.13 (the network's own shimmer carried along). A 48- or 64-sub-frame history: -0.19..+0.13 dB normals (ad
+    hoc trials, in the note of this change)."""
 
     history: int = 32          # sub-frames whose samples are kept (two jitter cycles)
     sigma: float = 0.5         # pixels: a sample's weight at a pixel centre, exp(-d^2 / (2 sigma^2)), 3x3 pixels
     prior: float = 0.3         # weight of the upscaled value where it covers (a centred sample weighs 1)
     hidden_tol: float = 0.05   # a sample farther than this fraction of the upscaled depth behind it is hidden
     front_tol: float = 0.01    # samples within this fraction of a pixel's front depth belong to its surface
+    transport: float = 0.5     # share of the upscaled normal's change a sample carries to a neighbouring pixel
 
 
 @dataclass(frozen=True)
@@ -75,7 +77,7 @@ def resolve_geometry(g: GBuffer, camera: Camera, history: GeometryHistory, rs: R
     front_samples_kernel(target, z, g.coverage, g.depth, float(rs.hidden_tol), front, band_start, order)
     acc = np.zeros((H, W, 5), np.float32)
     splat_geometry_kernel(order, band_start, target, col, row, z, normals, front, g.coverage, g.depth, g.normal,
-                          float(rs.front_tol), float(rs.sigma), acc)
+                          float(rs.transport), float(rs.front_tol), float(rs.sigma), acc)
     resolve_geometry_kernel(acc, front, float(rs.prior), rot, campos, float(camera.focal_px), float(cx), float(cy),
                             g.coverage, g.depth, g.normal, g.view_normal, g.position)
     return int(np.count_nonzero(front < np.inf))

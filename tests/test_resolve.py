@@ -125,27 +125,36 @@ def test_an_empty_history_or_frame_changes_nothing():
 
 def test_the_upscaler_s_detail_is_kept_and_only_its_offset_corrected(sphere):
     """On a sphere, where the normal turns from pixel to pixel, an upscaler whose normals are exact but for a
-    constant offset b keeps its detail: a sample carries to a neighbour the upscaled normal's change between
-    them, so every pixel's error stays along b (a mean of the neighbours' samples would add the curvature's,
-    about 0.02 a pixel here), and shrinks to 0.3 / 1.3 of b where a pixel has a sample of its own
-    (samples of 4 jitter phases: one pixel in four)."""
+    constant offset b: with the full transport (a sample carries to a neighbour the upscaled normal's change
+    between them) every pixel's error stays along b, where the plain mean of the neighbours' samples (transport
+    0) adds the curvature's, about 0.02 a pixel here; the error is linear in the transport (the default 0.5 lies
+    halfway); and where a pixel has a sample of its own (4 jitter phases: one pixel in four) it shrinks to 0.3 /
+    1.3 of b."""
     cam = camera_towards(SPHERE_C, (0.3, 0.4, 1.0), 9.0, width=96, height=96)
     exact = render_gbuffer(sphere, cam, 0.0)
     b = np.array([0.05, -0.03, 0.04], np.float32)
+    unit = b / np.linalg.norm(b)
     covered = exact.coverage > 0
-    g = dataclasses.replace(exact, normal=exact.normal + b * covered[..., None], coverage=exact.coverage.copy())
     own = np.zeros(exact.shape, bool)
     for phase in range(4):
-        own[jittered_lr_camera(cam, 4, phase)[1]::4, jittered_lr_camera(cam, 4, phase)[2]::4] = True
-    resolve_geometry(g, cam, history_of([cam] * 4, volume=sphere, iso=0.0), ResolveSettings())
+        _, dy, dx = jittered_lr_camera(cam, 4, phase)
+        own[dy::4, dx::4] = True
+    hist = history_of([cam] * 4, volume=sphere, iso=0.0)
     inner = exact.coverage >= 1.0
     for dr in (-1, 0, 1):
         for dc in (-1, 0, 1):
             inner &= np.roll(np.roll(exact.coverage, dr, 0), dc, 1) >= 1.0
     assert inner.sum() > 2000
-    err = (g.normal - exact.normal)[inner]
-    along = err @ b / np.linalg.norm(b)
-    across = np.linalg.norm(err - along[:, None] * b / np.linalg.norm(b), axis=1)
-    assert across.max() < 2e-3, across.max()
+    err = {}
+    for transport in (0.0, 0.5, 1.0):
+        g = dataclasses.replace(exact, normal=exact.normal + b * covered[..., None], coverage=exact.coverage.copy(),
+                                depth=exact.depth.copy(), position=exact.position.copy(),
+                                view_normal=exact.view_normal.copy())   # (resolved in place)
+        resolve_geometry(g, cam, hist, ResolveSettings(transport=transport))
+        err[transport] = (g.normal - exact.normal)[inner]
+    across = {t: np.linalg.norm(e - (e @ unit)[:, None] * unit, axis=1) for t, e in err.items()}
+    assert across[1.0].max() < 2e-3 < 0.01 < across[0.0].max(), (across[1.0].max(), across[0.0].max())
+    np.testing.assert_allclose(err[0.5], 0.5 * (err[0.0] + err[1.0]), atol=1e-5)
+    along = err[1.0] @ unit
     assert (along >= -1e-4).all() and (along <= np.linalg.norm(b) + 1e-4).all()
     assert along[own[inner]].max() < 0.3 / 1.3 * np.linalg.norm(b) + 1e-4, along[own[inner]].max()
