@@ -81,8 +81,8 @@ class SRSettings:
     classical_ao: str = "interpolated"
     # a geometry network's geometry: "accumulated" (Accumulation): the same jittered ray-cast's hits, kept over
     # frames, resolved into the network's geometry where they land (resolve.py; against "network" on the held-out
-    # volumes at 1080p: colour +0.8..+2.1 dB, normals +0.9..+2.6 dB, flicker 1.03-1.29x the reference's against
-    # 1.11-1.74x, at 1.08-1.21x the time; bench/geometry_resolve_1080.json); "network": its output as it is
+    # volumes at 1080p: colour +0.9..+2.3 dB, normals +1.1..+2.9 dB, flicker 1.04-1.30x the reference's against
+    # 1.11-1.74x, at 1.08-1.22x the time; bench/geometry_resolve_1080.json); "network": its output as it is
     network_geometry: str = "accumulated"
     classical_geometry: str = "interpolated"   # "accumulated": as a network's (the bench's baseline only)
     resolve: ResolveSettings = field(default_factory=ResolveSettings)
@@ -346,7 +346,7 @@ class SRRenderer:
             flow = np.moveaxis(screen_flow(lr_g.position, lr_g.coverage, cam, pcam,
                                            centre_depth(self.scene, cam)), -1, 0)
             t["flow"] = time.perf_counter() - t1
-            cut = camera_jump(cam, pcam, self.scene.bounding_sphere()[0]) or \
+            cut = self.camera_cut(i, self._state[0]) or \
                 is_cut(flow, lr_g.coverage, self._state[2], s.cut_outside, s.cut_coverage)
             if not cut:
                 t2 = time.perf_counter()
@@ -377,6 +377,11 @@ class SRRenderer:
     def follows(self, i: int, last: int | None) -> bool:
         """Whether frame i continues from frame `last` (1..max_gap frames before it, no restart between them)."""
         return last is not None and 0 < i - last <= max(1, self.settings.max_gap) and self.restart_of(i) <= last
+
+    def camera_cut(self, i: int, last: int) -> bool:
+        """Whether the camera jumps between frames last and i (camera_jump about the scene's centre): a cut that
+        every history sees, whatever the images show."""
+        return camera_jump(self.cameras[i], self.cameras[last], self.scene.bounding_sphere()[0])
 
     def recurrent_state(self) -> tuple:
         """What the next frame depends on, to roll back a frame rendered ahead (restore_recurrent_state); the
@@ -560,8 +565,7 @@ class Accumulation:
             if j < max(r.restart_of(i), 0):   # the path's start, or the restart a sequential render makes
                 continue
             ao, geometry = self.history
-            if self.last is None or j - self.last > max(1, r.settings.max_gap) or \
-                    camera_jump(r.cameras[j], r.cameras[self.last], r.scene.bounding_sphere()[0]):
+            if not r.follows(j, self.last) or r.camera_cut(j, self.last):
                 geometry = GeometryHistory()
             for sub in self.subframes(j):
                 points = self.samples(j, ao_rays=0, sub=sub)[0]
@@ -661,8 +665,7 @@ class AOStrategy:
             return g, t, cut
         history = aosr.SampleHistory()
         if s.temporal and self._prev is not None and r._continues(i):
-            pcam = r.cameras[self.last]
-            cut = camera_jump(cam, pcam, r.scene.bounding_sphere()[0])
+            cut = r.camera_cut(i, self.last)
             if not cut:
                 history = self._prev.history
         t2 = time.perf_counter()
