@@ -1648,8 +1648,8 @@ def splat_geometry_kernel(order, band_start, target, col, row, z, normals, front
     distance from its raster position to the pixel centre, where it lies within front_tol of the pixel's front
     depth (its nearest sample's; else the upscaled depth where it covers). A sample's normal carries to a
     neighbour `transport` x the upscaled normal's change between the two pixels (normal (H, W, 3), where it
-    covers both): at 1 the upscaler keeps its detail within the window and the samples correct its offset. Even bands, then odd
-    ones, in parallel; within a band in order, so the sums do not depend on the threads."""
+    covers both): at 1 the upscaler keeps its detail within the window and the samples correct its offset. Even
+    bands, then odd ones, in parallel; within a band in order, so the sums do not depend on the threads."""
     H, W = cov.shape
     bands = band_start.shape[0] - 1
     for parity in range(2):
