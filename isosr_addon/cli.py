@@ -226,8 +226,9 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--ssaa", type=int, default=S.ssaa, help="--sr ao: k x k sub-samples per pixel of the geometry "
                                                        f"(default {S.ssaa})")
     m.add_argument("--edge-ssaa", type=int, default=S.edge_ssaa, metavar="K",
-                   help=f"--sr ao: K x K sub-samples at the pixels of silhouettes, depth steps and creases, where one "
-                        f"sample aliases (default {S.edge_ssaa}; 0: off)")
+                   help=f"--sr ao and a geometry network's accumulated geometry: K x K sub-samples at the pixels of "
+                        f"silhouettes, depth steps and creases, where one sample aliases (default {S.edge_ssaa}; 0: "
+                        f"off)")
     m.add_argument("--accumulate", type=int, default=S.accumulate,
                    help=f"--sr ao and the geometry networks: jittered sub-frames per frame (default "
                         f"{S.accumulate}; 16 sample every pixel of a still)")
@@ -415,11 +416,11 @@ def cmd_render(args, stop) -> int:
     else:
         _check_out(args.out, [frame_name(n, e) for n in todo for e in FRAME_FILES], args.overwrite)
     if args.sr == "geometry":
-        given = [f"--{o}" for o, v, d in (("ssaa", args.ssaa, 1), ("edge-ssaa", args.edge_ssaa, SRSettings.edge_ssaa))
-                 if v != d]
-        if given:
-            raise IsoSRError(f"{', '.join(given)}: only with --sr ao (the geometry networks run one LR frame "
-                             f"per frame)")
+        if args.ssaa != 1:
+            raise IsoSRError("--ssaa: only with --sr ao (the geometry networks run one LR frame per frame)")
+        if args.edge_ssaa != SRSettings.edge_ssaa and (args.upscale or args.network_geometry != "accumulated"):
+            raise IsoSRError("--edge-ssaa: with --sr ao, or a geometry network whose geometry is accumulated (its "
+                             "edge pixels are cast again after the resolve; not with --upscale)")
         if args.accumulate != 1 and (args.upscale or (args.network_ao != "accumulated" and
                                                       args.network_geometry != "accumulated")):
             raise IsoSRError("--accumulate: with --sr ao, or a geometry network whose geometry or AO is "

@@ -42,7 +42,7 @@ from .flow import flow_targets, screen_flow, vector_pass
 from .gbuffer import centre_depth
 from .passes import (HR_BACKGROUND, GBuffer, covered_box, coverage_from_mask, denormalize_depth, depth_range,
                      network_channels)
-from .raycast import DEFAULT_STEP, check_edge_ssaa, render_gbuffer
+from .raycast import DEFAULT_STEP, check_edge_ssaa, recast_edges, render_gbuffer
 from .resolve import GeometryHistory, ResolveSettings, resolve_geometry
 from .shading import Shading
 from .scene import Scene, Surface, as_scene
@@ -100,10 +100,11 @@ class SRSettings:
     ao_rays: int = 16          # 8 instead: -0.99 dB AO, -0.12 dB colour for 0.93x the time on training volumes
                                # (bench/aosr_tuning_1080.json)
     ssaa: int = 1
-    edge_ssaa: int = 2         # > ssaa: the pixels at silhouettes, depth steps and creases cast again with
-                               # edge_ssaa x edge_ssaa samples (raycast.edge_map); against 0 on the training
-                               # volumes: colour +10.55 dB, AO +0.89 dB for 1.34x the time
-                               # (bench/aosr_tuning_1080_edge.json)
+    # > ssaa: the pixels at silhouettes, depth steps and creases cast again with edge_ssaa x edge_ssaa samples
+    # (raycast.edge_map): at sr="ao" in its full-size ray-cast (against 0 on the training volumes: colour +10.55 dB,
+    # AO +0.89 dB for 1.34x the time; bench/aosr_tuning_1080_edge.json); at sr="geometry" with accumulated
+    # geometry, those of the resolved geometry after the resolve (raycast.recast_edges; Accumulation)
+    edge_ssaa: int = 2
     accumulate: int = 1
     ao_filter: aosr.FilterSettings = field(default_factory=aosr.FilterSettings)
 
@@ -225,6 +226,7 @@ class SRRenderer:
                              f"{', '.join(CLASSICAL_GEOMETRY)}")
         if int(settings.ao_rays) != settings.ao_rays or not 1 <= settings.ao_rays <= 256:
             raise IsoSRError(f"AO rays per sample must be an integer from 1 to 256, got {settings.ao_rays}")
+        check_edge_ssaa(settings.edge_ssaa)   # here: a bad setting fails before a render (or a worker) starts
         self.scene = as_scene(volume, iso)
         self.volume, self.iso = self.scene.surfaces[0].volume, self.scene.surfaces[0].iso
         self.cameras, self.settings = cameras, settings
@@ -519,7 +521,13 @@ class Accumulation:
     frames: with `geometry` (network_geometry "accumulated", the default for the networks) the hits resolved
     into the upscaled geometry where they land (resolve.py); with `ao` (network_ao "accumulated") their AO
     joint-bilateral filtered on that geometry (aosr.SampleHistory, aosr.filter_frame), as sr="ao" does on the
-    exact one. Without refinement: its extra samples would need the exact geometry at pixels of the filter's
+    exact one. With `geometry` and edge_ssaa > 1, the resolved geometry's edge pixels (silhouettes, depth steps,
+    creases: raycast.edge_map) are cast again at full size with edge_ssaa x edge_ssaa samples before the AO is
+    filtered on it (raycast.recast_edges): there one sample a pixel aliases and an upscaler blurs. On the training
+    volumes vtk_bolt / niivue_ct_head / aneurism (640x360, 1-degree orbit, the fast network, frames 33-39 of 40;
+    ad hoc trial in the note of this change), 2.9 / 3.4 / 5.6% of the pixels, for normals +14.8 / +14.4 / +14.6
+    dB, colour +11.1 / +10.6 / +16.4 dB, flicker x0.90 / 0.98 / 1.03; the same pixels cast with one sample:
+    colour +3.0 / +5.4 dB, flicker x1.02 / 1.39 (niivue_ct_head / aneurism). Without refinement: its extra samples would need the exact geometry at pixels of the filter's
     choosing. A classical upscaler gets either only when the bench asks (classical_ao/classical_geometry)."""
 
     # the network's depth and normals are off by more than the exact geometry's: wider tangent-plane and normal
@@ -591,6 +599,10 @@ class Accumulation:
             t1 = time.perf_counter()
             resolve_geometry(g, r.cameras[i], geometry_history, s.resolve)
             t["resolve"] = time.perf_counter() - t1
+            if s.edge_ssaa > 1:   # where the samples alias and the upscaler blurs most (the docstring)
+                t1 = time.perf_counter()
+                recast_edges(r.scene, r.cameras[i], g, s.edge_ssaa, s.step)
+                t["edges"] = time.perf_counter() - t1
         if self.ao:
             t2 = time.perf_counter()
             g.ao, ao_history, _, _ = aosr.filter_frame(g, r.cameras[i], ao_history, points, ao, s.factor,
@@ -623,7 +635,6 @@ class AOStrategy:
             v = getattr(s, name)
             if int(v) != v or not 1 <= v <= 256:
                 raise IsoSRError(f"{what} must be an integer from 1 to 256, got {v}")
-        check_edge_ssaa(s.edge_ssaa)   # here too: a bad setting fails before a render (or a worker) starts
         self.net = None
         if s.ao_upscale == "network":
             from .sr import model_path

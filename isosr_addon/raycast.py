@@ -78,10 +78,11 @@ def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = No
     if ao_samples and not (radius > 0 and math.isfinite(radius)):
         raise IsoSRError(f"AO radius must be a positive distance in world units, got {ao_radius}")
     H, W = camera.height, camera.width
-    vols, bricks, cells, sp, clips, lut = scene.pack()
+    packed = scene.pack()
     if not skip_empty:   # no brick or cell marked skippable
-        bricks, cells = (tuple(np.zeros_like(g) for g in grids) for grids in (bricks, cells))
-    cx, cy = camera.principal_point
+        vols, bricks, cells, sp, clips, lut = packed
+        packed = (vols,) + tuple(tuple(np.zeros_like(g) for g in grids) for grids in (bricks, cells)) + \
+            (sp, clips, lut)
     # zeroed: the kernel writes these at covered pixels only (a miss costs no write; see cast_kernel)
     cov = np.zeros((H, W), np.float32)
     pos = np.zeros((H, W, 3), np.float32)
@@ -91,20 +92,14 @@ def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = No
     depth = np.empty((H, W), np.float32)
     ao = np.empty((H, W) if ao_samples else (1, 1), np.float32)
     surface = np.empty((H, W), np.int32)
-    count = np.zeros(H, np.int64)
     t0 = time.perf_counter()
-    tlo, thi = proxy_tiles(scene.proxy(), sp, camera) if skip_empty else NO_TILES
-
-    def cast(kmap, es):
-        cast_kernel(vols, bricks, cells, sp, clips, lut, camera.position, camera.rotation, camera.focal_px, cx, cy,
-                    int(ssaa), kmap, float(step), float(camera.clip_start), float(camera.clip_end), int(ao_samples),
-                    radius, float(ao_step), bool(ao_falloff), int(seed), DEPTH_BACKGROUND, AO_BACKGROUND,
-                    bool(scene.has_colors), cov, pos, nrm, vnrm, depth, ao, color, surface, count, es.index,
-                    es.position, es.normal, es.depth, es.surface, PROXY_TILE, tlo, thi)
-        return int(count.sum())
+    tiles = proxy_tiles(scene.proxy(), packed[3], camera) if skip_empty else NO_TILES
+    passes = (cov, pos, nrm, vnrm, depth, ao, color, surface)
+    rays_ao = (int(ao_samples), radius, float(ao_step), bool(ao_falloff), int(seed))
 
     # no map: of shape (0, 0), so that a 1 x 1 frame is not taken for one with a map of zeros (nothing cast)
-    rays = cast(np.zeros((0, 0), np.uint8), EdgeSamples.empty((0, 0)))
+    rays = _cast(packed, tiles, camera, int(ssaa), np.zeros((0, 0), np.uint8), float(step), rays_ao,
+                 bool(scene.has_colors), passes, EdgeSamples.empty((0, 0)))
     first = scene.surfaces[0]
     meta = {"iso": first.iso, "step_voxels": float(step), "ssaa": int(ssaa), "inside": first.volume.inside,
             "grid": first.volume.grid_name}
@@ -112,8 +107,8 @@ def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = No
     if edge_ssaa > ssaa:   # the second pass: only the edge pixels, each cast again as a whole
         kmap = edge_map(cov, surface, pos, nrm, depth, camera, edge_ssaa)
         edges = EdgeSamples.empty((H, W), np.flatnonzero(kmap))
-        count[:] = 0
-        rays += cast(kmap, edges)
+        rays += _cast(packed, tiles, camera, int(ssaa), kmap, float(step), rays_ao, bool(scene.has_colors), passes,
+                      edges)
         meta.update(edge_ssaa=edge_ssaa, edge_pixels=len(edges.pixels))
     meta.update(seconds=time.perf_counter() - t0, primary_rays=rays)
     meta.update(scene.meta())
@@ -128,6 +123,41 @@ def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = No
 
 
 NO_TILES = (np.zeros((0, 0)),) * 2   # cast_kernel's (tlo, thi) for marching every camera ray in full
+
+
+def _cast(packed, tiles, camera: Camera, k: int, kmap: np.ndarray, step: float, rays_ao: tuple, with_color: bool,
+          passes: tuple, edges: EdgeSamples) -> int:
+    """cast_kernel into passes (coverage, position, normal, view_normal, depth, ao, color, surface: render_gbuffer's
+    arrays) with k x k sub-rays a pixel, or kmap's at its pixels (edges: their sub-samples); rays_ao: (samples,
+    radius, step, falloff, seed). Returns the primary rays cast."""
+    vols, bricks, cells, sp, clips, lut = packed
+    samples, radius, ao_step, falloff, seed = rays_ao
+    cov, pos, nrm, vnrm, depth, ao, color, surface = passes
+    cx, cy = camera.principal_point
+    count = np.zeros(cov.shape[0], np.int64)
+    cast_kernel(vols, bricks, cells, sp, clips, lut, camera.position, camera.rotation, camera.focal_px, cx, cy,
+                int(k), kmap, float(step), float(camera.clip_start), float(camera.clip_end), samples, radius,
+                ao_step, falloff, seed, DEPTH_BACKGROUND, AO_BACKGROUND, with_color, cov, pos, nrm, vnrm, depth, ao,
+                color, surface, count, edges.index, edges.position, edges.normal, edges.depth, edges.surface,
+                PROXY_TILE, *tiles)
+    return int(count.sum())
+
+
+def recast_edges(scene: Scene, camera: Camera, g: GBuffer, k: int, step: float = DEFAULT_STEP) -> int:
+    """The pixels of g (H, W), an upscaled frame's geometry with world positions, where it is discontinuous
+    (edge_map, one surface taken for all) cast again with k x k samples, in place: coverage, position, normal,
+    view_normal and depth become the exact k x k ray-cast's there (no AO, no colours). Returns how many."""
+    H, W = g.shape
+    surface = np.zeros((H, W), np.int32)
+    kmap = edge_map(g.coverage, surface, g.position, g.normal, g.depth, camera, k)
+    edges = EdgeSamples.empty((H, W), np.flatnonzero(kmap))
+    if len(edges.pixels):
+        packed = scene.pack()
+        passes = (g.coverage, g.position, g.normal, g.view_normal, g.depth, np.empty((1, 1), np.float32),
+                  np.zeros((1, 1, 3), np.float32), surface)
+        _cast(packed, proxy_tiles(scene.proxy(), packed[3], camera), camera, 1, kmap, float(step),
+              (0, 1.0, 1.0, True, 0), False, passes, edges)
+    return len(edges.pixels)
 
 
 def proxy_tiles(proxy, sp: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:

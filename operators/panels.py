@@ -76,6 +76,9 @@ def draw_settings(layout, s, render_buttons=True):
         row.active = s.ao and s.ray_cast_ao
         row.prop(s, "ao_rays")
         col.prop(s, "accumulate_geometry")
+        row = col.row()
+        row.active = s.accumulate_geometry
+        row.prop(s, "edge_ssaa")
         sub = col.column()
         sub.active = bridge.accumulates(s)
         sub.prop(s, "accumulate")

@@ -93,8 +93,9 @@ class IsoSRSettings(bpy.types.PropertyGroup):
                                                   "replace the network's normals, depth and coverage where they "
                                                   "land; off: the network's geometry as it is (faster)")
     edge_ssaa: IntProperty(name="Edge Supersampling", default=2, min=0, max=4,
-                           description="Full-res geometry modes: k x k samples at silhouettes, depth steps and "
-                                       "creases, where one sample per pixel aliases (0: off)")
+                           description="Full-res geometry modes, and network upscalers with Accumulate "
+                                       "Geometry (after it): k x k full-res samples at silhouettes, depth steps "
+                                       "and creases, where one sample per pixel aliases (0: off)")
     accumulate: IntProperty(name="Accumulate", default=1, min=1, max=64,
                             description="Full-res geometry modes and network upscalers with Ray-cast AO or "
                                         "Accumulate Geometry: jittered sub-frames per frame (16 sample every "

@@ -65,6 +65,9 @@ PIPELINE = {
     "LR + fast network, accumulated AO 16": SRSettings(model="fast", network_ao="accumulated", ao_rays=16,
                                                        network_geometry="network"),
     "LR + fast network, accumulated geometry and AO 16": SRSettings(model="fast", ao_rays=16),   # the default
+    # (whose resolved geometry's edge pixels are cast again 2x2, Accumulation; the classical one's too)
+    "LR + fast network, accumulated geometry and AO 16, no edge AA": SRSettings(model="fast", ao_rays=16,
+                                                                                edge_ssaa=0),
     "LR + bilinear, accumulated AO 16": SRSettings(upscale="bilinear", classical_ao="accumulated", ao_rays=16),
     "LR + bilinear, accumulated geometry and AO 16": SRSettings(
         upscale="bilinear", classical_ao="accumulated", classical_geometry="accumulated", ao_rays=16),

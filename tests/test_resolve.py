@@ -4,9 +4,10 @@ import dataclasses
 import numpy as np
 
 from isosr_addon.camera import orbit_path
-from isosr_addon.pipeline import jittered_lr_camera
-from isosr_addon.raycast import render_gbuffer
+from isosr_addon.pipeline import SRRenderer, SRSettings, jittered_lr_camera
+from isosr_addon.raycast import recast_edges, render_gbuffer
 from isosr_addon.resolve import GeometryHistory, ResolveSettings, resolve_geometry
+from isosr_addon.scene import as_scene
 
 from conftest import SPHERE_C, block_volume, camera_towards
 
@@ -158,3 +159,38 @@ def test_the_upscaler_s_detail_is_kept_and_only_its_offset_corrected(sphere):
     along = err[1.0] @ unit
     assert (along >= -1e-4).all() and (along <= np.linalg.norm(b) + 1e-4).all()
     assert along[own[inner]].max() < 0.3 / 1.3 * np.linalg.norm(b) + 1e-4, along[own[inner]].max()
+
+
+def test_recast_edges_on_a_one_sample_frame_equals_the_ray_caster_s_own_edge_pass():
+    """Two paths to one result: the edge pass of render_gbuffer(edge_ssaa=2) and recast_edges on the frame's
+    1-sample passes (what an upscaled frame gets after the resolve) cast the same pixels with the same rays."""
+    cam = cameras(1, 0.0)[0]
+    one = render_gbuffer(BLOCKS, cam, 0.5)
+    edged = render_gbuffer(BLOCKS, cam, 0.5, edge_ssaa=2)
+    n = recast_edges(as_scene(BLOCKS, 0.5), cam, one, 2)
+    assert n == len(edged.edges.pixels) > 100
+    for name in ("coverage", "position", "normal", "view_normal", "depth"):
+        np.testing.assert_array_equal(getattr(one, name), getattr(edged, name), err_msg=name)
+    assert 0 < np.count_nonzero((one.coverage > 0) & (one.coverage < 1)) <= n
+
+
+def test_a_geometry_sr_render_casts_its_resolved_edges_again_as_the_supersampled_ray_cast(tmp_path):
+    """An upscaled render with accumulated geometry (bilinear here: no model needed) and edge_ssaa 2: the pixels
+    it changes against edge_ssaa 0 hold the 2x2-sample ray-cast's geometry exactly; they include nearly all the
+    pixels a silhouette crosses (fractional coverage of the 2x2 frame), and the coverage error against that frame
+    falls to under a third."""
+    cams = cameras(6, 0.5)
+    exact = render_gbuffer(BLOCKS, cams[-1], 0.5, ssaa=2)
+    out = {}
+    for k in (0, 2):
+        s = SRSettings(upscale="bilinear", classical_geometry="accumulated", ao=False, edge_ssaa=k)
+        out[k] = SRRenderer(BLOCKS, 0.5, cams, s).render(len(cams) - 1, vector=False).gbuffer
+    changed = np.any(out[2].normal != out[0].normal, -1) | (out[2].coverage != out[0].coverage)
+    assert changed.sum() > 100
+    for name in ("coverage", "normal", "depth"):
+        np.testing.assert_allclose(getattr(out[2], name)[changed], getattr(exact, name)[changed], rtol=0,
+                                   atol=1e-6, err_msg=name)
+    partial = (exact.coverage > 0) & (exact.coverage < 1)
+    assert changed[partial].mean() > 0.9, changed[partial].mean()
+    err = {k: np.abs(g.coverage - exact.coverage).mean() for k, g in out.items()}
+    assert err[2] < err[0] / 3, err
