@@ -521,14 +521,16 @@ class Accumulation:
     frames: with `geometry` (network_geometry "accumulated", the default for the networks) the hits resolved
     into the upscaled geometry where they land (resolve.py); with `ao` (network_ao "accumulated") their AO
     joint-bilateral filtered on that geometry (aosr.SampleHistory, aosr.filter_frame), as sr="ao" does on the
-    exact one. With `geometry` and edge_ssaa > 1, the resolved geometry's edge pixels (silhouettes, depth steps,
-    creases: raycast.edge_map) are cast again at full size with edge_ssaa x edge_ssaa samples before the AO is
-    filtered on it (raycast.recast_edges): there one sample a pixel aliases and an upscaler blurs. On the training
-    volumes vtk_bolt / niivue_ct_head / aneurism (640x360, 1-degree orbit, the fast network, frames 33-39 of 40;
-    ad hoc trial in the note of this change), 2.9 / 3.4 / 5.6% of the pixels, for normals +14.8 / +14.4 / +14.6
-    dB, colour +11.1 / +10.6 / +16.4 dB, flicker x0.90 / 0.98 / 1.03; the same pixels cast with one sample:
-    colour +3.0 / +5.4 dB, flicker x1.02 / 1.39 (niivue_ct_head / aneurism). Without refinement: its extra samples would need the exact geometry at pixels of the filter's
-    choosing. A classical upscaler gets either only when the bench asks (classical_ao/classical_geometry)."""
+    exact one. With `geometry` and edge_ssaa > 1, the pixels within one of the resolved geometry's edges
+    (silhouettes, depth steps, creases: raycast.edge_map) are cast again at full size with edge_ssaa x edge_ssaa
+    samples before the AO is filtered on it (raycast.recast_edges): there one sample a pixel aliases and an
+    upscaler blurs. On the training volumes vtk_bolt / niivue_ct_head / aneurism (640x360, 1-degree orbit, the
+    fast network, frames 33-39 of 40; ad hoc trials in the note of this change), 4.9 / 5.3 / 7.0% of the pixels,
+    for normals +19.4 / +17.4 / +17.4 dB, colour +17.0 / +12.8 / +17.1 dB, flicker x0.87 / 0.98 / 1.03; the edge
+    pixels alone (not grown), 2.9 / 3.4 / 5.6% of them, cast with one sample instead: colour +3.0 / +5.4 dB,
+    flicker x1.02 / 1.39 (niivue_ct_head / aneurism). The AO is filtered without refinement: its extra samples
+    would need the exact geometry at pixels of the filter's choosing. A classical upscaler gets either only when
+    the bench asks (classical_ao/classical_geometry)."""
 
     # the network's depth and normals are off by more than the exact geometry's: wider tangent-plane and normal
     # tolerances for the kept samples and the filter's taps (on a training volume: +2.27 dB AO over "rays",

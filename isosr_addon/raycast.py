@@ -23,7 +23,7 @@ import numpy as np
 from .ao import AO_STEP, default_radius
 from .camera import Camera
 from .errors import IsoSRError
-from .kernels import PROXY_TILE, SP_H, SP_M, SP_T, cast_kernel, edge_kernel, proxy_tiles_kernel
+from .kernels import PROXY_TILE, SP_H, SP_M, SP_T, cast_kernel, edge_kernel, mark_around_kernel, proxy_tiles_kernel
 from .passes import AO_BACKGROUND, DEPTH_BACKGROUND, EdgeSamples, GBuffer, covered_box
 from .scene import Scene, as_scene
 from .volume import Volume
@@ -143,13 +143,23 @@ def _cast(packed, tiles, camera: Camera, k: int, kmap: np.ndarray, step: float, 
     return int(count.sum())
 
 
-def recast_edges(scene: Scene, camera: Camera, g: GBuffer, k: int, step: float = DEFAULT_STEP) -> int:
-    """The pixels of g (H, W), an upscaled frame's geometry with world positions, where it is discontinuous
-    (edge_map, one surface taken for all) cast again with k x k samples, in place: coverage, position, normal,
-    view_normal and depth become the exact k x k ray-cast's there (no AO, no colours). Returns how many."""
+def recast_edges(scene: Scene, camera: Camera, g: GBuffer, k: int, step: float = DEFAULT_STEP,
+                 grow: int = 1) -> int:
+    """The pixels of g (H, W), an upscaled frame's geometry with world positions, within `grow` pixels (a square)
+    of where it is discontinuous (edge_map, one surface taken for all) cast again with k x k samples, in place:
+    coverage, position, normal, view_normal and depth become the exact k x k ray-cast's there (no AO, no colours).
+    Returns how many. Grown because an upscaler moves an edge by a pixel or closes a one-pixel gap, and the map of
+    its geometry then misses the true edge: on the training volumes vtk_bolt / niivue_ct_head / aneurism (the
+    fast network's resolved geometry, 640x360, frames 33-39 of a 1-degree orbit; ad hoc, in the note of this
+    change) one pixel lifts colour by +5.89 / +2.16 / +0.67 dB and normals by +4.62 / +2.97 / +2.81 dB, the
+    re-cast pixels from 2.9 / 3.4 / 5.6% of the frame to 4.9 / 5.3 / 7.0%."""
     H, W = g.shape
     surface = np.zeros((H, W), np.int32)
     kmap = edge_map(g.coverage, surface, g.position, g.normal, g.depth, camera, k)
+    if grow > 0:
+        near = np.zeros((H, W), bool)
+        mark_around_kernel(*np.nonzero(kmap), int(grow), near)
+        kmap[near] = k
     edges = EdgeSamples.empty((H, W), np.flatnonzero(kmap))
     if len(edges.pixels):
         packed = scene.pack()

@@ -316,7 +316,8 @@ def table(doc: dict) -> str:
              "`reference AO on:` no method either, that row's upscaled geometry shaded with the reference's AO: what "
              "exact AO would change there (not a bound: on geometry that is off, another AO can score higher). "
              "`edge AA`: the pixels at silhouettes, depth steps and creases cast again with 2x2 samples "
-             "(`--edge-ssaa 2`); the `HR + AO` rows have it unless they say `no edge AA`." +
+             "(`--edge-ssaa 2`); the `HR + AO` rows have it, and the `accumulated geometry` rows (their resolved "
+             "geometry's edge pixels, after the resolve), unless they say `no edge AA`." +
              (f" Flicker (t = {', '.join(map(str, pairs))}): {FLICKER} (the network issue asks <= 1.2)."
               if flickers else ""),
              "",

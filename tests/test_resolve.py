@@ -1,8 +1,10 @@
 """resolve.py: exact jittered samples kept over frames, resolved into upscaled geometry."""
 import dataclasses
+import functools
 
 import numpy as np
 
+from isosr_addon import pipeline, raycast
 from isosr_addon.camera import orbit_path
 from isosr_addon.pipeline import SRRenderer, SRSettings, jittered_lr_camera
 from isosr_addon.raycast import recast_edges, render_gbuffer
@@ -162,29 +164,49 @@ def test_the_upscaler_s_detail_is_kept_and_only_its_offset_corrected(sphere):
 
 
 def test_recast_edges_on_a_one_sample_frame_equals_the_ray_caster_s_own_edge_pass():
-    """Two paths to one result: the edge pass of render_gbuffer(edge_ssaa=2) and recast_edges on the frame's
-    1-sample passes (what an upscaled frame gets after the resolve) cast the same pixels with the same rays."""
+    """Two paths to one result: the edge pass of render_gbuffer(edge_ssaa=2) and recast_edges (not grown) on the
+    frame's 1-sample passes (what an upscaled frame gets after the resolve) cast the same pixels with the same
+    rays; grown by a pixel, it casts the ring around them too, each as the 2x2-sample frame's pixel."""
     cam = cameras(1, 0.0)[0]
-    one = render_gbuffer(BLOCKS, cam, 0.5)
+    scene = as_scene(BLOCKS, 0.5)
     edged = render_gbuffer(BLOCKS, cam, 0.5, edge_ssaa=2)
-    n = recast_edges(as_scene(BLOCKS, 0.5), cam, one, 2)
+    full = render_gbuffer(BLOCKS, cam, 0.5, ssaa=2)
+    one = render_gbuffer(BLOCKS, cam, 0.5)
+    n = recast_edges(scene, cam, one, 2, grow=0)
     assert n == len(edged.edges.pixels) > 100
     for name in ("coverage", "position", "normal", "view_normal", "depth"):
         np.testing.assert_array_equal(getattr(one, name), getattr(edged, name), err_msg=name)
     assert 0 < np.count_nonzero((one.coverage > 0) & (one.coverage < 1)) <= n
+    grown, before = render_gbuffer(BLOCKS, cam, 0.5), render_gbuffer(BLOCKS, cam, 0.5)
+    assert recast_edges(scene, cam, grown, 2) > 1.5 * n
+    changed = (grown.coverage != before.coverage) | np.any(grown.normal != before.normal, -1)
+    core = np.zeros(changed.shape, bool)
+    core.flat[edged.edges.pixels] = True
+    assert (changed & ~core).any()   # the ring: where one sample differs from 2x2 though no edge was seen
+    for name in ("coverage", "normal", "depth"):
+        np.testing.assert_allclose(getattr(grown, name)[changed], getattr(full, name)[changed], rtol=0, atol=1e-6,
+                                   err_msg=name)
 
 
-def test_a_geometry_sr_render_casts_its_resolved_edges_again_as_the_supersampled_ray_cast(tmp_path):
+def test_a_geometry_sr_render_casts_its_resolved_edges_again_as_the_supersampled_ray_cast(monkeypatch):
     """An upscaled render with accumulated geometry (bilinear here: no model needed) and edge_ssaa 2: the pixels
     it changes against edge_ssaa 0 hold the 2x2-sample ray-cast's geometry exactly; they include nearly all the
     pixels a silhouette crosses (fractional coverage of the 2x2 frame), and the coverage error against that frame
-    falls to under a third."""
+    falls to under a third; the edge map grown by a pixel (the default) at least halves the normals' error left
+    where the upscaled edges lie a pixel off."""
     cams = cameras(6, 0.5)
     exact = render_gbuffer(BLOCKS, cams[-1], 0.5, ssaa=2)
-    out = {}
-    for k in (0, 2):
+
+    def render(k):
         s = SRSettings(upscale="bilinear", classical_geometry="accumulated", ao=False, edge_ssaa=k)
-        out[k] = SRRenderer(BLOCKS, 0.5, cams, s).render(len(cams) - 1, vector=False).gbuffer
+        return SRRenderer(BLOCKS, 0.5, cams, s).render(len(cams) - 1, vector=False).gbuffer
+
+    out = {k: render(k) for k in (0, 2)}
+    monkeypatch.setattr(pipeline, "recast_edges", functools.partial(raycast.recast_edges, grow=0))
+    ungrown = render(2)
+    normal_err = {name: np.abs(g.normal - exact.normal).max(-1).mean() for name, g in (("grown", out[2]),
+                                                                                      ("ungrown", ungrown))}
+    assert normal_err["grown"] < 0.5 * normal_err["ungrown"], normal_err
     changed = np.any(out[2].normal != out[0].normal, -1) | (out[2].coverage != out[0].coverage)
     assert changed.sum() > 100
     for name in ("coverage", "normal", "depth"):
@@ -194,3 +216,4 @@ def test_a_geometry_sr_render_casts_its_resolved_edges_again_as_the_supersampled
     assert changed[partial].mean() > 0.9, changed[partial].mean()
     err = {k: np.abs(g.coverage - exact.coverage).mean() for k, g in out.items()}
     assert err[2] < err[0] / 3, err
+
