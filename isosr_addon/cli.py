@@ -202,6 +202,11 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--upscale", choices=("nearest", "bilinear", "bicubic"),
                    help="--sr geometry: classical upscaling instead of a network (AO rendered at LR and "
                         "upscaled); picks --sr geometry")
+    m.add_argument("--upscale-accumulated", action="store_true",
+                   help="with --upscale: the upscaled passes get what a geometry network's get by default (the "
+                        "jittered ray-cast's hits kept over frames and resolved in, their edges cast again, "
+                        "--ao-rays AO rays accumulated and filtered) instead of the LR passes and 64 LR AO rays "
+                        "interpolated (README: level with the fast network, in less time)")
     m.add_argument("--sr", choices=("geometry", "ao"),
                    help="what is super-resolved: ao (mask, normals, depth ray-cast at full size; only AO sampled "
                         "at 1/factor and upscaled: the default) or geometry (every pass from the LR ray-cast; the "
@@ -415,21 +420,24 @@ def cmd_render(args, stop) -> int:
         todo = [n for n in todo if n not in kept]
     else:
         _check_out(args.out, [frame_name(n, e) for n in todo for e in FRAME_FILES], args.overwrite)
+    if args.upscale_accumulated and not args.upscale:
+        raise IsoSRError("--upscale-accumulated: with --upscale (a geometry network accumulates by default: "
+                         "--network-geometry, --network-ao)")
     if args.sr == "geometry":
         if args.ssaa != 1:
             raise IsoSRError("--ssaa: only with --sr ao (the geometry networks run one LR frame per frame)")
-        if args.edge_ssaa != SRSettings.edge_ssaa and (args.upscale or args.network_geometry != "accumulated"):
+        accumulated = args.upscale_accumulated if args.upscale else args.network_geometry == "accumulated"
+        if args.edge_ssaa != SRSettings.edge_ssaa and not accumulated:
             raise IsoSRError("--edge-ssaa: with --sr ao, or a geometry network whose geometry is accumulated (its "
-                             "edge pixels are cast again after the resolve; not with --upscale)")
-        if args.accumulate != 1 and (args.upscale or (args.network_ao != "accumulated" and
-                                                      args.network_geometry != "accumulated")):
+                             "edge pixels are cast again after the resolve; --upscale needs --upscale-accumulated)")
+        if args.accumulate != 1 and not (accumulated or (not args.upscale and args.network_ao == "accumulated")):
             raise IsoSRError("--accumulate: with --sr ao, or a geometry network whose geometry or AO is "
-                             "accumulated (not with --upscale)")
+                             "accumulated (--upscale needs --upscale-accumulated)")
         for flag, given in (("--network-ao", args.network_ao != SRSettings.network_ao),
                             ("--network-geometry", args.network_geometry != SRSettings.network_geometry)):
             if args.upscale and given:
                 raise IsoSRError(f"{flag} is for the geometry networks: --upscale interpolates the LR ray-cast's "
-                                 f"passes")
+                                 f"passes (--upscale-accumulated gives it their accumulated geometry and AO)")
     elif args.network_ao != SRSettings.network_ao or args.network_geometry != SRSettings.network_geometry:
         raise IsoSRError("--network-ao and --network-geometry are for the geometry networks: give --model with "
                          "them (--sr ao ray-casts the geometry at full size and samples its own AO)")
@@ -444,6 +452,8 @@ def cmd_render(args, stop) -> int:
                           tile=args.tile, step=args.step, threads=args.threads, source=args.source, sr=args.sr,
                           ao_upscale=args.ao_upscale, ao_rays=args.ao_rays, ssaa=args.ssaa, edge_ssaa=args.edge_ssaa,
                           network_ao=args.network_ao, network_geometry=args.network_geometry,
+                          **({"classical_ao": "accumulated", "classical_geometry": "accumulated"}
+                             if args.upscale_accumulated else {}),
                           accumulate=args.accumulate, ao_model=args.ao_model,
                           shading=Shading(color=args.color, ambient=args.ambient, diffuse=args.diffuse,
                                           specular=args.specular, shininess=args.shininess,

@@ -77,14 +77,14 @@ class SRSettings:
     # network (the paper's mode: faster, and on none of those volumes' time-vs-colour fronts)
     network_ao: str = "accumulated"
     # a classical upscaler's AO: lr_ao_samples rays at the LR pixels, interpolated with the other passes; or
-    # "accumulated" as a network's (ao_rays rays; the bench's baseline at equal rays, not offered by the CLI)
+    # "accumulated" as a network's (ao_rays rays; the bench's baseline at equal rays, and --upscale-accumulated)
     classical_ao: str = "interpolated"
     # a geometry network's geometry: "accumulated" (Accumulation): the same jittered ray-cast's hits, kept over
     # frames, resolved into the network's geometry where they land (resolve.py; against "network" on the held-out
     # volumes at 1080p: colour +0.9..+2.3 dB, normals +1.1..+2.9 dB, flicker 1.04-1.30x the reference's against
     # 1.11-1.74x, at 1.08-1.22x the time; bench/geometry_resolve_1080.json); "network": its output as it is
     network_geometry: str = "accumulated"
-    classical_geometry: str = "interpolated"   # "accumulated": as a network's (the bench's baseline only)
+    classical_geometry: str = "interpolated"   # "accumulated": as a network's (CLI --upscale-accumulated: both)
     resolve: ResolveSettings = field(default_factory=ResolveSettings)
     cut_outside: float = 0.5   # camera cut: the camera turns > 30 degrees or moves > 0.3 x its distance, or
     cut_coverage: float = 0.3  # this fraction of pixels moves out of the frame, or coverage changes this much
@@ -512,6 +512,8 @@ class SRRenderer:
         s = self.settings
         if self._ao is not None:
             return f"ao:{s.ao_upscale}"
+        if s.upscale and self._acc is not None:   # not the LR passes interpolated (classical_geometry / _ao)
+            return f"{s.upscale}:accumulated"
         return s.upscale or self.model.path
 
 
@@ -529,8 +531,9 @@ class Accumulation:
     for normals +19.4 / +17.4 / +17.4 dB, colour +17.0 / +12.8 / +17.1 dB, flicker x0.87 / 0.98 / 1.03; the edge
     pixels alone (not grown), 2.9 / 3.4 / 5.6% of them, cast with one sample instead: colour +3.0 / +5.4 dB,
     flicker x1.02 / 1.39 (niivue_ct_head / aneurism). The AO is filtered without refinement: its extra samples
-    would need the exact geometry at pixels of the filter's choosing. A classical upscaler gets either only when
-    the bench asks (classical_ao/classical_geometry)."""
+    would need the exact geometry at pixels of the filter's choosing. A classical upscaler gets them with
+    classical_ao / classical_geometry "accumulated" (the bench's baselines at equal inputs; CLI
+    --upscale-accumulated)."""
 
     # the network's depth and normals are off by more than the exact geometry's: wider tangent-plane and normal
     # tolerances for the kept samples and the filter's taps (on a training volume: +2.27 dB AO over "rays",

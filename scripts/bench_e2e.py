@@ -29,11 +29,13 @@ METHODS = {   # name -> command after `python -m isosr_addon` (volume, iso, came
     # those samples' hits resolved into its geometry since this row's next one was added
     "fast network": ["render", "--model", "fast"],
     "fast network, network geometry": ["render", "--model", "fast", "--network-geometry", "network"],
+    "fast network, no edge AA": ["render", "--model", "fast", "--edge-ssaa", "0"],
     "fast network, LR AO upsampled": ["render", "--model", "fast", "--network-ao", "rays"],
     "fast network, inferred AO": ["render", "--model", "fast", "--network-ao", "inferred"],
     "fast network, EXR zip": ["render", "--model", "fast", "--exr-codec", "zip"],
     "fast network 8-bit": ["render", "--model", "fast_int8"],
     "LR + bilinear (LR AO 64)": ["render", "--upscale", "bilinear"],
+    "LR + bilinear, accumulated": ["render", "--upscale", "bilinear", "--upscale-accumulated"],
     "full-res geometry, AO bilateral (8 rays)": ["render", "--sr", "ao", "--ao-rays", "8"],
     "full-res geometry, AO bilateral (16 rays)": ["render", "--sr", "ao"],
     # the IsoSR engine in Blender (`blender -b scene.blend -a`, Blender's own EXR writer: half, the codec named)

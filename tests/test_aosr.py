@@ -570,6 +570,13 @@ def test_render_cli_defaults_to_sr_ao_and_a_named_geometry_upscaler_picks_geomet
     assert method(tmp_path / "default") == "ao:bilateral"
     assert main(["render", *args, "--upscale", "bilinear", "--out", str(tmp_path / "bilinear")]) == 0
     assert method(tmp_path / "bilinear") == "bilinear"
+    # the classical upscaler given the networks' accumulated geometry and AO: another method (resume tells them apart)
+    assert main(["render", *args, "--upscale", "bilinear", "--upscale-accumulated", "--edge-ssaa", "0",
+                 "--accumulate", "2", "--out", str(tmp_path / "bilinear_acc")]) == 0
+    assert method(tmp_path / "bilinear_acc") == "bilinear:accumulated"
+    capsys.readouterr()
+    assert main(["render", *args, "--upscale-accumulated", "--out", str(tmp_path / "alone")]) == 2
+    assert "--upscale-accumulated: with --upscale" in capsys.readouterr().err
     assert main(["render", *args, "--model", "fast", "--out", str(tmp_path / "fast")]) == 0
     assert method(tmp_path / "fast").endswith("isosr_fast_x4.onnx")
     capsys.readouterr()
