@@ -80,9 +80,10 @@ class SRSettings:
     # "accumulated" as a network's (ao_rays rays; the bench's baseline at equal rays, and --upscale-accumulated)
     classical_ao: str = "interpolated"
     # a geometry network's geometry: "accumulated" (Accumulation): the same jittered ray-cast's hits, kept over
-    # frames, resolved into the network's geometry where they land (resolve.py; against "network" on the held-out
-    # volumes at 1080p: colour +0.9..+2.3 dB, normals +1.1..+2.9 dB, flicker 1.04-1.30x the reference's against
-    # 1.11-1.74x, at 1.08-1.22x the time; bench/geometry_resolve_1080.json); "network": its output as it is
+    # frames, resolved into the network's geometry where they land (resolve.py), its edges cast again (edge_ssaa;
+    # against "network" on the held-out volumes at 1080p: colour +11.7..+20.2 dB, normals +14.2..+22.9 dB, flicker
+    # 1.01-1.03x the reference's against 1.11-1.74x, at 1.49-1.61x the time; bench/geometry_resolve_1080.json);
+    # "network": its output as it is
     network_geometry: str = "accumulated"
     classical_geometry: str = "interpolated"   # "accumulated": as a network's (CLI --upscale-accumulated: both)
     resolve: ResolveSettings = field(default_factory=ResolveSettings)

@@ -408,12 +408,13 @@ def test_accumulated_network_geometry_converges_on_a_still_camera_and_a_cut_rese
     frames reach every HR pixel, so the normals and depth come far closer to the exact 1-sample HR ray-cast's than
     the network's own and than on frame 1, and no more pixels' coverage differs from it; the network's recurrence
     reads its own output (the same as without). After a camera cut nothing of the history is used: the frame
-    equals a render of the new view that starts at it."""
+    equals a render of the new view that starts at it. The convergence is the resolve's alone (edge_ssaa 0):
+    against the 1-sample frame the edge re-cast's 2x2 pixels would differ (tests/test_resolve.py covers those)."""
     blocks = block_volume((48, 48, 32), [((0, 0, 0), (48, 48, 6)), ((8, 8, 6), (20, 20, 24)),
                                          ((26, 10, 6), (40, 18, 16))])
     cam = orbit(blocks, 1, 96, 72, distance=2.2)[0]
     exact = render_gbuffer(blocks, cam, 0.5)
-    acc = SRRenderer(blocks, 0.5, [cam] * 17, SRSettings(model="fast", ao=False))
+    acc = SRRenderer(blocks, 0.5, [cam] * 17, SRSettings(model="fast", ao=False, edge_ssaa=0))
     net = SRRenderer(blocks, 0.5, [cam] * 17, SRSettings(model="fast", ao=False, network_geometry="network"))
     frames = [acc.render(i, vector=False).gbuffer for i in range(17)]
     own = [net.render(i, vector=False).gbuffer for i in range(17)][-1]
@@ -427,14 +428,14 @@ def test_accumulated_network_geometry_converges_on_a_still_camera_and_a_cut_rese
     assert last[2] <= network[2], (last, network)   # pixels are covered, never uncovered (misses do not reproject)
     np.testing.assert_array_equal(acc._state[1], net._state[1])   # the recurrence: the network's own output
     # a still's `accumulate` 16: the 16 jittered ray-casts in one frame, the network once
-    still = err(SRRenderer(blocks, 0.5, [cam], SRSettings(model="fast", ao=False, accumulate=16)).render(
-        0, vector=False).gbuffer)
+    still = err(SRRenderer(blocks, 0.5, [cam], SRSettings(model="fast", ao=False, accumulate=16, edge_ssaa=0))
+                .render(0, vector=False).gbuffer)
     assert still[0] < 0.65 * first[0] and still[1] < 1e-3 * first[1], (still, first)
     with pytest.raises(pipeline.IsoSRError, match="more than 1 needs a geometry network's accumulated"):
         SRRenderer(blocks, 0.5, [cam], SRSettings(upscale="bilinear", accumulate=16))
 
     far = orbit(blocks, 1, 96, 72, distance=2.2, azimuth_start=120.0)[0]   # a 90-degree jump: a cut
-    cut = SRRenderer(blocks, 0.5, [cam] * 17 + [far], SRSettings(model="fast", ao=False))
+    cut = SRRenderer(blocks, 0.5, [cam] * 17 + [far], SRSettings(model="fast", ao=False))   # (edges re-cast)
     for i in range(17):
         cut.render(i, vector=False)
     after = cut.render(17, vector=False)
