@@ -42,7 +42,7 @@ SHOWN = 20      # after --sr ao's jitter cycle (16 frames): what every later fra
 OUT = os.path.join(ROOT, "out", "demo")
 METHODS = (   # (folder, label, render options)
     ("bilinear", "LR ray-cast + bilinear (LR AO 64 rays)", ["--upscale", "bilinear"]),
-    ("fast", "LR ray-cast + fast network (jittered hits, AO 16 rays, accumulated)", ["--model", "fast"]),
+    ("fast", "LR ray-cast + fast network (jittered hits, edges re-cast, AO 16 rays)", ["--model", "fast"]),
     ("sr_ao", "--sr ao (full-res geometry, AO upscaled)", ["--sr", "ao"]),
 )
 
