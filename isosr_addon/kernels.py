@@ -1610,6 +1610,7 @@ def project_samples_kernel(points, normals, focal, rot, cam, cx, cy, H, W, col, 
 
 
 SPLAT_BAND = 16   # rows: bands two apart share no pixel of a 3x3 footprint, so they splat in parallel
+CENTRE_WEIGHT = 1.0e4   # a sample on a pixel's centre: that pixel's own ray-cast, outweighing its neighbours'
 
 
 @nb.njit(nogil=NOGIL, cache=True, error_model="numpy")
@@ -1642,14 +1643,15 @@ def front_samples_kernel(target, z, cov, depth, hidden_tol, front, band_start, o
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, error_model="numpy")
 def splat_geometry_kernel(order, band_start, target, col, row, z, normals, front, cov, depth, normal, transport,
-                          front_tol, sigma, acc):
+                          front_tol, sigma, centre_tol, acc):
     """Each kept sample (front_samples_kernel's bands) into acc (H, W, 5) = sums of weight, weight x (depth,
     normal xyz) at its nearest pixel and that pixel's 8 neighbours, weighted by a Gaussian (sigma pixels) of the
     distance from its raster position to the pixel centre, where it lies within front_tol of the pixel's front
     depth (its nearest sample's; else the upscaled depth where it covers). A sample's normal carries to a
     neighbour `transport` x the upscaled normal's change between the two pixels (normal (H, W, 3), where it
-    covers both): at 1 the upscaler keeps its detail within the window and the samples correct its offset. Even
-    bands, then odd ones, in parallel; within a band in order, so the sums do not depend on the threads."""
+    covers both): at 1 the upscaler keeps its detail within the window and the samples correct its offset. A
+    sample within centre_tol pixels of a pixel's centre weighs CENTRE_WEIGHT there. Even bands, then odd ones, in
+    parallel; within a band in order, so the sums do not depend on the threads."""
     H, W = cov.shape
     bands = band_start.shape[0] - 1
     for parity in range(2):
@@ -1671,6 +1673,8 @@ def splat_geometry_kernel(order, band_start, target, col, row, z, normals, front
                         if zk > f * (1.0 + front_tol):
                             continue
                         w = wr * math.exp(-0.5 * (col[k] - c) ** 2 / (sigma * sigma))
+                        if (row[k] - r) ** 2 + (col[k] - c) ** 2 <= centre_tol * centre_tol:
+                            w = CENTRE_WEIGHT
                         moved = cov[r, c] > 0.0 and cov[r0, c0] > 0.0
                         acc[r, c, 0] += w
                         acc[r, c, 1] += w * zk

@@ -37,6 +37,13 @@ DEFAULT_STEP = 0.25
 # numpy prototype a plane tolerance of 2 footprints and no crease test gave about 4 / 10 / 6 dB less)
 EDGE_PLANE_TOL = 1.0
 EDGE_CREASE_COS = 0.95
+# pixels: edge_map grown by this much (a square) before its pixels are cast again, because a feature thinner than
+# a pixel between two centres leaves no discontinuity in 1-sample passes, and an upscaler moves an edge by a pixel
+# or closes a one-pixel gap (recast_edges). At sr="ao" on the training volumes niivue_ct_head / vtk_bolt /
+# aneurism, 1-degree orbits (ad hoc trials in the note of this change), one pixel lifted colour at 1080p by
+# +0.49 / +0.71 / +0.46 dB and normals by +3.2 / +5.7 / +1.7 dB (frames 16-22 of 24) for 1.08-1.18x the frame
+# time (1.8 / 2.0 / 1.3x the edge pixels); at 640x360 colour +0.92 / +0.30 / +1.12 dB, flicker x0.98 / 0.99 / 1.00
+EDGE_GROW = 1
 
 
 def check_iso(iso) -> float:
@@ -58,11 +65,12 @@ def check_edge_ssaa(edge_ssaa) -> int:
 
 def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = None, step: float = DEFAULT_STEP,
                    ssaa: int = 1, ao_samples: int = 0, ao_radius: float | None = None, ao_falloff: bool = True,
-                   seed: int = 0, ao_step: float = AO_STEP, skip_empty: bool = True, edge_ssaa: int = 0) -> GBuffer:
+                   seed: int = 0, ao_step: float = AO_STEP, skip_empty: bool = True, edge_ssaa: int = 0,
+                   edge_grow: int = EDGE_GROW) -> GBuffer:
     """Passes of the scene (or of the isosurface `iso` of a volume) seen by `camera` (see passes.py); AO only
     when ao_samples > 0; DiffCol and IndexOB when the scene has colours (scene.Scene.has_colors). With edge_ssaa
-    larger than ssaa, the pixels where the geometry is discontinuous are cast again with edge_ssaa x edge_ssaa
-    sub-samples (edge_map): each equals that pixel of a frame cast with ssaa=edge_ssaa.
+    larger than ssaa, the pixels within edge_grow of where the geometry is discontinuous are cast again with
+    edge_ssaa x edge_ssaa sub-samples (edge_pixels): each equals that pixel of a frame cast with ssaa=edge_ssaa.
 
     step and ao_step are in voxels; ao_radius in world units (default: ao.default_radius of the scene);
     skip_empty=False marches every sample (the baseline that skipping is measured and tested against)."""
@@ -105,7 +113,7 @@ def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = No
             "grid": first.volume.grid_name}
     edges = None
     if edge_ssaa > ssaa:   # the second pass: only the edge pixels, each cast again as a whole
-        kmap = edge_map(cov, surface, pos, nrm, depth, camera, edge_ssaa)
+        kmap = edge_pixels(cov, surface, pos, nrm, depth, camera, edge_ssaa, edge_grow)
         edges = EdgeSamples.empty((H, W), np.flatnonzero(kmap))
         rays += _cast(packed, tiles, camera, int(ssaa), kmap, float(step), rays_ao, bool(scene.has_colors), passes,
                       edges)
@@ -144,22 +152,17 @@ def _cast(packed, tiles, camera: Camera, k: int, kmap: np.ndarray, step: float, 
 
 
 def recast_edges(scene: Scene, camera: Camera, g: GBuffer, k: int, step: float = DEFAULT_STEP,
-                 grow: int = 1) -> int:
-    """The pixels of g (H, W), an upscaled frame's geometry with world positions, within `grow` pixels (a square)
-    of where it is discontinuous (edge_map, one surface taken for all) cast again with k x k samples, in place:
-    coverage, position, normal, view_normal and depth become the exact k x k ray-cast's there (no AO, no colours).
-    Returns how many. Grown because an upscaler moves an edge by a pixel or closes a one-pixel gap, and the map of
-    its geometry then misses the true edge: on the training volumes vtk_bolt / niivue_ct_head / aneurism (the
-    fast network's resolved geometry, 640x360, frames 33-39 of a 1-degree orbit; ad hoc, in the note of this
-    change) one pixel lifts colour by +5.89 / +2.16 / +0.67 dB and normals by +4.62 / +2.97 / +2.81 dB, the
-    re-cast pixels from 2.9 / 3.4 / 5.6% of the frame to 4.9 / 5.3 / 7.0%."""
+                 grow: int = EDGE_GROW) -> int:
+    """The pixels of g (H, W), an upscaled frame's geometry with world positions, within `grow` pixels of where it
+    is discontinuous (edge_pixels, one surface taken for all) cast again with k x k samples, in place: coverage,
+    position, normal, view_normal and depth become the exact k x k ray-cast's there (no AO, no colours). Returns
+    how many. On the training volumes vtk_bolt / niivue_ct_head / aneurism (the fast network's resolved geometry,
+    640x360, frames 33-39 of a 1-degree orbit; ad hoc, in the note of that change) growing by one pixel lifted
+    colour by +5.89 / +2.16 / +0.67 dB and normals by +4.62 / +2.97 / +2.81 dB, the re-cast pixels from 2.9 / 3.4
+    / 5.6% of the frame to 4.9 / 5.3 / 7.0%."""
     H, W = g.shape
     surface = np.zeros((H, W), np.int32)
-    kmap = edge_map(g.coverage, surface, g.position, g.normal, g.depth, camera, k)
-    if grow > 0:
-        near = np.zeros((H, W), bool)
-        mark_around_kernel(*np.nonzero(kmap), int(grow), near)
-        kmap[near] = k
+    kmap = edge_pixels(g.coverage, surface, g.position, g.normal, g.depth, camera, k, grow)
     edges = EdgeSamples.empty((H, W), np.flatnonzero(kmap))
     if len(edges.pixels):
         packed = scene.pack()
@@ -187,6 +190,18 @@ def proxy_tiles(proxy, sp: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.n
         proxy_tiles_kernel(state, float(size), m, t, h, rot, pos, float(camera.focal_px), float(cx), float(cy),
                            float(H), near, PROXY_TILE, lo, hi)
     return lo.min(0), hi.max(0)
+
+
+def edge_pixels(coverage: np.ndarray, surface: np.ndarray, position: np.ndarray, normal: np.ndarray,
+                depth: np.ndarray, camera: Camera, k: int, grow: int = EDGE_GROW) -> np.ndarray:
+    """(H, W) uint8: k at the pixels within `grow` pixels (a square) of edge_map's, 0 elsewhere: the pixels an
+    edge pass casts again (EDGE_GROW)."""
+    kmap = edge_map(coverage, surface, position, normal, depth, camera, k)
+    if grow > 0:
+        near = np.zeros(kmap.shape, bool)
+        mark_around_kernel(*np.nonzero(kmap), int(grow), near)
+        kmap[near] = k
+    return kmap
 
 
 def edge_map(coverage: np.ndarray, surface: np.ndarray, position: np.ndarray, normal: np.ndarray,

@@ -38,6 +38,11 @@ class ResolveSettings:
     hidden_tol: float = 0.05   # a sample farther than this fraction of the upscaled depth behind it is hidden
     front_tol: float = 0.01    # samples within this fraction of a pixel's front depth belong to its surface
     transport: float = 0.5     # share of the upscaled normal's change a sample carries to a neighbouring pixel
+    # pixels: a sample this near a pixel's centre is that pixel's ray-cast (a jittered sub-frame's of this camera)
+    # and outweighs the rest. A still's `accumulate` 16 (every pixel its own) on the training volumes (640x360,
+    # the fast network; ad hoc trial in the note of this change): colour +0.31 / +0.00 / +0.00 dB, normals +1.23 /
+    # +0.06 / 0.00 (niivue_ct_head / vtk_bolt / aneurism); on a 1-degree orbit +0.006 / +0.001 dB colour
+    centre_tol: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -77,7 +82,7 @@ def resolve_geometry(g: GBuffer, camera: Camera, history: GeometryHistory, rs: R
     front_samples_kernel(target, z, g.coverage, g.depth, float(rs.hidden_tol), front, band_start, order)
     acc = np.zeros((H, W, 5), np.float32)
     splat_geometry_kernel(order, band_start, target, col, row, z, normals, front, g.coverage, g.depth, g.normal,
-                          float(rs.transport), float(rs.front_tol), float(rs.sigma), acc)
+                          float(rs.transport), float(rs.front_tol), float(rs.sigma), float(rs.centre_tol), acc)
     resolve_geometry_kernel(acc, front, float(rs.prior), rot, campos, float(camera.focal_px), float(cx), float(cy),
                             g.coverage, g.depth, g.normal, g.view_normal, g.position)
     return int(np.count_nonzero(front < np.inf))

@@ -276,7 +276,10 @@ def scene_sr_settings(scene, depsgraph=None):
 
 # the Upscaler property's items -> SRSettings fields
 UPSCALER_MODES = {"FAST": dict(model="fast"), "FAST_INT8": dict(model="fast_int8"),
-                  "BILINEAR": dict(upscale="bilinear"), "AO_BILATERAL": dict(sr="ao", ao_upscale="bilateral")}
+                  "BILINEAR": dict(upscale="bilinear"),
+                  "BILINEAR_ACCUMULATED": dict(upscale="bilinear", classical_ao="accumulated",
+                                               classical_geometry="accumulated"),
+                  "AO_BILATERAL": dict(sr="ao", ao_upscale="bilateral")}
 # Upscaler items no longer offered, by the number a file stores -> (what it was, the item it gets on load)
 DROPPED_UPSCALERS = {2: ("Quality", "FAST")}   # below the fast network on colour (README, "Models")
 # a new scene's Upscaler: the mode on this CPU's time-vs-colour front on every held-out volume (README,
@@ -287,6 +290,11 @@ DEFAULT_UPSCALER = "AO_BILATERAL"
 def runs_geometry_network(upscaler: str) -> bool:
     """The Upscaler item is a geometry network (its AO ray-cast at low res, or inferred with Ray-cast AO off)."""
     return "model" in UPSCALER_MODES[upscaler]
+
+
+def accumulated_classical(upscaler: str) -> bool:
+    """The Upscaler item is a classical upscaler given the networks' accumulated geometry and AO."""
+    return UPSCALER_MODES[upscaler].get("classical_geometry") == "accumulated"
 
 
 def full_res_geometry(upscaler: str) -> bool:
@@ -326,8 +334,11 @@ def keep_old_defaults(scene) -> list[str]:
 
 def accumulates(settings) -> bool:
     """Whether the settings' Upscaler takes jittered sub-frames (Accumulate): the full-res geometry modes, and a
-    geometry network whose AO (Ray-cast AO) or geometry (Accumulate Geometry) comes from the jittered ray-cast."""
-    return full_res_geometry(settings.model) or runs_geometry_network(settings.model) and (
+    geometry network whose AO (Ray-cast AO) or geometry (Accumulate Geometry) comes from the jittered ray-cast, and
+    a classical upscaler given both."""
+    if full_res_geometry(settings.model) or accumulated_classical(settings.model):
+        return True
+    return runs_geometry_network(settings.model) and (
         settings.accumulate_geometry or (settings.ao and settings.ray_cast_ao))
 
 

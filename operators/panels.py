@@ -62,7 +62,7 @@ def draw_settings(layout, s, render_buttons=True):
     sub.prop(s, "source")
     col.prop(s, "factor")
     col.prop(s, "model")
-    if full_res:
+    if full_res or bridge.accumulated_classical(s.model):
         sub = col.column()
         sub.active = s.ao
         sub.prop(s, "ao_rays")

@@ -76,12 +76,16 @@ class IsoSRSettings(bpy.types.PropertyGroup):
         ("FAST_INT8", "Fast (8-bit)", "The fast network quantized to 8-bit integers: faster inference on CPUs, "
                                      "colour within a tenth of a dB of Fast (models/README.md)", 1),
         ("BILINEAR", "Bilinear", "No network: bilinear upscaling, AO ray-cast at low resolution", 3),
+        ("BILINEAR_ACCUMULATED", "Bilinear, Accumulated",
+         "No network: bilinear upscaling given what the networks get, the jittered ray-cast's exact hits kept over "
+         "frames where they land, edges cast again, AO accumulated and filtered (measured level with the "
+         "networks, in less time)", 5),
         ("AO_BILATERAL", "Full-res Geometry, AO Upscaled",
          "Geometry ray-cast at full size (exact); only AO sampled at 1/4 size, jittered, accumulated over "
          "frames and upscaled by a joint bilateral filter", 4)])
     ao_rays: IntProperty(name="AO Rays", default=16, min=1, max=256,
-                         description="Full-res geometry modes: AO rays per sample (one sample per 4x4 pixels); "
-                                     "network upscalers with Ray-cast AO: per low-res pixel")
+                         description="Full-res geometry and accumulated modes: AO rays per sample (one sample "
+                                     "per 4x4 pixels); network upscalers with Ray-cast AO: per low-res pixel")
     ray_cast_ao: BoolProperty(name="Ray-cast AO", default=True,
                               description="Network upscalers: AO ray-cast (AO Rays per low-res pixel, at a "
                                           "jittered full-res pixel each frame), accumulated over frames and "
@@ -93,12 +97,12 @@ class IsoSRSettings(bpy.types.PropertyGroup):
                                                   "replace the network's normals, depth and coverage where they "
                                                   "land; off: the network's geometry as it is (faster)")
     edge_ssaa: IntProperty(name="Edge Supersampling", default=2, min=0, max=4,
-                           description="Full-res geometry modes, and network upscalers with Accumulate "
-                                       "Geometry (after it): k x k full-res samples at silhouettes, depth steps "
+                           description="Full-res geometry and accumulated modes, and network upscalers with "
+                                       "Accumulate Geometry (after it): k x k full-res samples at silhouettes, depth steps "
                                        "and creases, where one sample per pixel aliases (0: off)")
     accumulate: IntProperty(name="Accumulate", default=1, min=1, max=64,
-                            description="Full-res geometry modes and network upscalers with Ray-cast AO or "
-                                        "Accumulate Geometry: jittered sub-frames per frame (16 sample every "
+                            description="Full-res geometry and accumulated modes, and network upscalers with "
+                                        "Ray-cast AO or Accumulate Geometry: jittered sub-frames per frame (16 sample every "
                                         "pixel of a still)")
     ao: BoolProperty(name="Ambient Occlusion", default=True)
     ao_strength: FloatProperty(name="AO Strength", default=_S.ao_strength, min=0.0, max=1.0)

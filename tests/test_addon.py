@@ -82,7 +82,7 @@ def test_register_unregister_register_leaves_nothing_behind():
 
 
 @pytest.mark.parametrize("model,source", [("BILINEAR", "RAYCAST"), ("BILINEAR", "CYCLES"), ("AO_BILATERAL", "RAYCAST"),
-                                          ("FAST", "RAYCAST")])
+                                          ("FAST", "RAYCAST"), ("BILINEAR_ACCUMULATED", "RAYCAST")])
 def test_engine_renders_a_saved_blend_as_an_animation_with_passes(addon, tmp_path, model, source):
     from isosr_addon.exr import read_exr
     from isosr_addon.pipeline import Shading, SRRenderer, SRSettings
@@ -100,7 +100,9 @@ def test_engine_renders_a_saved_blend_as_an_animation_with_passes(addon, tmp_pat
     passes = {k.split(".")[1] for k in ch}
     assert {"Combined", "Depth", "Normal", "AO", "ViewNormal", "Coverage", "Mask"} <= passes
     # the engine's frame 3 equals the core pipeline's on the same cameras (rows top first in both)
-    mode = {"BILINEAR": dict(upscale="bilinear"), "FAST": {}, "AO_BILATERAL": dict(sr="ao")}[model]
+    mode = {"BILINEAR": dict(upscale="bilinear"), "FAST": {}, "AO_BILATERAL": dict(sr="ao"),
+            "BILINEAR_ACCUMULATED": dict(upscale="bilinear", classical_ao="accumulated",
+                                         classical_geometry="accumulated")}[model]
     settings = SRSettings(shading=Shading(background=None), source=source.lower(), **mode)
     ref = SRRenderer(load_volume(DEMO), ISO, path, settings)
     frames = [ref.render(i) for i in range(3)]
@@ -405,6 +407,10 @@ def test_a_new_scene_renders_full_res_geometry_with_upscaled_ao_by_default(addon
     assert addon.operators.bridge.scene_sr_settings(bpy.context.scene).accumulate == 16   # (Ray-cast AO on)
     s.model = "BILINEAR"   # no jittered sub-frames for a classical upscaler
     assert addon.operators.bridge.scene_sr_settings(bpy.context.scene).accumulate == 1
+    s.model = "BILINEAR_ACCUMULATED"   # unless it is given the networks' accumulated geometry and AO
+    settings = addon.operators.bridge.scene_sr_settings(bpy.context.scene)
+    assert (settings.accumulate, settings.classical_geometry, settings.classical_ao) == (16, "accumulated",
+                                                                                         "accumulated")
     s.model, s.accumulate_geometry, s.accumulate = "FAST", True, 1
 
 
@@ -479,10 +485,12 @@ def test_panels_draw_existing_properties_and_operators(addon, tmp_path):
     assert {"iso", "grid", "model", "isosr.render_animation", "isosr.suggest_iso", "background", "surfaces",
             "color_grid", "use_scene_lights", "isosr.surface_add"} <= set(seen)
     seen.clear()
-    for model, shown in (("FAST", True), ("BILINEAR", False)):   # Ray-cast AO only where a network infers AO
-        bpy.context.scene.isosr.model = model
+    for model, shown in (("FAST", True), ("BILINEAR", False), ("BILINEAR_ACCUMULATED", False)):
+        bpy.context.scene.isosr.model = model   # Ray-cast AO only where a network infers AO
         panels.draw_settings(_Layout(seen), bpy.context.scene.isosr)
         assert ("ray_cast_ao" in seen) == shown
+        # the jittered sub-frames' settings where the mode takes them
+        assert ("accumulate" in seen) == ("edge_ssaa" in seen) == (model != "BILINEAR")
         seen.clear()
     obj = bpy.data.objects.new("cut", None)
     bpy.context.scene.collection.objects.link(obj)

@@ -256,7 +256,7 @@ def test_bilateral_filter_is_its_documented_formula_on_a_real_frame(factor, crop
     cam = orbit_path(*vol.bounding_sphere(), 1, 64, 48, azimuth_start=20.0)[0]
     if cropped:
         cam = cam.crop(21, 12, 18, 24)
-    g = render_gbuffer(vol, cam, NUT_ISO, edge_ssaa=2)
+    g = render_gbuffer(vol, cam, NUT_ISO, edge_ssaa=2, edge_grow=0)   # the discontinuities alone: the share below
     if cropped:
         assert all(side.any() for side in (g.coverage[0], g.coverage[-1], g.coverage[:, 0], g.coverage[:, -1]))
     assert len(g.edges.pixels) > 50

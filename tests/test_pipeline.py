@@ -14,6 +14,7 @@ from isosr_addon.gbuffer import centre_depth
 from isosr_addon.passes import depth_range, network_channels
 from isosr_addon.pipeline import Shading, SRRenderer, SRSettings, REGION_MARGIN, lr_camera, network_region
 from isosr_addon.raycast import render_gbuffer
+from isosr_addon.resolve import ResolveSettings
 from isosr_addon.volume import load_volume
 
 from conftest import ROOT, block_volume
@@ -428,9 +429,15 @@ def test_accumulated_network_geometry_converges_on_a_still_camera_and_a_cut_rese
     assert last[2] <= network[2], (last, network)   # pixels are covered, never uncovered (misses do not reproject)
     np.testing.assert_array_equal(acc._state[1], net._state[1])   # the recurrence: the network's own output
     # a still's `accumulate` 16: the 16 jittered ray-casts in one frame, the network once
-    still = err(SRRenderer(blocks, 0.5, [cam], SRSettings(model="fast", ao=False, accumulate=16, edge_ssaa=0))
-                .render(0, vector=False).gbuffer)
+    stills = {tol: SRRenderer(blocks, 0.5, [cam], SRSettings(model="fast", ao=False, accumulate=16, edge_ssaa=0,
+                                                            resolve=ResolveSettings(centre_tol=tol)))
+              .render(0, vector=False).gbuffer for tol in (ResolveSettings.centre_tol, 0.0)}
+    still = err(stills[ResolveSettings.centre_tol])
     assert still[0] < 0.65 * first[0] and still[1] < 1e-3 * first[1], (still, first)
+    # every pixel has a sample on its centre (its own ray-cast), which outweighs its neighbours': the normals of
+    # nearly all equal the exact frame's (measured 97%, against 90% with the centre rule off)
+    off = {tol: float(np.mean(np.abs(g.normal[hit] - exact.normal[hit]).max(-1) > 1e-3)) for tol, g in stills.items()}
+    assert off[ResolveSettings.centre_tol] < 0.05 and off[0.0] > 2 * off[ResolveSettings.centre_tol], off
     with pytest.raises(pipeline.IsoSRError, match="more than 1 needs a geometry network's accumulated"):
         SRRenderer(blocks, 0.5, [cam], SRSettings(upscale="bilinear", accumulate=16))
 

@@ -164,19 +164,23 @@ def test_the_upscaler_s_detail_is_kept_and_only_its_offset_corrected(sphere):
 
 
 def test_recast_edges_on_a_one_sample_frame_equals_the_ray_caster_s_own_edge_pass():
-    """Two paths to one result: the edge pass of render_gbuffer(edge_ssaa=2) and recast_edges (not grown) on the
-    frame's 1-sample passes (what an upscaled frame gets after the resolve) cast the same pixels with the same
-    rays; grown by a pixel, it casts the ring around them too, each as the 2x2-sample frame's pixel."""
+    """Two paths to one result: the edge pass of render_gbuffer(edge_ssaa=2) and recast_edges on the frame's
+    1-sample passes (what an upscaled frame gets after the resolve) cast the same pixels with the same rays, the
+    map grown (the default of both) or not; grown by a pixel, they cast the ring around the edges too, each as the
+    2x2-sample frame's pixel."""
     cam = cameras(1, 0.0)[0]
     scene = as_scene(BLOCKS, 0.5)
-    edged = render_gbuffer(BLOCKS, cam, 0.5, edge_ssaa=2)
     full = render_gbuffer(BLOCKS, cam, 0.5, ssaa=2)
-    one = render_gbuffer(BLOCKS, cam, 0.5)
-    n = recast_edges(scene, cam, one, 2, grow=0)
-    assert n == len(edged.edges.pixels) > 100
-    for name in ("coverage", "position", "normal", "view_normal", "depth"):
-        np.testing.assert_array_equal(getattr(one, name), getattr(edged, name), err_msg=name)
-    assert 0 < np.count_nonzero((one.coverage > 0) & (one.coverage < 1)) <= n
+    for grow in (0, 1):
+        edged = render_gbuffer(BLOCKS, cam, 0.5, edge_ssaa=2, edge_grow=grow)
+        one = render_gbuffer(BLOCKS, cam, 0.5)
+        count = recast_edges(scene, cam, one, 2, grow=grow)
+        assert count == len(edged.edges.pixels) > 100
+        for name in ("coverage", "position", "normal", "view_normal", "depth"):
+            np.testing.assert_array_equal(getattr(one, name), getattr(edged, name), err_msg=name)
+        assert 0 < np.count_nonzero((one.coverage > 0) & (one.coverage < 1)) <= count
+        n = count if grow == 0 else n
+    edged = render_gbuffer(BLOCKS, cam, 0.5, edge_ssaa=2, edge_grow=0)
     grown, before = render_gbuffer(BLOCKS, cam, 0.5), render_gbuffer(BLOCKS, cam, 0.5)
     assert recast_edges(scene, cam, grown, 2) > 1.5 * n
     changed = (grown.coverage != before.coverage) | np.any(grown.normal != before.normal, -1)

@@ -7,7 +7,7 @@ import pytest
 from conftest import ROOT, SPHERE_C, SPHERE_R, SPHERE_VOXEL, block_volume, camera_towards
 from isosr_addon.metrics import colour
 from isosr_addon.passes import depth_range, network_channels
-from isosr_addon.raycast import edge_map, render_gbuffer
+from isosr_addon.raycast import edge_map, edge_pixels, render_gbuffer
 from isosr_addon.volume import load_volume, save_vdb
 
 DIST = 10.0
@@ -61,12 +61,16 @@ def edges_of(g, cam, k=2):
     return edge_map(g.coverage, g.surface, g.position, g.normal, g.depth, cam, k) > 0
 
 
-def test_edge_supersampling_casts_again_exactly_the_pixels_at_the_silhouette(sphere):
+@pytest.mark.parametrize("grow", [0, 1])
+def test_edge_supersampling_casts_again_exactly_the_pixels_at_the_silhouette(sphere, grow):
     cam = camera_towards(SPHERE_C, (0.3, -1, 0.2), DIST, width=160, height=120, fov_deg=50)
     one = render_gbuffer(sphere, cam, 0.0, ao_samples=4, seed=2)
     four = render_gbuffer(sphere, cam, 0.0, ssaa=2, ao_samples=4, seed=2)
-    edge = render_gbuffer(sphere, cam, 0.0, ao_samples=4, seed=2, edge_ssaa=2)
-    m = edges_of(one, cam)
+    edge = render_gbuffer(sphere, cam, 0.0, ao_samples=4, seed=2, edge_ssaa=2, edge_grow=grow)
+    m = edge_pixels(one.coverage, one.surface, one.position, one.normal, one.depth, cam, 2, grow) > 0
+    if grow:   # the discontinuities and the pixels beside them
+        raw = edges_of(one, cam)
+        assert m[raw].all() and 1.5 * raw.sum() < m.sum() < 3 * raw.sum()
     # an edge pixel is that pixel of the 2x2 frame, every other one of the 1-sample frame: every pass, AO too
     for name in PASSES:
         got = getattr(edge, name)
@@ -74,12 +78,13 @@ def test_edge_supersampling_casts_again_exactly_the_pixels_at_the_silhouette(sph
         assert np.array_equal(got[~m], getattr(one, name)[~m]), name
     assert edge.meta["edge_pixels"] == m.sum() and edge.meta["primary_rays"] == one.meta["primary_rays"] + 4 * m.sum()
     # a sphere's only edge is its silhouette: every pixel it crosses is cast again, and none farther than 2 px
+    # (grown: 3)
     partial = (four.coverage > 0) & (four.coverage < 1)
     assert partial.sum() > 150 and m[partial].all()
     r_px = cam.focal_px * math.tan(math.asin(SPHERE_R / DIST))
     rows, cols = np.nonzero(m)
     off = np.hypot(cols + 0.5 - cam.principal_point[0], cam.height - (rows + 0.5) - cam.principal_point[1]) - r_px
-    assert np.abs(off).max() < 2.0 and m.sum() < 5 * partial.sum()
+    assert np.abs(off).max() < 2.0 + grow and m.sum() < (5 + 4 * grow) * partial.sum()
 
 
 def test_edge_pixels_find_depth_steps_and_creases_inside_the_covered_area():
