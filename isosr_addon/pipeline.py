@@ -244,7 +244,8 @@ class SRRenderer:
                 self._acc is None or int(settings.accumulate) != settings.accumulate or
                 not 1 <= settings.accumulate <= 256):
             raise IsoSRError(f"sub-frames to accumulate must be an integer from 1 to 256, and more than 1 needs a "
-                             f"geometry network's accumulated geometry or AO, got {settings.accumulate}")
+                             f"geometry network's accumulated geometry or AO (or, for a classical upscaler, "
+                             f"--upscale-accumulated), got {settings.accumulate}")
         if settings.geometry_network:
             self.model = SRModel.shared(settings.model, threads=settings.threads)
             if self.model.factor != settings.factor:

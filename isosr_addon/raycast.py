@@ -41,7 +41,7 @@ EDGE_CREASE_COS = 0.95
 # a pixel between two centres leaves no discontinuity in 1-sample passes, and an upscaler moves an edge by a pixel
 # or closes a one-pixel gap (recast_edges). At sr="ao" on the training volumes niivue_ct_head / vtk_bolt /
 # aneurism, 1-degree orbits (ad hoc trials in the note of this change), one pixel lifted colour at 1080p by
-# +0.49 / +0.71 / +0.46 dB and normals by +3.2 / +5.7 / +1.7 dB (frames 16-22 of 24) for 1.08-1.18x the frame
+# +0.49 / +0.71 / +0.46 dB and normals by +3.2 / +5.7 / +1.7 dB (frames 16-22 of 24) for 1.06-1.18x the frame
 # time (1.8 / 2.0 / 1.3x the edge pixels); at 640x360 colour +0.92 / +0.30 / +1.12 dB, flicker x0.98 / 0.99 / 1.00
 EDGE_GROW = 1
 

@@ -438,8 +438,11 @@ def test_accumulated_network_geometry_converges_on_a_still_camera_and_a_cut_rese
     # nearly all equal the exact frame's (measured 97%, against 90% with the centre rule off)
     off = {tol: float(np.mean(np.abs(g.normal[hit] - exact.normal[hit]).max(-1) > 1e-3)) for tol, g in stills.items()}
     assert off[ResolveSettings.centre_tol] < 0.05 and off[0.0] > 2 * off[ResolveSettings.centre_tol], off
-    with pytest.raises(pipeline.IsoSRError, match="more than 1 needs a geometry network's accumulated"):
+    with pytest.raises(pipeline.IsoSRError, match="more than 1 needs a geometry network's accumulated.*"
+                                                  "--upscale-accumulated"):
         SRRenderer(blocks, 0.5, [cam], SRSettings(upscale="bilinear", accumulate=16))
+    assert SRRenderer(blocks, 0.5, [cam], SRSettings(upscale="bilinear", accumulate=16, classical_ao="accumulated",
+                                                     classical_geometry="accumulated")).settings.accumulate == 16
 
     far = orbit(blocks, 1, 96, 72, distance=2.2, azimuth_start=120.0)[0]   # a 90-degree jump: a cut
     cut = SRRenderer(blocks, 0.5, [cam] * 17 + [far], SRSettings(model="fast", ao=False))   # (edges re-cast)
