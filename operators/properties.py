@@ -98,12 +98,12 @@ class IsoSRSettings(bpy.types.PropertyGroup):
                                                   "land; off: the network's geometry as it is (faster)")
     edge_ssaa: IntProperty(name="Edge Supersampling", default=2, min=0, max=4,
                            description="Full-res geometry and accumulated modes, and network upscalers with "
-                                       "Accumulate Geometry (after it): k x k full-res samples at silhouettes, depth steps "
-                                       "and creases, where one sample per pixel aliases (0: off)")
+                                       "Accumulate Geometry (after it): k x k full-res samples at silhouettes, "
+                                       "depth steps and creases, where one sample per pixel aliases (0: off)")
     accumulate: IntProperty(name="Accumulate", default=1, min=1, max=64,
                             description="Full-res geometry and accumulated modes, and network upscalers with "
-                                        "Ray-cast AO or Accumulate Geometry: jittered sub-frames per frame (16 sample every "
-                                        "pixel of a still)")
+                                        "Ray-cast AO or Accumulate Geometry: jittered sub-frames per frame (16 "
+                                        "sample every pixel of a still)")
     ao: BoolProperty(name="Ambient Occlusion", default=True)
     ao_strength: FloatProperty(name="AO Strength", default=_S.ao_strength, min=0.0, max=1.0)
     temporal: BoolProperty(name="Temporal", default=True,

@@ -171,6 +171,7 @@ def test_recast_edges_on_a_one_sample_frame_equals_the_ray_caster_s_own_edge_pas
     cam = cameras(1, 0.0)[0]
     scene = as_scene(BLOCKS, 0.5)
     full = render_gbuffer(BLOCKS, cam, 0.5, ssaa=2)
+    counts = {}
     for grow in (0, 1):
         edged = render_gbuffer(BLOCKS, cam, 0.5, edge_ssaa=2, edge_grow=grow)
         one = render_gbuffer(BLOCKS, cam, 0.5)
@@ -179,10 +180,11 @@ def test_recast_edges_on_a_one_sample_frame_equals_the_ray_caster_s_own_edge_pas
         for name in ("coverage", "position", "normal", "view_normal", "depth"):
             np.testing.assert_array_equal(getattr(one, name), getattr(edged, name), err_msg=name)
         assert 0 < np.count_nonzero((one.coverage > 0) & (one.coverage < 1)) <= count
-        n = count if grow == 0 else n
-    edged = render_gbuffer(BLOCKS, cam, 0.5, edge_ssaa=2, edge_grow=0)
+        counts[grow] = count
+    assert counts[1] > 1.5 * counts[0]
+    edged = render_gbuffer(BLOCKS, cam, 0.5, edge_ssaa=2, edge_grow=0)   # the discontinuities: the ring is the rest
     grown, before = render_gbuffer(BLOCKS, cam, 0.5), render_gbuffer(BLOCKS, cam, 0.5)
-    assert recast_edges(scene, cam, grown, 2) > 1.5 * n
+    recast_edges(scene, cam, grown, 2)
     changed = (grown.coverage != before.coverage) | np.any(grown.normal != before.normal, -1)
     core = np.zeros(changed.shape, bool)
     core.flat[edged.edges.pixels] = True
