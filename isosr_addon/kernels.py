@@ -1650,8 +1650,8 @@ def splat_geometry_kernel(order, band_start, target, col, row, z, normals, front
     depth (its nearest sample's; else the upscaled depth where it covers). A sample's normal carries to a
     neighbour `transport` x the upscaled normal's change between the two pixels (normal (H, W, 3), where it
     covers both): at 1 the upscaler keeps its detail within the window and the samples correct its offset. A
-    sample within centre_tol pixels of a pixel's centre weighs CENTRE_WEIGHT there. Even bands, then odd ones, in
-    parallel; within a band in order, so the sums do not depend on the threads."""
+    sample nearer than centre_tol pixels to a pixel's centre weighs CENTRE_WEIGHT there (0: none does). Even
+    bands, then odd ones, in parallel; within a band in order, so the sums do not depend on the threads."""
     H, W = cov.shape
     bands = band_start.shape[0] - 1
     for parity in range(2):
@@ -1673,7 +1673,7 @@ def splat_geometry_kernel(order, band_start, target, col, row, z, normals, front
                         if zk > f * (1.0 + front_tol):
                             continue
                         w = wr * math.exp(-0.5 * (col[k] - c) ** 2 / (sigma * sigma))
-                        if (row[k] - r) ** 2 + (col[k] - c) ** 2 <= centre_tol * centre_tol:
+                        if (row[k] - r) ** 2 + (col[k] - c) ** 2 < centre_tol * centre_tol:
                             w = CENTRE_WEIGHT
                         moved = cov[r, c] > 0.0 and cov[r0, c0] > 0.0
                         acc[r, c, 0] += w
