@@ -10,19 +10,22 @@ factor x factor block per frame, then accumulated over frames and filtered to fu
   misses cells). Where that pixel misses the surface, the block's next covered pixel in the same order is
   sampled instead, so silhouettes keep their samples (`sample_pixels`).
 - **Samples**: AO by ao.py's definition at the pixel's exact hit point and normal, `rays` rays, re-stratified
-  every frame (the frame index is the seed); at an edge-supersampled pixel, at one of its sub-samples in turn
+  every frame (the frame index is the seed); at an edge-supersampled pixel, at each of its sub-samples that hit
   (`sample_points`), as its mean point may lie between two surfaces.
 - **Accumulation** (`SampleHistory`): the samples of the last `history` sub-frames are kept as points on the
   surface (world point, normal, AO) and projected into each new frame as they are, each counted at the nearest
-  pixel where it shows that pixel's surface (tangent-plane distance and normal tests), else dropped. AO is a
+  pixel where it shows that pixel's surface (tangent-plane distance and normal tests; at an edge pixel, on the
+  nearest of its sub-samples that does: `Splat`), else dropped. AO is a
   property of the surface, not of the view, so a sample stays exact while the camera moves, and it is never
   resampled: carrying a per-pixel buffer through a warp instead interpolates it at every frame, a blur that
   grows with the history (against the 1-spp floor it cost engine 2.1 dB AO at 1080p: scripts/ao_error_budget.py,
   bench/ao_error_budget_1080*.json). Disocclusions start empty.
 - **Filter** (`bilateral`): joint bilateral upsampling (Kopf et al. 2007) of the accumulated samples, weighted
   by their counts, with the geometry's tangent planes and normals as the range terms; the spatial width
-  shrinks as a pixel's own history grows, so a still camera converges to per-pixel samples. At an edge pixel it
-  is evaluated at each of its sub-samples and averaged, as the reference averages its sub-samples' AO. Not the
+  shrinks as a pixel's own history grows, the more so the more rays its samples have (`tuned_rays`), so a still
+  camera converges to per-pixel samples. At an edge pixel it is evaluated at each of its sub-samples and
+  averaged, as the reference averages its sub-samples' AO, and there an edge pixel's taps are its sub-samples
+  with their own samples: its mean point, with the samples of two surfaces, matches neither. Not the
   samples' weighted mean: a weighted least-squares fit of them as linear in their normals (the guide of a
   guided filter is the normal), ridge-regularized, evaluated at the pixel's own normal (`normal_fit`,
   kernels.fit_value). Across a window of a curved surface AO changes with the direction the surface faces
@@ -96,6 +99,7 @@ class SurfacePoints(NamedTuple):
 
 REFINE_SEED = 1 << 24            # filter_frame's extra samples take AO seeds sub-frame + this
 EDGE_SLOT_ORDER = (0, 3, 1, 2)   # an edge pixel's sub-samples in turn, diagonal ones first
+EDGE_EVERY_SUB_SAMPLE = True     # an edge pixel's sample is one at each of its sub-samples that hit (sample_points)
 
 
 def split_edges(g: GBuffer, camera: Camera, plane_tol: float) -> EdgeSamples | None:
@@ -115,10 +119,13 @@ def split_edges(g: GBuffer, camera: Camera, plane_tol: float) -> EdgeSamples | N
     return e.subset(np.any(hit & (far | other), 1))
 
 
-def sample_points(g: GBuffer, rows: np.ndarray, cols: np.ndarray, phase: int, factor: int) -> SurfacePoints:
-    """The surface points of the HR pixels (rows, cols) of g: the pixel's own, and at an edge pixel (g.edges) one
-    of its sub-samples that hit, the next in EDGE_SLOT_ORDER every jitter cycle (a still camera samples each of
-    them in turn): the pixel's mean point there may lie between two surfaces, off both."""
+def sample_points(g: GBuffer, rows: np.ndarray, cols: np.ndarray, phase: int, factor: int,
+                  every: bool | None = None) -> SurfacePoints:
+    """The surface points of the HR pixels (rows, cols) of g: the pixel's own, and at an edge pixel (g.edges) its
+    sub-samples that hit instead (the pixel's mean point there may lie between two surfaces, off both): all of
+    them after the pixels' points with `every` (default EDGE_EVERY_SUB_SAMPLE), else one, the next in
+    EDGE_SLOT_ORDER every jitter cycle (a still camera samples each of them in turn)."""
+    every = EDGE_EVERY_SUB_SAMPLE if every is None else every
     pts = SurfacePoints(g.position[rows, cols], g.normal[rows, cols],
                         np.zeros(len(rows), np.int32) if g.surface is None else g.surface[rows, cols])
     if g.edges is None or not len(g.edges.pixels):
@@ -126,14 +133,21 @@ def sample_points(g: GBuffer, rows: np.ndarray, cols: np.ndarray, phase: int, fa
     e = g.edges.index[rows, cols]
     at, e = np.flatnonzero(e >= 0), e[e >= 0]
     slot = np.full(len(e), -1, np.int64)
-    first = (phase // (factor * factor)) % 4
+    first = 0 if every else (phase // (factor * factor)) % 4
     for k in range(4):   # the first sub-sample that hit, from this cycle's slot on
         s = EDGE_SLOT_ORDER[(first + k) % 4]
         slot = np.where((slot < 0) & (g.edges.surface[e, s] >= 0), s, slot)
-    at, e, slot = at[slot >= 0], e[slot >= 0], slot[slot >= 0]
-    pts.position[at], pts.normal[at] = g.edges.position[e, slot], g.edges.normal[e, slot]
-    pts.surface[at] = g.edges.surface[e, slot]
-    return pts
+    hit = slot >= 0
+    at, slot = at[hit], slot[hit]
+    pts.position[at], pts.normal[at] = g.edges.position[e[hit], slot], g.edges.normal[e[hit], slot]
+    pts.surface[at] = g.edges.surface[e[hit], slot]
+    if not every:
+        return pts
+    e = e[hit]
+    rest = (g.edges.surface[e] >= 0) & (np.arange(4)[None] != slot[:, None])   # the other sub-samples that hit
+    er, es = np.nonzero(rest)
+    more = (g.edges.position[e[er], es], g.edges.normal[e[er], es], g.edges.surface[e[er], es])
+    return SurfacePoints(*(np.concatenate([a, b.astype(a.dtype)]) for a, b in zip(pts, more)))
 
 
 def sample_ao(scene, iso: float | None, points: SurfacePoints, rays: int, seed: int,
@@ -158,6 +172,9 @@ class FilterSettings:
     # lost on three of the four held-out ones (bench/ao_sr_1080.json's row `sigma 0.6`, run with 0.8 the default)
     sigma: float = 0.6
     sigma_min: float = 0.5      # pixels
+    # a sample of r rays narrows its pixel's window as r / tuned_rays samples would (the widths above were tuned at
+    # 16 rays): its own samples decide more where they are less noisy; None: a sample counts 1 whatever its rays
+    tuned_rays: int | None = 16
     # spatial taps out to this many sigmas at a pixel with samples of its own (2 took ~1.5x the time, for <= 0.006
     # dB colour in the bench's temporal rows, <= 0.04 dB in its --accumulate 16 stills), and at one without, as
     # at an empty history (sparse samples need the width: 1.5 there lost up to 0.16 dB); bench/ao_sr_1080.json
@@ -195,21 +212,42 @@ class SampleHistory:
                np.ascontiguousarray(ao, np.float32))
         return SampleHistory((self.sets + (new,))[-max(1, int(keep)):])
 
-    def splat(self, g: GBuffer, camera: Camera, fs: "FilterSettings") -> tuple[np.ndarray, np.ndarray]:
-        """(value, count) (H, W) float32 in frame g: the mean and number of the samples that land on each pixel
-        and show its surface, at an edge pixel that of one of its sub-samples (count 0, value 0 elsewhere)."""
-        vsum = np.zeros(g.shape, np.float32)
-        count = np.zeros(g.shape, np.float32)
+    def splat(self, g: GBuffer, camera: Camera, fs: "FilterSettings") -> "Splat":
+        """The Splat of these samples in frame g."""
+        return Splat.empty(g).add(self.sets, g, camera, fs)
+
+
+class Splat(NamedTuple):
+    """The kept samples that land on frame g's pixels and show their surfaces (SampleHistory.splat): value, count
+    (H, W) float32 their mean and number on each pixel (0 and 0 where none); at an edge pixel (g.edges) also
+    edge_value, edge_count (E, 4) float32 on each of its sub-samples (the pixel's are their total)."""
+
+    value: np.ndarray
+    count: np.ndarray
+    edge_value: np.ndarray
+    edge_count: np.ndarray
+
+    @staticmethod
+    def empty(g: GBuffer) -> "Splat":
+        e = 0 if g.edges is None else len(g.edges.pixels)
+        return Splat(np.zeros(g.shape, np.float32), np.zeros(g.shape, np.float32), np.zeros((e, 4), np.float32),
+                     np.zeros((e, 4), np.float32))
+
+    def add(self, sets, g: GBuffer, camera: Camera, fs: "FilterSettings") -> "Splat":
+        """This splat with the samples of `sets` (SampleHistory.sets) added: a new Splat (these arrays are kept)."""
+        vsum, count = self.value * self.count, self.count.copy()
+        esum, ecount = self.edge_value * self.edge_count, self.edge_count.copy()
         cx, cy = camera.principal_point
         rot, pos = np.ascontiguousarray(camera.rotation, np.float64), np.asarray(camera.position, np.float64)
         e = EdgeSamples.empty((0, 0)) if g.edges is None else g.edges
-        for points, normals, values in self.sets:
-            target = np.empty(len(values), np.int64)
+        for points, normals, values in sets:
+            target, slot = np.empty(len(values), np.int64), np.empty(len(values), np.int64)
             splat_targets_kernel(points, normals, g.position, g.normal, g.coverage, g.depth, float(camera.focal_px),
                                  rot, pos, float(cx), float(cy), float(fs.plane_tol), float(fs.reproject_normal),
-                                 e.index, e.position, e.normal, e.depth, e.surface, target)
-            splat_add_kernel(target, values, vsum, count)
-        return np.divide(vsum, count, out=np.zeros_like(vsum), where=count > 0), count
+                                 e.index, e.position, e.normal, e.depth, e.surface, target, slot)
+            splat_add_kernel(target, slot, values, e.index, vsum, count, esum, ecount)
+        mean = lambda v, n: np.divide(v, n, out=np.zeros_like(v), where=n > 0)
+        return Splat(mean(vsum, count), count, mean(esum, ecount), ecount)
 
 
 class Guide(NamedTuple):
@@ -241,24 +279,33 @@ def guide_planes(g: GBuffer, value: np.ndarray, count: np.ndarray, factor: int) 
 
 def bilateral(g: GBuffer, camera: Camera, value: np.ndarray, count: np.ndarray, factor: int,
               fs: FilterSettings = FilterSettings(), spread: np.ndarray | None = None, weight: np.ndarray | None = None,
-              only: np.ndarray | None = None, out: np.ndarray | None = None, guide: Guide | None = None) -> np.ndarray:
+              only: np.ndarray | None = None, out: np.ndarray | None = None, guide: Guide | None = None,
+              rays: int = 16, edge_samples: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """(H, W) float32 HR AO: the accumulated samples filtered by the joint bilateral kernel (AO 1 off the surface);
-    at edge pixels (g.edges) the mean of the filter at each sub-sample that hit. spread and weight (H, W) float32,
-    if given, get the weighted standard deviation of the samples about the result and the sum of the weights (at
-    edge pixels, of the filter at the mean point); only (H, W) bool, if given, limits the filter to its pixels and
-    g.edges', writing into out (the rest left as it is); guide: guide_planes of these value and count, if the
-    caller holds them."""
+    at edge pixels (g.edges) the mean of the filter at each sub-sample that hit, the edge pixels' sub-samples as
+    taps of their own with edge_samples (Splat's edge_value, edge_count), else each edge pixel as one tap at its
+    mean point. spread and weight (H, W) float32, if given, get the weighted standard deviation of the samples
+    about the result and the sum of the weights (at edge pixels, of the filter at the mean point); only (H, W)
+    bool, if given, limits the filter to its pixels and the edge pixels within it, writing into out (the rest left
+    as it is); guide: guide_planes of these value and count, if the caller holds them; rays: each sample's AO
+    rays."""
     out = np.empty(g.shape, np.float32) if out is None else out
     none = np.zeros((0, 0), np.float32)
-    args = _filter_args(camera, factor, fs)
+    args = _filter_args(camera, factor, fs, rays)
     guide = guide_planes(g, value, count, factor) if guide is None else guide
     bilateral_kernel(guide.planes, g.coverage, g.depth, guide.r0, guide.c0, *args, _ridge(fs), AO_BACKGROUND,
                      none.astype(bool) if only is None else only, out, none if spread is None else spread,
                      none if weight is None else weight, parallel_threads())
     if g.edges is not None and len(g.edges.pixels):
         e = g.edges
-        bilateral_edges_kernel(e.pixels, e.position, e.normal, e.depth, e.surface, value, count, g.position,
-                               g.normal, g.coverage, *args, _ridge(fs), AO_BACKGROUND, out)
+        rows = np.arange(len(e.pixels)) if only is None else np.flatnonzero(only.flat[e.pixels])
+        if edge_samples is None:   # each sub-sample has its pixel's samples (as many: the window's width)
+            r, c = np.divmod(e.pixels, g.shape[1])
+            index, ev, ec = np.zeros((0, 0), np.int32), *(np.repeat(a[r, c][:, None], 4, 1) for a in (value, count))
+        else:
+            index, (ev, ec) = e.index, edge_samples
+        bilateral_edges_kernel(rows, e.pixels, index, e.position, e.normal, e.depth, e.surface, ev, ec, value, count,
+                               g.position, g.normal, g.coverage, *args, _ridge(fs), AO_BACKGROUND, out)
     return out
 
 
@@ -267,10 +314,11 @@ def _ridge(fs: FilterSettings) -> float:
     return -1.0 if fs.normal_fit is None else float(fs.normal_fit)
 
 
-def _filter_args(camera: Camera, factor: int, fs: FilterSettings) -> tuple:
-    """The bilateral kernels' focal length and filter settings, in their order."""
-    return (float(camera.focal_px), int(factor), float(fs.sigma * factor), float(fs.sigma_min), float(fs.truncate),
-            float(fs.truncate_empty), float(fs.plane_tol))
+def _filter_args(camera: Camera, factor: int, fs: FilterSettings, rays: int) -> tuple:
+    """The bilateral kernels' focal length and filter settings, in their order, for samples of `rays` rays."""
+    count_scale = 1.0 if fs.tuned_rays is None else rays / fs.tuned_rays
+    return (float(camera.focal_px), int(factor), float(fs.sigma * factor), float(fs.sigma_min), float(count_scale),
+            float(fs.truncate), float(fs.truncate_empty), float(fs.plane_tol))
 
 
 def unresolved_pixels(count: np.ndarray, spread: np.ndarray, threshold: float,
@@ -284,24 +332,28 @@ def unresolved_pixels(count: np.ndarray, spread: np.ndarray, threshold: float,
 
 
 def filter_frame(g: GBuffer, camera: Camera, history: SampleHistory, points: SurfacePoints, ao: np.ndarray,
-                 factor: int, fs: FilterSettings, sample) -> tuple[np.ndarray, SampleHistory, np.ndarray, np.ndarray]:
+                 factor: int, fs: FilterSettings, sample, rays: int = 16) -> tuple[np.ndarray, SampleHistory, Splat]:
     """One frame's HR AO (H, W) float32 from the kept samples (history) and this frame's (points, ao), refined
-    where fs.refine_spread > 0: the unresolved_pixels get a sample each, sample(rows, cols) -> (SurfacePoints,
-    ao), added to the filter around them. Returns (AO, the history with all of this frame's samples as one
-    sub-frame, and the (value, count) the filter read: SampleHistory.splat's)."""
-    value, count = history.with_samples(points, ao, fs.history).splat(g, camera, fs)
+    where fs.refine_spread > 0: the unresolved_pixels get a sample each (at an edge pixel, one or more of its
+    sub-samples), sample(rows, cols) -> (SurfacePoints, ao), added to the filter around them; rays: each sample's
+    AO rays. Returns (AO, the history with all of this frame's samples as one sub-frame, and the Splat the filter
+    read)."""
+    now = history.with_samples(points, ao, fs.history)
+    splat = now.splat(g, camera, fs)
     refine = fs.refine_spread > 0
     spread = np.empty(g.shape, np.float32) if refine else None
     weight = np.empty(g.shape, np.float32) if refine and fs.normal_fit is None else None   # (the scatter's)
-    guide = guide_planes(g, value, count, factor)
-    out = bilateral(g, camera, value, count, factor, fs, spread=spread, weight=weight, guide=guide)
-    rows, cols = unresolved_pixels(count, spread, fs.refine_spread, int(fs.refine_budget * len(ao))) if refine \
-        else (np.zeros(0, np.int64),) * 2
+    guide = guide_planes(g, splat.value, splat.count, factor)
+    out = bilateral(g, camera, splat.value, splat.count, factor, fs, spread=spread, weight=weight, guide=guide,
+                    rays=rays, edge_samples=splat[2:])
+    rows, cols = unresolved_pixels(splat.count, spread, fs.refine_spread, int(fs.refine_budget * len(ao))) \
+        if refine else (np.zeros(0, np.int64),) * 2
     if not len(rows):
-        return out, history.with_samples(points, ao, fs.history), value, count
+        return out, now, splat
     more, more_ao = sample(rows, cols)
-    # each lands on its own pixel (its point, or an edge pixel's sub-sample), which had no sample
-    value[rows, cols], count[rows, cols] = more_ao, 1.0
+    # each lands on its own pixel (its point, or an edge pixel's sub-samples), which had no sample
+    splat = splat.add(SampleHistory().with_samples(more, more_ao, 1).sets, g, camera, fs)
+    value, count = splat.value, splat.count
     guide.update(rows, cols, value, count)
     near = np.zeros(g.shape, bool)   # (untouched pages of np.zeros cost nothing: only these pixels are written)
     mark_around_kernel(rows, cols, int(factor), near)   # the filter's largest window (bilateral: factor)
@@ -314,14 +366,15 @@ def filter_frame(g: GBuffer, camera: Camera, history: SampleHistory, points: Sur
         skip = again.copy()
         if g.edges is not None:
             skip.flat[g.edges.pixels] = True
+            again.flat[g.edges.pixels] |= near.flat[g.edges.pixels]
         bilateral_scatter_kernel(rows, cols, value, count, g.position, g.normal, g.coverage, g.depth,
-                                 *_filter_args(camera, factor, fs), skip, out, weight)
+                                 *_filter_args(camera, factor, fs, rays), skip, out, weight)
     else:   # the fit's sums are not kept: every pixel within a window of a new sample is filtered again
         again = near
-    edges = None if g.edges is None else g.edges.subset(near.flat[g.edges.pixels])
-    bilateral(replace(g, edges=edges), camera, value, count, factor, fs, only=again, out=out, guide=guide)
+    bilateral(g, camera, value, count, factor, fs, only=again, out=out, guide=guide, rays=rays,
+              edge_samples=splat[2:])
     points = SurfacePoints(*(np.concatenate(pair) for pair in zip(points, more)))
-    return out, history.with_samples(points, np.concatenate([ao, more_ao]), fs.history), value, count
+    return out, history.with_samples(points, np.concatenate([ao, more_ao]), fs.history), splat
 
 
 def bilinear_ao(lr_ao: np.ndarray, lr_coverage: np.ndarray, coverage: np.ndarray, factor: int) -> np.ndarray:

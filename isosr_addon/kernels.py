@@ -967,16 +967,18 @@ def project_point(px, py, pz, rot, cam, focal, cx, cy, H, W):
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
 def splat_targets_kernel(points, normals, pos, nrm, cov, depth, focal, rot, cam, cx, cy, plane_tol, normal_tol,
-                         eidx, epos, enrm, edep, esurf, target):
+                         eidx, epos, enrm, edep, esurf, target, slot):
     """Where AO samples kept as surface points (aosr.SampleHistory: points, normals (K, 3)) land in this frame:
     target (K,) int64 = the flat index r * W + c of the nearest pixel after projection into the camera (rot, cam,
     focal, cx, cy), if that pixel shows the sample's surface (the point within plane_tol pixel footprints of the
     pixel's tangent plane, normals' dot product at least normal_tol; at an edge pixel, passes.EdgeSamples eidx
-    (H, W) ... esurf, of any of its sub-samples that hit), else -1. eidx of another shape than cov: no edges."""
+    (H, W) ... esurf, of any of its sub-samples that hit: the nearest such is slot (K,) int64, -1 elsewhere), else
+    -1. eidx of another shape than cov: no edges."""
     H, W = cov.shape
     use_edges = eidx.shape[0] == H and eidx.shape[1] == W
     for k in nb.prange(points.shape[0]):
         target[k] = -1
+        slot[k] = -1
         col, row, z = project_point(points[k, 0], points[k, 1], points[k, 2], rot, cam, focal, cx, cy, H, W)
         if col < -0.5:
             continue
@@ -985,6 +987,7 @@ def splat_targets_kernel(points, normals, pos, nrm, cov, depth, focal, rot, cam,
         if cov[r, c] <= 0.0:
             continue
         e = eidx[r, c] if use_edges else -1
+        nearest = np.inf
         for s in range(4 if e >= 0 else 1):
             if e >= 0:
                 if esurf[e, s] < 0:
@@ -994,31 +997,41 @@ def splat_targets_kernel(points, normals, pos, nrm, cov, depth, focal, rot, cam,
             else:
                 px, py, pz, foot = pos[r, c, 0], pos[r, c, 1], pos[r, c, 2], depth[r, c]
                 nx, ny, nz = nrm[r, c, 0], nrm[r, c, 1], nrm[r, c, 2]
-            dist = abs(nx * (points[k, 0] - px) + ny * (points[k, 1] - py) + nz * (points[k, 2] - pz))
+            dx, dy, dz = points[k, 0] - px, points[k, 1] - py, points[k, 2] - pz
+            dist = abs(nx * dx + ny * dy + nz * dz)
             ndot = nx * normals[k, 0] + ny * normals[k, 1] + nz * normals[k, 2]
-            if dist <= plane_tol * foot / focal and ndot >= normal_tol:
+            # several sub-samples may show its surface: the nearest (its own, on a still camera)
+            d2 = dx * dx + dy * dy + dz * dz
+            if dist <= plane_tol * foot / focal and ndot >= normal_tol and d2 < nearest:
                 target[k] = r * W + c
-                break
+                slot[k] = s if e >= 0 else -1
+                nearest = d2
 
 
 @nb.njit(nogil=NOGIL, cache=True, error_model="numpy")
-def splat_add_kernel(target, values, vsum, count):
-    """vsum.flat[t] += value, count.flat[t] += 1 for each sample's target t >= 0 (splat_targets_kernel), in order
-    (serial: several samples may land on one pixel)."""
+def splat_add_kernel(target, slot, values, eidx, vsum, count, esum, ecount):
+    """vsum.flat[t] += value, count.flat[t] += 1 for each sample's target t >= 0 (splat_targets_kernel), and at
+    an edge pixel also esum[e, s], ecount[e, s] of its sub-sample s = slot (e = eidx.flat[t]); in order (serial:
+    several samples may land on one pixel)."""
     vs = vsum.reshape(-1)
     cs = count.reshape(-1)
+    ei = eidx.reshape(-1)
     for k in range(target.shape[0]):
         t = target[k]
         if t >= 0:
             vs[t] += values[k]
             cs[t] += 1.0
+            if slot[k] >= 0:
+                esum[ei[t], slot[k]] += values[k]
+                ecount[ei[t], slot[k]] += 1.0
 
 
 @jit
-def bilateral_window(count_p, radius, sigma0, sigma_min, truncate, truncate_empty, gauss):
-    """bilateral_kernel's spatial term at a pixel with count_p samples of its own: the window's half-width, and
-    gauss[k + half-width] = the Gaussian at offset k (separable: one exp per offset, not per tap)."""
-    sigma = max(sigma_min, sigma0 / math.sqrt(1.0 + count_p))
+def bilateral_window(count_p, radius, sigma0, sigma_min, count_scale, truncate, truncate_empty, gauss):
+    """bilateral_kernel's spatial term at a pixel with count_p samples of its own, each worth count_scale (their
+    rays over the rays the widths were tuned for): the window's half-width, and gauss[k + half-width] = the
+    Gaussian at offset k (separable: one exp per offset, not per tap)."""
+    sigma = max(sigma_min, sigma0 / math.sqrt(1.0 + count_p * count_scale))
     rad = min(radius, int(math.ceil((truncate if count_p > 0.0 else truncate_empty) * sigma)))
     for k in range(-rad, rad + 1):
         gauss[k + rad] = math.exp(-0.5 * k * k / (sigma * sigma))
@@ -1107,11 +1120,15 @@ FIT_SUMS = 10   # fit_terms' sums
 
 
 @jit
-def bilateral_sums(r, c, rad, gauss, px, py, pz, nx, ny, nz, foot, value, count, pos, nrm, acc):
+def bilateral_sums(r, c, rad, gauss, px, py, pz, nx, ny, nz, foot, value, count, pos, nrm, eidx, epos, enrm,
+                   evalue, ecount, acc):
     """bilateral_kernel's sums (fit_terms', into acc (FIT_SUMS,) float32, zeroed here) over the taps within rad
     of pixel (r, c) for the surface point p (px, py, pz) with unit normal n and pixel footprint foot (world
-    units, plane_tol included)."""
+    units, plane_tol included). An edge pixel (eidx (H, W) >= 0) is four taps, its sub-samples (epos, enrm (E, 4,
+    3)) with their own samples (evalue, ecount (E, 4)): its mean point may lie off every surface. eidx of another
+    shape than count: every pixel is one tap."""
     H, W = count.shape
+    use_edges = eidx.shape[0] == H and eidx.shape[1] == W
     quarter_inv_foot2 = quarter_inv_square(foot)
     tx, ty, tz, bx, by, bz = tangent_frame(nx, ny, nz)
     acc[:] = 0.0
@@ -1119,25 +1136,39 @@ def bilateral_sums(r, c, rad, gauss, px, py, pz, nx, ny, nz, foot, value, count,
     for rr in range(max(r - rad, 0), min(r + rad + 1, H)):
         gy = gauss[rr - r + rad]
         for cc in range(c0, c1):
-            mx, my, mz = nrm[rr, cc, 0], nrm[rr, cc, 1], nrm[rr, cc, 2]
-            w = bilateral_tap(gy * gauss[cc - c + rad] * count[rr, cc], px, py, pz, nx, ny, nz, quarter_inv_foot2,
-                              pos[rr, cc, 0], pos[rr, cc, 1], pos[rr, cc, 2], mx, my, mz)
-            t = fit_terms(w, value[rr, cc], tx, ty, tz, bx, by, bz, mx, my, mz)
-            for k in range(FIT_SUMS):
-                acc[k] += t[k]
+            ws = gy * gauss[cc - c + rad]
+            e = eidx[rr, cc] if use_edges else -1
+            for s in range(4 if e >= 0 else 1):
+                if e >= 0:
+                    n_q = ecount[e, s]
+                    if n_q <= 0.0:
+                        continue
+                    qx, qy, qz, mx, my, mz = epos[e, s, 0], epos[e, s, 1], epos[e, s, 2], enrm[e, s, 0], \
+                        enrm[e, s, 1], enrm[e, s, 2]
+                    v = evalue[e, s]
+                else:
+                    n_q = count[rr, cc]
+                    qx, qy, qz, mx, my, mz = pos[rr, cc, 0], pos[rr, cc, 1], pos[rr, cc, 2], nrm[rr, cc, 0], \
+                        nrm[rr, cc, 1], nrm[rr, cc, 2]
+                    v = value[rr, cc]
+                w = bilateral_tap(ws * n_q, px, py, pz, nx, ny, nz, quarter_inv_foot2, qx, qy, qz, mx, my, mz)
+                t = fit_terms(w, v, tx, ty, tz, bx, by, bz, mx, my, mz)
+                for k in range(FIT_SUMS):
+                    acc[k] += t[k]
 
 
 WINDOW_COUNTS = 64   # window_table's counts: 0..63 (counts are whole numbers; past the table, computed per pixel)
 
 
 @jit
-def window_table(n_tab, radius, sigma0, sigma_min, truncate, truncate_empty):
+def window_table(n_tab, radius, sigma0, sigma_min, count_scale, truncate, truncate_empty):
     """bilateral_window of the counts 0..n_tab - 1: their half-widths (n_tab,) int64 and Gaussians (n_tab,
     2 radius + 1) float32, indexed as bilateral_window's."""
     rad_tab = np.empty(n_tab, np.int64)
     gauss_tab = np.empty((n_tab, 2 * radius + 1), np.float32)
     for n in range(n_tab):
-        rad_tab[n] = bilateral_window(float(n), radius, sigma0, sigma_min, truncate, truncate_empty, gauss_tab[n])
+        rad_tab[n] = bilateral_window(float(n), radius, sigma0, sigma_min, count_scale, truncate, truncate_empty,
+                                      gauss_tab[n])
     return rad_tab, gauss_tab
 
 
@@ -1196,17 +1227,18 @@ def guide_taps(guide, rq, q0, gx, g0, n, gy, px, py, pz, nx, ny, nz, tx, ty, tz,
 
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
-def bilateral_kernel(guide, cov, depth, r0, c0, focal, radius, sigma0, sigma_min, truncate, truncate_empty,
-                     plane_tol, ridge, background, only, out, spread, weight, threads):
+def bilateral_kernel(guide, cov, depth, r0, c0, focal, radius, sigma0, sigma_min, count_scale, truncate,
+                     truncate_empty, plane_tol, ridge, background, only, out, spread, weight, threads):
     """Joint bilateral filter of sparse, accumulated samples (value, count; count 0 off the surface, as
     aosr.SampleHistory.splat leaves it) guided by the exact HR geometry (aosr.py): out[p] = the weighted fit of the
     values q linear in their normals (fit_value, with `ridge`; ridge < 0: the weighted mean sum_q w(p, q) count_q
     value_q / sum_q w(p, q) count_q) over q within min(radius, ceil(t sigma)) pixels (t = truncate, or truncate_empty
     where p has no sample of its own: sparse samples need the wider window); w = spatial Gaussian (sigma = sigma0 /
-    sqrt(1 + count_p), at least sigma_min, pixels) x max(1 - x/4, 0)^4 for x = (distance of q's point from p's tangent
-    plane / (plane_tol pixel footprints))^2 (exp(-x) near 0, exactly 0 from x = 4: no exp per tap) x max(n_p . n_q,
-    0)^8, plus 1e-6 of the spatial weight so a pixel whose neighbours all differ still takes their mean; `background` at
-    uncovered pixels and where nothing is sampled nearby. float32 sums.
+    sqrt(1 + count_p count_scale), at least sigma_min, pixels) x max(1 - x/4, 0)^4 for x = (distance of q's point
+    from p's tangent plane / (plane_tol pixel footprints))^2 (exp(-x) near 0, exactly 0 from x = 4: no exp per
+    tap) x max(n_p . n_q, 0)^8, plus 1e-6 of the spatial weight so a pixel whose neighbours all differ still takes
+    their mean; `background` at uncovered pixels and where nothing is sampled nearby. float32 sums. (Edge pixels
+    are taps at their mean points here; bilateral_edges_kernel filters them again.)
 
     The points, normals, values and counts are read from guide (guide_planes_kernel from (r0 - radius, c0 -
     radius), over a box that holds every covered pixel, padded by radius, on the right by guide_right_pad): a
@@ -1220,7 +1252,7 @@ def bilateral_kernel(guide, cov, depth, r0, c0, focal, radius, sigma0, sigma_min
     H, W = cov.shape
     R = radius
     h, w = guide.shape[1] - 2 * R, guide.shape[2] - R - guide_right_pad(R)
-    rad_tab, gauss_tab = window_table(WINDOW_COUNTS, radius, sigma0, sigma_min, truncate, truncate_empty)
+    rad_tab, gauss_tab = window_table(WINDOW_COUNTS, radius, sigma0, sigma_min, count_scale, truncate, truncate_empty)
     use_only = only.shape[0] == H and only.shape[1] == W
     use_spread = spread.shape[0] == H and spread.shape[1] == W
     use_weight = weight.shape[0] == H and weight.shape[1] == W
@@ -1252,7 +1284,7 @@ def bilateral_kernel(guide, cov, depth, r0, c0, focal, radius, sigma0, sigma_min
             n = guide[7, i + R, j + R]
             tabled = n < WINDOW_COUNTS and int(n) == n
             rad = rad_tab[int(n)] if tabled else \
-                bilateral_window(n, radius, sigma0, sigma_min, truncate, truncate_empty, gauss)   # (rare)
+                bilateral_window(n, radius, sigma0, sigma_min, count_scale, truncate, truncate_empty, gauss)
             for k in range(2 * R + 1):
                 gx[k] = (gauss_tab[int(n), k - R + rad] if tabled else gauss[k - R + rad]) if abs(k - R) <= rad \
                     else zero
@@ -1281,7 +1313,7 @@ def bilateral_kernel(guide, cov, depth, r0, c0, focal, radius, sigma0, sigma_min
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
 def bilateral_scatter_kernel(rows, cols, value, count, pos, nrm, cov, depth, focal, radius, sigma0, sigma_min,
-                             truncate, truncate_empty, plane_tol, skip, out, weight):
+                             count_scale, truncate, truncate_empty, plane_tol, skip, out, weight):
     """bilateral_kernel's result updated for new samples at the pixels (rows[k], cols[k]) (value, count there now;
     count 0 when out and weight, bilateral_kernel's, were computed, so those taps weighed 0): each is added as a
     tap to every covered pixel within its window, out and weight updated in place (out = sum / weight). Pixels
@@ -1290,7 +1322,7 @@ def bilateral_scatter_kernel(rows, cols, value, count, pos, nrm, cov, depth, foc
     the samples go in bands of 2 radius + 1 rows, every other band at once, so no two threads touch one pixel."""
     H, W = cov.shape
     n_tab = WINDOW_COUNTS
-    rad_tab, gauss_tab = window_table(n_tab, radius, sigma0, sigma_min, truncate, truncate_empty)
+    rad_tab, gauss_tab = window_table(n_tab, radius, sigma0, sigma_min, count_scale, truncate, truncate_empty)
     band = 2 * radius + 1
     n_bands = H // band + 1
     starts = np.searchsorted(rows, np.arange(n_bands + 1) * band)
@@ -1298,11 +1330,12 @@ def bilateral_scatter_kernel(rows, cols, value, count, pos, nrm, cov, depth, foc
         for b in nb.prange((n_bands - parity + 1) // 2):
             for k in range(starts[2 * b + parity], starts[2 * b + parity + 1]):
                 _scatter_one(rows[k], cols[k], value, count, pos, nrm, cov, depth, focal, radius, sigma0, sigma_min,
-                             truncate, truncate_empty, plane_tol, skip, out, weight, n_tab, rad_tab, gauss_tab)
+                             count_scale, truncate, truncate_empty, plane_tol, skip, out, weight, n_tab, rad_tab,
+                             gauss_tab)
 
 
 @jit
-def _scatter_one(qr, qc, value, count, pos, nrm, cov, depth, focal, radius, sigma0, sigma_min, truncate,
+def _scatter_one(qr, qc, value, count, pos, nrm, cov, depth, focal, radius, sigma0, sigma_min, count_scale, truncate,
                  truncate_empty, plane_tol, skip, out, weight, n_tab, rad_tab, gauss_tab):
     """bilateral_scatter_kernel's update for the sample at pixel (qr, qc)."""
     H, W = cov.shape
@@ -1315,7 +1348,8 @@ def _scatter_one(qr, qc, value, count, pos, nrm, cov, depth, focal, radius, sigm
                 rad, gauss = rad_tab[n], gauss_tab[n]
             else:
                 gauss = np.empty(2 * radius + 1, np.float32)   # (counts past the table: rare)
-                rad = bilateral_window(count[r, c], radius, sigma0, sigma_min, truncate, truncate_empty, gauss)
+                rad = bilateral_window(count[r, c], radius, sigma0, sigma_min, count_scale, truncate, truncate_empty,
+                                       gauss)
             if abs(qr - r) > rad or abs(qc - c) > rad:
                 continue
             gr, gc = gauss[qr - r + rad], gauss[qc - c + rad]
@@ -1340,28 +1374,34 @@ def mark_around_kernel(rows, cols, radius, out):
 
 
 @nb.njit(parallel=True, nogil=NOGIL, cache=True, fastmath=FASTMATH, error_model="numpy")
-def bilateral_edges_kernel(pixels, epos, enrm, edep, esurf, value, count, pos, nrm, cov, focal, radius, sigma0,
-                           sigma_min, truncate, truncate_empty, plane_tol, ridge, background, out):
-    """bilateral_kernel again at the edge pixels (passes.EdgeSamples: pixels (E,), epos, enrm (E, 4, 3), edep,
-    esurf (E, 4)): out[p] = the mean over p's sub-samples that hit of the filter (its fit, with `ridge`) evaluated
-    at each sub-sample's own point, normal (the fit's tangent axes) and footprint (the reference's AO there is
-    the mean over its sub-samples' AO, and the pixel's mean point may lie between two surfaces); pixels without
-    coverage are left as they are."""
+def bilateral_edges_kernel(rows, pixels, eidx, epos, enrm, edep, esurf, evalue, ecount, value, count, pos, nrm, cov,
+                           focal, radius, sigma0, sigma_min, count_scale, truncate, truncate_empty, plane_tol, ridge,
+                           background, out):
+    """bilateral_kernel again at the edge pixels (passes.EdgeSamples: pixels (E,), eidx (H, W), epos, enrm (E, 4,
+    3), edep, esurf (E, 4); evalue, ecount (E, 4) the samples on each sub-sample): out[p] = the mean over p's
+    sub-samples that hit of the filter (its fit, with `ridge`) evaluated at each sub-sample's own point, normal (the
+    fit's tangent axes), footprint and samples (the window's width), the edge pixels' sub-samples as taps of their
+    own (bilateral_sums; the reference's AO there is the mean over its sub-samples' AO, and the pixel's mean point
+    may lie between two surfaces); just the edge pixels of `rows` (int64 indices into pixels) are filtered, and
+    those without coverage are left as they are."""
     H, W = cov.shape
-    for e in nb.prange(pixels.shape[0]):
+    for k in nb.prange(rows.shape[0]):
+        e = rows[k]
         r, c = pixels[e] // W, pixels[e] % W
         if cov[r, c] <= 0.0:
             continue
         gauss = np.empty(2 * radius + 1, np.float32)
         acc = np.empty(FIT_SUMS, np.float32)
-        rad = bilateral_window(count[r, c], radius, sigma0, sigma_min, truncate, truncate_empty, gauss)
         total = 0.0
         hits = 0
         for s in range(4):
             if esurf[e, s] < 0:
                 continue
+            rad = bilateral_window(ecount[e, s], radius, sigma0, sigma_min, count_scale, truncate, truncate_empty,
+                                   gauss)
             bilateral_sums(r, c, rad, gauss, epos[e, s, 0], epos[e, s, 1], epos[e, s, 2], enrm[e, s, 0],
-                           enrm[e, s, 1], enrm[e, s, 2], plane_tol * edep[e, s] / focal, value, count, pos, nrm, acc)
+                           enrm[e, s, 1], enrm[e, s, 2], plane_tol * edep[e, s] / focal, value, count, pos, nrm,
+                           eidx, epos, enrm, evalue, ecount, acc)
             total += fit_value(acc, ridge, background)[0]
             hits += 1
         if hits > 0:

@@ -612,8 +612,8 @@ class Accumulation:
                 t["edges"] = time.perf_counter() - t1
         if self.ao:
             t2 = time.perf_counter()
-            g.ao, ao_history, _, _ = aosr.filter_frame(g, r.cameras[i], ao_history, points, ao, s.factor,
-                                                       self.FILTER, None)
+            g.ao, ao_history, _ = aosr.filter_frame(g, r.cameras[i], ao_history, points, ao, s.factor,
+                                                       self.FILTER, None, rays=s.ao_rays)
             t["ao_upscale"] = time.perf_counter() - t2
         self.history, self.last = (ao_history, geometry_history), i
 
@@ -690,12 +690,14 @@ class AOStrategy:
         # the AO stages see only the edge pixels whose mean point lies off their surfaces (aosr.split_edges)
         ag = dataclasses.replace(g, edges=aosr.split_edges(g, cam, s.ao_filter.plane_tol)
                                  if s.ao_filter.edge_points else None)
+        # a frame's own sub-frames are all kept, however many
+        fs = dataclasses.replace(s.ao_filter, history=max(s.ao_filter.history, s.accumulate))
         for a in range(s.accumulate):
             sub = i * s.accumulate + a   # jitter phase and AO seed: distinct per sub-frame, fixed per frame index
             points = aosr.sample_points(ag, *aosr.sample_pixels(g.coverage, f, sub), sub, f)
             ao = aosr.sample_ao(r.scene, None, points, s.ao_rays, seed=sub)
             if a < s.accumulate - 1:
-                history = history.with_samples(points, ao, s.ao_filter.history)
+                history = history.with_samples(points, ao, fs.history)
         t["ao_samples"] = time.perf_counter() - t2
 
         def refine(rows, cols):   # the filter's extra samples, seeded apart from the regular ones
@@ -703,7 +705,8 @@ class AOStrategy:
             return more, aosr.sample_ao(r.scene, None, more, s.ao_rays, seed=aosr.REFINE_SEED + sub)
 
         t3 = time.perf_counter()   # the splat, the filter and its extra samples
-        g.ao, history, value, count = aosr.filter_frame(ag, cam, history, points, ao, f, s.ao_filter, refine)
+        g.ao, history, splat = aosr.filter_frame(ag, cam, history, points, ao, f, fs, refine, rays=s.ao_rays)
+        value, count = splat.value, splat.count
         t["ao_upscale"] = time.perf_counter() - t3
         box = covered_box(g.coverage, 4 * f, aosr.NET_MARGIN * f) if self.net is not None else None
         if box is not None:   # a residual over the bilateral result, read from the HR geometry around the surface
@@ -745,8 +748,12 @@ def warm_up(settings: SRSettings = SRSettings(), size: int = 16, surfaces: int =
         # the refinement's kernels run only where AO varies, not on a ball: samples of alternating AO there
         f = settings.factor
         pts = aosr.sample_points(g, *aosr.sample_pixels(g.coverage, f, 0), 0, f)
+
+        def sample(rows, cols):
+            more = aosr.sample_points(g, rows, cols, 0, f)
+            return more, np.zeros(len(more.surface), np.float32)
+
         aosr.filter_frame(g, cams[0], aosr.SampleHistory(), pts, (np.arange(len(pts.surface)) % 2).astype(np.float32),
-                          f, settings.ao_filter, lambda r, c: (aosr.sample_points(g, r, c, 0, f),
-                                                               np.zeros(len(r), np.float32)))
+                          f, settings.ao_filter, sample)
     ren.close()
     return time.perf_counter() - t0

@@ -72,7 +72,7 @@ def main():
         outs = {"rays (bilinear upsampling)": enc(g)}
         outs["reference AO"] = np.concatenate([outs["rays (bilinear upsampling)"][:5], ref[i][5:6]]) if i in ref else None
         for k, fs in FILTERS.items():
-            a, history[k], _, _ = aosr.filter_frame(g, cams[i], history[k], pts, ao, settings.factor, fs, None)
+            a, history[k], _ = aosr.filter_frame(g, cams[i], history[k], pts, ao, settings.factor, fs, None)
             outs[k] = enc(dataclasses.replace(g, ao=a)) if i in ref else None
         if i in ref:
             for k in scores:

@@ -96,9 +96,34 @@ def test_edge_samples_are_the_sub_samples_of_a_finer_frame(k):
         np.testing.assert_allclose(mean, full.position[r[on], c[on]], atol=1e-5 * extent)
 
 
+def test_samples_at_edge_pixels_take_every_sub_sample_that_hit():
+    """At an edge pixel the AO samples are its sub-samples that hit (real surface points, not the pixel's mean),
+    each once: the first in EDGE_SLOT_ORDER in the pixel's place, the others after every pixel's; elsewhere the
+    pixel's own point."""
+    vol = load_volume(NUT)
+    cam = orbit_path(*vol.bounding_sphere(), 1, 64, 48)[0]
+    g = render_gbuffer(vol, cam, NUT_ISO, edge_ssaa=2)
+    rows, cols = np.nonzero(g.coverage > 0)
+    e = g.edges.index[rows, cols]
+    pts = aosr.sample_points(g, rows, cols, 3, 4, every=True)
+    on = np.flatnonzero(e >= 0)
+    hits = g.edges.surface[e[on]] >= 0
+    assert len(pts.surface) == len(rows) + int((hits.sum(1) - 1).clip(0).sum())
+    off = e < 0
+    np.testing.assert_array_equal(pts.position[:len(rows)][off], g.position[rows[off], cols[off]])
+    first = np.array([next(s for s in aosr.EDGE_SLOT_ORDER if h[s]) for h in hits])
+    np.testing.assert_array_equal(pts.position[on], g.edges.position[e[on], first])
+    rest = hits & (np.arange(4)[None] != first[:, None])
+    er, es = np.nonzero(rest)
+    np.testing.assert_array_equal(pts.position[len(rows):], g.edges.position[e[on][er], es])
+    np.testing.assert_array_equal(pts.normal[len(rows):], g.edges.normal[e[on][er], es])
+    np.testing.assert_array_equal(pts.surface[len(rows):], g.edges.surface[e[on][er], es])
+    assert rest.any(1).sum() > 20
+
+
 def test_samples_at_edge_pixels_take_each_sub_sample_in_turn():
-    """At an edge pixel the AO sample is one of its sub-samples that hit (a real surface point, not the pixel's
-    mean), the next every jitter cycle; elsewhere the pixel's own point."""
+    """Without `every`: at an edge pixel the AO sample is one of its sub-samples that hit, the next every jitter
+    cycle; elsewhere the pixel's own point."""
     vol = load_volume(NUT)
     cam = orbit_path(*vol.bounding_sphere(), 1, 64, 48)[0]
     g = render_gbuffer(vol, cam, NUT_ISO, edge_ssaa=2)
@@ -106,7 +131,7 @@ def test_samples_at_edge_pixels_take_each_sub_sample_in_turn():
     e = g.edges.index[rows, cols]
     seen = []
     for cycle in range(4):
-        pts = aosr.sample_points(g, rows, cols, 16 * cycle + 3, 4)
+        pts = aosr.sample_points(g, rows, cols, 16 * cycle + 3, 4, every=False)
         off = e < 0
         np.testing.assert_array_equal(pts.position[off], g.position[rows[off], cols[off]])
         np.testing.assert_array_equal(pts.surface[off], g.surface[rows[off], cols[off]])
@@ -320,13 +345,13 @@ def test_sample_history_lands_each_sample_on_its_surface_point_and_drops_another
     rows, cols = np.nonzero(g0.coverage > 0)
     scale = 1.0 / (2.0 * vol.bounding_sphere()[1])
     linear = lambda p: 0.5 + scale * (p[..., 0] + 0.5 * p[..., 1])     # AO-like values in about [0, 1]
-    pts = aosr.sample_points(g0, rows, cols, 0, 4)                   # sub-samples at the edge pixels
+    pts = aosr.sample_points(g0, rows, cols, 0, 4, every=False)      # a sub-sample at each edge pixel
     h = aosr.SampleHistory().with_samples(pts, linear(pts.position), keep=4)
     fs = aosr.FilterSettings()
-    v, k = h.splat(g0, cams[0], fs)                                   # a still camera: each on its own pixel
+    v, k = h.splat(g0, cams[0], fs)[:2]                               # a still camera: each on its own pixel
     assert np.array_equal(k > 0, g0.coverage > 0) and np.all(k[rows, cols] == 1.0)
     np.testing.assert_allclose(v[rows, cols], linear(pts.position), atol=1e-6)
-    v, k = h.splat(g1, cams[1], fs)                                   # 3 degrees on
+    v, k = h.splat(g1, cams[1], fs)[:2]                               # 3 degrees on
     assert k.sum() > 0.9 * len(rows)
     rv, rk = splat_by_definition(h, g1, cams[1], fs)
     np.testing.assert_array_equal(k, rk)
@@ -337,7 +362,7 @@ def test_sample_history_lands_each_sample_on_its_surface_point_and_drops_another
     behind = GBuffer(**{**g0.__dict__, "position": g0.position - 50.0 * g0.normal, "edges": None})
     h_behind = aosr.SampleHistory().with_samples(aosr.sample_points(behind, rows, cols, 0, 4),
                                                  np.full(len(rows), 0.3), keep=4)
-    v, k = h_behind.splat(g0, cams[0], fs)
+    v, k = h_behind.splat(g0, cams[0], fs)[:2]
     assert np.all(k == 0) and np.all(v == 0)
     for _ in range(5):
         h = h.with_samples(aosr.sample_points(g0, rows[:3], cols[:3], 0, 4), np.zeros(3), keep=4)
@@ -384,21 +409,24 @@ def pillars_scene():
     return vol, camera_towards((24, 24, 16), (1.0, 0.6, 1.2), 70.0, width=96, height=72, fov_deg=45.0)
 
 
-def still_ao(vol, cam, g, fs):
+def still_ao(vol, cam, g, fs, edge_taps=True):
     """AO of 16 jittered sub-frames of a still camera (64 rays a sample), sampled and filtered as --sr ao does on
-    the passes g (edge samples as g.edges has them)."""
+    the passes g (edge samples as g.edges has them; edge_taps=False: each edge pixel one tap at its mean)."""
     h = aosr.SampleHistory()
     for ph in range(16):
         pts = aosr.sample_points(g, *aosr.sample_pixels(g.coverage, 4, ph), ph, 4)
         h = h.with_samples(pts, aosr.sample_ao(vol, 0.5, pts, 64, seed=ph), fs.history)
-    return aosr.bilateral(g, cam, *h.splat(g, cam, fs), 4, fs)
+    splat = h.splat(g, cam, fs)
+    return aosr.bilateral(g, cam, splat.value, splat.count, 4, fs, rays=64,
+                          edge_samples=splat[2:] if edge_taps else None)
 
 
 def test_creases_are_filtered_better_at_the_pixel_mean_than_at_sub_samples():
     """Why split_edges leaves creases out: at the block-on-slab's edge pixels that are not split (creases and
-    silhouettes over the background), AO taken and filtered at every edge pixel's sub-samples is at least 5%
+    silhouettes over the background), AO taken and filtered at every edge pixel's sub-samples is at least 1%
     further (in MSE) from the reference (2 x 2 samples, 256 AO rays) than at the pixels' mean points, whose
-    normal, between the faces', gathers the crease's own samples."""
+    normal, between the faces', gathers the crease's own samples (2.9% when written; 5% before the sub-samples
+    were taps of their own, Splat.edge_value)."""
     vol, cam = corner_scene()
     ref = render_gbuffer(vol, cam, 0.5, ssaa=2, ao_samples=256)
     g = render_gbuffer(vol, cam, 0.5, edge_ssaa=2)
@@ -406,7 +434,7 @@ def test_creases_are_filtered_better_at_the_pixel_mean_than_at_sub_samples():
     split = aosr.split_edges(g, cam, fs.plane_tol)
     crease = (g.edges.index >= 0) & (split.index < 0) & (g.coverage > 0)
     err = lambda gv: float(np.mean((still_ao(vol, cam, gv, fs)[crease] - ref.ao[crease]) ** 2))
-    assert err(GBuffer(**{**g.__dict__, "edges": None})) < 0.95 * err(g)
+    assert err(GBuffer(**{**g.__dict__, "edges": None})) < 0.99 * err(g)
 
 
 def test_split_edges_are_depth_steps_not_creases():
@@ -450,6 +478,54 @@ def test_edge_pixels_over_a_depth_step_take_their_ao_at_their_sub_samples():
     new, old = errs["sub-samples"], errs["pixel means"]
     assert new[0] < 0.5 * old[0], errs
     assert new[1] < 1.05 * old[1] and new[2] < 1.05 * old[2], errs
+
+
+def test_an_edge_pixels_sub_samples_are_taps_of_their_own():
+    """Where a pillar's silhouette lies over the slab, an edge pixel's samples come from both surfaces. Kept per
+    sub-sample (Splat.edge_value, edge_count) and filtered as taps at their own points, a still's AO there is at
+    least 1.6x closer (MSE; 1.9x when written) to the reference (2 x 2 samples, 256 AO rays) than with the pixel
+    as one tap at its mean point, which mixes them; no worse elsewhere. The splat's sub-samples hold what landed
+    on them: each edge pixel's count is its sub-samples' total."""
+    vol, cam = pillars_scene()
+    ref = render_gbuffer(vol, cam, 0.5, ssaa=2, ao_samples=256)
+    g = render_gbuffer(vol, cam, 0.5, edge_ssaa=2)
+    fs = aosr.FilterSettings()
+    split = GBuffer(**{**g.__dict__, "edges": aosr.split_edges(g, cam, fs.plane_tol)})
+    at_step = split.edges.index >= 0
+    rest = (g.coverage > 0) & ~at_step
+    errs = {}
+    for taps in (True, False):
+        ao = still_ao(vol, cam, split, fs, edge_taps=taps)
+        errs[taps] = [float(np.mean((ao[m] - ref.ao[m]) ** 2)) for m in (at_step, rest)]
+    assert errs[True][0] < errs[False][0] / 1.6, errs
+    assert errs[True][1] < 1.02 * errs[False][1], errs
+    rows, cols = np.nonzero(g.coverage > 0)
+    pts = aosr.sample_points(split, rows, cols, 0, 4)
+    splat = aosr.SampleHistory().with_samples(pts, np.arange(len(pts.surface), dtype=np.float32), 1).splat(
+        split, cam, fs)
+    e = split.edges
+    hit = e.surface >= 0
+    assert np.array_equal(splat.edge_count > 0, hit)   # a still camera: each sub-sample its own sample
+    np.testing.assert_array_equal(splat.edge_count.sum(1), splat.count.flat[e.pixels])
+
+
+def test_more_rays_a_sample_narrow_the_window_as_more_samples_would():
+    """FilterSettings.tuned_rays: with every pixel's count equal, samples of 4 x tuned_rays rays give the filter
+    (the weighted mean: the taps' common scale cancels) exactly what 4x the count of tuned_rays samples gives;
+    tuned_rays None: rays change nothing."""
+    vol, cam = corner_scene()
+    g = render_gbuffer(vol, cam, 0.5, edge_ssaa=2)
+    rng = np.random.default_rng(3)
+    value = rng.random(g.shape).astype(np.float32)
+    one = (g.coverage > 0).astype(np.float32)
+    fs = aosr.FilterSettings(normal_fit=None)
+    many_rays = aosr.bilateral(g, cam, value, one, 4, fs, rays=4 * fs.tuned_rays)
+    many_samples = aosr.bilateral(g, cam, value, 4 * one, 4, fs, rays=fs.tuned_rays)
+    np.testing.assert_allclose(many_rays, many_samples, atol=1e-6)
+    default = aosr.bilateral(g, cam, value, one, 4, fs, rays=fs.tuned_rays)
+    assert np.abs(many_rays - default).max() > 0.05
+    untuned = dataclasses.replace(fs, tuned_rays=None)
+    np.testing.assert_array_equal(aosr.bilateral(g, cam, value, one, 4, untuned, rays=64), default)
 
 
 def test_accumulation_under_a_moving_camera_converges_as_on_a_still_one():
@@ -497,28 +573,30 @@ def test_refinement_samples_where_the_filter_blurs_and_brings_ao_closer():
     asked = []
 
     def sample(rows, cols):
-        asked.append((rows, cols))
         more = aosr.sample_points(g, rows, cols, 0, 4)
+        asked.append((rows, cols, len(more.surface)))
         return more, aosr.sample_ao(vol, 0.5, more, 16, seed=99)
 
-    out, hist, value, count = aosr.filter_frame(g, cams[0], aosr.SampleHistory(), pts, ao, 4, fs, sample)
-    rows, cols = asked[0]
+    out, hist, splat = aosr.filter_frame(g, cams[0], aosr.SampleHistory(), pts, ao, 4, fs, sample)
+    rows, cols, n_more = asked[0]
     spread = np.empty(g.shape, np.float32)
-    base_value, base_count = aosr.SampleHistory().with_samples(pts, ao, 8).splat(g, cams[0], fs)
-    first = aosr.bilateral(g, cams[0], base_value, base_count, 4, fs, spread=spread)
+    base = aosr.SampleHistory().with_samples(pts, ao, 8).splat(g, cams[0], fs)
+    first = aosr.bilateral(g, cams[0], base.value, base.count, 4, fs, spread=spread, edge_samples=base[2:])
     assert 0 < len(rows) <= fs.refine_budget * len(ao)
-    assert np.all(base_count[rows, cols] == 0) and np.all(spread[rows, cols] > fs.refine_spread)
-    assert len(hist.sets) == 1 and len(hist.sets[0][2]) == len(ao) + len(rows)   # one sub-frame, all its samples
-    v2, c2 = hist.splat(g, cams[0], fs)
-    np.testing.assert_array_equal(c2, count)
-    np.testing.assert_allclose(v2, value, atol=1e-6)
+    assert np.all(base.count[rows, cols] == 0) and np.all(spread[rows, cols] > fs.refine_spread)
+    assert len(hist.sets) == 1 and len(hist.sets[0][2]) == len(ao) + n_more   # one sub-frame, all its samples
+    again = hist.splat(g, cams[0], fs)
+    for a, b in zip(again, splat):
+        np.testing.assert_allclose(a, b, atol=1e-6)
     # the pixels near them filtered again (the normal fit), the result is the filter's in full
-    np.testing.assert_allclose(out, aosr.bilateral(g, cams[0], value, count, 4, fs), atol=1e-5)
+    np.testing.assert_allclose(out, aosr.bilateral(g, cams[0], splat.value, splat.count, 4, fs,
+                                                   edge_samples=splat[2:]), atol=1e-5)
     assert not np.array_equal(out, first)
     # and so with the mean, whose new samples are added as taps to their neighbours' sums (bilateral_scatter_kernel)
     mean = dataclasses.replace(fs, normal_fit=None)
-    out_m, _, value_m, count_m = aosr.filter_frame(g, cams[0], aosr.SampleHistory(), pts, ao, 4, mean, sample)
-    np.testing.assert_allclose(out_m, aosr.bilateral(g, cams[0], value_m, count_m, 4, mean), atol=1e-5)
+    out_m, _, splat_m = aosr.filter_frame(g, cams[0], aosr.SampleHistory(), pts, ao, 4, mean, sample)
+    np.testing.assert_allclose(out_m, aosr.bilateral(g, cams[0], splat_m.value, splat_m.count, 4, mean,
+                                                     edge_samples=splat_m[2:]), atol=1e-5)
     assert len(asked) == 2 and np.abs(out_m - out).max() > 0.01   # the fit is not the mean
 
     ref = render_gbuffer(vol, cams[-1], 0.5, ao_samples=512)
