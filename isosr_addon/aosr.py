@@ -42,7 +42,7 @@ Arrays: HR passes as in passes.py; value, count (H, W) float32 (the mean and num
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np

@@ -612,8 +612,8 @@ class Accumulation:
                 t["edges"] = time.perf_counter() - t1
         if self.ao:
             t2 = time.perf_counter()
-            g.ao, ao_history, _ = aosr.filter_frame(g, r.cameras[i], ao_history, points, ao, s.factor,
-                                                       self.FILTER, None, rays=s.ao_rays)
+            g.ao, ao_history, _ = aosr.filter_frame(g, r.cameras[i], ao_history, points, ao, s.factor, self.FILTER,
+                                                    None, rays=s.ao_rays)
             t["ao_upscale"] = time.perf_counter() - t2
         self.history, self.last = (ao_history, geometry_history), i
 

@@ -2,6 +2,7 @@
 against bench_ao.py's reference: how far the rays alone take a still towards the reference.
 
 python scripts/still_rays.py engine tooth --out bench/still_rays_1080.json
+python scripts/still_rays.py --table bench/still_rays_1080.json --readme README.md --tag still_rays   # its table
 """
 import argparse
 import dataclasses
@@ -22,11 +23,45 @@ MODES = {"sr ao": SRSettings(sr="ao"), "fast network": SRSettings(model="fast")}
 BUDGETS = ((16, 16), (16, 64), (16, 256), (64, 64))   # (sub-frames, AO rays per sample)
 
 
+FLOOR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "bench",
+                     "reference_noise_1080.json")
+
+
+def table(doc: dict, floor: dict) -> str:
+    """The markdown table of a JSON this script wrote, each row beside its volume's reference seed-to-seed colour
+    (reference_noise.py's JSON, `floor`)."""
+    seeds = {v["volume"]: v["colour"] for v in floor["volumes"]}
+    lines = [f"{doc['size'][0]}x{doc['size'][1]}, frame 1 of bench_ao's orbit alone, `{doc['command']}`; colour "
+             f"and AO PSNR (dB) against bench_ao's reference (2x2 samples, 256 AO rays), seconds in-process (the "
+             f"first row of a run includes compiling). Below the floor: under the reference's colour against a "
+             f"second seed of itself (`{floor['command']}`, frames {', '.join(map(str, floor['frames']))}); the "
+             f"network issue asks a still within 1.5 dB of the reference.", "",
+             "| volume | mode | sub-frames x AO rays | s | colour | AO | below the floor |", "|---|---|---|---|---|---|---|"]
+    for r in doc["rows"]:
+        below = f"{seeds[r['volume']] - r['colour_psnr']:.2f}" if r["volume"] in seeds else "-"
+        lines.append(f"| {r['volume']} | {r['method']} | {r['accumulate']} x {r['ao_rays']} | {r['seconds']:.1f} | "
+                     f"{r['colour_psnr']:.2f} | {r['ao_psnr']:.2f} | {below} |")
+    return "\n".join(lines)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("volumes", nargs="+", help="names in ../shared/volumes/manifest.json")
-    ap.add_argument("--out", required=True)
+    ap.add_argument("volumes", nargs="*", help="names in ../shared/volumes/manifest.json")
+    ap.add_argument("--out")
+    ap.add_argument("--table", help="print the markdown table of a JSON this script wrote")
+    ap.add_argument("--readme", help="with --table: write it into this file's <!-- TAG:begin/end --> block")
+    ap.add_argument("--tag", default="still_rays")
     args = ap.parse_args()
+    if args.table:
+        with open(args.table) as f, open(FLOOR) as g:
+            text = table(json.load(f), json.load(g))
+        print(text)
+        if args.readme:
+            from readme_block import replace_block
+            replace_block(args.readme, args.tag, text)
+        return
+    if not args.volumes or not args.out:
+        ap.error("give the volumes and --out (or --table)")
     rows = []
     for name in args.volumes:
         vol, iso = shared_volume(name)

@@ -394,6 +394,11 @@ def test_accumulation_on_a_still_converges_towards_per_pixel_ao():
     # --accumulate 16 on one frame does what 16 frames of a still camera do
     acc = SRRenderer(vol, 0.5, [cam], SRSettings(sr="ao", accumulate=16)).render(0).gbuffer.ao
     assert err(acc) < 0.5 * errs[0]
+    # more sub-frames than the history holds: the frame keeps all of its own (each pixel sampled twice)
+    many = SRRenderer(vol, 0.5, [cam], SRSettings(sr="ao", accumulate=40))
+    assert 40 > many.settings.ao_filter.history
+    many.render(0, vector=False)
+    assert len(many._ao._prev.history.sets) == 40 and np.all(many._ao._prev.count[hit] >= 2.0 - 1e-4)
     # the geometry is the full-resolution ray-cast's, exactly, with the same edge supersampling
     g = SRRenderer(vol, 0.5, [cam], SRSettings(sr="ao")).render(0).gbuffer
     exact = render_gbuffer(vol, cam, 0.5, edge_ssaa=SRSettings().edge_ssaa)
