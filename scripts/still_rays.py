@@ -2,6 +2,7 @@
 against bench_ao.py's reference: how far the rays alone take a still towards the reference.
 
 python scripts/still_rays.py engine tooth --out bench/still_rays_1080.json
+python scripts/still_rays.py engine --modes "sr ao" --budgets 16x256 --ssaa 2 --edge-ssaa 4 --out X.json
 python scripts/still_rays.py --table bench/still_rays_1080.json --readme README.md --tag still_rays   # its table
 """
 import argparse
@@ -36,17 +37,25 @@ def table(doc: dict, floor: dict) -> str:
              f"first row of a run includes compiling). Below the floor: under the reference's colour against a "
              f"second seed of itself (`{floor['command']}`, frames {', '.join(map(str, floor['frames']))}); the "
              f"network issue asks a still within 1.5 dB of the reference.", "",
-             "| volume | mode | sub-frames x AO rays | s | colour | AO | below the floor |", "|---|---|---|---|---|---|---|"]
+             "| volume | mode | sub-frames x AO rays | geometry | s | colour | AO | below the floor |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in doc["rows"]:
         below = f"{seeds[r['volume']] - r['colour_psnr']:.2f}" if r["volume"] in seeds else "-"
-        lines.append(f"| {r['volume']} | {r['method']} | {r['accumulate']} x {r['ao_rays']} | {r['seconds']:.1f} | "
-                     f"{r['colour_psnr']:.2f} | {r['ao_psnr']:.2f} | {below} |")
+        geometry = f"{r.get('ssaa', 1)}x{r.get('ssaa', 1)}, edges {r.get('edge_ssaa', 2)}x{r.get('edge_ssaa', 2)}"
+        lines.append(f"| {r['volume']} | {r['method']} | {r['accumulate']} x {r['ao_rays']} | {geometry} | "
+                     f"{r['seconds']:.1f} | {r['colour_psnr']:.2f} | {r['ao_psnr']:.2f} | {below} |")
     return "\n".join(lines)
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("volumes", nargs="*", help="names in ../shared/volumes/manifest.json")
+    ap.add_argument("--modes", default=";".join(MODES), help="semicolon-separated subset of " + ", ".join(MODES))
+    ap.add_argument("--budgets", default=",".join(f"{a}x{r}" for a, r in BUDGETS),
+                    help="comma-separated SUBFRAMESxRAYS (default %(default)s)")
+    ap.add_argument("--ssaa", type=int, default=1, help="geometry samples per axis (default 1)")
+    ap.add_argument("--edge-ssaa", type=int, default=SRSettings().edge_ssaa, help="the edge pass's (default "
+                                                                                 "%(default)s)")
     ap.add_argument("--out")
     ap.add_argument("--table", help="print the markdown table of a JSON this script wrote")
     ap.add_argument("--readme", help="with --table: write it into this file's <!-- TAG:begin/end --> block")
@@ -67,14 +76,16 @@ def main():
         vol, iso = shared_volume(name)
         cams, enc = orbit(vol, (1920, 1080), 32, 1.0)
         ref = reference(vol, name, iso, cams[0], 0, enc)
-        for label, base in MODES.items():
-            for acc, rays in BUDGETS:
+        for label in args.modes.split(";"):
+            for acc, rays in (tuple(int(x) for x in b.split("x")) for b in args.budgets.split(",")):
                 t0 = time.perf_counter()
-                g = SRRenderer(vol, iso, [cams[0]], dataclasses.replace(base, accumulate=acc, ao_rays=rays)).render(
-                    0, vector=False).gbuffer
+                settings = dataclasses.replace(MODES[label], accumulate=acc, ao_rays=rays, ssaa=args.ssaa,
+                                               edge_ssaa=args.edge_ssaa)
+                g = SRRenderer(vol, iso, [cams[0]], settings).render(0, vector=False).gbuffer
                 secs = time.perf_counter() - t0
                 m = frame_metrics(enc(g), ref, ssim=False)
-                rows.append(dict(volume=name, method=label, accumulate=acc, ao_rays=rays, seconds=round(secs, 3),
+                rows.append(dict(volume=name, method=label, accumulate=acc, ao_rays=rays, ssaa=args.ssaa,
+                                 edge_ssaa=args.edge_ssaa, seconds=round(secs, 3),
                                  colour_psnr=round(float(m["colour_psnr"]), 2), ao_psnr=round(float(m["ao_psnr"]), 2)))
                 print(rows[-1], flush=True)
     write_text_atomic(args.out, json.dumps(dict(command="python scripts/still_rays.py " + " ".join(sys.argv[1:]),
