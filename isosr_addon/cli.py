@@ -236,7 +236,8 @@ def build_parser() -> argparse.ArgumentParser:
                         f"off)")
     m.add_argument("--accumulate", type=int, default=S.accumulate,
                    help=f"--sr ao and the geometry networks: jittered sub-frames per frame (default "
-                        f"{S.accumulate}; 16 sample every pixel of a still)")
+                        f"{S.accumulate}; 16 sample every pixel of a still, and then a geometry network's frame, "
+                        f"whose output would weigh nothing, renders as --sr ao)")
     m.add_argument("--no-ao", action="store_true", help="leave AO out (passes and shading)")
     m.add_argument("--no-temporal", action="store_true", help="every frame from zeros (no warping)")
     m.add_argument("--start", type=int, help="first frame number to render (default: the path's first)")

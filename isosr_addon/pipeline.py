@@ -246,7 +246,14 @@ class SRRenderer:
             raise IsoSRError(f"sub-frames to accumulate must be an integer from 1 to 256, and more than 1 needs a "
                              f"geometry network's accumulated geometry or AO (or, for a classical upscaler, "
                              f"--upscale-accumulated), got {settings.accumulate}")
-        if settings.geometry_network:
+        # a geometry-SR render (network or classical) whose frames each take a full jitter cycle of accumulated
+        # geometry and AO from the ray-caster: every pixel is then its own ray-cast (the resolve's centred samples)
+        # with AO samples of its own, and the upscaler's output weighs nothing, so `--sr ao`'s stages render it
+        self.full_jitter_cycle = settings.sr == "geometry" and settings.source == "raycast" and \
+            self._acc is not None and self._acc.geometry and self._acc.ao and settings.accumulate >= settings.factor ** 2
+        if self.full_jitter_cycle:
+            self._ao, self._acc = AOStrategy(self), None
+        if settings.geometry_network:   # (loaded, so a bad model fails here, even where a full jitter cycle skips it)
             self.model = SRModel.shared(settings.model, threads=settings.threads)
             if self.model.factor != settings.factor:
                 raise IsoSRError(f"model {self.model.path} is for {self.model.factor}x, not {settings.factor}x; "

@@ -103,7 +103,9 @@ class IsoSRSettings(bpy.types.PropertyGroup):
     accumulate: IntProperty(name="Accumulate", default=1, min=1, max=64,
                             description="Full-res geometry and accumulated modes, and network upscalers with "
                                         "Ray-cast AO or Accumulate Geometry: jittered sub-frames per frame (16 "
-                                        "sample every pixel of a still)")
+                                        "sample every pixel of a still; with both, such a frame renders as "
+                                        "Full-res Geometry, AO Upscaled, as the upscaler's output would weigh "
+                                        "nothing)")
     ao: BoolProperty(name="Ambient Occlusion", default=True)
     ao_strength: FloatProperty(name="AO Strength", default=_S.ao_strength, min=0.0, max=1.0)
     temporal: BoolProperty(name="Temporal", default=True,

@@ -457,6 +457,30 @@ def test_accumulated_network_geometry_converges_on_a_still_camera_and_a_cut_rese
         np.testing.assert_array_equal(getattr(after.gbuffer, name), getattr(fresh, name))
 
 
+def test_a_full_jitter_cycle_of_accumulated_geometry_and_ao_renders_as_sr_ao():
+    """With accumulate >= factor^2 every pixel of a still is its own ray-cast and has its own AO samples, so the
+    upscaler's output weighs nothing: a geometry network's frame (and a classical upscaler's, given the same
+    accumulation) is exactly `--sr ao`'s with the same sub-frames, rays and edge pass. With fewer sub-frames the
+    network runs, and its frame differs."""
+    blocks = block_volume((48, 48, 32), [((0, 0, 0), (48, 48, 6)), ((8, 8, 6), (20, 20, 24))])
+    cam = orbit(blocks, 1, 96, 72, distance=2.2)[0]
+    sr_ao = SRRenderer(blocks, 0.5, [cam], SRSettings(sr="ao", accumulate=16)).render(0, vector=False)
+    for settings in (SRSettings(model="fast", accumulate=16),
+                     SRSettings(upscale="bilinear", classical_ao="accumulated", classical_geometry="accumulated",
+                                accumulate=16)):
+        r = SRRenderer(blocks, 0.5, [cam], settings)
+        assert r.full_jitter_cycle and r.method == "ao:bilateral"
+        frame = r.render(0, vector=False)
+        np.testing.assert_array_equal(frame.combined, sr_ao.combined)
+        for name in ("coverage", "normal", "depth", "ao"):
+            np.testing.assert_array_equal(getattr(frame.gbuffer, name), getattr(sr_ao.gbuffer, name))
+    part = SRRenderer(blocks, 0.5, [cam], SRSettings(model="fast", accumulate=8))
+    assert not part.full_jitter_cycle and part.method == part.model.path
+    assert not np.array_equal(part.render(0, vector=False).gbuffer.ao, sr_ao.gbuffer.ao)
+    assert not SRRenderer(blocks, 0.5, [cam], SRSettings(model="fast", accumulate=16, network_ao="rays")
+                          ).full_jitter_cycle   # its AO is the LR rays', not accumulated
+
+
 def test_network_ao_and_geometry_are_refused_where_no_network_runs(tmp_path, capsys, nut):
     for flag, value in (("--network-ao", "inferred"), ("--network-geometry", "network")):
         for extra in (["--upscale", "bilinear"], []):   # a classical upscaler; --sr ao (the default)
