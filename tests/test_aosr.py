@@ -460,17 +460,23 @@ def test_split_edges_are_depth_steps_not_creases():
     assert aosr.split_edges(render_gbuffer(vol, cam, 0.5), cam, 2.0) is None   # no edge pass, no edges
 
 
+def pillars_split():
+    """pillars_scene with its reference (2 x 2 samples, 256 AO rays), its edge-supersampled passes g, the default
+    FilterSettings and g with the edges of aosr.split_edges."""
+    vol, cam = pillars_scene()
+    ref = render_gbuffer(vol, cam, 0.5, ssaa=2, ao_samples=256)
+    g = render_gbuffer(vol, cam, 0.5, edge_ssaa=2)
+    fs = aosr.FilterSettings()
+    return vol, cam, ref, g, fs, GBuffer(**{**g.__dict__, "edges": aosr.split_edges(g, cam, fs.plane_tol)})
+
+
 def test_edge_pixels_over_a_depth_step_take_their_ao_at_their_sub_samples():
     """Two pillars on a slab seen from above: where a pillar's silhouette lies over the slab, an edge pixel's mean
     point floats between the two (aosr.split_edges). 16 jittered sub-frames sampled and filtered there at the
     sub-samples come at least 3 dB closer to the reference (2 x 2 samples, 256 AO rays) than the same sampled
     and filtered at the pixels' mean points, and no worse at the other edge pixels (creases, silhouettes over the
     background: those keep their means) and elsewhere."""
-    vol, cam = pillars_scene()
-    ref = render_gbuffer(vol, cam, 0.5, ssaa=2, ao_samples=256)
-    g = render_gbuffer(vol, cam, 0.5, edge_ssaa=2)
-    fs = aosr.FilterSettings()
-    split = GBuffer(**{**g.__dict__, "edges": aosr.split_edges(g, cam, fs.plane_tol)})
+    vol, cam, ref, g, fs, split = pillars_split()
     at_step = split.edges.index >= 0
     edge = (g.edges.index >= 0) & (g.coverage > 0)
     assert at_step.sum() > 30 and edge.sum() > 10 * at_step.sum()
@@ -491,11 +497,7 @@ def test_an_edge_pixels_sub_samples_are_taps_of_their_own():
     least 1.6x closer (MSE; 1.9x when written) to the reference (2 x 2 samples, 256 AO rays) than with the pixel
     as one tap at its mean point, which mixes them; no worse elsewhere. The splat's sub-samples hold what landed
     on them: each edge pixel's count is its sub-samples' total."""
-    vol, cam = pillars_scene()
-    ref = render_gbuffer(vol, cam, 0.5, ssaa=2, ao_samples=256)
-    g = render_gbuffer(vol, cam, 0.5, edge_ssaa=2)
-    fs = aosr.FilterSettings()
-    split = GBuffer(**{**g.__dict__, "edges": aosr.split_edges(g, cam, fs.plane_tol)})
+    vol, cam, ref, g, fs, split = pillars_split()
     at_step = split.edges.index >= 0
     rest = (g.coverage > 0) & ~at_step
     errs = {}
