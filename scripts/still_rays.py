@@ -9,6 +9,7 @@ import argparse
 import dataclasses
 import json
 import os
+import shlex
 import sys
 import time
 
@@ -88,7 +89,7 @@ def main():
                                  edge_ssaa=args.edge_ssaa, seconds=round(secs, 3),
                                  colour_psnr=round(float(m["colour_psnr"]), 2), ao_psnr=round(float(m["ao_psnr"]), 2)))
                 print(rows[-1], flush=True)
-    write_text_atomic(args.out, json.dumps(dict(command="python scripts/still_rays.py " + " ".join(sys.argv[1:]),
+    write_text_atomic(args.out, json.dumps(dict(command="python scripts/still_rays.py " + shlex.join(sys.argv[1:]),
                                                 size=[1920, 1080], rows=rows), indent=1) + "\n")
 
 
