@@ -674,7 +674,9 @@ class AOStrategy:
         cam = r.cameras[i]
         t = {}
         t0 = time.perf_counter()
-        g = render_gbuffer(r.scene, cam, step=s.step, ssaa=s.ssaa, edge_ssaa=s.edge_ssaa)
+        # (with ssaa > 1 and edge AA on at no finer k, the edge pixels keep their sub-samples for AO all the same)
+        g = render_gbuffer(r.scene, cam, step=s.step, ssaa=s.ssaa, edge_ssaa=s.edge_ssaa,
+                           keep_edge_samples=s.edge_ssaa > 1)
         t["hr_passes"] = time.perf_counter() - t0
         cut = False
         if not s.ao:

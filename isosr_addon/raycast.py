@@ -66,11 +66,13 @@ def check_edge_ssaa(edge_ssaa) -> int:
 def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = None, step: float = DEFAULT_STEP,
                    ssaa: int = 1, ao_samples: int = 0, ao_radius: float | None = None, ao_falloff: bool = True,
                    seed: int = 0, ao_step: float = AO_STEP, skip_empty: bool = True, edge_ssaa: int = 0,
-                   edge_grow: int = EDGE_GROW) -> GBuffer:
+                   edge_grow: int = EDGE_GROW, keep_edge_samples: bool = False) -> GBuffer:
     """Passes of the scene (or of the isosurface `iso` of a volume) seen by `camera` (see passes.py); AO only
     when ao_samples > 0; DiffCol and IndexOB when the scene has colours (scene.Scene.has_colors). With edge_ssaa
     larger than ssaa, the pixels within edge_grow of where the geometry is discontinuous are cast again with
     edge_ssaa x edge_ssaa sub-samples (edge_pixels): each equals that pixel of a frame cast with ssaa=edge_ssaa.
+    keep_edge_samples with ssaa > 1 and edge_ssaa <= ssaa: those pixels are cast again at ssaa, their values
+    unchanged, for their sub-samples (GBuffer.edges: where AO is sampled at a depth step, aosr.split_edges).
 
     step and ao_step are in voxels; ao_radius in world units (default: ao.default_radius of the scene);
     skip_empty=False marches every sample (the baseline that skipping is measured and tested against)."""
@@ -112,7 +114,8 @@ def render_gbuffer(scene: Scene | Volume, camera: Camera, iso: float | None = No
     meta = {"iso": first.iso, "step_voxels": float(step), "ssaa": int(ssaa), "inside": first.volume.inside,
             "grid": first.volume.grid_name}
     edges = None
-    if edge_ssaa > ssaa:   # the second pass: only the edge pixels, each cast again as a whole
+    if edge_ssaa > ssaa or (keep_edge_samples and ssaa > 1):   # the second pass: the edge pixels, each again
+        edge_ssaa = max(edge_ssaa, ssaa)
         kmap = edge_pixels(cov, surface, pos, nrm, depth, camera, edge_ssaa, edge_grow)
         edges = EdgeSamples.empty((H, W), np.flatnonzero(kmap))
         rays += _cast(packed, tiles, camera, int(ssaa), kmap, float(step), rays_ao, bool(scene.has_colors), passes,

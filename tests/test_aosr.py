@@ -96,6 +96,31 @@ def test_edge_samples_are_the_sub_samples_of_a_finer_frame(k):
         np.testing.assert_allclose(mean, full.position[r[on], c[on]], atol=1e-5 * extent)
 
 
+def test_a_supersampled_frame_keeps_its_edge_pixels_sub_samples():
+    """keep_edge_samples at ssaa 2 (edge AA at no finer k): the passes are the 2x2 frame's exactly, and its edge
+    pixels keep their 2x2 sub-samples, the same rays as the edge pass of a 1-sample frame at the pixels both
+    passes cast again; `--sr ao --ssaa 2` samples AO at them (its frame's geometry is the 2x2 frame's)."""
+    vol = load_volume(NUT)
+    cam = orbit_path(*vol.bounding_sphere(), 1, 96, 64)[0]
+    plain = render_gbuffer(vol, cam, NUT_ISO, ssaa=2)
+    kept = render_gbuffer(vol, cam, NUT_ISO, ssaa=2, edge_ssaa=2, keep_edge_samples=True)
+    assert plain.edges is None and len(kept.edges.pixels) > 100
+    for name in ("coverage", "normal", "depth", "position"):
+        np.testing.assert_array_equal(getattr(kept, name), getattr(plain, name))
+    one = render_gbuffer(vol, cam, NUT_ISO, edge_ssaa=2)
+    both, in_kept, in_one = np.intersect1d(kept.edges.pixels, one.edges.pixels, return_indices=True)
+    assert len(both) > 0.5 * len(one.edges.pixels)
+    np.testing.assert_array_equal(kept.edges.position[in_kept], one.edges.position[in_one])
+    np.testing.assert_array_equal(kept.edges.surface[in_kept], one.edges.surface[in_one])
+    vol, cam = pillars_scene()   # (depth steps: a pillar's silhouette over the slab)
+    plain = render_gbuffer(vol, cam, 0.5, ssaa=2)
+    g = SRRenderer(vol, 0.5, [cam], SRSettings(sr="ao", ssaa=2)).render(0, vector=False).gbuffer
+    np.testing.assert_array_equal(g.depth, plain.depth)
+    means = SRRenderer(vol, 0.5, [cam], SRSettings(sr="ao", ssaa=2, edge_ssaa=0)).render(0, vector=False)
+    np.testing.assert_array_equal(means.gbuffer.depth, plain.depth)   # edge AA off: AO at the pixels' means
+    assert not np.array_equal(g.ao, means.gbuffer.ao)
+
+
 def test_samples_at_edge_pixels_take_every_sub_sample_that_hit():
     """At an edge pixel the AO samples are its sub-samples that hit (real surface points, not the pixel's mean),
     each once: the first in EDGE_SLOT_ORDER in the pixel's place, the others after every pixel's; elsewhere the
