@@ -54,6 +54,9 @@ def main():
     ap.add_argument("--modes", default=";".join(MODES), help="semicolon-separated subset of " + ", ".join(MODES))
     ap.add_argument("--budgets", default=",".join(f"{a}x{r}" for a, r in BUDGETS),
                     help="comma-separated SUBFRAMESxRAYS (default %(default)s)")
+    ap.add_argument("--size", default="1920x1080")
+    ap.add_argument("--floor", default=FLOOR, help="with --table: reference_noise.py's JSON of the same size "
+                                                   "(default %(default)s)")
     ap.add_argument("--ssaa", type=int, default=1, help="geometry samples per axis (default 1)")
     ap.add_argument("--edge-ssaa", type=int, default=SRSettings().edge_ssaa, help="the edge pass's (default "
                                                                                  "%(default)s)")
@@ -63,7 +66,7 @@ def main():
     ap.add_argument("--tag", default="still_rays")
     args = ap.parse_args()
     if args.table:
-        with open(args.table) as f, open(FLOOR) as g:
+        with open(args.table) as f, open(args.floor) as g:
             text = table(json.load(f), json.load(g))
         print(text)
         if args.readme:
@@ -72,10 +75,11 @@ def main():
         return
     if not args.volumes or not args.out:
         ap.error("give the volumes and --out (or --table)")
+    size = tuple(int(x) for x in args.size.split("x"))
     rows = []
     for name in args.volumes:
         vol, iso = shared_volume(name)
-        cams, enc = orbit(vol, (1920, 1080), 32, 1.0)
+        cams, enc = orbit(vol, size, 32, 1.0)
         ref = reference(vol, name, iso, cams[0], 0, enc)
         for label in args.modes.split(";"):
             for acc, rays in (tuple(int(x) for x in b.split("x")) for b in args.budgets.split(",")):
@@ -90,7 +94,7 @@ def main():
                                  colour_psnr=round(float(m["colour_psnr"]), 2), ao_psnr=round(float(m["ao_psnr"]), 2)))
                 print(rows[-1], flush=True)
     write_text_atomic(args.out, json.dumps(dict(command="python scripts/still_rays.py " + shlex.join(sys.argv[1:]),
-                                                size=[1920, 1080], rows=rows), indent=1) + "\n")
+                                                size=list(size), rows=rows), indent=1) + "\n")
 
 
 if __name__ == "__main__":
