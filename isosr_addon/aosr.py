@@ -137,13 +137,11 @@ def sample_points(g: GBuffer, rows: np.ndarray, cols: np.ndarray, phase: int, fa
     for k in range(4):   # the first sub-sample that hit, from this cycle's slot on
         s = EDGE_SLOT_ORDER[(first + k) % 4]
         slot = np.where((slot < 0) & (g.edges.surface[e, s] >= 0), s, slot)
-    hit = slot >= 0
-    at, slot = at[hit], slot[hit]
-    pts.position[at], pts.normal[at] = g.edges.position[e[hit], slot], g.edges.normal[e[hit], slot]
-    pts.surface[at] = g.edges.surface[e[hit], slot]
+    at, e, slot = at[slot >= 0], e[slot >= 0], slot[slot >= 0]
+    pts.position[at], pts.normal[at] = g.edges.position[e, slot], g.edges.normal[e, slot]
+    pts.surface[at] = g.edges.surface[e, slot]
     if not every:
         return pts
-    e = e[hit]
     rest = (g.edges.surface[e] >= 0) & (np.arange(4)[None] != slot[:, None])   # the other sub-samples that hit
     er, es = np.nonzero(rest)
     more = (g.edges.position[e[er], es], g.edges.normal[e[er], es], g.edges.surface[e[er], es])

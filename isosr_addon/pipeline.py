@@ -250,7 +250,8 @@ class SRRenderer:
         # geometry and AO from the ray-caster: every pixel is then its own ray-cast (the resolve's centred samples)
         # with AO samples of its own, and the upscaler's output weighs nothing, so `--sr ao`'s stages render it
         self.full_jitter_cycle = settings.sr == "geometry" and settings.source == "raycast" and \
-            self._acc is not None and self._acc.geometry and self._acc.ao and settings.accumulate >= settings.factor ** 2
+            self._acc is not None and self._acc.geometry and self._acc.ao and \
+            settings.accumulate >= settings.factor ** 2
         if self.full_jitter_cycle:
             self._ao, self._acc = AOStrategy(self), None
         if settings.geometry_network:   # (loaded, so a bad model fails here, even where a full jitter cycle skips it)

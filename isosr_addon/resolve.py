@@ -39,9 +39,10 @@ class ResolveSettings:
     front_tol: float = 0.01    # samples within this fraction of a pixel's front depth belong to its surface
     transport: float = 0.5     # share of the upscaled normal's change a sample carries to a neighbouring pixel
     # pixels: a sample nearer than this to a pixel's centre is that pixel's ray-cast (a jittered sub-frame's of
-    # this camera) and outweighs the rest (0: off). A still's `accumulate` 16 (every pixel its own) on the training volumes (640x360,
-    # the fast network; ad hoc trial in the note of this change): colour +0.31 / +0.00 / +0.00 dB, normals +1.23 /
-    # +0.06 / 0.00 (niivue_ct_head / vtk_bolt / aneurism); on a 1-degree orbit +0.006 / +0.001 dB colour
+    # this camera) and outweighs the rest (0: off). A still's `accumulate` 16 (every pixel its own) on the training
+    # volumes (640x360, the fast network; ad hoc trial in the note of this change): colour +0.31 / +0.00 / +0.00
+    # dB, normals +1.23 / +0.06 / 0.00 (niivue_ct_head / vtk_bolt / aneurism); on a 1-degree orbit +0.006 / +0.001
+    # dB colour
     centre_tol: float = 0.01
 
 
