@@ -10,8 +10,10 @@ factor x factor block per frame, then accumulated over frames and filtered to fu
   misses cells). Where that pixel misses the surface, the block's next covered pixel in the same order is
   sampled instead, so silhouettes keep their samples (`sample_pixels`).
 - **Samples**: AO by ao.py's definition at the pixel's exact hit point and normal, `rays` rays, re-stratified
-  every frame (the frame index is the seed); at an edge-supersampled pixel, at each of its sub-samples that hit
-  (`sample_points`), as its mean point may lie between two surfaces.
+  every frame (the frame index is the seed); at an edge-supersampled pixel, at each of its sub-samples that hit,
+  as the reference samples it: its mean point may lie between two surfaces, and AO varies within the pixel and
+  is not linear in the normal. Kept as samples of their own where the filter is evaluated at the sub-samples
+  (`split_edges`, `sample_points`), else averaged into one sample of the pixel (`pixel_samples`).
 - **Accumulation** (`SampleHistory`): the samples of the last `history` sub-frames are kept as points on the
   surface (world point, normal, AO) and projected into each new frame as they are, each counted at the nearest
   pixel where it shows that pixel's surface (tangent-plane distance and normal tests; at an edge pixel, on the
@@ -102,12 +104,13 @@ EDGE_SLOT_ORDER = (0, 3, 1, 2)   # an edge pixel's sub-samples in turn, diagonal
 EDGE_EVERY_SUB_SAMPLE = True     # an edge pixel's sample is one at each of its sub-samples that hit (sample_points)
 
 
-def split_edges(g: GBuffer, camera: Camera, plane_tol: float) -> EdgeSamples | None:
-    """g.edges at the pixels whose mean point lies off the surface: a sub-sample that hit lies more than plane_tol
-    pixel footprints off the pixel's tangent plane, or on another surface (a depth step, or a silhouette over
-    another part). At a crease the mean point lies on both faces within a footprint, and filtering there at the
-    pixel's mean (its normal, between the faces', gathers the crease's own samples) is better than at its
-    sub-samples (tests/test_aosr.py, a block on a slab); None without edges."""
+def split_edges(g: GBuffer, camera: Camera, plane_tol: float, normal_tol: float = -1.0) -> EdgeSamples | None:
+    """g.edges at the pixels where AO is filtered at the sub-samples, not at the pixel's mean point: a sub-sample
+    that hit lies more than plane_tol pixel footprints off the pixel's tangent plane, or on another surface (a
+    depth step, or a silhouette over another part: the mean point lies off both), or its normal turns from the
+    pixel's mean normal to a dot product below normal_tol (a sharp crease: pass the splat's reproject_normal, so
+    that the samples taken there, which the splat tests against the pixel's normal, are kept on their
+    sub-samples rather than dropped; -1: never). None without edges."""
     e = g.edges
     if e is None or not len(e.pixels):
         return None
@@ -116,7 +119,9 @@ def split_edges(g: GBuffer, camera: Camera, plane_tol: float) -> EdgeSamples | N
     off = np.abs(np.einsum("esk,ek->es", e.position - g.position[r, c][:, None], g.normal[r, c]))
     far = off > plane_tol * g.depth[r, c][:, None] / camera.focal_px
     other = e.surface != g.surface[r, c][:, None]
-    return e.subset(np.any(hit & (far | other), 1))
+    n = g.normal[r, c] / np.maximum(np.linalg.norm(g.normal[r, c], axis=1, keepdims=True), 1e-12)
+    turned = np.einsum("esk,ek->es", e.normal, n) < normal_tol
+    return e.subset(np.any(hit & (far | other | turned), 1))
 
 
 def sample_points(g: GBuffer, rows: np.ndarray, cols: np.ndarray, phase: int, factor: int,
@@ -160,6 +165,35 @@ def sample_ao(scene, iso: float | None, points: SurfacePoints, rays: int, seed: 
     return out
 
 
+def pixel_samples(scene, g: GBuffer, split: GBuffer, rows: np.ndarray, cols: np.ndarray, phase: int, factor: int,
+                  rays: int, seed: int, every_edge: bool = True) -> tuple[SurfacePoints, np.ndarray]:
+    """The AO samples (points, AO (N,) float32) of the HR pixels (rows, cols): sample_ao at sample_points of
+    `split` (g with the edges of split_edges). With every_edge, at g's other edge pixels AO is the mean over their
+    sub-samples that hit instead, kept as one sample at the pixel's point: the reference's estimate of the pixel
+    (AO varies within it and is not linear in the normal, so AO at the mean point and normal is off), yet one
+    sample, as elsewhere (four there outweighed an interior neighbour's own one in the filter, across AO's
+    gradients)."""
+    points = sample_points(split, rows, cols, phase, factor)
+    e = np.full(len(points.surface), -1, np.int64)
+    if every_edge and g.edges is not None and len(g.edges.pixels):
+        e[:len(rows)] = g.edges.index[rows, cols]   # (sample_points: the pixels' own first)
+        if split.edges is not None:
+            e[:len(rows)][split.edges.index[rows, cols] >= 0] = -1
+    at = np.flatnonzero(e >= 0)
+    if not len(at):
+        return points, sample_ao(scene, None, points, rays, seed=seed)
+    pr, ps = np.nonzero(g.edges.surface[e[at]] >= 0)
+    rest = e < 0
+    # one call: every point its own ray rotation (ao.py hashes the seed with the point's index)
+    both = SurfacePoints(*(np.concatenate([a[rest], b[e[at][pr], ps].astype(a.dtype)]) for a, b in
+                           zip(points, (g.edges.position, g.edges.normal, g.edges.surface))))
+    values = sample_ao(scene, None, both, rays, seed=seed)
+    ao = np.empty(len(e), np.float32)
+    ao[rest] = values[:rest.sum()]
+    ao[at] = np.bincount(pr, values[rest.sum():], len(at)) / np.maximum(np.bincount(pr, minlength=len(at)), 1)
+    return points, ao
+
+
 @dataclass(frozen=True)
 class FilterSettings:
     """Weights of the reprojection and the bilateral filter (pixels; footprints = world size of one pixel)."""
@@ -169,10 +203,17 @@ class FilterSettings:
     # counts narrow it sooner; tune_aosr.py). 0.8 with the normal fit won on the training volumes (+0.14 dB AO) but
     # lost on three of the four held-out ones (bench/ao_sr_1080.json's row `sigma 0.6`, run with 0.8 the default)
     sigma: float = 0.6
-    sigma_min: float = 0.5      # pixels
+    # pixels; 0.5 kept a 256-ray still's neighbours at 0.135 of its own sample where they are worth less (0.25:
+    # +0.1..+1.1 dB colour on 640x360 stills of the training volumes; 0.1 changed nothing more)
+    sigma_min: float = 0.25
     # a sample of r rays narrows its pixel's window as r / tuned_rays samples would (the widths above were tuned at
     # 16 rays): its own samples decide more where they are less noisy; None: a sample counts 1 whatever its rays
     tuned_rays: int | None = 16
+    # ... as (r / tuned_rays)^rays_power samples would: the AO rays are stratified (ao.py), and their estimate's
+    # variance falls as rays^-1.6..-1.7 from 16 to 1024 rays at fixed points on four training volumes (ad hoc, this
+    # change's note), not as 1 / rays; with 1 (the variance of independent rays) a 256-ray still weighed its
+    # neighbours as if its own samples were 3x noisier than they are
+    rays_power: float = 1.6
     # spatial taps out to this many sigmas at a pixel with samples of its own (2 took ~1.5x the time, for <= 0.006
     # dB colour in the bench's temporal rows, <= 0.04 dB in its --accumulate 16 stills), and at one without, as
     # at an empty history (sparse samples need the width: 1.5 there lost up to 0.16 dB); bench/ao_sr_1080.json
@@ -181,9 +222,14 @@ class FilterSettings:
     plane_tol: float = 2.0      # tangent-plane distance, in pixel footprints (the normal term is (n_p . n_q)^8,
                                 # fixed in bilateral_kernel)
     reproject_normal: float = 0.9
-    # AO sampled and filtered at the sub-samples of the edge pixels whose mean point lies off their surfaces
-    # (split_edges); False: at the pixels' mean points, as before
+    # AO filtered at the sub-samples of the edge pixels whose mean point lies off their surfaces or whose faces turn
+    # beyond reproject_normal (split_edges); False: at the pixels' mean points, sampled there too
     edge_points: bool = True
+    # an edge pixel not split takes its sample as the mean of AO at its sub-samples that hit (the edge pass's 2x2,
+    # as the reference averages them), not at its mean point and normal (pixel_samples; 4x the rays there): on
+    # 640x360 stills (16 sub-frames, 256 rays, --ssaa 2) of the training volumes +0.5..+10 dB colour together
+    # with the normal split (this change's note); False: at the mean point; needs edge_points
+    sample_every_edge: bool = True
     # a pixel without a sample of its own gets one this frame where the samples the filter gathers spread (weighted
     # standard deviation, AO units) by more than this: detail finer than the window (filter_frame); 0: never
     refine_spread: float = 0.01
@@ -314,7 +360,7 @@ def _ridge(fs: FilterSettings) -> float:
 
 def _filter_args(camera: Camera, factor: int, fs: FilterSettings, rays: int) -> tuple:
     """The bilateral kernels' focal length and filter settings, in their order, for samples of `rays` rays."""
-    count_scale = 1.0 if fs.tuned_rays is None else rays / fs.tuned_rays
+    count_scale = 1.0 if fs.tuned_rays is None else (rays / fs.tuned_rays) ** fs.rays_power
     return (float(camera.focal_px), int(factor), float(fs.sigma * factor), float(fs.sigma_min), float(count_scale),
             float(fs.truncate), float(fs.truncate_empty), float(fs.plane_tol))
 

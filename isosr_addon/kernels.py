@@ -542,8 +542,10 @@ def ao_point(vols, bricks, cells, sp, clips, j, px, py, pz, nx, ny, nz, n_rays, 
     ox = px + ex
     oy = py + ey
     oz = pz + ez
-    # Orthonormal basis around n (Duff et al. 2017).
-    sgn = 1.0 if nz >= 0.0 else -1.0
+    # Orthonormal basis around n (Duff et al. 2017). Its branch at nz >= -1e-6, not 0: a normal in the xy plane has
+    # an nz of float noise of either sign (+5e-17 at one voxel size, -4e-17 at another), and the basis, so the
+    # rays' stratification, flipped with it (tests/test_sphere.py's extreme voxel sizes)
+    sgn = 1.0 if nz >= -1e-6 else -1.0
     a = -1.0 / (sgn + nz)
     b = nx * ny * a
     tx, ty, tz = 1.0 + sgn * nx * nx * a, sgn * b, -sgn * nx

@@ -697,22 +697,25 @@ class AOStrategy:
             if not cut:
                 history = self._prev.history
         t2 = time.perf_counter()
-        # the AO stages see only the edge pixels whose mean point lies off their surfaces (aosr.split_edges)
-        ag = dataclasses.replace(g, edges=aosr.split_edges(g, cam, s.ao_filter.plane_tol)
-                                 if s.ao_filter.edge_points else None)
+        # the filter sees only the edge pixels whose mean point lies off their surfaces or whose faces turn beyond
+        # the splat's normal test (aosr.split_edges); AO is sampled at every edge pixel's sub-samples (pixel_samples)
+        fs = s.ao_filter
+        ag = dataclasses.replace(g, edges=aosr.split_edges(g, cam, fs.plane_tol, fs.reproject_normal)
+                                 if fs.edge_points else None)
+        every_edge = fs.edge_points and fs.sample_every_edge
         # a frame's own sub-frames are all kept, however many
-        fs = dataclasses.replace(s.ao_filter, history=max(s.ao_filter.history, s.accumulate))
+        fs = dataclasses.replace(fs, history=max(fs.history, s.accumulate))
         for a in range(s.accumulate):
             sub = i * s.accumulate + a   # jitter phase and AO seed: distinct per sub-frame, fixed per frame index
-            points = aosr.sample_points(ag, *aosr.sample_pixels(g.coverage, f, sub), sub, f)
-            ao = aosr.sample_ao(r.scene, None, points, s.ao_rays, seed=sub)
+            points, ao = aosr.pixel_samples(r.scene, g, ag, *aosr.sample_pixels(g.coverage, f, sub), sub, f,
+                                            s.ao_rays, sub, every_edge)
             if a < s.accumulate - 1:
                 history = history.with_samples(points, ao, fs.history)
         t["ao_samples"] = time.perf_counter() - t2
 
         def refine(rows, cols):   # the filter's extra samples, seeded apart from the regular ones
-            more = aosr.sample_points(ag, rows, cols, sub, f)
-            return more, aosr.sample_ao(r.scene, None, more, s.ao_rays, seed=aosr.REFINE_SEED + sub)
+            return aosr.pixel_samples(r.scene, g, ag, rows, cols, sub, f, s.ao_rays, aosr.REFINE_SEED + sub,
+                                      every_edge)
 
         t3 = time.perf_counter()   # the splat, the filter and its extra samples
         g.ao, history, splat = aosr.filter_frame(ag, cam, history, points, ao, f, fs, refine, rays=s.ao_rays)

@@ -14,6 +14,7 @@ from isosr_addon.exr import read_exr
 from isosr_addon.passes import AO_BACKGROUND, GBuffer, covered_box
 from isosr_addon.pipeline import SRRenderer, SRSettings
 from isosr_addon.raycast import render_gbuffer
+from isosr_addon.scene import as_scene
 from isosr_addon.volume import load_volume, volume_from_array
 
 from conftest import ROOT, block_volume, camera_towards
@@ -439,20 +440,25 @@ def pillars_scene():
     return vol, camera_towards((24, 24, 16), (1.0, 0.6, 1.2), 70.0, width=96, height=72, fov_deg=45.0)
 
 
-def still_ao(vol, cam, g, fs, edge_taps=True):
-    """AO of 16 jittered sub-frames of a still camera (64 rays a sample), sampled and filtered as --sr ao does on
-    the passes g (edge samples as g.edges has them; edge_taps=False: each edge pixel one tap at its mean)."""
+def still_ao(vol, cam, g, fs, edge_taps=True, rays=64, every_edge_of=None):
+    """AO of 16 jittered sub-frames of a still camera (`rays` rays a sample), sampled and filtered as --sr ao does
+    on the passes g (edge samples as g.edges has them; edge_taps=False: each edge pixel one tap at its mean);
+    every_edge_of: the passes with all edge pixels, whose others g does not split take the mean AO of their
+    sub-samples (aosr.pixel_samples)."""
     h = aosr.SampleHistory()
+    scene = as_scene(vol, 0.5)
     for ph in range(16):
-        pts = aosr.sample_points(g, *aosr.sample_pixels(g.coverage, 4, ph), ph, 4)
-        h = h.with_samples(pts, aosr.sample_ao(vol, 0.5, pts, 64, seed=ph), fs.history)
+        pts, ao = aosr.pixel_samples(scene, g if every_edge_of is None else every_edge_of, g,
+                                     *aosr.sample_pixels(g.coverage, 4, ph), ph, 4, rays, ph, every_edge_of is not None)
+        h = h.with_samples(pts, ao, fs.history)
     splat = h.splat(g, cam, fs)
-    return aosr.bilateral(g, cam, splat.value, splat.count, 4, fs, rays=64,
+    return aosr.bilateral(g, cam, splat.value, splat.count, 4, fs, rays=rays,
                           edge_samples=splat[2:] if edge_taps else None)
 
 
 def test_creases_are_filtered_better_at_the_pixel_mean_than_at_sub_samples():
-    """Why split_edges leaves creases out: at the block-on-slab's edge pixels that are not split (creases and
+    """Why split_edges leaves creases out (those whose faces turn less than the splat's normal test: the block on
+    a slab has no sharper ones): at the block-on-slab's edge pixels that are not split (creases and
     silhouettes over the background), AO taken and filtered at every edge pixel's sub-samples is at least 1%
     further (in MSE) from the reference (2 x 2 samples, 256 AO rays) than at the pixels' mean points, whose
     normal, between the faces', gathers the crease's own samples (2.9% when written; 5% before the sub-samples
@@ -483,6 +489,81 @@ def test_split_edges_are_depth_steps_not_creases():
     foot = g.depth.flat[split.pixels] / cam.focal_px
     assert np.all(np.nanmax(z, 1) - np.nanmin(z, 1) > 2.0 * foot)
     assert aosr.split_edges(render_gbuffer(vol, cam, 0.5), cam, 2.0) is None   # no edge pass, no edges
+
+
+def test_sharp_creases_are_split_and_keep_their_samples():
+    """split_edges with normal_tol = reproject_normal: the pillars' edge pixels where a sub-sample's normal turns
+    from the pixel's mean normal beyond the splat's normal test are split as well (only such pixels are added).
+    Their samples, which the splat would test against the mean normal and drop, stay on their sub-samples: a
+    still's AO there is at least 5x closer (MSE; 22x when written) to the reference (2 x 2 samples, 256 AO rays)
+    than without, and no further elsewhere."""
+    vol, cam, ref, g, fs, split = pillars_split()
+    turned = GBuffer(**{**g.__dict__, "edges": aosr.split_edges(g, cam, fs.plane_tol, fs.reproject_normal)})
+    added = (turned.edges.index >= 0) & (split.edges.index < 0)
+    assert added.sum() >= 10 and np.all(turned.edges.index[split.edges.index >= 0] >= 0)
+    e = g.edges.index[added]
+    n = g.normal[added] / np.linalg.norm(g.normal[added], axis=1, keepdims=True)
+    dots = np.einsum("esk,ek->es", g.edges.normal[e], n)
+    assert np.all(np.any((g.edges.surface[e] >= 0) & (dots < fs.reproject_normal), 1))
+    rest = (g.coverage > 0) & ~added
+    errs = {}
+    for name, gv in (("turned", turned), ("off the plane only", split)):
+        ao = still_ao(vol, cam, gv, fs)
+        errs[name] = [float(np.mean((ao[m] - ref.ao[m]) ** 2)) for m in (added, rest)]
+    assert errs["turned"][0] < errs["off the plane only"][0] / 5, errs
+    assert errs["turned"][1] < 1.02 * errs["off the plane only"][1], errs
+
+
+def test_edge_pixels_not_split_take_the_mean_of_their_sub_samples_ao():
+    """aosr.pixel_samples: at an edge pixel that split_edges leaves out, AO is the mean over its sub-samples that
+    hit (within noise of 1024-ray AO there, not of AO at its mean point), one sample at the pixel's point; its
+    other samples are sample_points'. On the block on a slab a 256-ray still's AO at those edge pixels comes at
+    least 3x closer (MSE; 6.5x when written) to the reference (2 x 2 samples, 256 AO rays) than with AO at their
+    mean points, and no further elsewhere: one sample, not four (four outweighed the interior's own)."""
+    vol, cam = corner_scene()
+    ref = render_gbuffer(vol, cam, 0.5, ssaa=2, ao_samples=256)
+    g = render_gbuffer(vol, cam, 0.5, edge_ssaa=2)
+    fs = aosr.FilterSettings()
+    split = GBuffer(**{**g.__dict__, "edges": aosr.split_edges(g, cam, fs.plane_tol, fs.reproject_normal)})
+    rows, cols = np.nonzero(g.coverage > 0)
+    pts, ao = aosr.pixel_samples(as_scene(vol, 0.5), g, split, rows, cols, 0, 4, 256, 0)
+    plain = aosr.sample_points(split, rows, cols, 0, 4)
+    for a, b in zip(pts, plain):
+        np.testing.assert_array_equal(a, b)
+    mine = (g.edges.index[rows, cols] >= 0) & (split.edges.index[rows, cols] < 0)
+    own = np.zeros(len(ao), bool)   # the first len(rows) are the pixels' own (split ones' sub-samples follow)
+    own[:len(rows)] = mine
+    assert own.sum() > 500
+    e = g.edges.index[rows[mine], cols[mine]]
+    hit = g.edges.surface[e] >= 0
+    exact = np.zeros(hit.shape)
+    exact[hit] = ao_at_points(vol, 0.5, g.edges.position[e][hit], g.edges.normal[e][hit], samples=1024, seed=9)
+    mean = exact.sum(1) / hit.sum(1)
+    at_mean = ao_at_points(vol, 0.5, pts.position[own], pts.normal[own], samples=1024, seed=9)
+    d_own, d_at_mean = (float(np.mean((a - mean) ** 2)) for a in (ao[own], at_mean))
+    assert np.abs(ao[own] - mean).max() < 0.03 and d_own < 0.5 * d_at_mean, (d_own, d_at_mean)
+    rest = aosr.SurfacePoints(*(a[~own] for a in plain))   # the other points: sample_ao's, as their own call
+    np.testing.assert_array_equal(ao[~own], aosr.sample_ao(vol, 0.5, rest, 256, seed=0))
+    edge = (g.edges.index >= 0) & (split.edges.index < 0) & (g.coverage > 0)
+    errs = {}
+    for every in (True, False):
+        out = still_ao(vol, cam, split, fs, rays=256, every_edge_of=g if every else None)
+        errs[every] = [float(np.mean((out[m] - ref.ao[m]) ** 2)) for m in (edge, (g.coverage > 0) & ~edge)]
+    assert errs[True][0] < errs[False][0] / 3, errs
+    assert errs[True][1] < 1.05 * errs[False][1], errs
+
+
+def test_stratified_ao_converges_faster_than_independent_rays():
+    """Why FilterSettings.rays_power > 1: the AO rays are stratified (ao.py), so at fixed surface points the
+    estimate's variance falls at least as fast as rays^-rays_power (block on a slab: rays^-1.9 from 16 to 256
+    rays when written; four training volumes rays^-1.6..-1.7), faster than independent rays' 1 / rays."""
+    vol, cam = corner_scene()
+    g = render_gbuffer(vol, cam, 0.5)
+    rows, cols = np.nonzero(g.coverage >= 1)
+    pts = aosr.SurfacePoints(g.position[rows, cols], g.normal[rows, cols], np.zeros(len(rows), np.int32))
+    var = [float(np.mean(np.subtract(*(aosr.sample_ao(vol, 0.5, pts, rays, seed=s) for s in (1, 2))) ** 2)) / 2
+           for rays in (16, 256)]
+    assert var[0] / var[1] > 16.0 ** aosr.FilterSettings().rays_power, var
 
 
 def pillars_split():
@@ -543,8 +624,8 @@ def test_an_edge_pixels_sub_samples_are_taps_of_their_own():
 
 def test_more_rays_a_sample_narrow_the_window_as_more_samples_would():
     """FilterSettings.tuned_rays: with every pixel's count equal, samples of 4 x tuned_rays rays give the filter
-    (the weighted mean: the taps' common scale cancels) exactly what 4x the count of tuned_rays samples gives;
-    tuned_rays None: rays change nothing."""
+    (the weighted mean: the taps' common scale cancels) what 4^rays_power x the count of tuned_rays samples gives
+    (stratified rays: rays_power > 1); tuned_rays None: rays change nothing."""
     vol, cam = corner_scene()
     g = render_gbuffer(vol, cam, 0.5, edge_ssaa=2)
     rng = np.random.default_rng(3)
@@ -552,8 +633,11 @@ def test_more_rays_a_sample_narrow_the_window_as_more_samples_would():
     one = (g.coverage > 0).astype(np.float32)
     fs = aosr.FilterSettings(normal_fit=None)
     many_rays = aosr.bilateral(g, cam, value, one, 4, fs, rays=4 * fs.tuned_rays)
-    many_samples = aosr.bilateral(g, cam, value, 4 * one, 4, fs, rays=fs.tuned_rays)
-    np.testing.assert_allclose(many_rays, many_samples, atol=1e-6)
+    assert fs.rays_power > 1.0
+    many_samples = aosr.bilateral(g, cam, value, 4.0 ** fs.rays_power * one, 4, fs, rays=fs.tuned_rays)
+    np.testing.assert_allclose(many_rays, many_samples, atol=1e-5)
+    four = aosr.bilateral(g, cam, value, 4 * one, 4, fs, rays=fs.tuned_rays)   # 1 / rays would give this
+    assert np.abs(many_rays - four).max() > 0.01
     default = aosr.bilateral(g, cam, value, one, 4, fs, rays=fs.tuned_rays)
     assert np.abs(many_rays - default).max() > 0.05
     untuned = dataclasses.replace(fs, tuned_rays=None)
