@@ -203,9 +203,12 @@ class FilterSettings:
     # counts narrow it sooner; tune_aosr.py). 0.8 with the normal fit won on the training volumes (+0.14 dB AO) but
     # lost on three of the four held-out ones (bench/ao_sr_1080.json's row `sigma 0.6`, run with 0.8 the default)
     sigma: float = 0.6
-    # pixels; 0.5 kept a 256-ray still's neighbours at 0.135 of its own sample where they are worth less (0.25:
-    # +0.1..+1.1 dB colour on 640x360 stills of the training volumes; 0.1 changed nothing more)
-    sigma_min: float = 0.25
+    sigma_min: float = 0.25     # pixels, where sigma_min_radius is None
+    # the window's floor as this fraction of the AO radius projected at the frame's median covered depth
+    # (window_floor): how far AO stays smooth grows with the resolution. On 16 x 256-ray stills of the training
+    # volumes a floor of 0.25 px won at 640x360 (a fixed 0.5 lost 0.5-3.6 dB colour there) and 0.75 px at 1080p
+    # (0.25 lost 0.8-1.8 dB); the AO radius is 35 px at 360 lines and 105 at 1080 on every shared volume
+    sigma_min_radius: float | None = 0.007
     # a sample of r rays narrows its pixel's window as r / tuned_rays samples would (the widths above were tuned at
     # 16 rays): its own samples decide more where they are less noisy; None: a sample counts 1 whatever its rays
     tuned_rays: int | None = 16
@@ -351,6 +354,17 @@ def bilateral(g: GBuffer, camera: Camera, value: np.ndarray, count: np.ndarray, 
         bilateral_edges_kernel(rows, e.pixels, index, e.position, e.normal, e.depth, e.surface, ev, ec, value, count,
                                g.position, g.normal, g.coverage, *args, _ridge(fs), AO_BACKGROUND, out)
     return out
+
+
+def window_floor(fs: FilterSettings, scene, camera: Camera, g: GBuffer) -> float:
+    """The filter's minimum width in pixels for frame g: fs.sigma_min, or fs.sigma_min_radius of the scene's AO
+    radius (ao.default_radius) projected at the median depth of g's covered pixels."""
+    covered = g.coverage > 0
+    if fs.sigma_min_radius is None or not covered.any():
+        return fs.sigma_min
+    from .ao import default_radius
+
+    return float(fs.sigma_min_radius * default_radius(scene) * camera.focal_px / np.median(g.depth[covered]))
 
 
 def _ridge(fs: FilterSettings) -> float:

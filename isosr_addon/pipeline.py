@@ -703,8 +703,9 @@ class AOStrategy:
         ag = dataclasses.replace(g, edges=aosr.split_edges(g, cam, fs.plane_tol, fs.reproject_normal)
                                  if fs.edge_points else None)
         every_edge = fs.edge_points and fs.sample_every_edge
-        # a frame's own sub-frames are all kept, however many
-        fs = dataclasses.replace(fs, history=max(fs.history, s.accumulate))
+        # a frame's own sub-frames are all kept, however many; the window's floor scales with the AO radius
+        fs = dataclasses.replace(fs, history=max(fs.history, s.accumulate),
+                                 sigma_min=aosr.window_floor(fs, r.scene, cam, g))
         for a in range(s.accumulate):
             sub = i * s.accumulate + a   # jitter phase and AO seed: distinct per sub-frame, fixed per frame index
             points, ao = aosr.pixel_samples(r.scene, g, ag, *aosr.sample_pixels(g.coverage, f, sub), sub, f,

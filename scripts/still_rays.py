@@ -18,6 +18,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from bench_ao import orbit, reference, shared_volume  # noqa: E402
 from isosr_addon.atomic import write_text_atomic  # noqa: E402
+from isosr_addon.bench import reference_gbuffer  # noqa: E402
 from isosr_addon.metrics import frame_metrics  # noqa: E402
 from isosr_addon.pipeline import SRRenderer, SRSettings  # noqa: E402
 
@@ -33,18 +34,23 @@ def table(doc: dict, floor: dict) -> str:
     """The markdown table of a JSON this script wrote, each row beside its volume's reference seed-to-seed colour
     (reference_noise.py's JSON, `floor`)."""
     seeds = {v["volume"]: v["colour"] for v in floor["volumes"]}
+    ref_s = doc.get("reference_seconds", {})
     lines = [f"{doc['size'][0]}x{doc['size'][1]}, frame 1 of bench_ao's orbit alone, `{doc['command']}`; colour "
              f"and AO PSNR (dB) against bench_ao's reference (2x2 samples, 256 AO rays), seconds in-process (the "
              f"first row of a run includes compiling). Below the floor: under the reference's colour against a "
              f"second seed of itself (`{floor['command']}`, frames {', '.join(map(str, floor['frames']))}); the "
-             f"network issue asks a still within 1.5 dB of the reference.", "",
-             "| volume | mode | sub-frames x AO rays | geometry | s | colour | AO | below the floor |",
-             "|---|---|---|---|---|---|---|---|"]
+             f"network issue asks a still within 1.5 dB of the reference." + (
+                 " x reference: the seconds over the reference's own render of that still, timed in the same run "
+                 "(`--time-reference`)." if ref_s else ""), "",
+             "| volume | mode | sub-frames x AO rays | geometry | s |" + (" x reference |" if ref_s else "") +
+             " colour | AO | below the floor |",
+             "|---|---|---|---|---|" + ("---|" if ref_s else "") + "---|---|---|"]
     for r in doc["rows"]:
         below = f"{seeds[r['volume']] - r['colour_psnr']:.2f}" if r["volume"] in seeds else "-"
         geometry = f"{r.get('ssaa', 1)}x{r.get('ssaa', 1)}, edges {r.get('edge_ssaa', 2)}x{r.get('edge_ssaa', 2)}"
+        ratio = (f" {r['seconds'] / ref_s[r['volume']]:.2f} |" if r["volume"] in ref_s else " - |") if ref_s else ""
         lines.append(f"| {r['volume']} | {r['method']} | {r['accumulate']} x {r['ao_rays']} | {geometry} | "
-                     f"{r['seconds']:.1f} | {r['colour_psnr']:.2f} | {r['ao_psnr']:.2f} | {below} |")
+                     f"{r['seconds']:.1f} |{ratio} {r['colour_psnr']:.2f} | {r['ao_psnr']:.2f} | {below} |")
     return "\n".join(lines)
 
 
@@ -60,6 +66,8 @@ def main():
     ap.add_argument("--ssaa", type=int, default=1, help="geometry samples per axis (default 1)")
     ap.add_argument("--edge-ssaa", type=int, default=SRSettings().edge_ssaa, help="the edge pass's (default "
                                                                                  "%(default)s)")
+    ap.add_argument("--time-reference", action="store_true",
+                    help="also time the reference's own render of each volume's still (in-process, after its rows)")
     ap.add_argument("--out")
     ap.add_argument("--table", help="print the markdown table of a JSON this script wrote")
     ap.add_argument("--readme", help="with --table: write it into this file's <!-- TAG:begin/end --> block")
@@ -76,7 +84,7 @@ def main():
     if not args.volumes or not args.out:
         ap.error("give the volumes and --out (or --table)")
     size = tuple(int(x) for x in args.size.split("x"))
-    rows = []
+    rows, ref_seconds = [], {}
     for name in args.volumes:
         vol, iso = shared_volume(name)
         cams, enc = orbit(vol, size, 32, 1.0)
@@ -93,8 +101,15 @@ def main():
                                  edge_ssaa=args.edge_ssaa, seconds=round(secs, 3),
                                  colour_psnr=round(float(m["colour_psnr"]), 2), ao_psnr=round(float(m["ao_psnr"]), 2)))
                 print(rows[-1], flush=True)
-    write_text_atomic(args.out, json.dumps(dict(command="python scripts/still_rays.py " + shlex.join(sys.argv[1:]),
-                                                size=list(size), rows=rows), indent=1) + "\n")
+        if args.time_reference:   # (its kernels compiled by now: the rows ran them)
+            t0 = time.perf_counter()
+            reference_gbuffer(vol, cams[0], iso, 0)
+            ref_seconds[name] = round(time.perf_counter() - t0, 3)
+            print(name, "reference", ref_seconds[name], "s", flush=True)
+    doc = dict(command="python scripts/still_rays.py " + shlex.join(sys.argv[1:]), size=list(size), rows=rows)
+    if ref_seconds:
+        doc["reference_seconds"] = ref_seconds
+    write_text_atomic(args.out, json.dumps(doc, indent=1) + "\n")
 
 
 if __name__ == "__main__":

@@ -898,3 +898,23 @@ def test_the_default_mode_stays_finite_inside_the_solid_and_on_an_empty_frame(sp
             assert 0.0 <= g.ao.min() and g.ao.max() <= 1.0
             if not full:
                 assert np.all(g.ao == AO_BACKGROUND)
+
+
+def test_the_window_floor_is_a_fraction_of_the_ao_radius_in_pixels():
+    """aosr.window_floor: sigma_min_radius of the AO radius projected at the median covered depth, so the same view
+    at twice the size has twice the floor in pixels (AO is as smooth on the surface); None: sigma_min; an empty
+    frame: sigma_min."""
+    from isosr_addon.ao import default_radius
+
+    vol, cam = corner_scene()
+    big = camera_towards((20, 20, 8), (1.0, 0.7, 0.9), 60.0, width=192, height=144, fov_deg=45.0)
+    fs = aosr.FilterSettings()
+    g, gb = render_gbuffer(vol, cam, 0.5), render_gbuffer(vol, big, 0.5)
+    floor = aosr.window_floor(fs, as_scene(vol, 0.5), cam, g)
+    depth = float(np.median(g.depth[g.coverage > 0]))
+    assert floor == pytest.approx(fs.sigma_min_radius * default_radius(as_scene(vol, 0.5)) * cam.focal_px / depth)
+    assert aosr.window_floor(fs, as_scene(vol, 0.5), big, gb) == pytest.approx(2 * floor, rel=0.02)
+    fixed = dataclasses.replace(fs, sigma_min_radius=None)
+    assert aosr.window_floor(fixed, as_scene(vol, 0.5), cam, g) == fs.sigma_min
+    empty = GBuffer(**{**g.__dict__, "coverage": np.zeros_like(g.coverage)})
+    assert aosr.window_floor(fs, as_scene(vol, 0.5), cam, empty) == fs.sigma_min
