@@ -100,7 +100,6 @@ class SurfacePoints(NamedTuple):
 
 
 REFINE_SEED = 1 << 24            # filter_frame's extra samples take AO seeds sub-frame + this
-EDGE_SEED = 1 << 23              # pixel_samples' sub-samples of edge pixels not split: their seed + this
 EDGE_SLOT_ORDER = (0, 3, 1, 2)   # an edge pixel's sub-samples in turn, diagonal ones first
 EDGE_EVERY_SUB_SAMPLE = True     # an edge pixel's sample is one at each of its sub-samples that hit (sample_points)
 
@@ -170,10 +169,10 @@ def pixel_samples(scene, g: GBuffer, split: GBuffer, rows: np.ndarray, cols: np.
                   rays: int, seed: int, every_edge: bool = True) -> tuple[SurfacePoints, np.ndarray]:
     """The AO samples (points, AO (N,) float32) of the HR pixels (rows, cols): sample_ao at sample_points of
     `split` (g with the edges of split_edges). With every_edge, at g's other edge pixels AO is the mean over their
-    sub-samples that hit instead, rays / 4 each, kept as one sample at the pixel's point: the reference's estimate
-    of the pixel (AO varies within it and is not linear in the normal, so AO at the mean point and normal is off),
-    yet one sample, as elsewhere (four there outweighed an interior neighbour's own one in the filter, across AO's
-    gradients). The points are sample_points' (the pixels' own first, then split pixels' other sub-samples)."""
+    sub-samples that hit instead, kept as one sample at the pixel's point: the reference's estimate of the pixel
+    (AO varies within it and is not linear in the normal, so AO at the mean point and normal is off), yet one
+    sample, as elsewhere (four there outweighed an interior neighbour's own one in the filter, across AO's
+    gradients)."""
     points = sample_points(split, rows, cols, phase, factor)
     e = np.full(len(points.surface), -1, np.int64)
     if every_edge and g.edges is not None and len(g.edges.pixels):
@@ -188,16 +187,10 @@ def pixel_samples(scene, g: GBuffer, split: GBuffer, rows: np.ndarray, cols: np.
     # one call: every point its own ray rotation (ao.py hashes the seed with the point's index)
     both = SurfacePoints(*(np.concatenate([a[rest], b[e[at][pr], ps].astype(a.dtype)]) for a, b in
                            zip(points, (g.edges.position, g.edges.normal, g.edges.surface))))
-    n = int(rest.sum())
-    # a sub-sample takes a quarter of the rays, as the reference's sub-samples share a pixel's: the pixel costs
-    # what any other does (4x the rays there took 1.6-1.9x the time of a 640x360 still for 1.5-1.9 dB more colour
-    # on the training volumes; at equal time the quarter was level or ahead, up to +1.9 dB)
-    values = np.concatenate([sample_ao(scene, None, SurfacePoints(*(a[:n] for a in both)), rays, seed=seed),
-                             sample_ao(scene, None, SurfacePoints(*(a[n:] for a in both)), max(1, rays // 4),
-                                       seed=seed + EDGE_SEED)])
+    values = sample_ao(scene, None, both, rays, seed=seed)
     ao = np.empty(len(e), np.float32)
-    ao[rest] = values[:n]
-    ao[at] = np.bincount(pr, values[n:], len(at)) / np.maximum(np.bincount(pr, minlength=len(at)), 1)
+    ao[rest] = values[:rest.sum()]
+    ao[at] = np.bincount(pr, values[rest.sum():], len(at)) / np.maximum(np.bincount(pr, minlength=len(at)), 1)
     return points, ao
 
 
@@ -236,8 +229,11 @@ class FilterSettings:
     # beyond reproject_normal (split_edges); False: at the pixels' mean points, sampled there too
     edge_points: bool = True
     # an edge pixel not split takes its sample as the mean of AO at its sub-samples that hit (the edge pass's 2x2,
-    # as the reference averages them), not at its mean point and normal (pixel_samples); False: at the mean
-    # point; needs edge_points
+    # as the reference averages them), not at its mean point and normal (pixel_samples; 4x the rays there): on
+    # 640x360 stills (16 sub-frames, 256 rays, --ssaa 2) of the training volumes +0.5..+10 dB colour together
+    # with the normal split (this change's note). The sub-samples sharing the pixel's rays as the reference's do
+    # (every 4th of one lattice) cost what any pixel does but lost 0.26-0.51 dB colour on 16-ray orbits (640x360,
+    # two training volumes) against these 4x rays; False: at the mean point; needs edge_points
     sample_every_edge: bool = True
     # a pixel without a sample of its own gets one this frame where the samples the filter gathers spread (weighted
     # standard deviation, AO units) by more than this: detail finer than the window (filter_frame); 0: never

@@ -21,8 +21,13 @@ from isosr_addon.atomic import write_text_atomic  # noqa: E402
 from isosr_addon.bench import reference_gbuffer  # noqa: E402
 from isosr_addon.metrics import frame_metrics  # noqa: E402
 from isosr_addon.pipeline import SRRenderer, SRSettings  # noqa: E402
+from isosr_addon.raycast import render_gbuffer  # noqa: E402
 
 MODES = {"sr ao": SRSettings(sr="ao"), "fast network": SRSettings(model="fast")}
+# the classical baseline: the reference's own recipe (a full-size ray-cast, --ssaa samples, AO rays a pixel shared by
+# its sub-samples) at fewer rays, seeded apart from the reference; its sub-frames are 1 whatever the budget says
+RAYCAST = "raycast"
+RAYCAST_SEED = 4242
 BUDGETS = ((16, 16), (16, 64), (16, 256), (64, 64))   # (sub-frames, AO rays per sample)
 
 
@@ -40,6 +45,9 @@ def table(doc: dict, floor: dict) -> str:
              f"first row of a run includes compiling). Below the floor: under the reference's colour against a "
              f"second seed of itself (`{floor['command']}`, frames {', '.join(map(str, floor['frames']))}); the "
              f"network issue asks a still within 1.5 dB of the reference." + (
+                 " `raycast`: the reference's own recipe with fewer rays (AO rays a pixel, shared by its sub-samples; "
+                 "one sub-frame), seeded apart from it: the classical baseline." if any(
+                     r["method"] == RAYCAST for r in doc["rows"]) else "") + (
                  " x reference: the seconds over the reference's own render of that still, timed in the same run "
                  "(`--time-reference`)." if ref_s else ""), "",
              "| volume | mode | sub-frames x AO rays | geometry | s |" + (" x reference |" if ref_s else "") +
@@ -57,7 +65,8 @@ def table(doc: dict, floor: dict) -> str:
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("volumes", nargs="*", help="names in ../shared/volumes/manifest.json")
-    ap.add_argument("--modes", default=";".join(MODES), help="semicolon-separated subset of " + ", ".join(MODES))
+    ap.add_argument("--modes", default=";".join(MODES), help="semicolon-separated subset of " + ", ".join(MODES) +
+                    f", {RAYCAST} (a ray-cast with the AO rays a pixel, the classical baseline)")
     ap.add_argument("--budgets", default=",".join(f"{a}x{r}" for a, r in BUDGETS),
                     help="comma-separated SUBFRAMESxRAYS (default %(default)s)")
     ap.add_argument("--size", default="1920x1080")
@@ -69,13 +78,20 @@ def main():
     ap.add_argument("--time-reference", action="store_true",
                     help="also time the reference's own render of each volume's still (in-process, after its rows)")
     ap.add_argument("--out")
-    ap.add_argument("--table", help="print the markdown table of a JSON this script wrote")
+    ap.add_argument("--table", help="print the markdown table of a JSON this script wrote (several, comma-separated: "
+                                    "one table of their rows)")
     ap.add_argument("--readme", help="with --table: write it into this file's <!-- TAG:begin/end --> block")
     ap.add_argument("--tag", default="still_rays")
     args = ap.parse_args()
     if args.table:
-        with open(args.table) as f, open(args.floor) as g:
-            text = table(json.load(f), json.load(g))
+        docs = []
+        for path in args.table.split(","):
+            with open(path) as f:
+                docs.append(json.load(f))
+        doc = dict(docs[0], command="`; `".join(d["command"] for d in docs), rows=[r for d in docs for r in d["rows"]],
+                   reference_seconds={k: v for d in docs for k, v in d.get("reference_seconds", {}).items()})
+        with open(args.floor) as g:
+            text = table(doc, json.load(g))
         print(text)
         if args.readme:
             from readme_block import replace_block
@@ -92,9 +108,14 @@ def main():
         for label in args.modes.split(";"):
             for acc, rays in (tuple(int(x) for x in b.split("x")) for b in args.budgets.split(",")):
                 t0 = time.perf_counter()
-                settings = dataclasses.replace(MODES[label], accumulate=acc, ao_rays=rays, ssaa=args.ssaa,
-                                               edge_ssaa=args.edge_ssaa)
-                g = SRRenderer(vol, iso, [cams[0]], settings).render(0, vector=False).gbuffer
+                if label == RAYCAST:
+                    acc = 1
+                    g = render_gbuffer(vol, cams[0], iso, ssaa=args.ssaa, ao_samples=rays, seed=RAYCAST_SEED,
+                                       edge_ssaa=args.edge_ssaa if args.edge_ssaa > args.ssaa else 0)
+                else:
+                    settings = dataclasses.replace(MODES[label], accumulate=acc, ao_rays=rays, ssaa=args.ssaa,
+                                                   edge_ssaa=args.edge_ssaa)
+                    g = SRRenderer(vol, iso, [cams[0]], settings).render(0, vector=False).gbuffer
                 secs = time.perf_counter() - t0
                 m = frame_metrics(enc(g), ref, ssim=False)
                 rows.append(dict(volume=name, method=label, accumulate=acc, ao_rays=rays, ssaa=args.ssaa,

@@ -516,11 +516,10 @@ def test_sharp_creases_are_split_and_keep_their_samples():
 
 def test_edge_pixels_not_split_take_the_mean_of_their_sub_samples_ao():
     """aosr.pixel_samples: at an edge pixel that split_edges leaves out, AO is the mean over its sub-samples that
-    hit, a quarter of the rays each (within noise of 1024-ray AO there, not of AO at its mean point), one sample at
-    the pixel's point; its other samples are sample_points'. On the block on a slab a 256-ray still's AO at those
-    edge pixels comes at least 2.5x closer (MSE; 3.5x when written) to the reference (2 x 2 samples, 256 AO rays)
-    than with AO at their mean points, and no further elsewhere: one sample, not four (four outweighed the
-    interior's own)."""
+    hit (within noise of 1024-ray AO there, not of AO at its mean point), one sample at the pixel's point; its
+    other samples are sample_points'. On the block on a slab a 256-ray still's AO at those edge pixels comes at
+    least 3x closer (MSE; 6.5x when written) to the reference (2 x 2 samples, 256 AO rays) than with AO at their
+    mean points, and no further elsewhere: one sample, not four (four outweighed the interior's own)."""
     vol, cam = corner_scene()
     ref = render_gbuffer(vol, cam, 0.5, ssaa=2, ao_samples=256)
     g = render_gbuffer(vol, cam, 0.5, edge_ssaa=2)
@@ -550,7 +549,7 @@ def test_edge_pixels_not_split_take_the_mean_of_their_sub_samples_ao():
     for every in (True, False):
         out = still_ao(vol, cam, split, fs, rays=256, every_edge_of=g if every else None)
         errs[every] = [float(np.mean((out[m] - ref.ao[m]) ** 2)) for m in (edge, (g.coverage > 0) & ~edge)]
-    assert errs[True][0] < errs[False][0] / 2.5, errs
+    assert errs[True][0] < errs[False][0] / 3, errs
     assert errs[True][1] < 1.05 * errs[False][1], errs
 
 
