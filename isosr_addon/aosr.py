@@ -209,10 +209,11 @@ class FilterSettings:
     # volumes a floor of 0.25 px won at 640x360 (a fixed 0.5 lost 0.5-3.6 dB colour there) and 0.75 px at 1080p
     # (0.25 lost 0.8-1.8 dB); the AO radius is 35 px at 360 lines and 105 at 1080 on every shared volume
     sigma_min_radius: float | None = 0.007
-    # a sample of r rays narrows its pixel's window as r / tuned_rays samples would (the widths above were tuned at
-    # 16 rays): its own samples decide more where they are less noisy; None: a sample counts 1 whatever its rays
+    # a sample of r rays narrows its pixel's window as (r / tuned_rays)^rays_power samples would (the widths above
+    # were tuned at 16 rays): its own samples decide more where they are less noisy; None: a sample counts 1
+    # whatever its rays
     tuned_rays: int | None = 16
-    # ... as (r / tuned_rays)^rays_power samples would: the AO rays are stratified (ao.py), and their estimate's
+    # the power: the AO rays are stratified (ao.py), and their estimate's
     # variance falls as rays^-1.6..-1.7 from 16 to 1024 rays at fixed points on four training volumes (ad hoc, this
     # change's note), not as 1 / rays; with 1 (the variance of independent rays) a 256-ray still weighed its
     # neighbours as if its own samples were 3x noisier than they are
