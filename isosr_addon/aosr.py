@@ -183,14 +183,16 @@ def pixel_samples(scene, g: GBuffer, split: GBuffer, rows: np.ndarray, cols: np.
     if not len(at):
         return points, sample_ao(scene, None, points, rays, seed=seed)
     pr, ps = np.nonzero(g.edges.surface[e[at]] >= 0)
+    sub = e[at][pr]
     rest = e < 0
+    n = int(rest.sum())
     # one call: every point its own ray rotation (ao.py hashes the seed with the point's index)
-    both = SurfacePoints(*(np.concatenate([a[rest], b[e[at][pr], ps].astype(a.dtype)]) for a, b in
+    both = SurfacePoints(*(np.concatenate([a[rest], b[sub, ps].astype(a.dtype)]) for a, b in
                            zip(points, (g.edges.position, g.edges.normal, g.edges.surface))))
     values = sample_ao(scene, None, both, rays, seed=seed)
     ao = np.empty(len(e), np.float32)
-    ao[rest] = values[:rest.sum()]
-    ao[at] = np.bincount(pr, values[rest.sum():], len(at)) / np.maximum(np.bincount(pr, minlength=len(at)), 1)
+    ao[rest] = values[:n]
+    ao[at] = np.bincount(pr, values[n:], len(at)) / np.maximum(np.bincount(pr, minlength=len(at)), 1)
     return points, ao
 
 
@@ -213,10 +215,10 @@ class FilterSettings:
     # were tuned at 16 rays): its own samples decide more where they are less noisy; None: a sample counts 1
     # whatever its rays
     tuned_rays: int | None = 16
-    # the power: the AO rays are stratified (ao.py), and their estimate's
-    # variance falls as rays^-1.6..-1.7 from 16 to 1024 rays at fixed points on four training volumes (ad hoc, this
-    # change's note), not as 1 / rays; with 1 (the variance of independent rays) a 256-ray still weighed its
-    # neighbours as if its own samples were 3x noisier than they are
+    # the power: the AO rays are stratified (ao.py), and their estimate's variance falls as rays^-1.6..-1.7 from 16
+    # to 1024 rays at fixed points on four training volumes (ad hoc, this change's note), not as 1 / rays; with 1
+    # (the variance of independent rays) a 256-ray still weighed its neighbours as if its own samples were 3x
+    # noisier than they are
     rays_power: float = 1.6
     # spatial taps out to this many sigmas at a pixel with samples of its own (2 took ~1.5x the time, for <= 0.006
     # dB colour in the bench's temporal rows, <= 0.04 dB in its --accumulate 16 stills), and at one without, as
